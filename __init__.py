@@ -7,10 +7,11 @@ science in facelight_addon/ (no bpy) and the scene building in blender_render/.
 import bpy
 
 from . import operators, panels
-from .operators import annotate as _annotate, lights as _lights
-from .panels import lights as _lights_panels
+from .operators import annotate as _annotate, fit as _fit, lights as _lights
+from .panels import fit as _fit_panels, lights as _lights_panels
 
-classes = (*operators.classes, *panels.classes, *_lights.classes, *_annotate.classes, *_lights_panels.classes)
+classes = (*operators.classes, *panels.classes, *_lights.classes, *_annotate.classes, *_lights_panels.classes,
+           *_fit.classes, *_fit_panels.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 
@@ -23,11 +24,13 @@ def register():
     _register_classes()
     bpy.types.Scene.facelight = bpy.props.PointerProperty(type=operators.properties.FACELIGHT_PG_capture)
     bpy.types.Scene.facelight_lights = bpy.props.PointerProperty(type=_lights.FACELIGHT_PG_lights)
+    bpy.types.Scene.facelight_fit = bpy.props.PointerProperty(type=_fit.FACELIGHT_PG_fit)
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
 
 
 def unregister():
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    del bpy.types.Scene.facelight_fit
     del bpy.types.Scene.facelight_lights
     del bpy.types.Scene.facelight
     _unregister_classes()

@@ -1,0 +1,484 @@
+"""The appearance fit in Blender: the options and results (`scene.facelight_fit`), the fit itself
+(`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
+(`facelight.load_maps`).
+
+Thin: the fit is one call of the core's `fit.run_fit` in a worker thread that never touches bpy;
+a modal timer (0.1 s) drains its queue on the main thread (progress in the panel, the status bar
+and the window's progress cursor); Esc (or Cancel Fit) asks the core to stop, which leaves the
+output folder exactly as it was (the core writes it atomically), so the earlier maps and material
+stay. In background mode, or called from a script (EXEC), it runs to completion in execute().
+The result becomes images and a material through `blender_render.fit_material`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import bpy
+from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from ..blender_render import fit_material
+from ..facelight_addon.errors import FaceLightError
+
+MODELS = (
+    ("baseline", "Baseline", "Distant lights (the env map of lights.json), perfect polarization separation"),
+    ("positional", "Positional", "Near-field point lights, perfect polarization separation"),
+    ("polarized", "Polarized", "Near-field point lights, Mueller-calculus polarization"),
+    ("full", "Full", "Polarized plus indirect light (refused with the core's reason where it is not available)"),
+)
+RESOLUTIONS = tuple((str(r), str(r), f"{r} x {r} texels per map") for r in (256, 512, 1024, 2048, 4096))
+LIGHTS_DEFAULT = "lights.json"
+MAPS_DEFAULT = "maps"
+
+#: Models the core refused, with its reason (filled when a run or FitOptions raises for one).
+REFUSED: dict[str, str] = {}
+
+
+class FACELIGHT_PG_fit_stage(bpy.types.PropertyGroup):
+    seconds: FloatProperty(name="Seconds")
+
+
+class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
+    model: EnumProperty(name="Model", items=MODELS, default="polarized",
+                        description="Lighting model of the fit (docs: design.md, lighting models)")
+    resolution: EnumProperty(name="Resolution", items=RESOLUTIONS, default="512",
+                             description="Width and height of the fitted maps")
+    lights_path: StringProperty(name="Lights", subtype="FILE_PATH",
+                                description="lights.json to fit with (empty: the capture's lights.json)")
+    out_dir: StringProperty(name="Output", subtype="DIR_PATH",
+                            description="Folder the maps are written to (empty: the capture's maps/). "
+                                        "Replaced whole when the fit completes")
+    sss: BoolProperty(name="Subsurface Scattering", default=True,
+                      description="Model subsurface scattering in the fit")
+    apply_material: BoolProperty(name="Load Result", default=True,
+                                 description="Build the material from the fitted maps on the face mesh")
+    maps_dir: StringProperty(name="Maps", subtype="DIR_PATH",
+                             description="Maps folder Load Maps reads (empty: the fit's output folder)")
+    # results (written by the operators, shown read-only in the panel)
+    running: BoolProperty(name="Running")
+    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
+    progress_text: StringProperty(name="Stage")
+    stages: CollectionProperty(type=FACELIGHT_PG_fit_stage)
+    total_seconds: FloatProperty(name="Fit time", unit="TIME_ABSOLUTE")
+    final_error: FloatProperty(name="Final error", precision=6)
+    error_label: StringProperty(name="Final error is", description="What the final error measures (from fit.json)")
+    fitted_model: StringProperty(name="Fitted model")
+    fitted_resolution: IntProperty(name="Fitted resolution")
+    peak_memory_mb: FloatProperty(name="Peak memory (MB)")
+    loaded_maps: StringProperty(name="Loaded maps", description="Maps folder the material shows")
+    material_summary: StringProperty(name="Material")
+
+
+# --- helpers ----------------------------------------------------------------------------------------
+def _capture_or_poll(cls, context) -> bool:
+    if context.scene is None or not context.scene.facelight.capture_path:
+        cls.poll_message_set("Import a capture first")
+        return False
+    return True
+
+
+def _resolve(path: str, capture: str, default: str) -> Path:
+    return Path(bpy.path.abspath(path)) if path else Path(capture) / default
+
+
+def lights_file(state, capture: str) -> Path:
+    return _resolve(state.lights_path, capture, LIGHTS_DEFAULT)
+
+
+def output_folder(state, capture: str) -> Path:
+    return _resolve(state.out_dir, capture, MAPS_DEFAULT)
+
+
+def maps_folder(state, capture: str) -> Path:
+    return Path(bpy.path.abspath(state.maps_dir)) if state.maps_dir else output_folder(state, capture)
+
+
+def final_error(report: dict) -> tuple[float | None, str]:
+    """(value, what it is) of a fit.json: its own "final_error" if given, else the last
+    iteration's residual."""
+    if not isinstance(report, dict):
+        return None, ""
+    fe = report.get("final_error")
+    if isinstance(fe, (int, float)):
+        return float(fe), str(report.get("final_error_label", "final error"))
+    if isinstance(fe, dict):
+        for key in ("value", "rmse", "residual"):
+            if isinstance(fe.get(key), (int, float)):
+                return float(fe[key]), str(fe.get("label") or fe.get("name") or key)
+    its = report.get("iterations") or []
+    last = its[-1] if its else None
+    if isinstance(last, (int, float)):
+        return float(last), "last iteration residual"
+    if isinstance(last, dict):
+        for key in ("rmse", "residual", "error", "cost", "loss", "objective"):
+            if isinstance(last.get(key), (int, float)):
+                return float(last[key]), f"last iteration {key}"
+    return None, ""
+
+
+def results_from_report(state, report: dict | None) -> None:
+    """Per-stage times, final error, model, resolution and memory of a fit.json into the state."""
+    state.stages.clear()
+    state.total_seconds, state.final_error, state.error_label = 0.0, 0.0, ""
+    state.fitted_model, state.fitted_resolution, state.peak_memory_mb = "", 0, 0.0
+    if not report:
+        return
+    for st in report.get("stages") or []:
+        if isinstance(st, dict) and "name" in st:
+            item = state.stages.add()
+            item.name = str(st["name"])
+            item.seconds = float(st.get("seconds") or 0.0)
+    state.total_seconds = sum(s.seconds for s in state.stages)
+    value, label = final_error(report)
+    if value is not None:
+        state.final_error, state.error_label = value, label
+    state.fitted_model = str(report.get("model") or "")
+    with contextlib.suppress(TypeError, ValueError):
+        state.fitted_resolution = int(report.get("resolution") or 0)
+    with contextlib.suppress(TypeError, ValueError):
+        state.peak_memory_mb = float(report.get("peak_memory_bytes") or 0) / 2**20
+
+
+def redraw(context=None) -> None:
+    wm = bpy.context.window_manager if context is None else context.window_manager
+    for win in getattr(wm, "windows", ()):
+        for area in win.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+def apply_maps(context, folder: Path) -> fit_material.MapsMaterial:
+    """Build the material from a maps folder on the capture's face mesh, and fill the state.
+    Raises FaceLightError (scene unchanged)."""
+    scene = context.scene
+    props, state = scene.facelight, scene.facelight_fit
+    obj = fit_material.face_mesh(scene, props.capture_path)
+    built = fit_material.build_maps_material(obj, folder)
+    results_from_report(state, built.report)
+    state.loaded_maps = str(Path(folder).resolve())
+    state.material_summary = built.summary()
+    if props.capture_path and Path(folder).resolve() == (Path(props.capture_path) / MAPS_DEFAULT).resolve():
+        props.has_maps = True
+    redraw(context)
+    return built
+
+
+# --- the fit ------------------------------------------------------------------------------------------
+class _Job:
+    """One run_fit in a worker thread; talks to the main thread only through `events`."""
+
+    def __init__(self, capture: str, lights: Path, options, out: Path, echo: bool = False):
+        self.capture, self.lights, self.options, self.out, self.echo = capture, lights, options, out, echo
+        self.events: queue.Queue = queue.Queue()
+        self.cancel = threading.Event()
+        self.started = time.perf_counter()
+        self.thread = threading.Thread(target=self.run, name="FaceLight fit", daemon=True)
+
+    def progress(self, fraction: float, message: str) -> None:  # called by the core, worker thread
+        self.events.put(("progress", float(fraction), str(message)))
+        if self.echo:
+            print(f"facelight: fit {100 * float(fraction):5.1f} % {message}", flush=True)
+
+    def run(self) -> None:  # worker thread: no bpy here
+        try:
+            from ..facelight_addon.fit import FitCancelled, run_fit
+        except ImportError as err:
+            self.events.put(("error", f"the appearance fit is not available in this build ({err})"))
+            return
+        try:
+            result = run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
+                             cancel=self.cancel.is_set)
+            self.events.put(("done", result))
+        except FitCancelled:
+            self.events.put(("cancelled",))
+        except FaceLightError as err:
+            self.events.put(("error", str(err)))
+        except Exception as err:  # noqa: BLE001 - reported in Blender, traceback on stderr
+            traceback.print_exc()
+            self.events.put(("error", f"{type(err).__name__}: {err}"))
+
+
+def make_options(model: str, resolution: int, sss: bool):
+    """The core's FitOptions; raises FaceLightError (or ImportError when the core has no fit)."""
+    from ..facelight_addon.fit import FitOptions
+
+    try:
+        return FitOptions(model=model, resolution=int(resolution), sss=bool(sss))
+    except (TypeError, ValueError) as err:
+        raise FaceLightError(str(err).splitlines()[0] if str(err) else type(err).__name__) from None
+
+
+_ACTIVE: dict = {}
+#: Cancelled jobs whose worker has not stopped yet (the core stops at its next cancel check).
+_STOPPING: list = []
+
+
+def _reap_stopping():
+    """Timer: forget cancelled workers once they have stopped (running Python on the main thread
+    now and then also lets the worker have the GIL)."""
+    for job in list(_STOPPING):
+        if not job.thread.is_alive():
+            _STOPPING.remove(job)
+    redraw()
+    return 0.5 if _STOPPING else None
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _note_refusal(model: str, message: str) -> None:
+    low = message.lower()
+    if model == "full" and any(k in low for k in ("not implemented", "not available", "not supported", "unsupported",
+                                                   "not yet")):
+        REFUSED[model] = message
+
+
+class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
+    """Fit diffuse albedo, specular intensity and normal maps to the capture's photos under the
+    calibrated lights, write the maps folder and build the material on the face mesh.
+    Runs in the background; Esc cancels and keeps the earlier maps"""
+
+    bl_idname = "facelight.fit_appearance"
+    bl_label = "Fit Appearance"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if not _capture_or_poll(cls, context):
+            return False
+        if _ACTIVE:
+            cls.poll_message_set("A fit is running (Esc cancels it)")
+            return False
+        if _STOPPING:
+            cls.poll_message_set("The cancelled fit is still stopping")
+            return False
+        model = context.scene.facelight_fit.model
+        if model in REFUSED:
+            cls.poll_message_set(f"Model '{model}' refused by the fit: {REFUSED[model]}"[:200])
+            return False
+        return True
+
+    def _prepare(self, context, echo: bool = False):
+        scene = context.scene
+        state, capture = scene.facelight_fit, scene.facelight.capture_path
+        lights = lights_file(state, capture)
+        if not lights.is_file():
+            self.report({"ERROR"}, f"No lights file at {lights}: reconstruct the lights first (Lights panel) "
+                                   "or pick a lights.json")
+            return None
+        out = output_folder(state, capture)
+        try:
+            opts = make_options(state.model, int(state.resolution), state.sss)
+        except ImportError as err:
+            self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
+            return None
+        except FaceLightError as err:
+            _note_refusal(state.model, str(err))
+            self.report({"ERROR"}, f"Fit refused: {_one_line(err)}")
+            return None
+        return _Job(capture, lights, opts, out, echo=echo)
+
+    def _finish(self, context, result, job) -> set:
+        state = context.scene.facelight_fit
+        elapsed = time.perf_counter() - job.started
+        report = getattr(result, "report", None) or {}
+        out = Path(getattr(result, "out_dir", job.out))
+        state.progress, state.progress_text = 1.0, f"done in {elapsed:.1f} s"
+        if state.apply_material:
+            try:
+                built = apply_maps(context, out)
+            except FaceLightError as err:
+                results_from_report(state, report)
+                self.report({"WARNING"}, f"Maps written to {out}, but the material could not be built: "
+                                         f"{_one_line(err)}")
+                return {"FINISHED"}
+            material = f"; material '{built.material.name}' ({built.seconds['total']:.2f} s)"
+        else:
+            results_from_report(state, report)
+            material = ""
+            if Path(out).resolve() == (Path(job.capture) / MAPS_DEFAULT).resolve():
+                context.scene.facelight.has_maps = True
+        err = f", {state.error_label} {state.final_error:.4g}" if state.error_label else ""
+        self.report({"INFO"}, f"Fitted {state.fitted_model or job.options.model} at {state.fitted_resolution or '?'}"
+                              f" in {elapsed:.1f} s{err}: {out}{material}")
+        return {"FINISHED"}
+
+    def _failed(self, context, message: str) -> set:
+        state = context.scene.facelight_fit
+        _note_refusal(state.model, message)
+        state.progress_text = "failed"
+        self.report({"ERROR"}, f"Fit failed: {_one_line(message)}")
+        return {"CANCELLED"}
+
+    def execute(self, context):  # background mode, or called with EXEC_DEFAULT: run to completion
+        job = self._prepare(context, echo=True)
+        if job is None:
+            return {"CANCELLED"}
+        state = context.scene.facelight_fit
+        state.running, state.progress, state.progress_text = True, 0.0, "starting"
+        try:
+            job.run()
+        finally:
+            state.running = False
+        kind, rest = "error", ["no result"]
+        while not job.events.empty():
+            event = job.events.get()
+            if event[0] == "progress":
+                state.progress, state.progress_text = event[1], event[2][:90]
+            else:
+                kind, *rest = event
+        if kind == "done":
+            return self._finish(context, rest[0], job)
+        if kind == "cancelled":
+            self.report({"WARNING"}, "Fit cancelled; the earlier maps are unchanged")
+            return {"CANCELLED"}
+        return self._failed(context, rest[0] if rest else kind)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        job = self._prepare(context)
+        if job is None:
+            return {"CANCELLED"}
+        state = context.scene.facelight_fit
+        state.running, state.progress, state.progress_text = True, 0.0, "starting"
+        self._job = job
+        _ACTIVE["job"] = job
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0.0, 1.0)
+        wm.modal_handler_add(self)
+        job.thread.start()
+        self._status(context, "starting")
+        return {"RUNNING_MODAL"}
+
+    def _status(self, context, text):
+        with contextlib.suppress(AttributeError, TypeError):
+            context.workspace.status_text_set(f"FaceLight fit: {text}  (Esc to cancel)")
+
+    def _end(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        with contextlib.suppress(AttributeError, TypeError):
+            context.workspace.status_text_set(None)
+        _ACTIVE.clear()
+        context.scene.facelight_fit.running = False
+        redraw(context)
+
+    def _cancel(self, context) -> set:
+        job = self._job
+        job.cancel.set()
+        self._end(context)
+        _STOPPING.append(job)
+        if not bpy.app.timers.is_registered(_reap_stopping):
+            bpy.app.timers.register(_reap_stopping, first_interval=0.5)
+        context.scene.facelight_fit.progress_text = "cancelled: earlier maps kept"
+        self.report({"WARNING"}, "Fit cancelled; the earlier maps folder and material are unchanged")
+        return {"CANCELLED"}
+
+    def modal(self, context, event):
+        job, state = self._job, context.scene.facelight_fit
+        if (event.type == "ESC" and event.value == "PRESS") or job.cancel.is_set():
+            return self._cancel(context)
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        while True:
+            try:
+                kind, *rest = job.events.get_nowait()
+            except queue.Empty:
+                break
+            if kind == "progress":
+                state.progress = min(max(rest[0], 0.0), 1.0)
+                state.progress_text = rest[1].strip()[:90]
+                continue
+            self._end(context)
+            if kind == "done":
+                return self._finish(context, rest[0], job)
+            if kind == "cancelled":
+                state.progress_text = "cancelled: earlier maps kept"
+                self.report({"WARNING"}, "Fit cancelled; the earlier maps are unchanged")
+                return {"CANCELLED"}
+            return self._failed(context, rest[0] if rest else kind)
+        elapsed = time.perf_counter() - job.started
+        context.window_manager.progress_update(state.progress)
+        self._status(context, f"{100 * state.progress:.0f} % {state.progress_text} ({elapsed:.0f} s)")
+        redraw(context)
+        return {"PASS_THROUGH"}
+
+
+class FACELIGHT_OT_cancel_fit(bpy.types.Operator):
+    """Stop the running fit (like Esc): the earlier maps folder and material stay as they were"""
+
+    bl_idname = "facelight.cancel_fit"
+    bl_label = "Cancel Fit"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if not _ACTIVE:
+            cls.poll_message_set("No fit is running")
+            return False
+        return True
+
+    def execute(self, context):
+        job = _ACTIVE.get("job")
+        if job is not None:
+            job.cancel.set()  # the modal operator sees it at its next timer tick
+        return {"FINISHED"}
+
+
+class FACELIGHT_OT_load_maps(bpy.types.Operator):
+    """Build the material on the face mesh from an existing maps folder (diffuse.exr, specular.exr,
+    normal_tangent.exr, mask.exr; e.g. a capture's gt/ folder), without fitting"""
+
+    bl_idname = "facelight.load_maps"
+    bl_label = "Load Maps"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: StringProperty(name="Maps Folder", subtype="DIR_PATH", options={"SKIP_SAVE"},
+                              description="Maps folder (empty: the panel's Maps folder, else the fit's output)")
+
+    @classmethod
+    def poll(cls, context):
+        scene = context.scene
+        if scene is None:
+            return False
+        obj = fit_material.face_mesh(scene, scene.facelight.capture_path) if scene.facelight.capture_path else None
+        if obj is None:
+            active = context.active_object
+            if active is None or active.type != "MESH":
+                cls.poll_message_set("Import a capture (or select a mesh with a UV map) first")
+                return False
+        if context.mode != "OBJECT":
+            cls.poll_message_set("Switch to Object Mode to load maps")
+            return False
+        return True
+
+    def execute(self, context):
+        scene = context.scene
+        state, capture = scene.facelight_fit, scene.facelight.capture_path
+        if self.directory:
+            folder = Path(bpy.path.abspath(self.directory))
+        elif capture or state.maps_dir:
+            folder = maps_folder(state, capture)
+        else:
+            self.report({"ERROR"}, "No maps folder given")
+            return {"CANCELLED"}
+        try:
+            built = apply_maps(context, folder)
+        except FaceLightError as err:
+            self.report({"ERROR"}, f"Maps not loaded: {_one_line(err)}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"{built.summary()} from {folder} in {built.seconds['total']:.2f} s")
+        return {"FINISHED"}
+
+
+classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance, FACELIGHT_OT_cancel_fit,
+           FACELIGHT_OT_load_maps)

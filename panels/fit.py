@@ -1,0 +1,113 @@
+"""The "Appearance" panel in the 3D viewport's FaceLight tab: the fit's model, resolution, inputs and
+output, the Fit button (progress while it runs), the fitted result (per-stage times from fit.json,
+final error) and Load Maps for any existing maps folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+
+from ..operators.fit import _ACTIVE, _STOPPING, REFUSED, lights_file, maps_folder, output_folder
+
+
+class FACELIGHT_PT_fit(bpy.types.Panel):
+    bl_idname = "FACELIGHT_PT_fit"
+    bl_label = "Appearance"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "FaceLight"
+
+    def draw(self, context):
+        layout = self.layout
+        scene = context.scene
+        state, capture = scene.facelight_fit, scene.facelight.capture_path
+        if not capture:
+            layout.label(text="Import a capture first", icon="INFO")
+            self.draw_load(layout, state, capture)
+            return
+
+        box = layout.box()
+        col = box.column(align=True)
+        col.label(text="Model")
+        col.row(align=True).prop(state, "model", expand=True)
+        if state.model in REFUSED:
+            row = col.row()
+            row.alert = True
+            row.label(text=REFUSED[state.model][:90], icon="ERROR")
+        col = box.column(align=True)
+        col.prop(state, "resolution")
+        col.prop(state, "sss")
+        col.prop(state, "apply_material")
+        col = box.column(align=True)
+        col.prop(state, "lights_path", text="Lights")
+        lights = lights_file(state, capture)
+        if not state.lights_path:
+            col.label(text=f"  {lights.name} of the capture" + ("" if lights.is_file() else " (missing)"),
+                      icon="CHECKMARK" if lights.is_file() else "ERROR")
+        col.prop(state, "out_dir", text="Output")
+        if not state.out_dir:
+            col.label(text=f"  {output_folder(state, capture).name}/ of the capture", icon="FILE_FOLDER")
+
+        if _ACTIVE and state.running:
+            box.progress(factor=state.progress, type="BAR", text=state.progress_text or "running")
+            row = box.row()
+            row.label(text="Esc cancels (earlier maps are kept)", icon="CANCEL")
+            row.operator("facelight.cancel_fit", text="", icon="X")
+        else:
+            box.operator("facelight.fit_appearance", icon="SHADING_TEXTURE")
+            if _STOPPING:
+                box.label(text="Stopping the cancelled fit ...", icon="SORTTIME")
+            elif state.progress_text:
+                box.label(text=state.progress_text, icon="INFO")
+
+        self.draw_result(layout, state)
+        self.draw_load(layout, state, capture)
+
+    @staticmethod
+    def draw_result(layout, state):
+        if not (len(state.stages) or state.fitted_model or state.loaded_maps):
+            return
+        box = layout.box()
+        if state.fitted_model:
+            box.label(text=f"Fitted: {state.fitted_model}, {state.fitted_resolution} x {state.fitted_resolution}",
+                      icon="SHADING_TEXTURE")
+        if state.error_label:
+            row = box.row()
+            row.label(text=state.error_label.capitalize())
+            row.label(text=f"{state.final_error:.5g}")
+        if state.peak_memory_mb:
+            row = box.row()
+            row.label(text="Peak memory")
+            row.label(text=f"{state.peak_memory_mb:.0f} MB")
+        if len(state.stages):
+            box.label(text=f"Stage times ({state.total_seconds:.1f} s)", icon="TIME")
+            col = box.column(align=True)
+            for st in state.stages:
+                row = col.row()
+                row.label(text=st.name)
+                row.label(text=f"{st.seconds:.2f} s")
+        if state.material_summary:
+            col = box.column(align=True)
+            col.scale_y = 0.8
+            col.label(text=state.material_summary[:110], icon="MATERIAL")
+            col.label(text=f"from {state.loaded_maps}"[:110])
+
+    @staticmethod
+    def draw_load(layout, state, capture):
+        box = layout.box()
+        col = box.column(align=True)
+        col.prop(state, "maps_dir", text="Maps")
+        if capture and not state.maps_dir:
+            folder = maps_folder(state, capture)
+            has = (folder / "diffuse.exr").is_file()
+            col.label(text=f"  {folder.name}/ of the capture" + ("" if has else " (none yet)"),
+                      icon="CHECKMARK" if has else "BLANK1")
+            gt = Path(capture) / "gt"
+            if (gt / "diffuse.exr").is_file():
+                op = box.operator("facelight.load_maps", text="Load Ground Truth (gt/)", icon="IMPORT")
+                op.directory = str(gt)
+        box.operator("facelight.load_maps", icon="IMPORT")
+
+
+classes = (FACELIGHT_PT_fit,)
