@@ -75,6 +75,7 @@ class DetectOptions:
     row_gap_deg: float = 8.0  # position order: a gap in elevation this large starts a new row
     min_views: int = 2  # bars seen in fewer views are reported, not written
     aspect_tolerance: float = 1.6  # angular width/height vs the bar's width/height (bar sizes known)
+    touching_rounds: int = 2  # joint passes over touching reflections (0: territory mask only)
 
 
 class _Reject(Exception):
@@ -376,10 +377,12 @@ class Quad:
 
 
 def _fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
-              valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+              valid: np.ndarray | None = None, state: dict | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Corners (4, 2) (patch pixel coordinates, cyclic), side RMS (4,), blob area of one component.
-    `valid`: pixels free of other reflections (None: all); the exact edge samples and the end
-    fits use only these (a pixel next to the pair's other bar holds some of its light too)."""
+    `valid`: pixels free of other reflections (None: all); the end fits use only these (a pixel
+    next to the pair's other bar holds some of its light too). `state`, when given, receives the
+    background B, plateau P and the fitted outline polygon (patch coordinates) for the second,
+    joint pass over touching reflections (`_neighbour_coverage`)."""
     ring = ndimage.binary_dilation(member, iterations=3) & ~ndimage.binary_dilation(member, iterations=1)
     B = float(np.median(patch[ring])) if ring.any() else 0.0
     vals = patch[member]
@@ -499,6 +502,8 @@ def _fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
     if not quad_area > 0 or abs(area / quad_area - 1.0) > opts.max_area_mismatch:
         raise _Reject(f"blob area {area:.0f} px disagrees with its fitted quad ({quad_area:.0f} px): merged or "
                       "occluded reflection")
+    if state is not None:
+        state.update(B=B, P=P, outline=m + poly[:, :1] * a + poly[:, 1:] * b)
     # corner k sits between side k and side k+1; reorder to start at (end-, long-) for readability
     xy = m + cst[:, :1] * a + cst[:, 1:] * b
     xy = np.roll(xy, 1, axis=0)  # (end-, long-), (long-, end+), (end+, long+), (long+, end-)
@@ -700,7 +705,7 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
     lab, n = ndimage.label(bright)
     lab, n = _split_merged(lum, lab, n, opts)
     slices = ndimage.find_objects(lab)
-    quads, blobs = [], []
+    quads, blobs, states = [], [], {}
     cc, rr = np.asarray(circle["center"]), circle["radius"]
     H, W = lum.shape
     for k, sl in enumerate(slices, start=1):
@@ -726,7 +731,8 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
         patch = lum[y0:y1, x0:x1].copy()
         keep = ndimage.binary_dilation(member, iterations=2)
         others = (lab[y0:y1, x0:x1] > 0) & ~member
-        if np.any(keep & ndimage.binary_dilation(others, iterations=2)):
+        touching = bool(np.any(keep & ndimage.binary_dilation(others, iterations=2)))
+        if touching:
             # a neighbour close by (the other bar of a pair, often < 2 px away): each pixel goes to
             # the nearer component (Euclidean), so this bar keeps its own edge pixels
             d_own = ndimage.distance_transform_edt(~member)
@@ -738,8 +744,9 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
         ring_level = np.median(patch[~ndimage.binary_dilation(member, iterations=2) & ~others]) if np.any(
             ~keep) else 0.0
         patch[~keep] = ring_level
+        state = {}
         try:
-            corners, rms, a_px = _fit_quad(patch, member, opts, valid)
+            corners, rms, a_px = _fit_quad(patch, member, opts, valid, state)
         except _Reject as err:
             rec["reason"] = str(err)
             continue
@@ -750,7 +757,87 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
         rec["status"] = "accepted"
         rec["side_rms_px"] = [float(v) for v in rms]
         quads.append(Quad(corners, np.array(cen), a_px, rms, k))
+        state.update(box=(y0, y1, x0, x1), touching=touching, rec=rec, quad=len(quads) - 1,
+                     outline=state["outline"] + np.array([x0, y0]))
+        states[k] = state
+    _refit_touching(lum, lab, states, quads, opts, opts.touching_rounds)
     return ViewDetection(name, circle, quads, blobs, time.perf_counter() - t0, ref)
+
+
+def _refit_touching(lum, lab, states: dict, quads: list, opts: DetectOptions, rounds: int = 2) -> None:
+    """Second pass over reflections that touch another one (the two bars of a pair, < 1-2 px
+    apart): the territory mask of the first pass gives each mixed pixel wholly to one bar, which
+    moves the corner where the two come closest by up to ~1.2 px. Here each such bar is refitted
+    on the photo minus the other accepted reflections' modelled light (plateau above background
+    times their fitted outline's box-filtered coverage), so mixed pixels keep their own share;
+    the neighbours' models are updated in turn (`rounds` Gauss-Seidel passes). A refit that is
+    rejected or moves a corner by more than 2 px keeps the first-pass quad."""
+    touching = [k for k, st in states.items() if st["touching"]]
+    if not touching:
+        return
+    for _ in range(rounds):
+        for k in touching:
+            st = states[k]
+            y0, y1, x0, x1 = st["box"]
+            patch = lum[y0:y1, x0:x1].copy()
+            sub_lab = lab[y0:y1, x0:x1]
+            member = sub_lab == k
+            origin = np.array([x0, y0])
+            modelled = np.zeros(patch.shape, bool)
+            for j, other in states.items():
+                if j == k:
+                    continue
+                poly = other["outline"] - origin
+                lo, hi = poly.min(axis=0), poly.max(axis=0)
+                if hi[0] < -2 or hi[1] < -2 or lo[0] > patch.shape[1] + 1 or lo[1] > patch.shape[0] + 1:
+                    continue
+                patch -= (other["P"] - other["B"]) * _neighbour_coverage(patch.shape, poly)
+                modelled |= sub_lab == j
+            # components without a model (rejected blobs) are masked as in the first pass
+            unmodelled = (sub_lab > 0) & ~member & ~modelled
+            if unmodelled.any():
+                d_own = ndimage.distance_transform_edt(~member)
+                d_other = ndimage.distance_transform_edt(~unmodelled)
+                ring = ~ndimage.binary_dilation(member, iterations=2) & ~unmodelled
+                patch[d_own > d_other] = np.median(patch[ring]) if ring.any() else 0.0
+            new_state = {}
+            try:
+                corners, rms, a_px = _fit_quad(patch, member, opts, None, new_state)
+            except (_Reject, np.linalg.LinAlgError, ValueError):
+                continue
+            corners = corners + origin
+            q = quads[st["quad"]]
+            if np.max(np.linalg.norm(corners - q.corners, axis=1)) > 2.0:
+                continue
+            quads[st["quad"]] = Quad(corners, q.centroid, a_px, rms, q.blob)
+            st["rec"]["side_rms_px"] = [float(v) for v in rms]
+            st["rec"]["refit"] = "jointly with the touching reflections"
+            st.update(B=new_state["B"], P=new_state["P"], outline=new_state["outline"] + origin)
+
+
+def _neighbour_coverage(shape, poly: np.ndarray, sub: int = 16) -> np.ndarray:
+    """Box-filtered coverage (H, W) of the pixels of a patch (pixel-centre coordinates) by a
+    closed polygon, on a sub x sub grid per pixel (scanlines: even-odd crossings per sub-row)."""
+    H, W = shape
+    cover = np.zeros((H, W))
+    xa, ya = np.maximum(np.floor(poly.min(axis=0)).astype(int) - 1, 0)
+    xb, yb = np.minimum(np.ceil(poly.max(axis=0)).astype(int) + 2, [W, H])
+    if xa >= xb or ya >= yb:
+        return cover
+    ys = ya - 0.5 + (np.arange((yb - ya) * sub) + 0.5) / sub
+    xs = xa - 0.5 + (np.arange((xb - xa) * sub) + 0.5) / sub
+    p0, p1 = poly, np.roll(poly, -1, axis=0)
+    crosses = (p0[None, :, 1] > ys[:, None]) != (p1[None, :, 1] > ys[:, None])  # (rows, edges)
+    dy = np.where(p1[:, 1] != p0[:, 1], p1[:, 1] - p0[:, 1], 1e-30)
+    xi = np.where(crosses, p0[None, :, 0] + (ys[:, None] - p0[None, :, 1]) * ((p1[:, 0] - p0[:, 0]) / dy)[None], np.inf)
+    n = max(int(crosses.sum(axis=1).max()), 1)
+    xi = np.sort(xi, axis=1)[:, :n]
+    count = np.zeros((ys.size, xs.size), np.int32)
+    for c in range(n):
+        count += xi[:, c:c + 1] < xs[None, :]
+    inside = (count % 2 == 1).reshape(yb - ya, sub, xb - xa, sub)
+    cover[ya:yb, xa:xb] = inside.mean(axis=(1, 3))
+    return cover
 
 
 def _split_merged(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOptions) -> tuple[np.ndarray, int]:

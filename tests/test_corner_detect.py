@@ -336,9 +336,11 @@ SAMPLE = Path(__file__).resolve().parents[1] / "sample_scenes" / "sample"
 def test_cycles_sample_capture_corners():
     """Every bar reflection of the Cycles `sample` capture (12 views x 32 bars, 64 spp, box filter,
     UV-sphere mirror) against project_reflection of the ground-truth rectangles (annotations.json).
-    The pairs' bars are often < 1 px apart: split pieces, nearest-component masking. Bound: all
-    found; all but 3 corners within 0.5 px, none beyond 1.3 px (mixed pixels where the two bars
-    of a pair touch at a corner: cam00 bar30, cam05 bar16)."""
+    The pairs' bars are often < 1 px apart: split pieces, nearest-component masking, then a joint
+    refit of touching reflections on the photo minus their neighbours' modelled light. Measured:
+    384/384, max 0.25 px, RMS 0.036 px (before the joint refit: 3 corners > 0.5 px, max 1.23 px,
+    where the two bars of a pair touch at a corner: cam00 bar30, cam05 bar16). Bound: all found,
+    every corner within 0.5 px (the issue's target)."""
     ann_path = SAMPLE / "mirror" / "annotations.json"
     if not ann_path.exists():
         pytest.skip(f"Cycles sample capture not present ({SAMPLE}); the tiny synthetic capture's 36 px spheres "
@@ -368,4 +370,4 @@ def test_cycles_sample_capture_corners():
     print(f"\nCycles sample: {found}/{total} quads, corner max {err.max():.3f} px, RMS "
           f"{np.sqrt(np.mean(err ** 2)):.3f} px, {(err > 0.5).sum()} corners > 0.5 px")
     assert total == 384 and found == total
-    assert err.max() < 1.3 and (err > 0.5).sum() <= 3 and np.sqrt(np.mean(err ** 2)) < 0.06
+    assert err.max() < 0.5 and np.sqrt(np.mean(err ** 2)) < 0.045
