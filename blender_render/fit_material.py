@@ -261,7 +261,8 @@ def _set_input(node, name: str, value) -> bool:
 
 def build_node_tree(mat, imgs: dict, uv_name: str, roughness: float, ior: float) -> None:
     """(Re)build the material's nodes from the map images (see the module docstring)."""
-    mat.use_nodes = True
+    if mat.node_tree is None:  # Blender 4.x; 5.0 gives every material a node tree (use_nodes deprecated)
+        mat.use_nodes = True
     nt = mat.node_tree
     nt.nodes.clear()
     nodes, links = nt.nodes, nt.links

@@ -35,12 +35,13 @@ RESOLUTIONS = tuple((str(r), str(r), f"{r} x {r} texels per map") for r in (256,
 LIGHTS_DEFAULT = "lights.json"
 MAPS_DEFAULT = "maps"
 
-#: Models the core refused, with its reason (filled when a run or FitOptions raises for one).
-REFUSED: dict[str, str] = {}
+#: model -> the core's reason for refusing it whatever the capture, or None (FitOptions.check, cached).
+REFUSED: dict[str, str | None] = {}
 
 
 class FACELIGHT_PG_fit_stage(bpy.types.PropertyGroup):
     seconds: FloatProperty(name="Seconds")
+    depth: IntProperty(name="Depth", description="0: a stage of fit.json, 1: a part of the stage above")
 
 
 class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
@@ -67,6 +68,8 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
     total_seconds: FloatProperty(name="Fit time", unit="TIME_ABSOLUTE")
     final_error: FloatProperty(name="Final error", precision=6)
     error_label: StringProperty(name="Final error is", description="What the final error measures (from fit.json)")
+    holdout_error: FloatProperty(name="Held-out error", precision=6, default=-1.0,
+                                 description="Relative RMSE on held-out frames (-1: none held out)")
     fitted_model: StringProperty(name="Fitted model")
     fitted_resolution: IntProperty(name="Fitted resolution")
     peak_memory_mb: FloatProperty(name="Peak memory (MB)")
@@ -99,23 +102,17 @@ def maps_folder(state, capture: str) -> Path:
 
 
 def final_error(report: dict) -> tuple[float | None, str]:
-    """(value, what it is) of a fit.json: its own "final_error" if given, else the last
-    iteration's residual."""
+    """(value, what it is) of a fit.json: the re-render error over the fitted frames
+    ("fit_rel_rmse", relative RMSE), else the last iteration's cost."""
     if not isinstance(report, dict):
         return None, ""
-    fe = report.get("final_error")
+    fe = report.get("fit_rel_rmse")
     if isinstance(fe, (int, float)):
-        return float(fe), str(report.get("final_error_label", "final error"))
-    if isinstance(fe, dict):
-        for key in ("value", "rmse", "residual"):
-            if isinstance(fe.get(key), (int, float)):
-                return float(fe[key]), str(fe.get("label") or fe.get("name") or key)
+        return float(fe), "relative RMSE (fitted frames)"
     its = report.get("iterations") or []
     last = its[-1] if its else None
-    if isinstance(last, (int, float)):
-        return float(last), "last iteration residual"
     if isinstance(last, dict):
-        for key in ("rmse", "residual", "error", "cost", "loss", "objective"):
+        for key in ("rmse", "cost", "residual"):
             if isinstance(last.get(key), (int, float)):
                 return float(last[key]), f"last iteration {key}"
     return None, ""
@@ -133,7 +130,15 @@ def results_from_report(state, report: dict | None) -> None:
             item = state.stages.add()
             item.name = str(st["name"])
             item.seconds = float(st.get("seconds") or 0.0)
-    state.total_seconds = sum(s.seconds for s in state.stages)
+            for key, value in st.items():  # the parts of a stage (e.g. a level: bake, shadows, solve)
+                if key not in ("name", "seconds", "total") and isinstance(value, (int, float)):
+                    part = state.stages.add()
+                    part.name, part.seconds, part.depth = str(key), float(value), 1
+    total = report.get("total_seconds")
+    state.total_seconds = (float(total) if isinstance(total, (int, float))
+                           else sum(s.seconds for s in state.stages if s.depth == 0))
+    holdout = report.get("holdout_rel_rmse")
+    state.holdout_error = float(holdout) if isinstance(holdout, (int, float)) else -1.0
     value, label = final_error(report)
     if value is not None:
         state.final_error, state.error_label = value, label
@@ -204,13 +209,31 @@ class _Job:
 
 
 def make_options(model: str, resolution: int, sss: bool):
-    """The core's FitOptions; raises FaceLightError (or ImportError when the core has no fit)."""
+    """The core's FitOptions, checked; raises FaceLightError (or ImportError when the core has
+    no fit)."""
     from ..facelight_addon.fit import FitOptions
 
     try:
-        return FitOptions(model=model, resolution=int(resolution), sss=bool(sss))
+        opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss))
     except (TypeError, ValueError) as err:
         raise FaceLightError(str(err).splitlines()[0] if str(err) else type(err).__name__) from None
+    check = getattr(opts, "check", None)
+    if check is not None:
+        check()
+    return opts
+
+
+def model_refusal(model: str) -> str | None:
+    """The core's reason for refusing a model whatever the capture (None: accepted), cached."""
+    if model not in REFUSED:
+        try:
+            make_options(model, 512, True)
+            REFUSED[model] = None
+        except FaceLightError as err:
+            REFUSED[model] = _one_line(err)
+        except ImportError:
+            return None  # no core fit: the operator says so
+    return REFUSED[model]
 
 
 _ACTIVE: dict = {}
@@ -230,13 +253,6 @@ def _reap_stopping():
 
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
-
-
-def _note_refusal(model: str, message: str) -> None:
-    low = message.lower()
-    if model == "full" and any(k in low for k in ("not implemented", "not available", "not supported", "unsupported",
-                                                   "not yet")):
-        REFUSED[model] = message
 
 
 class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
@@ -259,8 +275,9 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             cls.poll_message_set("The cancelled fit is still stopping")
             return False
         model = context.scene.facelight_fit.model
-        if model in REFUSED:
-            cls.poll_message_set(f"Model '{model}' refused by the fit: {REFUSED[model]}"[:200])
+        why = model_refusal(model)
+        if why:
+            cls.poll_message_set(f"Model '{model}' is refused: {why}"[:250])
             return False
         return True
 
@@ -279,7 +296,6 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
             return None
         except FaceLightError as err:
-            _note_refusal(state.model, str(err))
             self.report({"ERROR"}, f"Fit refused: {_one_line(err)}")
             return None
         return _Job(capture, lights, opts, out, echo=echo)
@@ -311,7 +327,6 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
 
     def _failed(self, context, message: str) -> set:
         state = context.scene.facelight_fit
-        _note_refusal(state.model, message)
         state.progress_text = "failed"
         self.report({"ERROR"}, f"Fit failed: {_one_line(message)}")
         return {"CANCELLED"}

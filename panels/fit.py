@@ -8,7 +8,18 @@ from pathlib import Path
 
 import bpy
 
-from ..operators.fit import _ACTIVE, _STOPPING, REFUSED, lights_file, maps_folder, output_folder
+from ..operators.fit import _ACTIVE, _STOPPING, lights_file, maps_folder, model_refusal, output_folder
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    lines, line = [], ""
+    for word in text.split():
+        if line and len(line) + 1 + len(word) > width:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}".strip()
+    return lines + ([line] if line else [])
 
 
 class FACELIGHT_PT_fit(bpy.types.Panel):
@@ -31,10 +42,13 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
         col = box.column(align=True)
         col.label(text="Model")
         col.row(align=True).prop(state, "model", expand=True)
-        if state.model in REFUSED:
-            row = col.row()
-            row.alert = True
-            row.label(text=REFUSED[state.model][:90], icon="ERROR")
+        why = model_refusal(state.model)
+        if why:
+            sub = col.column(align=True)
+            sub.alert = True
+            sub.label(text=f"'{state.model}' is not available:", icon="ERROR")
+            for chunk in _wrap(why, 48):
+                sub.label(text=chunk, icon="BLANK1")
         col = box.column(align=True)
         col.prop(state, "resolution")
         col.prop(state, "sss")
@@ -74,8 +88,12 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
                       icon="SHADING_TEXTURE")
         if state.error_label:
             row = box.row()
-            row.label(text=state.error_label.capitalize())
+            row.label(text=state.error_label[0].upper() + state.error_label[1:])
             row.label(text=f"{state.final_error:.5g}")
+        if state.holdout_error >= 0:
+            row = box.row()
+            row.label(text="Relative RMSE (held out)")
+            row.label(text=f"{state.holdout_error:.5g}")
         if state.peak_memory_mb:
             row = box.row()
             row.label(text="Peak memory")
@@ -85,7 +103,9 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
             col = box.column(align=True)
             for st in state.stages:
                 row = col.row()
-                row.label(text=st.name)
+                if st.depth:
+                    row.scale_y = 0.8
+                row.label(text=("    " * st.depth) + st.name)
                 row.label(text=f"{st.seconds:.2f} s")
         if state.material_summary:
             col = box.column(align=True)
