@@ -91,9 +91,9 @@ class MapsMaterial:
     resolution: tuple[int, int]
     seconds: dict = field(default_factory=dict)
 
-    def summary(self) -> str:
+    def summary(self, sep: str = ", ") -> str:
         w, h = self.resolution
-        return (f"{len(self.images)} maps ({w} x {h}) on '{self.material.name}', roughness {self.roughness:g}, "
+        return (f"'{self.material.name}': {len(self.images)} maps {w} x {h}{sep}roughness {self.roughness:g}, "
                 f"IOR {self.ior:g} ({self.params_source})")
 
 

@@ -166,7 +166,7 @@ def apply_maps(context, folder: Path) -> fit_material.MapsMaterial:
     built = fit_material.build_maps_material(obj, folder)
     results_from_report(state, built.report)
     state.loaded_maps = str(Path(folder).resolve())
-    state.material_summary = built.summary()
+    state.material_summary = built.summary(sep="\n")
     if props.capture_path and Path(folder).resolve() == (Path(props.capture_path) / MAPS_DEFAULT).resolve():
         props.has_maps = True
     redraw(context)
@@ -363,7 +363,7 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             return {"CANCELLED"}
         state = context.scene.facelight_fit
         state.running, state.progress, state.progress_text = True, 0.0, "starting"
-        self._job = job
+        self._job, self._shown_second = job, -1
         _ACTIVE["job"] = job
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
@@ -404,6 +404,7 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             return self._cancel(context)
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
+        changed = False
         while True:
             try:
                 kind, *rest = job.events.get_nowait()
@@ -412,6 +413,7 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             if kind == "progress":
                 state.progress = min(max(rest[0], 0.0), 1.0)
                 state.progress_text = rest[1].strip()[:90]
+                changed = True
                 continue
             self._end(context)
             if kind == "done":
@@ -422,9 +424,11 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
                 return {"CANCELLED"}
             return self._failed(context, rest[0] if rest else kind)
         elapsed = time.perf_counter() - job.started
-        context.window_manager.progress_update(state.progress)
-        self._status(context, f"{100 * state.progress:.0f} % {state.progress_text} ({elapsed:.0f} s)")
-        redraw(context)
+        if changed or int(elapsed) != self._shown_second:  # the panel only when something changed
+            self._shown_second = int(elapsed)
+            context.window_manager.progress_update(state.progress)
+            self._status(context, f"{100 * state.progress:.0f} % {state.progress_text} ({elapsed:.0f} s)")
+            redraw(context)
         return {"PASS_THROUGH"}
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import bpy
 
-from ..operators.fit import _ACTIVE, _STOPPING, lights_file, maps_folder, model_refusal, output_folder
+from ..operators.fit import MODELS, _ACTIVE, _STOPPING, lights_file, maps_folder, model_refusal, output_folder
 
 
 def _wrap(text: str, width: int) -> list[str]:
@@ -41,7 +41,11 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
         box = layout.box()
         col = box.column(align=True)
         col.label(text="Model")
-        col.row(align=True).prop(state, "model", expand=True)
+        row = col.row(align=True)
+        for value, name, _ in MODELS:  # a model the core refuses is drawn greyed out
+            sub = row.row(align=True)
+            sub.enabled = not model_refusal(value)
+            sub.prop_enum(state, "model", value, text=name)
         why = model_refusal(state.model)
         if why:
             sub = col.column(align=True)
@@ -50,7 +54,7 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
             for chunk in _wrap(why, 48):
                 sub.label(text=chunk, icon="BLANK1")
         col = box.column(align=True)
-        col.prop(state, "resolution")
+        col.prop(state, "resolution", text="Texels")
         col.prop(state, "sss")
         col.prop(state, "apply_material")
         col = box.column(align=True)
@@ -87,11 +91,11 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
             box.label(text=f"Fitted: {state.fitted_model}, {state.fitted_resolution} x {state.fitted_resolution}",
                       icon="SHADING_TEXTURE")
         if state.error_label:
-            row = box.row()
+            row = box.split(factor=0.68)
             row.label(text=state.error_label[0].upper() + state.error_label[1:])
             row.label(text=f"{state.final_error:.5g}")
         if state.holdout_error >= 0:
-            row = box.row()
+            row = box.split(factor=0.68)
             row.label(text="Relative RMSE (held out)")
             row.label(text=f"{state.holdout_error:.5g}")
         if state.peak_memory_mb:
@@ -110,8 +114,9 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
         if state.material_summary:
             col = box.column(align=True)
             col.scale_y = 0.8
-            col.label(text=state.material_summary[:110], icon="MATERIAL")
-            col.label(text=f"from {state.loaded_maps}"[:110])
+            for i, line in enumerate(state.material_summary.split("\n")):
+                col.label(text=line[:110], icon="MATERIAL" if i == 0 else "BLANK1")
+            col.label(text=f"from {state.loaded_maps}"[-110:], icon="FILE_FOLDER")
 
     @staticmethod
     def draw_load(layout, state, capture):

@@ -147,7 +147,8 @@ def test_load_gt_maps_builds_material(ext, tiny):
     mat = obj.data.materials[0]
     assert mat["facelight_params_source"] == "capture.json ground truth"
     assert state.loaded_maps == str((tiny / "gt").resolve())
-    assert "4 maps (256 x 256)" in state.material_summary
+    assert state.material_summary == ("'FaceLight face': 4 maps 256 x 256\n"
+                                      "roughness 0.45, IOR 1.4 (capture.json ground truth)")
     assert len(state.stages) == 0 and not state.fitted_model  # the gt folder has no fit.json
 
 
