@@ -57,11 +57,40 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_fit(args) -> int:
+    from .fit import FitOptions, run_fit
+
+    opts = FitOptions(model=args.model, resolution=args.resolution, sss=not args.no_sss,
+                      holdout=[h for h in (args.holdout or "").split(",") if h],
+                      frames=[f for f in args.frames.split(",") if f] if args.frames else None,
+                      shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness)
+    if args.roughness is not None:
+        opts.roughness = args.roughness
+    state = {"last": -1.0}
+
+    def report(fraction, message):
+        if fraction - state["last"] >= 0.02 or "tile" in message or "bake" in message:
+            state["last"] = fraction
+            progress(f"{100 * fraction:5.1f} % {message}")
+
+    result = run_fit(args.capture, args.lights, opts, args.out, progress=report)
+    r = result.report
+    progress(f"{r['model']} at {r['resolution']}^2: {r['solved_texels']} texels fitted, re-render error "
+             f"{100 * (r['fit_rel_rmse'] or 0):.1f} % (fit frames), "
+             + (f"{100 * r['holdout_rel_rmse']:.1f} % (held out), " if r["holdout_rel_rmse"] is not None else "")
+             + f"{r['total_seconds']:.1f} s, peak {r['peak_memory_bytes'] / 2**30:.2f} GiB; wrote {result.out_dir}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     if args.what == "lights":
         from .bench_lights import run_bench_lights
 
         record = run_bench_lights(args, progress=progress)
+    elif args.what == "fit":
+        from .bench_fit import run_bench_fit
+
+        record = run_bench_fit(args, progress=progress)
     else:  # argparse restricts the choices
         raise FaceLightError(f"unknown benchmark {args.what!r}")
     progress(record.summary())
@@ -127,15 +156,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-faces", action="store_true", help="intensities from the mirror photo only")
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("bench", help="benchmarks that print measured figures (lights)",
+    p = sub.add_parser("fit", help="fit the appearance maps (diffuse, specular, normals) by inverse rendering",
+                       description="Bake the mesh into UV texels and fit diffuse albedo, specular intensity and "
+                                   "normals to every photo under the lights; writes maps/*.exr and fit.json.")
+    p.add_argument("capture")
+    p.add_argument("--lights", default=None, help="lights.json (default CAPTURE/lights.json)")
+    p.add_argument("--model", default="polarized", choices=("baseline", "positional", "polarized", "full"))
+    p.add_argument("--resolution", type=int, default=512, help="map resolution, 256..4096 (default 512)")
+    p.add_argument("--out", default=None, help="maps folder (default CAPTURE/maps; replaced atomically)")
+    p.add_argument("--holdout", default="", help="comma-separated frames to leave out of the fit and score")
+    p.add_argument("--frames", default=None, help="comma-separated frames to fit (default: all not held out)")
+    p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
+    p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
+    p.add_argument("--roughness", type=float, default=None, help="global specular roughness (default 0.45)")
+    p.add_argument("--normal-prior", type=float, default=0.01, help="pull of normals towards the mesh's")
+    p.add_argument("--smoothness", type=float, default=0.0, help="pull of normals towards their neighbours'")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("bench", help="benchmarks that print measured figures (lights, fit)",
                        description="Measure accuracy and run time against a synthetic capture's ground truth.")
-    p.add_argument("what", choices=("lights",))
+    p.add_argument("what", choices=("lights", "fit"))
     p.add_argument("--capture", help="synthetic capture (default: sample_scenes/sample, made if missing)")
     p.add_argument("--sigmas", default="0,0.25,0.5,1", help="annotation noise levels in pixels")
     p.add_argument("--views", default="4,8,12", help="numbers of views")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the table as JSON (and Markdown beside it)")
     p.add_argument("--quick", action="store_true", help="corners-only geometry (skip the outline stage)")
+    p.add_argument("--models", default="baseline,positional,polarized", help="fit: model variants")
+    p.add_argument("--resolutions", default="256,512,1024", help="fit: map resolutions")
+    p.add_argument("--lights", default=None, help="fit: lights.json (default: CAPTURE/lights.json)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("import-cameras", help="convert COLMAP or OpenCV calibrations to capture cameras",

@@ -1,0 +1,581 @@
+"""`fit`: appearance maps (diffuse albedo, specular intensity, normals) in UV texture space by
+inverse rendering of every photo of a capture under its reconstructed lights.
+
+Steps per resolution level (coarse to fine, 256 up to the requested resolution): bake the mesh
+into texels, find which views see each texel (Embree), then tile by tile: shadow rays towards the
+lights, photos sampled at the texels, the lighting terms (`fit_terms`) and the per-texel solver
+(`fit_solver`). The next level starts from this one's maps. The output folder (`maps/`) is
+written atomically: a failed or cancelled run leaves the previous maps exactly as they were.
+`fit.json` records the model, the plan (every work-saving decision with its reason and
+saving), per-stage timings, per-iteration costs with wall-clock time, per-view and per-frame
+re-render errors and the peak memory. docs/fit.md explains the model variants and figures.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import fit_solver as fs
+from . import fit_terms as ft
+from . import reflectance as rf
+from . import texture_space as ts
+from .atomic import atomic_dir, write_json_atomic
+from .errors import FaceLightError
+
+__all__ = ["MODELS", "FitOptions", "FitResult", "FitCancelled", "run_fit", "levels_for"]
+
+#: name -> (light model, polarization mode); design.md's table ("full" adds indirect light)
+MODELS = {"baseline": ("envmap", "separation"), "positional": ("points", "separation"),
+          "polarized": ("points", "mueller"), "full": ("points", "mueller")}
+MAP_FILES = ("diffuse.exr", "specular.exr", "normal.exr", "normal_tangent.exr", "mask.exr")
+COARSEST = 256
+
+
+class FitCancelled(FaceLightError):
+    """The user stopped the fit; nothing was written."""
+
+
+@dataclass
+class FitOptions:
+    model: str = "polarized"
+    resolution: int = 512
+    sss: bool = True
+    frames: list | None = None  # frames to fit (default: every frame not held out)
+    holdout: list = field(default_factory=list)  # frames only re-rendered and scored
+    roughness: float = 0.45  # the global specular roughness (alpha = r^2)
+    ior: float = 1.4
+    lobe: str = "ggx"
+    shadow_samples: int = 1
+    min_views: int = 2
+    tile_texels: int = 1 << 15
+    coarse_to_fine: bool = True
+    iterations: int = 8  # LM iterations per outer iteration at the coarsest level
+    fine_iterations: int = 4  # ... at each finer level
+    outer_iterations: int = 3  # specular re-expansions at the coarsest level
+    fine_outer_iterations: int = 2  # ... at each finer level
+    fresnel_cells: int = 5
+    normal_prior: float = 0.01
+    smoothness: float = 0.0
+    max_view_angle_deg: float = ts.MAX_VIEW_ANGLE_DEG
+    image_cache_bytes: int = 2 << 30
+
+    def check(self) -> None:
+        if self.model not in MODELS:
+            raise FaceLightError(f"unknown model {self.model!r} (expected one of {', '.join(MODELS)})")
+        if self.model == "full":
+            raise FaceLightError("model 'full' needs texture-space indirect illumination, which this version "
+                                 "does not have yet; use baseline, positional or polarized")
+        ts._check_resolution(self.resolution)
+        if self.shadow_samples < 0:
+            raise FaceLightError(f"shadow_samples must be >= 0 (got {self.shadow_samples})")
+
+
+@dataclass
+class FitResult:
+    out_dir: Path
+    report: dict
+    maps: dict
+
+
+def levels_for(resolution: int, coarse_to_fine: bool = True) -> list[int]:
+    if not coarse_to_fine or resolution <= COARSEST:
+        return [int(resolution)]
+    out = [int(resolution)]
+    while out[-1] // 2 >= COARSEST:
+        out.append(out[-1] // 2)
+    return out[::-1]
+
+
+class _Clock:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+        self.stages = []
+
+    def add(self, name, seconds, **extra):
+        self.stages.append({"name": name, "seconds": round(float(seconds), 4), **extra})
+
+    def elapsed(self):
+        return time.perf_counter() - self.t0
+
+
+def _peak_bytes() -> int:
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+class _Photos:
+    """The frames' photos, read once and kept while they fit in `limit` bytes."""
+
+    def __init__(self, capture, limit):
+        self.capture, self.limit, self.cache, self.bytes = capture, limit, {}, 0
+
+    def get(self, frame, cam):
+        from .exr import read_exr
+
+        key = (frame.name, cam.name)
+        if key in self.cache:
+            return self.cache[key]
+        rel = frame.images.get(cam.name)
+        if rel is None:
+            return None
+        img = read_exr(self.capture.path(rel), allow_nonfinite=True)
+        img = img[..., None] if img.ndim == 2 else img
+        if img.shape[:2] != (cam.height, cam.width):
+            raise FaceLightError(f"photo is {img.shape[1]}x{img.shape[0]}, camera {cam.name} is "
+                                 f"{cam.width}x{cam.height}", str(self.capture.path(rel)))
+        if img.shape[2] == 1:
+            img = np.repeat(img, 3, axis=2)
+        img = img[..., :3]
+        if self.bytes + img.nbytes <= self.limit:
+            self.cache[key] = img
+            self.bytes += img.nbytes
+        return img
+
+
+def _neighbours(geom, texels):
+    """(n, 4) local indices of each texel's 4-neighbours inside `texels` (-1: none)."""
+    R = geom.resolution
+    lut = np.full(R * R, -1, np.int64)
+    lut[geom.flat_index[texels]] = np.arange(len(texels))
+    r = geom.rows[texels].astype(np.int64)
+    c = geom.cols[texels].astype(np.int64)
+    out = np.full((len(texels), 4), -1, np.int64)
+    for k, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+        rr, cc = r + dr, c + dc
+        ok = (rr >= 0) & (rr < R) & (cc >= 0) & (cc < R)
+        out[ok, k] = lut[rr[ok] * R + cc[ok]]
+    return out
+
+
+def _sample_map(geom_prev, values, geom, dilate=True):
+    """Values (n_prev, C) of a coarser level, bilinearly at the texels of `geom`."""
+    img = geom_prev.to_image(values, dilate=dilate)
+    img = img[..., None] if img.ndim == 2 else img
+    Rp = geom_prev.resolution
+    uv = geom.uv()
+    pix = np.stack([uv[:, 0] * Rp - 0.5, (1.0 - uv[:, 1]) * Rp - 0.5], axis=1)
+    out, _ = ts.bilinear(img.astype(np.float64), pix)
+    return out
+
+
+def _fill_nearest(geom, values, have):
+    """Values at texels without a solution (`have` False) from the nearest texel with one."""
+    from scipy import ndimage
+
+    if have.all() or not have.any():
+        return values
+    R = geom.resolution
+    holes = np.ones((R, R), bool)
+    holes[geom.rows[have], geom.cols[have]] = False
+    _, (ir, ic) = ndimage.distance_transform_edt(holes, return_indices=True)
+    lut = np.full((R, R), -1, np.int64)
+    lut[geom.rows, geom.cols] = np.arange(geom.n_texels)
+    src = lut[ir[geom.rows, geom.cols], ic[geom.rows, geom.cols]]
+    out = values.copy()
+    miss = ~have
+    out[miss] = values[src[miss]]
+    return out
+
+
+def _sss_ratio(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
+    """kappa (N, F, 3): the ratio of each frame's scattered to unscattered diffuse irradiance at
+    the texels (sss.TextureSSS on the irradiance of the starting normals, shadows left out). The
+    fit multiplies its diffuse terms by it: rho_d * S(E) / E * E = rho_d * S(E), the
+    post-scatter albedo model of docs/model.md, as a fixed point refreshed at each level."""
+    from .sss import TextureSSS
+
+    E = np.zeros((geom.n_texels, n_frames, 3))
+    memberf = ls.member.astype(np.float64)
+    step = max(1, chunk // max(ls.n_lights, 1))
+    for s in range(0, observed.size, step):
+        ti = observed[s:s + step]
+        l, Ej = ls.lights.incident(geom.position[ti])
+        c = np.maximum(np.einsum("tjk,tk->tj", l, normal0[ti]), 0.0)
+        E[ti] = np.matmul(memberf, np.asarray(Ej) * c[..., None])
+    op = TextureSSS(geom.to_image(geom.stretch.astype(np.float64), fill=1.0), geom.mask_image())
+    kappa = np.ones_like(E)
+    for f in range(n_frames):
+        blurred = geom.from_image(op.apply(geom.to_image(E[:, f])))
+        ref = np.maximum(E[:, f], 1e-6 * max(float(E[:, f].max()), 1e-300))
+        kappa[:, f] = np.clip(np.where(E[:, f] > 0, blurred / ref, 1.0), 0.25, 4.0)
+    return kappa
+
+
+def _frame_bars(capture):
+    bars = capture.bars
+
+    def bars_of(name):
+        return capture.frame(name).bars_on(bars)
+
+    return bars_of
+
+
+def _plan_lights(capture, lights, opts, frames, plan):
+    """The LightSet and reflectance Model of the chosen variant, with their plan decisions."""
+    kind, mode = MODELS[opts.model]
+    polarized_views = [c.name for c in capture.cameras if c.polarizer_angle_deg is not None]
+    axes = {b.name: b.polarizer_axis for b in capture.bars}
+    polarized_bars = [n for n, a in axes.items() if a]
+    if mode == "mueller" and not polarized_views and not polarized_bars:
+        mode = "none"
+        plan.append({"decision": "no Mueller work", "reason": "no camera has an analyzer and no bar a polarizer: "
+                     "the Mueller chain reduces to unpolarized Fresnel", "saving": "Stokes/Mueller terms"})
+    elif mode == "mueller":
+        plan.append({"decision": "Mueller model", "reason": f"{len(polarized_views)} cross-polarized views, "
+                     f"{len(polarized_bars)} polarized bars"})
+    lobe = rf.make_lobe(opts.lobe, opts.roughness)
+    model = rf.Model(lobe=lobe, ior=opts.ior, polarization=mode)
+    bars_of = _frame_bars(capture)
+    if kind == "envmap":
+        if lights.envmap is None:
+            raise FaceLightError("the baseline needs the distant env map: lights.json has no 'envmap' "
+                                 "(run calibrate again)")
+        ls = ft.light_set_from_envmap(lights.envmap, lights, frames, bars_of)
+        plan.append({"decision": "distant lights", "reason": f"the baseline model: {ls.n_lights} env-map directions"})
+    else:
+        missing = [b.name for b in capture.bars if b.name not in {x.name for x in lights.bars}]
+        if missing:
+            raise FaceLightError(f"lights.json has no bar {missing[0]} of the capture")
+        ls = ft.light_set_from_bars(lights, frames, bars_of, axes if mode == "mueller" else None)
+        plan.append({"decision": "near-field point lights",
+                     "reason": f"{len(lights.bars)} bars x {ls.n_lights // max(len(lights.bars), 1)} points",
+                     "fresnel_per_bar": True,
+                     "saving": f"diffuse transmission evaluated for {len(lights.bars)} bar centres instead of "
+                               f"{ls.n_lights} points (it varies smoothly and linearly over a bar)"})
+    return ls, model
+
+
+def _observations(vis, texels, fit_views):
+    """(obs_texel local, obs_view, weight) of every texel x view pair seen with a positive weight."""
+    w = vis.weight()[:, texels]  # (V, n)
+    w[~fit_views] = 0.0
+    v, t = np.nonzero(w > 0)
+    order = np.lexsort((v, t))
+    return t[order], v[order], w[v[order], t[order]]
+
+
+def _sample_tile(photos, capture, frames, cams, geom_pos, obs_texel, obs_view):
+    """y (O, F, 3) photo samples and `valid` (O, F) (photo present, footprint finite)."""
+    O, F = len(obs_texel), len(frames)
+    y = np.zeros((O, F, 3), np.float32)
+    valid = np.zeros((O, F), bool)
+    for vi, cam in enumerate(cams):
+        sel = np.flatnonzero(obs_view == vi)
+        if sel.size == 0:
+            continue
+        pix = cam.project(geom_pos[obs_texel[sel]])
+        for f, fr in enumerate(frames):
+            img = photos.get(fr, cam)
+            if img is None:
+                continue
+            val, good = ts.bilinear(img, pix)
+            y[sel, f] = val
+            valid[sel, f] = good
+    return y, valid
+
+
+def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, out_dir=None,
+            progress=None, cancel=None) -> FitResult:
+    """Fit the maps and write them with fit.json to `out_dir` (default CAPTURE/maps), atomically.
+    `progress(fraction, message)`; `cancel()` -> True stops the fit with FitCancelled."""
+    from .capture import load_capture
+    from .lights import load_lights
+    from .mesh import load_obj
+    from .raycast import RayCaster
+
+    opts = options or FitOptions()
+    opts.check()
+    clock = _Clock()
+    say = progress or (lambda f, m: None)
+
+    def check_cancel():
+        if cancel is not None and cancel():
+            raise FitCancelled("fit cancelled; the previous maps were kept")
+
+    capture = load_capture(capture_path)
+    lights_path = Path(lights_path) if lights_path is not None else capture.root / "lights.json"
+    lights = load_lights(lights_path)
+    out_dir = Path(out_dir) if out_dir is not None else capture.root / "maps"
+    names = [f.name for f in capture.frames]
+    for n in list(opts.holdout) + list(opts.frames or []):
+        if n not in names:
+            raise FaceLightError(f"no frame named {n!r} (the capture has {', '.join(names)})",
+                                 str(capture.root / "capture.json"))
+    fit_names = [n for n in (opts.frames or names) if n not in set(opts.holdout)]
+    if not fit_names:
+        raise FaceLightError("no frame left to fit (every frame is held out)")
+    frame_names = fit_names + [n for n in opts.holdout if n not in fit_names]
+    frames = [capture.frame(n) for n in frame_names]
+    fit_mask = np.array([n in fit_names for n in frame_names])
+    cams = capture.cameras
+    views = [rf.View.from_camera(c) for c in cams]
+    mesh = load_obj(capture.path(capture.mesh))
+    rc = RayCaster(mesh)
+    plan = []
+    ls, model = _plan_lights(capture, lights, opts, frame_names, plan)
+    plan.append({"decision": "frames", "reason": f"fit {len(fit_names)}, held out {len(frame_names) - len(fit_names)}",
+                 "fit": fit_names, "holdout": [n for n in frame_names if n not in fit_names]})
+    if opts.sss:
+        plan.append({"decision": "subsurface scattering on",
+                     "reason": "texture-space sum-of-Gaussians diffusion of each frame's irradiance"})
+    else:
+        plan.append({"decision": "subsurface scattering off", "reason": "switched off (--no-sss)"})
+    clock.add("load", clock.elapsed())
+    photos = _Photos(capture, opts.image_cache_bytes)
+    t = time.perf_counter()
+    fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=opts.fresnel_cells)
+    clock.add("fresnel_grid", time.perf_counter() - t)
+    plan.append({"decision": "Fresnel terms on a coarse lattice",
+                 "reason": f"t and g vary smoothly over the face: {opts.fresnel_cells + 1}^3 lattice nodes per view "
+                           f"and light group, interpolated trilinearly",
+                 "evaluations": int(fresnel.t.size)})
+    levels = levels_for(opts.resolution, opts.coarse_to_fine)
+    prev = None
+    frame_scale = None
+    iterations = []
+    level_stats = []
+    n_levels = len(levels)
+    for li, R in enumerate(levels):
+        check_cancel()
+        tl = time.perf_counter()
+        say(li / n_levels, f"level {R}: bake")
+        geom = ts.bake(mesh, R)
+        vis = ts.visibility(geom, cams, rc, max_view_angle_deg=opts.max_view_angle_deg)
+        t_geo = time.perf_counter() - tl
+        all_obs = vis.weight() > 0
+        n_views = all_obs.sum(axis=0)
+        observed = np.flatnonzero(n_views > 0)
+        if observed.size == 0:
+            raise FaceLightError("no texel of the mesh is seen by any camera", str(capture.path(capture.mesh)))
+        if prev is None:
+            normal0 = geom.normal.copy()
+            albedo0 = np.full((geom.n_texels, 3), 0.5)
+            rhos0 = np.full(geom.n_texels, 0.5)
+        else:
+            pg, pn, pa, ps = prev
+            normal0 = fs._unit(_sample_map(pg, pn, geom))
+            bad = ~np.all(np.isfinite(normal0), axis=1) | (np.linalg.norm(normal0, axis=1) < 0.5)
+            normal0[bad] = geom.normal[bad]
+            albedo0 = _sample_map(pg, pa, geom)
+            rhos0 = _sample_map(pg, ps[:, None], geom)[:, 0]
+        normal = geom.normal.copy()
+        albedo = albedo0.copy()
+        rho_s = rhos0.copy()
+        solved = np.zeros(geom.n_texels, bool)
+        lit_any = np.zeros(geom.n_texels, bool)
+        sums = {"view_err": np.zeros((len(cams), len(frames))), "view_ref": np.zeros((len(cams), len(frames))),
+                "view_n": np.zeros((len(cams), len(frames)))}
+        stats = {"resolution": R, "texels": geom.n_texels, "observed_texels": int(observed.size),
+                 "observations": int(all_obs.sum()), "shadow_rays": 0, "shadow_skipped_pairs": 0, "pairs": 0,
+                 "lit_pairs": 0, "texel_light_pairs": 0, "terms_bytes_max": 0, "seconds": {"bake_visibility": t_geo,
+                 "shadows": 0.0, "photos": 0.0, "terms": 0.0, "specular_reexpand": 0.0, "solve": 0.0}}
+        level_iters = []
+        kappa = None
+        if opts.sss:
+            t = time.perf_counter()
+            kappa = _sss_ratio(geom, ls, normal0, observed, len(frames))
+            stats["seconds"]["sss"] = time.perf_counter() - t
+        tiles = [observed[s:s + opts.tile_texels] for s in range(0, observed.size, opts.tile_texels)]
+        iters = opts.iterations if li == 0 else opts.fine_iterations
+        sopt = fs.SolverOptions(iterations=iters, normal_prior=opts.normal_prior, smoothness=opts.smoothness)
+        for k, tex in enumerate(tiles):
+            check_cancel()
+            frac0 = (li + k / len(tiles)) / n_levels
+            say(frac0, f"level {R}: tile {k + 1}/{len(tiles)}")
+            t = time.perf_counter()
+            if opts.shadow_samples > 0:
+                pts = ts.LightPoints.points(ls.shadow_targets)
+                if ls.kind == "points":
+                    pts = ts.LightPoints.from_lights(lights)
+                lv = ts.light_visibility(geom, pts, rc, opts.shadow_samples, texels=tex)
+                shadow = lv.fraction()
+                stats["shadow_rays"] += lv.stats["rays"]
+                stats["shadow_skipped_pairs"] += lv.stats["skipped_pairs"]
+            else:
+                shadow = None
+            stats["seconds"]["shadows"] += time.perf_counter() - t
+            t = time.perf_counter()
+            ot, ov, ow = _observations(vis, tex, np.ones(len(cams), bool))
+            y, valid = _sample_tile(photos, capture, frames, cams, geom.position[tex], ot, ov)
+            stats["seconds"]["photos"] += time.perf_counter() - t
+            t = time.perf_counter()
+            terms = ft.build_terms(geom.position[tex], normal0[tex], ot, ov, views, ls, model, fresnel, shadow,
+                                   cancel=check_cancel)
+            if kappa is not None:
+                terms.M *= kappa[tex][terms.obs_texel][..., None].astype(np.float32)
+            hint = geom.tangent[tex].astype(np.float64)
+            ft.expand_specular(terms, ls, normal0[tex], hint, model.lobe, cancel=check_cancel)
+            stats["pairs"] += terms.stats["pairs"]
+            stats["lit_pairs"] += terms.stats["lit_pairs"]
+            stats["texel_light_pairs"] += terms.stats["texel_light_pairs"]
+            stats["terms_bytes_max"] = max(stats["terms_bytes_max"], terms.nbytes())
+            if frame_scale is None:
+                frame_scale = np.empty(len(frames))
+                for f in range(len(frames)):
+                    vals = y[valid[:, f], f].mean(axis=1)
+                    vals = vals[vals > 0]
+                    frame_scale[f] = float(np.median(vals)) if vals.size else 1.0
+            terms.y[...] = np.where(valid[..., None], y, 0.0)
+            terms.w[...] = np.where(valid & fit_mask[None, :], ow[:, None] / frame_scale[None, :] ** 2, 0.0)
+            stats["seconds"]["terms"] += time.perf_counter() - t
+            t = time.perf_counter()
+            # texels whose fit frames carry any light and any observation
+            sig = _reduce_any(terms, (np.abs(terms.M).sum(axis=(2, 3)) * (terms.w > 0)).sum(axis=1) > 0)
+            state = fs.SolverState(np.zeros((len(tex), 2)), albedo0[tex].copy(), rhos0[tex].copy(), [])
+            nb = _neighbours(geom, tex) if opts.smoothness > 0 else None
+            prior = normal0[tex].copy()
+            outer = opts.outer_iterations if li == 0 else opts.fine_outer_iterations
+            for oi_ in range(outer):
+                if oi_:
+                    ts_ = time.perf_counter()
+                    n_now = fs.normal_of(terms, state.ab)[0]
+                    ft.expand_specular(terms, ls, n_now, hint, model.lobe, cancel=check_cancel)
+                    state.ab = np.zeros((len(tex), 2))
+                    stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
+                smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if nb is not None else None
+                prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
+                        say(a + b * (o + f) / no, f"level {R}: {m}"))
+                fs.solve_texels(terms, state, sopt, prior=prior, smooth_target=smooth, cancel=check_cancel,
+                                progress=prog, label=f"{R}/{oi_}")
+            fs.solve_albedo(terms, state, sopt)
+            stats["seconds"]["solve"] += time.perf_counter() - t
+            level_iters.append(state.history)
+            normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
+            enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
+            solved[tex] = enough & sig
+            lit_any[tex] = sig
+            _accumulate_errors(terms, state, valid, sums)
+        # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
+        normal = np.where(solved[:, None], normal, geom.normal)
+        albedo = _fill_nearest(geom, albedo, solved)
+        rho_s = _fill_nearest(geom, rho_s, solved)
+        prev = (geom, normal, albedo, rho_s)
+        stats["solved_texels"] = int(solved.sum())
+        stats["regularized_texels"] = int(observed.size - solved.sum())
+        stats["seconds"]["total"] = time.perf_counter() - tl
+        level_stats.append(stats)
+        iterations.append(_merge_history(level_iters))
+        clock.add(f"level {R}", stats["seconds"]["total"], **{k: round(v, 4) for k, v in stats["seconds"].items()})
+    check_cancel()
+    report = _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask)
+    t = time.perf_counter()
+    maps = _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t)
+    return FitResult(out_dir, report, maps)
+
+
+def _reduce_any(terms, per_obs_bool):
+    return np.add.reduceat(per_obs_bool.astype(np.int64), terms.texel_start[:-1]) > 0
+
+
+def _accumulate_errors(terms, state, valid, sums):
+    D, S, _, _ = fs.evaluate(terms, state.ab, derivatives=False)
+    m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
+    err = ((m - terms.y) ** 2).sum(axis=2) * valid
+    ref = (terms.y.astype(np.float64) ** 2).sum(axis=2) * valid
+    V = sums["view_err"].shape[0]
+    for f in range(terms.n_frames):
+        sums["view_err"][:, f] += np.bincount(terms.obs_view, weights=err[:, f], minlength=V)
+        sums["view_ref"][:, f] += np.bincount(terms.obs_view, weights=ref[:, f], minlength=V)
+        sums["view_n"][:, f] += np.bincount(terms.obs_view, weights=valid[:, f].astype(np.float64), minlength=V)
+
+
+def _merge_history(tile_histories):
+    """Per iteration of a level: the cost summed over tiles and the wall-clock time."""
+    if not tile_histories:
+        return []
+    n = max(len(h) for h in tile_histories)
+    out = []
+    offset = 0.0
+    ends = [0.0] * len(tile_histories)
+    for i in range(n):
+        cost = sum(h[min(i, len(h) - 1)]["cost"] for h in tile_histories)
+        acc = np.mean([h[min(i, len(h) - 1)]["accepted"] for h in tile_histories])
+        secs = sum(h[min(i, len(h) - 1)]["seconds"] for h in tile_histories)
+        out.append({"level": tile_histories[0][0]["level"], "iteration": i, "cost": cost, "accepted": float(acc),
+                    "seconds": round(secs, 4)})
+    del offset, ends
+    return out
+
+
+def _rel(err, ref):
+    return float(np.sqrt(err / ref)) if ref > 0 else None
+
+
+def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask):
+    last = level_stats[-1]
+    e, r = sums["view_err"], sums["view_ref"]
+    views = {}
+    for v, cam in enumerate(cams):
+        views[cam.name] = {"fit_rel_rmse": _rel(e[v, fit_mask].sum(), r[v, fit_mask].sum()),
+                           "holdout_rel_rmse": _rel(e[v, ~fit_mask].sum(), r[v, ~fit_mask].sum()),
+                           "cross_polarized": cam.polarizer_angle_deg is not None}
+    frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "fit": bool(fit_mask[f])}
+              for f, n in enumerate(frame_names)}
+    plan = list(plan)
+    plan.append({"decision": "lights below the horizon, behind their bar or shadowed not evaluated",
+                 "reason": "zero irradiance", "texel_light_pairs": last["texel_light_pairs"],
+                 "lit_pairs": last["lit_pairs"],
+                 "saving": f"{100 * (1 - last['lit_pairs'] / max(last['texel_light_pairs'], 1)):.1f} % of texel-light pairs"})
+    plan.append({"decision": "diffuse per texel and light group, not per view",
+                 "reason": "E_j l_j is view-independent; only the bar's transmission t depends on the view",
+                 "saving": "the per-light sums are made once per texel, not once per observation"})
+    if opts.shadow_samples > 0:
+        plan.append({"decision": "shadow rays only above the horizon and in front of the bar",
+                     "rays": last["shadow_rays"], "skipped_pairs": last["shadow_skipped_pairs"],
+                     "reason": "a light below the texel's horizon or behind its bar cannot reach it"})
+    return {
+        "version": 1,
+        "model": opts.model,
+        "resolution": opts.resolution,
+        "levels": [s["resolution"] for s in level_stats],
+        "options": {k: v for k, v in asdict(opts).items() if k not in ("image_cache_bytes",)},
+        "model_params": {"roughness": opts.roughness, "ior": opts.ior, "lobe": opts.lobe,
+                         "polarization": model.polarization},
+        "plan": plan,
+        "stages": clock.stages,
+        "level_stats": level_stats,
+        "iterations": [it for lev in iterations for it in lev],
+        "views": views,
+        "frames": frames,
+        "fit_rel_rmse": _rel(e[:, fit_mask].sum(), r[:, fit_mask].sum()),
+        "holdout_rel_rmse": _rel(e[:, ~fit_mask].sum(), r[:, ~fit_mask].sum()),
+        "solved_texels": last["solved_texels"],
+        "regularized_texels": last["regularized_texels"],
+        "peak_memory_bytes": _peak_bytes(),
+    }
+
+
+def _tangent_space(geom, normal):
+    T = geom.tangent.astype(np.float64)
+    B = geom.bitangent()
+    N = geom.normal
+    t = np.stack([np.einsum("ij,ij->i", normal, T), np.einsum("ij,ij->i", normal, B),
+                  np.einsum("ij,ij->i", normal, N)], axis=1)
+    return fs._unit(t)
+
+
+def _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t0):
+    from .exr import write_exr
+
+    for name, a in (("normal", normal), ("diffuse", albedo), ("specular", rho_s)):
+        if not np.all(np.isfinite(a)):
+            raise FaceLightError(f"internal error: the fitted {name} map has NaN/inf; nothing was written")
+    with atomic_dir(out_dir) as tmp:
+        write_exr(tmp / "diffuse.exr", geom.to_image(albedo.astype(np.float32)))
+        write_exr(tmp / "specular.exr", geom.to_image(rho_s.astype(np.float32)))
+        write_exr(tmp / "normal.exr", geom.to_image(normal.astype(np.float32)))
+        tn = _tangent_space(geom, normal)
+        img = geom.to_image((0.5 * tn + 0.5).astype(np.float32), fill=0.5)
+        img[geom.to_image(np.ones(geom.n_texels, np.float32), fill=0.0) == 0] = (0.5, 0.5, 1.0)
+        write_exr(tmp / "normal_tangent.exr", img)
+        write_exr(tmp / "mask.exr", geom.to_image(solved.astype(np.float32), dilate=False))
+        clock.add("write", time.perf_counter() - t0)
+        report["stages"] = clock.stages
+        report["total_seconds"] = round(clock.elapsed(), 3)
+        report["peak_memory_bytes"] = _peak_bytes()
+        write_json_atomic(tmp / "fit.json", report)
+    return {n.split(".")[0]: Path(out_dir) / n for n in MAP_FILES + ("fit.json",)}

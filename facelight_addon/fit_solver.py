@@ -1,0 +1,279 @@
+"""The per-texel solver of the appearance fit: Levenberg-Marquardt on (rho_d RGB, rho_s, normal),
+then bounded linear least squares for the albedos with the normals fixed.
+
+Every texel is its own small problem (6 unknowns: 3 albedos, the specular intensity and 2 degrees
+of freedom of the normal, n(a, b) = normalize(n + a t1 + b t2)), coupled to its neighbours only
+through the regularizers, which use the previous iterate (Jacobi). So one iteration is a few
+vectorized passes over all observations (`fit_terms.Terms`) and a batched 6 x 6 solve: no Python
+loop over texels. Residuals are weighted by `Terms.w` (view weight / frame scale^2, set by fit.py).
+
+Regularizers, scaled by each texel's own data term (mean diagonal of its normal block, so a
+weight means the same for bright and dark texels): `normal_prior` pulls the normal towards the
+prior (the mesh normal or the coarser level), `smoothness` towards the mean of its neighbours'
+normals. Texels with no data keep the prior.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FaceLightError
+from .fit_terms import Terms
+
+__all__ = ["SolverOptions", "SolverState", "evaluate", "normal_of", "coordinates_of", "neighbour_mean", "solve_texels",
+           "solve_albedo"]
+
+
+def _unit(a):
+    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
+
+
+def tangent_basis(n, hint):
+    """(t1, t2) orthonormal, perpendicular to n; t1 from `hint` (any when degenerate)."""
+    t1 = hint - n * np.einsum("ij,ij->i", hint, n)[:, None]
+    bad = np.linalg.norm(t1, axis=1) < 1e-6
+    if np.any(bad):
+        alt = np.where(np.abs(n[bad, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+        t1[bad] = alt - n[bad] * np.einsum("ij,ij->i", alt, n[bad])[:, None]
+    t1 = _unit(t1)
+    return t1, np.cross(n, t1)
+
+
+@dataclass
+class SolverOptions:
+    iterations: int = 8
+    normal_prior: float = 0.01
+    smoothness: float = 0.0
+    albedo_max: float = 1.0
+    specular_max: float = 4.0
+    max_normal_step: float = 0.35  # radians per iteration
+    damping: float = 1e-3  # initial Marquardt factor
+    tolerance: float = 1e-5  # relative cost decrease that ends the iterations
+
+
+@dataclass
+class SolverState:
+    """Per-texel unknowns (T texels): `ab` (T, 2), the normal's coordinates about the terms'
+    expansion normal (n = normalize(n_e + a t1 + b t2)), albedo (T, 3), rho_s (T,)."""
+
+    ab: np.ndarray
+    albedo: np.ndarray
+    rho_s: np.ndarray
+    history: list = field(default_factory=list)  # per iteration: cost, accepted share, seconds
+
+
+def normal_of(terms: Terms, ab):
+    """(n (T, 3), dn/da, dn/db (T, 3) each) of the coordinates `ab` about the expansion normal."""
+    m = terms.n_e + ab[:, :1] * terms.t1 + ab[:, 1:] * terms.t2
+    r = np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
+    n = m / r
+    dn = [(tk - n * np.einsum("ij,ij->i", n, tk)[:, None]) / r for tk in (terms.t1, terms.t2)]
+    return n, dn[0], dn[1]
+
+
+def coordinates_of(terms: Terms, normal):
+    """`ab` of unit normals (T, 3) (clamped to the hemisphere about n_e)."""
+    c = np.maximum(np.einsum("ij,ij->i", normal, terms.n_e), 0.2)
+    return np.stack([np.einsum("ij,ij->i", normal, terms.t1) / c, np.einsum("ij,ij->i", normal, terms.t2) / c], 1)
+
+
+def evaluate(terms: Terms, ab, derivatives: bool = True):
+    """Diffuse shading D (O, F, 3), specular S (O, F, 3) at coordinates `ab` (T, 2); with
+    derivatives also dD, dS (O, F, 3, 2) along (a, b)."""
+    n, d1, d2 = normal_of(terms, ab)
+    ti = terms.obs_texel
+    Dlin = np.einsum("ofck,ok->ofc", terms.M, n[ti])
+    pos = Dlin > 0
+    D = np.where(pos, Dlin, 0.0)
+    abo = ab[ti][:, None, None, :]
+    Slin = terms.S0 + (terms.SG * abo).sum(axis=-1)
+    spos = Slin > 0
+    S = np.where(spos, Slin, 0.0)
+    if not derivatives:
+        return D, S, None, None
+    dD = np.empty(D.shape + (2,))
+    for k, dk in enumerate((d1, d2)):
+        dD[..., k] = np.where(pos, np.einsum("ofck,ok->ofc", terms.M, dk[ti]), 0.0)
+    dS = np.where(spos[..., None], terms.SG, 0.0)
+    return D, S, dD, dS
+
+
+def _reduce(terms: Terms, per_obs):
+    """Sum per-observation rows into texels (observations are sorted by texel, every texel has one)."""
+    return np.add.reduceat(per_obs, terms.texel_start[:-1], axis=0)
+
+
+def _data_system(terms: Terms, state: SolverState, D, S, dD, dS):
+    """Per texel: cost (T,), H (T, 6, 6), g (T, 6) of the weighted data term (cost = sum w r^2,
+    g = J^T W r, H = J^T W J)."""
+    rho = state.albedo[terms.obs_texel][:, None, :]  # (O, 1, 3)
+    rs = state.rho_s[terms.obs_texel][:, None, None]
+    w = terms.w[..., None].astype(np.float64)  # (O, F, 1)
+    r = rho * D + rs * S - terms.y
+    cost = _reduce(terms, (w * r * r).sum(axis=(1, 2)))
+    if dD is None:
+        return cost, None, None
+    G = rho[..., None] * dD + rs[..., None] * dS  # (O, F, 3, 2)
+    wD, wS = w * D, w * S
+    O = terms.n_obs
+    H = np.zeros((O, 6, 6))
+    g = np.zeros((O, 6))
+    for c in range(3):
+        H[:, c, c] = (wD[..., c] * D[..., c]).sum(axis=1)
+        H[:, c, 3] = H[:, 3, c] = (wD[..., c] * S[..., c]).sum(axis=1)
+        for k in range(2):
+            H[:, c, 4 + k] = H[:, 4 + k, c] = (wD[..., c] * G[..., c, k]).sum(axis=1)
+        g[:, c] = (wD[..., c] * r[..., c]).sum(axis=1)
+    H[:, 3, 3] = (wS * S).sum(axis=(1, 2))
+    g[:, 3] = (wS * r).sum(axis=(1, 2))
+    wG = w[..., None] * G
+    for k in range(2):
+        H[:, 3, 4 + k] = H[:, 4 + k, 3] = (wS * G[..., k]).sum(axis=(1, 2))
+        g[:, 4 + k] = (wG[..., k] * r).sum(axis=(1, 2))
+        for m in range(k, 2):
+            H[:, 4 + k, 4 + m] = H[:, 4 + m, 4 + k] = (wG[..., k] * G[..., m]).sum(axis=(1, 2))
+    return cost, _reduce(terms, H), _reduce(terms, g)
+
+
+def neighbour_mean(normal, neighbours):
+    """Mean of the neighbours' normals (neighbours: (T, 4) indices, -1 = none), unit; the texel's
+    own normal where it has none."""
+    if neighbours is None:
+        return normal
+    ok = neighbours >= 0
+    acc = np.where(ok[..., None], normal[np.maximum(neighbours, 0)], 0.0).sum(axis=1)
+    has = ok.any(axis=1)
+    return np.where(has[:, None], _unit(acc), normal)
+
+
+def _reg_terms(terms, ab, prior, scale, opts: SolverOptions, smooth_target=None):
+    """Regularizers: cost (T,), H block (T, 2, 2) and g (T, 2) on the normal coordinates."""
+    n, d1, d2 = normal_of(terms, ab)
+    T = len(n)
+    cost = np.zeros(T)
+    H = np.zeros((T, 2, 2))
+    g = np.zeros((T, 2))
+    for lam, target in ((opts.normal_prior, prior), (opts.smoothness, smooth_target)):
+        if lam <= 0 or target is None:
+            continue
+        lam_t = lam * scale
+        d = n - target
+        cost += lam_t * np.einsum("ij,ij->i", d, d)
+        for k, dk in enumerate((d1, d2)):
+            g[:, k] += lam_t * np.einsum("ij,ij->i", d, dk)
+            for m, dm in enumerate((d1, d2)):
+                H[:, k, m] += lam_t * np.einsum("ij,ij->i", dk, dm)
+    return cost, H, g
+
+
+def _scale(H):
+    """Each texel's data weight on its normal (the regularizers' unit)."""
+    s = 0.5 * (H[:, 4, 4] + H[:, 5, 5])
+    floor = 1e-9 * max(float(np.median(s)) if s.size else 0.0, 1e-30)
+    return np.maximum(s, floor)
+
+
+def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior=None, smooth_target=None,
+                 cancel=None, progress=None, label: str = "") -> SolverState:
+    """Levenberg-Marquardt over all texels at once (each texel its own damping). `prior`,
+    `smooth_target`: unit normals (T, 3) the regularizers pull towards."""
+    T = len(state.ab)
+    if len(terms.texel_start) != T + 1 or np.any(np.diff(terms.texel_start) <= 0):
+        raise FaceLightError("solve_texels: every texel needs at least one observation, sorted by texel")
+    t0 = time.perf_counter()
+    D, S, dD, dS = evaluate(terms, state.ab)
+    cost, H, g = _data_system(terms, state, D, S, dD, dS)
+    scale = _scale(H)
+    rc, rH, rg = _reg_terms(terms, state.ab, prior, scale, opts, smooth_target)
+    total = cost + rc
+    mu = np.full(T, opts.damping)
+    state.history.append({"level": label, "iteration": 0, "cost": float(total.sum()), "accepted": 1.0,
+                          "seconds": time.perf_counter() - t0})
+    idx = np.arange(6)
+    for it in range(1, opts.iterations + 1):
+        if cancel is not None:
+            cancel()
+        A = H.copy()
+        A[:, 4:, 4:] += rH
+        b = g.copy()
+        b[:, 4:] += rg
+        diag = np.einsum("tii->ti", A).copy()
+        A[:, idx, idx] += mu[:, None] * np.maximum(diag, 1e-12 * (diag.max(axis=1, keepdims=True) + 1e-30)) + 1e-300
+        step = -np.linalg.solve(A, b[..., None])[..., 0]
+        dab = step[:, 4:]
+        norm = np.linalg.norm(dab, axis=1)
+        dab *= np.minimum(1.0, opts.max_normal_step / np.maximum(norm, 1e-300))[:, None]
+        trial = SolverState(state.ab + dab, np.clip(state.albedo + step[:, :3], 0.0, opts.albedo_max),
+                            np.clip(state.rho_s + step[:, 3], 0.0, opts.specular_max), state.history)
+        D, S, dD, dS = evaluate(terms, trial.ab)
+        c_new, H_new, g_new = _data_system(terms, trial, D, S, dD, dS)
+        rc_n, rH_n, rg_n = _reg_terms(terms, trial.ab, prior, scale, opts, smooth_target)
+        tot_new = c_new + rc_n
+        ok = np.isfinite(tot_new) & (tot_new <= total)
+        state.ab = np.where(ok[:, None], trial.ab, state.ab)
+        state.albedo = np.where(ok[:, None], trial.albedo, state.albedo)
+        state.rho_s = np.where(ok, trial.rho_s, state.rho_s)
+        H = np.where(ok[:, None, None], H_new, H)
+        g = np.where(ok[:, None], g_new, g)
+        rH = np.where(ok[:, None, None], rH_n, rH)
+        rg = np.where(ok[:, None], rg_n, rg)
+        before = float(total.sum())
+        total = np.where(ok, tot_new, total)
+        mu = np.where(ok, np.maximum(mu / 3.0, 1e-9), np.minimum(mu * 4.0, 1e9))
+        after = float(total.sum())
+        state.history.append({"level": label, "iteration": it, "cost": after, "accepted": float(ok.mean()),
+                              "seconds": time.perf_counter() - t0})
+        if progress is not None:
+            progress(it / opts.iterations, f"{label} iteration {it}: cost {after:.6g}")
+        if before - after <= opts.tolerance * max(before, 1e-300):
+            break
+    return state
+
+
+def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions) -> SolverState:
+    """Bounded linear least squares for (rho_d RGB, rho_s) per texel with the normals fixed:
+    the unconstrained 4 x 4 solve, then the variables out of bounds clamped and the others solved
+    again (twice)."""
+    D, S, _, _ = evaluate(terms, state.ab, derivatives=False)
+    w = terms.w[..., None].astype(np.float64)
+    y = terms.y.astype(np.float64)
+    O = terms.n_obs
+    A = np.zeros((O, 4, 4))
+    b = np.zeros((O, 4))
+    for c in range(3):
+        A[:, c, c] = (w[..., 0] * D[..., c] ** 2).sum(axis=1)
+        A[:, c, 3] = A[:, 3, c] = (w[..., 0] * D[..., c] * S[..., c]).sum(axis=1)
+        b[:, c] = (w[..., 0] * D[..., c] * y[..., c]).sum(axis=1)
+    A[:, 3, 3] = (w * S * S).sum(axis=(1, 2))
+    b[:, 3] = (w * S * y).sum(axis=(1, 2))
+    A = _reduce(terms, A)
+    b = _reduce(terms, b)
+    T = len(A)
+    lo = np.zeros(4)
+    hi = np.array([opts.albedo_max] * 3 + [opts.specular_max])
+    # a tiny ridge towards the current values keeps texels without a signal (unlit) where they are
+    x0 = np.concatenate([state.albedo, state.rho_s[:, None]], axis=1)
+    ridge = 1e-9 * np.maximum(np.einsum("tii->t", A), 1e-30)[:, None]
+    fixed = np.zeros((T, 4), bool)
+    x = x0.copy()
+    for _ in range(3):
+        Af = A + np.eye(4)[None] * ridge[:, None]
+        bf = b + ridge * x0
+        # fixed variables: identity rows, their value on the right, removed from the others' rows
+        xf = np.where(fixed, x, 0.0)
+        bf = bf - np.einsum("tij,tj->ti", Af, xf)
+        Af = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, Af)
+        Af[:, np.arange(4), np.arange(4)] = np.where(fixed, 1.0, Af[:, np.arange(4), np.arange(4)])
+        bf = np.where(fixed, x, bf)
+        sol = np.linalg.solve(Af, bf[..., None])[..., 0]
+        out = (sol < lo) | (sol > hi)
+        x = np.clip(sol, lo, hi)
+        if not np.any(out & ~fixed):
+            break
+        fixed |= out
+    state.albedo = x[:, :3]
+    state.rho_s = x[:, 3]
+    return state

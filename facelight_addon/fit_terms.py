@@ -1,0 +1,336 @@
+"""The lighting terms of the appearance fit, computed once per tile and resolution level.
+
+The fit evaluates, for every observation o = (texel, view) and frame f, the radiance
+
+    L_{o,f} = rho_d * max(M_{o,f} n, 0)  +  rho_s * (S0_{o,f} + SG_{o,f} . (a, b))
+
+many times while it moves n = normalize(n_e + a t1 + b t2), rho_d and rho_s:
+
+- Diffuse: M_{o,f} (3 colours x 3) = c_view / pi sum_{j in f, lit} t_j E_j l_j^T, exact for the set
+  of lights above the texel's horizon at the level's starting normal (refreshed each level; a
+  light crossing the horizon contributes ~cos_i ~ 0 there).
+- Specular: the exact sum over every lit light of E_j g_j P(h_j.n, l_j.n, v.n) and its gradient at
+  the expansion normal n_e (`expand_specular`), linear about it; the fit re-expands between
+  outer iterations and at every level, so the fixed point is the exact model.
+- t_j and g_j (Fresnel: the Mueller chain for `mueller`) per light group (bar) and view on a
+  coarse 3D lattice (`FresnelGrid`), interpolated: they vary smoothly over the face.
+
+Lights below the horizon, behind their bar or in shadow (the bake's shadow rays) carry E = 0.
+One interface for both light models: point lights (near-field) and directions (the distant
+env-map baseline), `LightSet`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import reflectance as rf
+from .errors import FaceLightError
+
+__all__ = ["LightSet", "FresnelGrid", "Terms", "build_terms", "expand_specular", "light_set_from_bars",
+           "light_set_from_envmap"]
+
+_INV_PI = 1.0 / np.pi
+
+
+def _unit(a):
+    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    return a / np.maximum(n, 1e-300)
+
+
+@dataclass
+class LightSet:
+    """The fit's lights, one interface for near and distant models.
+
+    `lights`: rf.PointLights or rf.DirectionalLights (J lights); `member` (F, J) bool: which lights
+    each frame has on; `group` (J,) int: the Fresnel group of each light (its bar), groups
+    contiguous; `group_position` (G, 3): the bar centres (point lights; None for directions, where
+    each direction is its own group); `group_axis` (G, 3) or None: polarizer axis per group;
+    `shadow_targets` (J, 3): where shadow rays aim (the point itself, or far along a direction).
+    """
+
+    kind: str
+    lights: object
+    member: np.ndarray
+    group: np.ndarray
+    group_position: np.ndarray | None
+    group_axis: np.ndarray | None
+    shadow_targets: np.ndarray
+    frame_names: list[str]
+
+    @property
+    def n_lights(self) -> int:
+        return int(self.member.shape[1])
+
+    def classes(self):
+        """Lights grouped by identical frame membership: (order, starts, class_member (F, C)):
+        `order` sorts the lights so each class is contiguous, `starts` its first index."""
+        cols = self.member.T  # (J, F)
+        uniq, inv = np.unique(cols, axis=0, return_inverse=True)
+        inv = np.asarray(inv).ravel()
+        order = np.argsort(inv, kind="stable")
+        starts = np.searchsorted(inv[order], np.arange(len(uniq)))
+        return order, starts, uniq.T.astype(np.float64)
+
+
+def light_set_from_bars(lights, frames, bars_of_frame, polarizer_axes: dict | None) -> LightSet:
+    """Point lights of every bar of `lights` (lights.Lights). `frames`: frame names;
+    `bars_of_frame(name)` -> bar names on; `polarizer_axes`: bar -> "width" | "height" | None."""
+    names = [b.name for b in lights.bars]
+    pl = rf.PointLights.from_lights(lights, names, polarizer_axes)
+    counts = [len(b.positions) for b in lights.bars]
+    group = np.repeat(np.arange(len(names)), counts)
+    member = np.zeros((len(frames), len(group)), bool)
+    for f, fr in enumerate(frames):
+        on = set(bars_of_frame(fr))
+        unknown = on - set(names)
+        if unknown:
+            raise FaceLightError(f"frame {fr} turns on bars missing from lights.json: {', '.join(sorted(unknown))}")
+        member[f] = np.isin(group, [names.index(b) for b in on])
+    gpos = np.array([b.rect.center for b in lights.bars], dtype=np.float64).reshape(-1, 3)
+    gax = None
+    if pl.axis is not None:
+        gax = np.array([pl.axis[np.flatnonzero(group == g)[0]] for g in range(len(names))])
+    return LightSet("points", pl, member, group, gpos, gax, pl.position.copy(), list(frames))
+
+
+def light_set_from_envmap(envmap, lights, frames, bars_of_frame, far: float = 50.0) -> LightSet:
+    """The distant baseline: the env map's directions (unpolarized irradiance, as measured on the
+    mirror sphere), each frame lit by the cells of its bars (envmap.assign_cells_to_bars); a frame
+    with every bar on has every cell."""
+    from .envmap import assign_cells_to_bars
+
+    d = _unit(np.asarray(envmap.directions, dtype=np.float64))
+    irr = np.asarray(envmap.intensities, dtype=np.float64)
+    names = [b.name for b in lights.bars]
+    cell_bar = assign_cells_to_bars(envmap, lights)
+    member = np.zeros((len(frames), len(d)), bool)
+    for f, fr in enumerate(frames):
+        on = set(bars_of_frame(fr))
+        if on >= set(names):
+            member[f] = True
+        else:
+            member[f] = np.isin(cell_bar, [names.index(b) for b in on if b in names])
+    targets = np.asarray(lights.sphere_center, dtype=np.float64) + far * d
+    return LightSet("directions", rf.DirectionalLights(d, irr), member, np.arange(len(d)), None, None,
+                    targets, list(frames))
+
+
+class FresnelGrid:
+    """Diffuse transmission t and specular gain g per (view, light group) on a coarse lattice of
+    3D positions over the texels, interpolated trilinearly (the plan's "fresnel_grid").
+
+    t and g depend on a texel only through the directions to the group's centre (or the distant
+    direction) and to the camera, which turn by a few degrees over a face a metre away: a
+    `cells`^3 lattice reproduces them to second order in the cell size, for a thousandth of the
+    Mueller evaluations a per-texel computation needs.
+    """
+
+    def __init__(self, positions, views, lightset: LightSet, model: rf.Model, cells: int = 5):
+        P = np.asarray(positions, dtype=np.float64)
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        pad = 1e-3 * max(float(np.max(hi - lo)), 1e-6)
+        self.lo, self.hi = lo - pad, hi + pad
+        self.cells = int(cells)
+        ax = [np.linspace(self.lo[k], self.hi[k], self.cells + 1) for k in range(3)]
+        nodes = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)  # (Q, 3)
+        G = len(lightset.group_position) if lightset.group_position is not None else lightset.n_lights
+        self.t = np.zeros((len(views), G, len(nodes)))
+        self.g = np.zeros((len(views), G, len(nodes)))
+        self.c_view = np.zeros(len(views))
+        for v, view in enumerate(views):
+            if lightset.group_position is not None:
+                l = _unit(lightset.group_position[:, None, :] - nodes[None, :, :])  # (G, Q, 3)
+            else:
+                l = np.broadcast_to(_unit(np.asarray(lightset.lights.direction, dtype=np.float64))[:, None, :],
+                                    (G, len(nodes), 3))
+            vv = np.broadcast_to(_unit(view.center[None, :] - nodes)[None], l.shape)
+            ax_g = None if lightset.group_axis is None else np.broadcast_to(lightset.group_axis[:, None, :], l.shape)
+            t, g, c = rf.fresnel_terms(model, l, vv, ax_g, view.analyzer)
+            self.t[v] = np.broadcast_to(t, l.shape[:2])
+            self.g[v] = np.broadcast_to(g, l.shape[:2])
+            self.c_view[v] = c
+
+    def lookup(self, view: int, positions):
+        """(t, g) (n, G) at positions (n, 3) for one view."""
+        n1 = self.cells + 1
+        x = (np.asarray(positions, dtype=np.float64) - self.lo) / (self.hi - self.lo) * self.cells
+        x = np.clip(x, 0.0, self.cells - 1e-9)
+        i = np.floor(x).astype(np.int64)
+        f = x - i
+        t = np.zeros((len(x), self.t.shape[1]))
+        g = np.zeros_like(t)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                         * (f[:, 2] if dz else 1 - f[:, 2]))
+                    q = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz)
+                    t += w[:, None] * self.t[view][:, q].T
+                    g += w[:, None] * self.g[view][:, q].T
+        return t, g
+
+
+@dataclass
+class Terms:
+    """The precomputed terms of O observations of T texels (see the module docstring).
+
+    Observations are sorted by texel: `obs_texel` (O,) index into the tile's texels (0..T-1),
+    `obs_view` (O,), `texel_start` (T + 1,). `to_view` (O, 3); `M` (O, F, 3, 3) float32 diffuse
+    matrices; specular, linear about the expansion normals `n_e` (T, 3) with the frame
+    `t1`, `t2` (T, 3): `S0` (O, F, 3), `SG` (O, F, 3, 2) (value and derivative along t1, t2);
+    `y` (O, F, 3) float32 photo values; `w` (O, F) float32 weights (0: unobserved or held out).
+    `light_l`, `light_E` (T, J, 3) float32: direction to each light and its irradiance at normal
+    incidence (shadows and the starting horizon applied); `tg` (O, G) specular gains per group.
+    """
+
+    obs_texel: np.ndarray
+    obs_view: np.ndarray
+    texel_start: np.ndarray
+    to_view: np.ndarray
+    M: np.ndarray
+    y: np.ndarray
+    w: np.ndarray
+    light_l: np.ndarray
+    light_E: np.ndarray
+    spec_gain: np.ndarray
+    n_e: np.ndarray | None = None
+    t1: np.ndarray | None = None
+    t2: np.ndarray | None = None
+    S0: np.ndarray | None = None
+    SG: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_obs(self) -> int:
+        return int(self.obs_texel.shape[0])
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.M.shape[1])
+
+    def nbytes(self) -> int:
+        arrays = [self.obs_texel, self.obs_view, self.texel_start, self.to_view, self.M, self.y, self.w,
+                  self.light_l, self.light_E, self.spec_gain, self.S0, self.SG]
+        return int(sum(a.nbytes for a in arrays if a is not None))
+
+
+def _frame_sum(lightset: LightSet, order, starts, class_member, X):
+    """Per-frame sums (o, F, k) of per-light values X (o, J, k) (lights of a class summed first)."""
+    o, J = X.shape[:2]
+    Xc = np.add.reduceat(X[:, order].reshape(o, J, -1), starts, axis=1)  # (o, C, k)
+    return np.matmul(class_member, Xc)
+
+
+def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
+                fresnel: FresnelGrid, shadow=None, *, chunk_pairs: int = 1 << 21, cancel=None) -> Terms:
+    """Terms for observations (obs_texel, obs_view) (sorted by texel) of texels at `positions`
+    (T, 3) with starting normals `normals0` (T, 3); `views`: rf.View per view index; `shadow`:
+    (J, T) fraction of each light reaching each texel (None: unoccluded). y and w are left zero
+    (fit.py fills them from the photos); the specular expansion is made by `expand_specular`."""
+    t0 = time.perf_counter()
+    P = np.asarray(positions, dtype=np.float64)
+    N0 = _unit(np.asarray(normals0, dtype=np.float64))
+    obs_texel = np.asarray(obs_texel, dtype=np.int64)
+    obs_view = np.asarray(obs_view, dtype=np.int64)
+    O, F, J, T = len(obs_texel), lightset.member.shape[0], lightset.n_lights, len(P)
+    if O and np.any(np.diff(obs_texel) < 0):
+        raise FaceLightError("build_terms: observations must be sorted by texel")
+    order, starts, class_member = lightset.classes()
+    light_l = np.zeros((T, J, 3), np.float32)
+    light_E = np.zeros((T, J, 3), np.float32)
+    lit_pairs = 0
+    step = max(1, chunk_pairs // max(J, 1))
+    for s in range(0, T, step):
+        sl = slice(s, s + step)
+        l, E = lightset.lights.incident(P[sl])
+        l, E = np.array(l), np.array(E)
+        if shadow is not None:
+            E *= shadow[:, sl].T[..., None]
+        lit = np.einsum("ojk,ok->oj", l, N0[sl]) > 0
+        E *= lit[..., None]
+        lit_pairs += int(np.count_nonzero(lit & np.any(E > 0, axis=-1)))
+        light_l[sl], light_E[sl] = l, E
+    t_light = time.perf_counter() - t0
+    # per texel and light group: A = sum_j E_j l_j^T (view-independent)
+    grp = lightset.group
+    gstarts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
+    if len(gstarts) != len(np.unique(grp)):
+        raise FaceLightError("build_terms: the lights of a group must be contiguous")
+    gmember = lightset.member[:, gstarts].astype(np.float64)  # (F, G)
+    A = np.zeros((T, len(gstarts), 9), np.float32)
+    for s in range(0, T, step):
+        sl = slice(s, s + step)
+        X = light_E[sl][..., :, None] * light_l[sl][..., None, :]  # (t, J, 3, 3)
+        A[sl] = np.add.reduceat(X.reshape(X.shape[0], J, 9), gstarts, axis=1)
+    M = np.zeros((O, F, 3, 3), np.float32)
+    G = fresnel.t.shape[1]
+    spec_gain = np.zeros((O, G), np.float32)
+    to_view = np.zeros((O, 3))
+    ostep = max(1, chunk_pairs // max(G * 9, 1))
+    for v in np.unique(obs_view):
+        sel_v = np.flatnonzero(obs_view == v)
+        for s in range(0, len(sel_v), ostep):
+            if cancel is not None:
+                cancel()
+            oi = sel_v[s:s + ostep]
+            ti = obs_texel[oi]
+            to_view[oi] = _unit(views[int(v)].center[None, :] - P[ti])
+            t_g, g_g = fresnel.lookup(int(v), P[ti])
+            spec_gain[oi] = g_g
+            Y = (t_g * (fresnel.c_view[int(v)] * _INV_PI))[..., None] * A[ti]  # (o, G, 9)
+            M[oi] = np.matmul(gmember, Y).reshape(len(oi), F, 3, 3)
+    stats = {"pairs": O * J, "texel_light_pairs": T * J, "lit_pairs": lit_pairs,
+             "seconds_lights": t_light, "seconds_diffuse": time.perf_counter() - t0 - t_light}
+    tstart = np.searchsorted(obs_texel, np.arange(T + 1))
+    return Terms(obs_texel, obs_view, tstart, to_view, M, np.zeros((O, F, 3), np.float32),
+                 np.zeros((O, F), np.float32), light_l, light_E, spec_gain, stats=stats)
+
+
+def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 20,
+                    cancel=None) -> None:
+    """(Re)compute the specular terms about `normal` (T, 3): S0 and its derivatives SG along the
+    frame (t1, t2) built from `tangent_hint`. The specular is exact at the expansion normal and
+    linear about it; the fit re-expands at each level (and between outer iterations)."""
+    from .fit_solver import tangent_basis
+
+    t0 = time.perf_counter()
+    n = _unit(np.asarray(normal, dtype=np.float64))
+    t1, t2 = tangent_basis(n, np.asarray(tangent_hint, dtype=np.float64))
+    O, F = terms.n_obs, terms.n_frames
+    J = terms.light_l.shape[1]
+    order, starts, class_member = lightset.classes()
+    S0 = np.zeros((O, F, 3))
+    SG = np.zeros((O, F, 3, 2))
+    step = max(1, chunk_pairs // max(J, 1))
+    grp = lightset.group
+    for s in range(0, O, step):
+        if cancel is not None:
+            cancel()
+        oi = slice(s, s + step)
+        ti = terms.obs_texel[oi]
+        l = terms.light_l[ti].astype(np.float64)
+        E = terms.light_E[ti]
+        v = terms.to_view[oi]
+        h = _unit(l + v[:, None, :])
+        nn = n[ti]
+        ci = np.einsum("ojk,ok->oj", l, nn)
+        co = np.broadcast_to(np.einsum("ok,ok->o", v, nn)[:, None], ci.shape)
+        ch = np.einsum("ojk,ok->oj", h, nn)
+        Pv, dPh, dPi, dPo = lobe.projected(ch, ci, co)
+        gE = (terms.spec_gain[oi][:, grp])[..., None] * E  # (o, J, 3)
+        parts = [Pv[..., None] * gE]
+        for tk in (t1[ti], t2[ti]):
+            dP = (dPi * np.einsum("ojk,ok->oj", l, tk) + dPh * np.einsum("ojk,ok->oj", h, tk)
+                  + (dPo[:, :1] * np.einsum("ok,ok->o", v, tk)[:, None]))
+            parts.append(dP[..., None] * gE)
+        X = np.concatenate(parts, axis=2)  # (o, J, 9): value rgb, d1 rgb, d2 rgb
+        sums = _frame_sum(lightset, order, starts, class_member, X)  # (o, F, 9)
+        S0[oi] = sums[..., 0:3]
+        SG[oi, :, :, 0] = sums[..., 3:6]
+        SG[oi, :, :, 1] = sums[..., 6:9]
+    terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
+    terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
