@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from .camera import Camera, CameraStack
 from .errors import FaceLightError
 from .lights import CORNER_SIGNS, Rectangle
-from .mirror_sphere import mirror_points, reflected_rays, sphere_image_circle
+from .mirror_sphere import mirror_points, ray_sphere, reflect, reflected_rays, sphere_image_circle
 
 
 #: outline points per view for the predicted image circle (a circle fit to the exact outline)
@@ -81,6 +81,9 @@ class LightFitOptions:
     outlier_px: float = 3.0  # corners with a residual above this (and 4 robust sigmas) are flagged
     cond_limit: float = 1e12  # refuse a fit whose scaled Jacobian is worse conditioned than this
     max_distance_m: float = 50.0  # refuse bars placed farther than this from the sphere
+    joint: bool = True  # after the block sweeps, one joint solve over the sphere and every bar
+    joint_max_nfev: int = 50  # iterations of the joint solve
+    joint_tol: float = 1e-7  # ... stops when the relative cost drop of a step is below this
 
 
 @dataclass
@@ -280,31 +283,45 @@ class LightModel:
         self.circle_weight = circle_weight
         self.stack = CameraStack(cameras)
         self.eyes = self.stack.centers
-        self._rays_c = None
-        self._rays: list = []
+        self._cam_rays: list | None = None  # per bar: camera rays of its edge pixels (independent of c)
+        self._rays_cache: dict = {}  # sphere centre (bytes) -> reflected edge rays, a few recent centres
 
     @staticmethod
     def rect(bar: BarData, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return p[:3], bar.R0 @ Rotation.from_rotvec(p[3:]).as_matrix()
 
+    def _camera_rays(self) -> list:
+        if self._cam_rays is None:
+            offsets = np.array([[0.0, 0.0], [EDGE_GRADIENT_PX, 0.0], [0.0, EDGE_GRADIENT_PX]])
+            out = []
+            for bar in self.bars:
+                k = bar.edge_uv.shape[0]
+                o, d = np.empty((3, k, 3)), np.empty((3, k, 3))
+                for ci in np.unique(bar.edge_cam):
+                    rows = bar.edge_cam == ci
+                    for m, off in enumerate(offsets):
+                        o[m, rows], d[m, rows] = self.cameras[ci].rays(bar.edge_uv[rows] + off)
+                out.append((o, d))
+            self._cam_rays = out
+        return self._cam_rays
+
     def edge_rays(self, c: np.ndarray) -> list:
         """Reflected rays of every bar's edge pixels at the centre and EDGE_GRADIENT_PX to the
-        right and below; they depend on the sphere centre only."""
-        if self._rays_c is not None and np.array_equal(self._rays_c, c):
-            return self._rays
+        right and below; they depend on the sphere centre only (the camera rays are computed once,
+        the reflections for the few most recent centres are kept)."""
+        c = np.asarray(c, dtype=np.float64)
+        key = c.tobytes()
+        hit = self._rays_cache.get(key)
+        if hit is not None:
+            return hit
         rays = []
-        offsets = np.array([[0.0, 0.0], [EDGE_GRADIENT_PX, 0.0], [0.0, EDGE_GRADIENT_PX]])
-        for bar in self.bars:
-            k = bar.edge_uv.shape[0]
-            o = np.empty((3, k, 3))
-            r = np.empty((3, k, 3))
-            for ci in np.unique(bar.edge_cam):
-                rows = bar.edge_cam == ci
-                for m, off in enumerate(offsets):
-                    pp, _, rr, _ = reflected_rays(self.cameras[ci], bar.edge_uv[rows] + off, c, self.radius)
-                    o[m, rows], r[m, rows] = pp, rr
-            rays.append((o, r))
-        self._rays_c, self._rays = c.copy(), rays
+        for o, d in self._camera_rays():
+            t, _ = ray_sphere(o, d, c, self.radius)
+            p = o + t[..., None] * d
+            rays.append((p, reflect(d, (p - c) / self.radius)))
+        if len(self._rays_cache) >= 4:
+            self._rays_cache.pop(next(iter(self._rays_cache)))
+        self._rays_cache[key] = rays
         return rays
 
     def corner_pixels(self, bar: BarData, p: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -407,6 +424,8 @@ def solve_blocks(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: 
     c, P = c0.copy(), P0.copy()
     evaluations, messages = 0, []
     outer = 0
+    if opts.outer_iterations <= 0:
+        return c, P, evaluations, outer, messages, False
     for outer in range(1, opts.outer_iterations + 1):
         P_before, c_before = P.copy(), c.copy()
         for j in range(len(model.bars)):
@@ -431,6 +450,135 @@ def solve_blocks(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: 
     messages.append(f"stopped after {outer} block sweeps while parameters still moved by {moved:.2g} "
                     f"(tolerance {opts.outer_tol:g}, in units of 1 cm / 10 mrad / R/100)")
     return c, P, evaluations, outer, messages, False
+
+
+def _robust(r: np.ndarray, loss: str, f_scale: float) -> tuple[float, np.ndarray]:
+    """SciPy's cost 0.5 sum f^2 rho(r^2 / f^2) and the IRLS weights rho'(z) of residuals r."""
+    z = (r / f_scale) ** 2
+    if loss == "linear":
+        return 0.5 * float(np.sum(r * r)), np.ones_like(r)
+    if loss == "soft_l1":
+        q = np.sqrt(1.0 + z)
+        return float(np.sum(f_scale ** 2 * (q - 1.0))), 1.0 / q
+    if loss == "huber":
+        big = z > 1.0
+        rho = np.where(big, 2.0 * np.sqrt(z) - 1.0, z)
+        return 0.5 * f_scale ** 2 * float(np.sum(rho)), np.where(big, 1.0 / np.sqrt(np.maximum(z, 1e-300)), 1.0)
+    raise FaceLightError(f"light fit: loss {loss!r} is not supported by the joint solve (linear, soft_l1, huber)")
+
+
+def solve_joint(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: bool, opts: LightFitOptions,
+                max_iterations: int | None = None):
+    """One least-squares problem over the sphere centre and every bar at once (damped Gauss-Newton
+    on the robust cost, IRLS weights). A bar's residuals depend on its own 6 parameters and the
+    centre only, so the Jacobian is block-diagonal plus 3 dense columns: the bar columns come
+    from 6 grouped finite differences (the same column of every bar perturbed at once), the
+    centre's from 3, and the normal equations are solved exactly by eliminating the bars (Schur
+    complement on the centre). Bars and sphere are strongly coupled (a centre shift moves every
+    reflection and the bars follow), which block sweeps resolve only slowly, and a bar's yaw is
+    so weakly seen that an inexact (iterative) step hardly moves it: here all move together and
+    every step is exact. Converged when a step moves no parameter by more than `outer_tol` (in
+    units of 1 cm / 10 mrad / R/100) or the cost stops falling (relative change < joint_tol).
+
+    Returns (c, P, evaluations, iterations, messages, converged)."""
+    nb = len(model.bars)
+    c = np.array(c0, dtype=np.float64)
+    P = np.array(P0, dtype=np.float64)
+    sc_c = model.radius * 0.01
+    evaluations = 0
+
+    def evaluate(P, c):
+        blocks = [np.where(np.isfinite(r), r, 1e4) for r in (model.bar_residuals(j, P[j], c) for j in range(nb))]
+        tail = (model.circle_weight * _circle_residuals(c, model.cameras, model.circles, model.radius)
+                if (fit_sphere and model.circles) else np.zeros(0))
+        return blocks, tail
+
+    def cost_of(blocks, tail):
+        return _robust(np.concatenate(blocks + [tail]), opts.loss, opts.f_scale_px)
+
+    blocks, tail = evaluate(P, c)
+    evaluations += 1
+    cost, _ = cost_of(blocks, tail)
+    lam = 1e-3
+    messages, converged, it = [], False, 0
+    for it in range(1, (max_iterations or opts.joint_max_nfev) + 1):
+        # Jacobian in scaled units (1 cm, 10 mrad, R/100)
+        Jb = [np.empty((b.size, 6)) for b in blocks]
+        for k in range(6):
+            h = FD_STEP_BAR[k]
+            for j in range(nb):
+                p = P[j].copy()
+                p[k] += h
+                r = model.bar_residuals(j, p, c)
+                Jb[j][:, k] = np.where(np.isfinite(r), r - blocks[j], 0.0) / h * BAR_SCALE[k]
+        evaluations += 6
+        Jc = [np.zeros((b.size, 3)) for b in blocks]
+        Jt = np.zeros((tail.size, 3))
+        if fit_sphere:
+            for k in range(3):
+                cc = c.copy()
+                cc[k] += FD_STEP_SPHERE
+                bk, tk = evaluate(P, cc)
+                for j in range(nb):
+                    Jc[j][:, k] = (bk[j] - blocks[j]) / FD_STEP_SPHERE * sc_c
+                if tail.size:
+                    Jt[:, k] = (tk - tail) / FD_STEP_SPHERE * sc_c
+            evaluations += 3
+        _, w = cost_of(blocks, tail)
+        wb = np.split(w, np.cumsum([b.size for b in blocks]))
+        A = [J.T @ (wj[:, None] * J) for J, wj in zip(Jb, wb[:nb])]
+        g = [J.T @ (wj * r) for J, wj, r in zip(Jb, wb[:nb], blocks)]
+        B = [J.T @ (wj[:, None] * Jcj) for J, wj, Jcj in zip(Jb, wb[:nb], Jc)]
+        C = sum(Jcj.T @ (wj[:, None] * Jcj) for Jcj, wj in zip(Jc, wb[:nb])) + Jt.T @ (wb[nb][:, None] * Jt)
+        gc = sum(Jcj.T @ (wj * r) for Jcj, wj, r in zip(Jc, wb[:nb], blocks)) + Jt.T @ (wb[nb] * tail)
+        while True:
+            Ad = [a + lam * np.diag(np.diag(a) + 1e-12) for a in A]
+            Ainv = [np.linalg.inv(a) for a in Ad]
+            if fit_sphere:
+                S = C + lam * np.diag(np.diag(C) + 1e-12) - sum(b.T @ ai @ b for b, ai in zip(B, Ainv))
+                rhs = -gc + sum(b.T @ ai @ gj for b, ai, gj in zip(B, Ainv, g))
+                dc = np.linalg.solve(S, rhs)
+            else:
+                dc = np.zeros(3)
+            dP = np.array([ai @ (-gj - b @ dc) for ai, gj, b in zip(Ainv, g, B)])
+            c_new, P_new = c + dc * sc_c, P + dP * BAR_SCALE
+            b_new, t_new = evaluate(P_new, c_new)
+            evaluations += 1
+            cost_new, _ = cost_of(b_new, t_new)
+            if np.isfinite(cost_new) and cost_new <= cost:
+                break
+            lam *= 10.0
+            if lam > 1e8:
+                break
+        if not (np.isfinite(cost_new) and cost_new <= cost):
+            converged = True  # no step lowers the cost: a minimum (to the finite-difference accuracy)
+            break
+        step = max(float(np.max(np.abs(dP))), float(np.max(np.abs(dc))))
+        drop = (cost - cost_new) / max(cost, 1e-300)
+        c, P, blocks, tail, cost = c_new, P_new, b_new, t_new, cost_new
+        lam = max(lam * 0.3, 1e-9)
+        if step < opts.outer_tol or drop < opts.joint_tol:
+            converged = True
+            break
+    if not converged:
+        messages.append(f"joint solve: stopped after {it} iterations while still moving")
+    return c, P, evaluations, it, messages, converged
+
+
+def solve_fit(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: bool, opts: LightFitOptions):
+    """Block sweeps (`outer_iterations`, a robust start: every bar with its own trust region), then,
+    with `joint`, the joint solve to convergence. Returns what `solve_blocks` returns; `outer`
+    counts block sweeps plus joint iterations, and `converged` is the last solver's."""
+    c, P, evals, outer, messages, converged = solve_blocks(model, c0, P0, fit_sphere, opts)
+    if not opts.joint:
+        return c, P, evals, outer, messages, converged
+    if not converged:  # expected at the cap: the joint solve takes over from here
+        messages = [m for m in messages if "block sweeps" not in m]
+        messages.append(f"{outer} block sweeps (cap {opts.outer_iterations}), then the joint solve")
+    c, P, e2, it, m2, converged = solve_joint(model, c, P, fit_sphere, opts)
+    if converged:
+        messages.append(f"joint solve converged in {it} iterations")
+    return c, P, evals + e2, outer + it, messages + m2, converged
 
 
 def _scaled_condition(J: np.ndarray) -> float:
@@ -512,7 +660,7 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
         sphere_center=c.copy(), rectangles=rects, residuals_px=per_corner, observations=obs, bar_rms_px=bar_rms,
         bar_condition=bar_cond, condition=cond, cost=cost, nfev=prev_eval + evaluations, status=outer,
         message="; ".join(messages) if messages else f"converged in {outer} block sweeps",
-        success=all("block sweeps" in m for m in messages), converged=converged, outliers=outliers, skipped_bars=skipped,
+        success=all(("block sweeps" in m or "joint solve" in m) for m in messages), converged=converged, outliers=outliers, skipped_bars=skipped,
         time_s=time.perf_counter() - t0 + (first_stage.time_s if first_stage else 0.0),
         sphere_residual_px=sphere_res, image_radius_px=rho, bar_names=list(bar_names), edge_rms_px=edge_rms,
         stages=stages,
@@ -546,7 +694,7 @@ def fit_lights(cameras: list[Camera], bar_names: list[str], bar_sizes: list[tupl
     model = LightModel(cameras, radius, bars, circles if opts.fit_sphere else {},
                        opts.normal_weight * 0.5 * rho, opts.circle_weight)
     P0 = np.array([np.concatenate([b.t0, np.zeros(3)]) for b in bars])
-    c, P, evals, outer, messages, converged = solve_blocks(model, c0, P0, opts.fit_sphere, opts)
+    c, P, evals, outer, messages, converged = solve_fit(model, c0, P0, opts.fit_sphere, opts)
     slot_of_bar = {b: j for j, b in enumerate(bar_ids)}
     return finish_fit(model, c, P, opts.fit_sphere, opts, None, obs, bar_names, slot_of_bar, evals, outer,
                       messages, t0, "corners", rho, skipped, converged)

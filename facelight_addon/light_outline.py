@@ -22,7 +22,7 @@ import numpy as np
 
 from .camera import Camera
 from .errors import FaceLightError
-from .light_fit import BarData, LightFitOptions, LightFitResult, LightModel, finish_fit, solve_blocks
+from .light_fit import BarData, LightFitOptions, LightFitResult, LightModel, finish_fit, solve_fit
 from .lights import Rectangle
 from .mirror_sphere import project_reflection
 
@@ -36,6 +36,7 @@ class OutlineOptions:
     loss: str = "soft_l1"
     f_scale: float = 0.2  # coverage residual where the robust loss starts to flatten
     max_nfev: int = 100  # per block solve
+    block_sweeps: int = 1  # block sweeps before the joint solve (all of them with joint=False: see LightFitOptions)
     boundary_samples: int = 24  # per edge, for the predicted outline polygon
 
 
@@ -177,7 +178,9 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
     P0 = np.array([np.concatenate([b.t0, np.zeros(3)]) for b in bars])
     solve_opts = LightFitOptions(**{**fopts.__dict__, "loss": opts.loss, "f_scale_px": opts.f_scale,
                                     "max_nfev": opts.max_nfev})
-    c, P, evals, outer, messages, converged = solve_blocks(model, c0, P0, fopts.fit_sphere, solve_opts)
+    if fopts.joint:
+        solve_opts.outer_iterations = opts.block_sweeps
+    c, P, evals, outer, messages, converged = solve_fit(model, c0, P0, fopts.fit_sphere, solve_opts)
     slot_of_bar = {index_of[n]: j for j, n in enumerate(names)}
     out = finish_fit(model, c, P, fopts.fit_sphere, solve_opts, first, obs, first.bar_names, slot_of_bar, evals,
                      outer, messages, t0, "outlines", rho, first.skipped_bars, converged)

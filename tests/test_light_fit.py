@@ -208,14 +208,13 @@ def test_one_misclicked_corner_is_flagged(cams6, bars4):
     assert fit.bar_rms_px["bar01"] < 1.0  # the flagged corner is left out of the bar's RMS
 
 
-@pytest.mark.xfail(strict=True, reason="light_fit: the block-coordinate solver moves the sphere only a little per "
-                   "sweep (bars and sphere are strongly coupled), so a 2 cm initial offset ends 9-17 mm off with the "
-                   "bars ~1 m off after 8 sweeps (0.8 mm off from a 1 mm start), and the result still reports "
-                   "success ('converged in 8 block sweeps' at the sweep limit)")
 def test_sphere_initialised_2cm_off_is_recovered(cams6, bars4):
+    """The block sweeps alone moved the sphere only a little per sweep (bars and sphere are
+    strongly coupled): from 2 cm off they ended 9-17 mm off after 8 sweeps. The joint solve
+    (sphere + every bar, exact Schur steps) that follows them recovers it."""
     corners, circles = annotate(cams6, bars4, sigma=0.25)
     state, fit, err = fit_or_stop(cams6, bars4, corners, circles, sphere_init=[0.02, 0.0, 0.0])
-    assert state == "converged"
+    assert state == "converged" and fit.converged, fit.message
     assert np.linalg.norm(fit.sphere_center) < 1e-3
     assert max(e["corner_rms_m"] for e in err.values()) < 0.01
 
