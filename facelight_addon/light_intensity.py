@@ -438,8 +438,12 @@ def _view_samples(rc, mesh, vnormals, cam: Camera, target: int, opt: FaceFitOpti
     """Regular-grid samples of the mesh in one view, about `target` of them.
 
     The image is cut into stride x stride blocks; a sample is the mesh point seen through the
-    block's centre pixel, and its observation is the mean of the block's pixels (noise in
-    rendered or real photos drops by the stride). A block counts only if every pixel of it and
+    block's centre (a pixel centre for an odd stride, the corner between the four middle pixels
+    for an even one), and its observation is the mean of the block's pixels (noise in rendered
+    or real photos drops by the stride). The model point must sit at the block's centre: half a
+    pixel off, the shading gradient across the face biases each frame by an amount that depends
+    on where its light comes from (measured on the sample capture: lights on the left +1..+4 %,
+    on the right -0.2..-2.8 %, which the per-sample albedo cannot absorb). A block counts only if every pixel of it and
     of a one-pixel ring around it sees the mesh within 3 pixel footprints of the sample's
     tangent plane (no silhouette, no depth step) and the view is not grazing.
     Returns pixel coords (gh, gw, 2), points, shading normals, geometric normals (towards the
@@ -453,15 +457,23 @@ def _view_samples(rc, mesh, vnormals, cam: Camera, target: int, opt: FaceFitOpti
     us = np.arange(stride // 2, W, stride)
     uv = np.stack(np.meshgrid(us, vs), -1).astype(np.float64)  # (gh, gw, 2)
     iu, iv = uv[..., 0].astype(np.int64), uv[..., 1].astype(np.int64)
-    hit = full.hit[iv, iu]
-    t = full.t[iv, iu]
-    o, d = cam.rays(uv)
-    x = o + np.where(hit, t, 0.0)[..., None] * d
-    tri = np.where(hit, full.triangle[iv, iu], 0)
-    fn = mesh.face_normals()[tri]
-    from .raycast import Hits
+    lo = -(stride // 2) - 1  # the block's pixels: offsets lo + 1 .. lo + stride from (iu, iv)
+    centre = lo + 0.5 * (stride + 1)  # the block's centre, in pixels from (iu, iv): 0 or -1/2
+    if centre == 0.0:
+        hit = full.hit[iv, iu]
+        t = full.t[iv, iu]
+        o, d = cam.rays(uv)
+        tri = np.where(hit, full.triangle[iv, iu], 0)
+        from .raycast import Hits
 
-    sub = Hits(t, tri, full.u[iv, iu], full.v[iv, iu], hit)
+        sub = Hits(t, tri, full.u[iv, iu], full.v[iv, iu], hit)
+    else:
+        o, d = cam.rays(uv + centre)
+        sub = rc.intersect(o, d)
+        hit, t = sub.hit, sub.t
+        tri = np.where(hit, sub.triangle, 0)
+    x = o + np.where(hit, t, 0.0)[..., None] * d
+    fn = mesh.face_normals()[tri]
     n = _unit(sub.interpolate(mesh, vnormals))
     # orient towards the camera (meshes may be wound either way; shading normal follows)
     flip = np.einsum("...i,...i->...", fn, d) > 0
@@ -470,7 +482,6 @@ def _view_samples(rc, mesh, vnormals, cam: Camera, target: int, opt: FaceFitOpti
     view_cos = -np.einsum("...i,...i->...", n, d)
     ok = hit & (view_cos > opt.min_view_cos) & np.all(np.isfinite(n), axis=-1)
     # the block plus a one-pixel ring: all on the mesh, near the tangent plane
-    lo = -(stride // 2) - 1
     ring = np.arange(lo, lo + stride + 2)
     dv, du = np.meshgrid(ring, ring, indexing="ij")
     pu = iu[..., None] + du.ravel()
