@@ -1,0 +1,759 @@
+"""`python -m facelight_addon bench fit`: accuracy, re-render error, run time and memory of the
+appearance fit against a synthetic capture's ground truth (docs/fit.md "Benchmark").
+
+What runs (exactly; `plan` in the record says the same for a given run):
+- Capture: `--capture`, default `sample_scenes/sample`. It must have ground-truth maps
+  (`ground_truth.maps`: diffuse, specular, normal, optionally mask).
+- Lights: `--lights`, else CAPTURE/lights.json (the calibrated lights), else the ground truth's
+  lights (`ground_truth.lights`, said so in the plan).
+- One fit per model (`--models`) x resolution (`--resolutions`), each in a fresh subprocess
+  `python -m facelight_addon fit CAPTURE --lights L --model M --resolution R --holdout H
+  --no-sss --out RUNS/M_R/maps`, so that fit.json's peak_memory_bytes (peak RSS of the process)
+  belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the capture has). The
+  synthetic captures are rendered without subsurface scattering, so every fit runs with --no-sss.
+- Plan check, at the smallest resolution on the reference model (polarized if run, else the first
+  model): one extra fit per switchable work-saving decision (shadow_samples 0 instead of 1;
+  fresnel_cells 10 instead of the default 5, run through `python -m facelight_addon.bench_fit
+  fit-options` since the fit CLI has no switch for it), reporting the time saved and how much the
+  maps change.
+- Runs already finished in RUNS (same command line, exit 0, a fit.json) are reused, not re-run;
+  each row records the commit and the fit sources' blob hashes it ran with.
+
+Errors over the observed skin texels (fit mask.exr > 0.5 and ground-truth mask coverage >= 0.5),
+the ground-truth maps area-averaged down to the fit resolution (block means weighted by the
+ground-truth mask; normals renormalized): albedo RMSE over texels and RGB; specular relative error
+mean |fit - gt| / mean gt (and the signed bias mean fit / mean gt - 1); normal angular error mean
+and median in degrees. Re-render errors: fit.json fit_rel_rmse (fit frames) and holdout_rel_rmse
+(held-out frames); lower / upper views: the cameras split at the largest gap in their centres' z,
+the mean over a group of the per-view rel. RMSE. Time: fit.json total_seconds and its stages; the
+time exponent per model: log(t_max / t_min) / log(texels_max / texels_min), texels = R^2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FaceLightError
+
+HOLDOUT = ("pair03", "pair07", "pair11", "pair15")
+MODELS = ("baseline", "positional", "polarized")
+TARGET_RES = 512
+GB = 1e9
+FIT_SOURCES = ("fit.py", "fit_terms.py", "fit_solver.py")
+#: switchable work-saving decisions: key -> (plan decision it switches, FitOptions overrides, label)
+PLAN_CHECKS = {
+    "shadow0": ("shadow rays", {"shadow_samples": 0}, "shadow_samples 0 (no shadow rays) vs 1"),
+    "fresnel10": ("Fresnel terms on a coarse lattice", {"fresnel_cells": 10},
+                  "fresnel_cells 10 (11^3 lattice nodes) vs 5 (6^3)"),
+}
+
+
+def default_capture_path() -> Path:
+    return Path(__file__).resolve().parents[1] / "sample_scenes" / "sample"
+
+
+def parse_list(text, kind, what):
+    try:
+        vals = [kind(s.strip()) for s in str(text).split(",") if s.strip()]
+    except ValueError:
+        raise FaceLightError(f"--{what} must be a comma-separated list (got {text!r})") from None
+    if not vals:
+        raise FaceLightError(f"--{what} is empty")
+    return vals
+
+
+def _f(x, fmt="{:.3f}", none="–"):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return none
+    return fmt.format(x)
+
+
+# --- pieces (tested alone) --------------------------------------------------------------------
+def area_average(img, R, weight=None):
+    """(G, G[, C]) image -> (R, R[, C]) block means (weighted by `weight` (G, G) when given) and
+    the weight's coverage per block. R > G: each ground-truth texel repeated (nearest)."""
+    img = np.asarray(img, np.float64)
+    G = img.shape[0]
+    w = np.ones(img.shape[:2]) if weight is None else np.asarray(weight, np.float64)
+    if R >= G:
+        if R % G:
+            raise FaceLightError(f"fit resolution {R} is not a multiple of the ground truth's {G}")
+        k = R // G
+        rep = lambda a: np.repeat(np.repeat(a, k, axis=0), k, axis=1)  # noqa: E731
+        return rep(img), rep(w)
+    if G % R:
+        raise FaceLightError(f"ground-truth resolution {G} is not a multiple of the fit's {R}")
+    k = G // R
+    x = img if img.ndim == 3 else img[..., None]
+    wx = w[..., None]
+    num = (x * wx).reshape(R, k, R, k, -1).sum(axis=(1, 3))
+    den = w.reshape(R, k, R, k).sum(axis=(1, 3))
+    out = num / np.maximum(den, 1e-300)[..., None]
+    return (out if img.ndim == 3 else out[..., 0]), den / (k * k)
+
+
+def map_errors(fit: dict, gt: dict) -> dict:
+    """Errors of fitted maps against ground truth (dicts of diffuse, specular, normal, mask images;
+    gt at its own resolution, area-averaged here)."""
+    R = fit["diffuse"].shape[0]
+    gmask = gt.get("mask")
+    gmask = np.ones(gt["diffuse"].shape[:2]) if gmask is None else (np.asarray(gmask) > 0.5).astype(np.float64)
+    if gmask.ndim == 3:
+        gmask = gmask[..., 0]
+    d, cover = area_average(gt["diffuse"][..., :3], R, gmask)
+    s, _ = area_average(gt["specular"] if gt["specular"].ndim == 2 else gt["specular"][..., 0], R, gmask)
+    n, _ = area_average(gt["normal"][..., :3], R, gmask)
+    fm = fit["mask"] if fit["mask"].ndim == 2 else fit["mask"][..., 0]
+    sel = (fm > 0.5) & (cover >= 0.5)
+    out = {"texels": int(sel.sum())}
+    if not sel.any():
+        return out
+    fd = np.asarray(fit["diffuse"], np.float64)[..., :3][sel]
+    fs_ = np.asarray(fit["specular"], np.float64)
+    fs_ = (fs_ if fs_.ndim == 2 else fs_[..., 0])[sel]
+    fn = np.asarray(fit["normal"], np.float64)[..., :3][sel]
+    gd, gs, gn = d[sel], s[sel], n[sel]
+    out["albedo_rmse"] = float(np.sqrt(np.mean((fd - gd) ** 2)))
+    out["albedo_bias_rgb"] = [float(v) for v in (fd - gd).mean(axis=0)]
+    out["albedo_gt_mean_rgb"] = [float(v) for v in gd.mean(axis=0)]
+    out["specular_rel_error"] = float(np.mean(np.abs(fs_ - gs)) / max(float(np.mean(gs)), 1e-300))
+    out["specular_bias"] = float(np.mean(fs_) / max(float(np.mean(gs)), 1e-300) - 1.0)
+    out["specular_gt_mean"] = float(np.mean(gs))
+    ang = angles_deg(fn, gn)
+    out["normal_mean_deg"] = float(np.mean(ang))
+    out["normal_median_deg"] = float(np.median(ang))
+    out["normal_p95_deg"] = float(np.percentile(ang, 95))
+    return out
+
+
+def angles_deg(a, b):
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-300)
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
+
+
+def map_change(a: dict, b: dict) -> dict:
+    """How much maps `b` differ from reference maps `a` over the texels both solved."""
+    fa = a["mask"] if a["mask"].ndim == 2 else a["mask"][..., 0]
+    fb = b["mask"] if b["mask"].ndim == 2 else b["mask"][..., 0]
+    sel = (fa > 0.5) & (fb > 0.5)
+    if not sel.any():
+        return {"texels": 0}
+    da, db = a["diffuse"][..., :3][sel].astype(np.float64), b["diffuse"][..., :3][sel].astype(np.float64)
+    sa = (a["specular"] if a["specular"].ndim == 2 else a["specular"][..., 0])[sel].astype(np.float64)
+    sb = (b["specular"] if b["specular"].ndim == 2 else b["specular"][..., 0])[sel].astype(np.float64)
+    ang = angles_deg(a["normal"][..., :3][sel].astype(np.float64), b["normal"][..., :3][sel].astype(np.float64))
+    return {"texels": int(sel.sum()),
+            "mask_changed_texels": int(((fa > 0.5) != (fb > 0.5)).sum()),
+            "albedo_rel_rms": float(np.sqrt(np.mean((db - da) ** 2)) / max(float(np.sqrt(np.mean(da ** 2))), 1e-300)),
+            "specular_rel_mean_abs": float(np.mean(np.abs(sb - sa)) / max(float(np.mean(np.abs(sa))), 1e-300)),
+            "normal_mean_deg": float(np.mean(ang)), "normal_max_deg": float(np.max(ang)),
+            # the normals' change as a fraction: RMS |n_b - n_a| (unit vectors, ~ radians)
+            "normal_rel_rms": float(np.sqrt(np.mean((2 * np.sin(np.radians(ang) / 2)) ** 2)))}
+
+
+def split_views(cameras) -> tuple[list, list]:
+    """(upper, lower) camera names: split at the largest gap of the camera centres' z (no split,
+    lower empty, when the centres' z spread less than 1 cm)."""
+    z = {c.name: float(c.center[2]) for c in cameras}
+    vals = sorted(set(z.values()))
+    if len(vals) < 2 or vals[-1] - vals[0] < 0.01:
+        return list(z), []
+    gaps = np.diff(vals)
+    cut = vals[int(np.argmax(gaps))] + gaps.max() / 2
+    return [n for n in z if z[n] >= cut], [n for n in z if z[n] < cut]
+
+
+def time_exponent(points):
+    """[(R, seconds)] -> log(t_max / t_min) / log(R_max^2 / R_min^2), smallest to largest R."""
+    pts = sorted((r, t) for r, t in points if t)
+    if len(pts) < 2 or pts[0][0] == pts[-1][0]:
+        return None
+    (r0, t0), (r1, t1) = pts[0], pts[-1]
+    return math.log(t1 / t0) / math.log((r1 / r0) ** 2)
+
+
+def read_maps(folder: Path) -> dict:
+    from .exr import read_exr
+
+    return {n: np.asarray(read_exr(folder / f"{n}.exr"), np.float64)
+            for n in ("diffuse", "specular", "normal", "mask")}
+
+
+def read_gt(capture) -> dict:
+    from .exr import read_exr
+
+    maps = (capture.ground_truth or {}).get("maps") or {}
+    missing = [k for k in ("diffuse", "specular", "normal") if not maps.get(k)]
+    if missing:
+        raise FaceLightError(f"bench fit needs a synthetic capture with ground-truth maps (no ground_truth.maps."
+                             f"{missing[0]})", str(capture.path("capture.json")))
+    out = {k: np.asarray(read_exr(capture.path(maps[k])), np.float64) for k in ("diffuse", "specular", "normal")}
+    out["mask"] = np.asarray(read_exr(capture.path(maps["mask"])), np.float64) if maps.get("mask") else None
+    return out
+
+
+def _sources_hash() -> list:
+    here = Path(__file__).resolve().parent
+    out = []
+    for name in FIT_SOURCES:
+        data = (here / name).read_bytes()
+        out.append(hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest())
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
+                           capture_output=True, text=True, timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+# --- the record -------------------------------------------------------------------------------
+@dataclass
+class BenchFitRecord:
+    capture: str
+    lights: str
+    models: list
+    resolutions: list
+    seed: int
+    plan: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
+    plan_checks: list = field(default_factory=list)
+    plan_decisions: list = field(default_factory=list)
+    exponents: dict = field(default_factory=dict)
+    targets: list = field(default_factory=list)
+    failures: list = field(default_factory=list)
+    views: dict = field(default_factory=dict)
+    environment: dict = field(default_factory=dict)
+    time_s: float = 0.0
+    plot: str | None = None
+
+    def to_dict(self) -> dict:
+        return {"benchmark": "fit", "capture": self.capture, "lights": self.lights, "models": self.models,
+                "resolutions": self.resolutions, "seed": self.seed, "sss": False, "plan": self.plan,
+                "rows": self.rows, "plan_checks": self.plan_checks, "plan_decisions": self.plan_decisions,
+                "time_exponents": self.exponents, "targets": self.targets, "failures": self.failures,
+                "views": self.views, "environment": self.environment, "time_s": self.time_s, "plot": self.plot}
+
+    def markdown(self) -> str:
+        L = [f"Capture `{self.capture}`, lights `{self.lights}`, subsurface scattering off (`--no-sss`: the "
+             f"synthetic capture is rendered without it); bench total {self.time_s:.0f} s.", ""]
+        L += ["| model | R | albedo RMSE | albedo bias R,G,B | specular rel. err | specular bias | normal mean ° "
+              "| normal median ° | re-render fit % | held-out % | held-out lower views % | held-out upper views % "
+              "| time s | peak GiB | commit |", "|" + "---|" * 15]
+        for r in self.rows:
+            e, rr = r.get("errors", {}), r.get("rerender", {})
+            bias = e.get("albedo_bias_rgb")
+            L.append(f"| {r['model']} | {r['resolution']} | {_f(e.get('albedo_rmse'), '{:.4f}')} "
+                     f"| {', '.join(f'{b:+.3f}' for b in bias) if bias else '–'} "
+                     f"| {_f(_pct(e.get('specular_rel_error')), '{:.1f} %')} | {_f(_pct(e.get('specular_bias')), '{:+.1f} %')} "
+                     f"| {_f(e.get('normal_mean_deg'), '{:.2f}')} | {_f(e.get('normal_median_deg'), '{:.2f}')} "
+                     f"| {_f(_pct(rr.get('fit')), '{:.2f}')} | {_f(_pct(rr.get('holdout')), '{:.2f}')} "
+                     f"| {_f(_pct(rr.get('holdout_lower')), '{:.2f}')} | {_f(_pct(rr.get('holdout_upper')), '{:.2f}')} "
+                     f"| {_f(r.get('total_seconds'), '{:.1f}')} | {_f(_gib(r.get('peak_memory_bytes')), '{:.2f}')} "
+                     f"| {(r.get('commit') or '?')[:7]}{'*' if r.get('sources_differ') else ''} |")
+        if any(r.get("sources_differ") for r in self.rows + self.plan_checks):
+            L += ["", "\\* the fit sources (fit.py, fit_terms.py, fit_solver.py) differed from that commit's "
+                  "when the run was made (uncommitted changes)."]
+        stage_names = []
+        for r in self.rows:
+            for k in r.get("stage_seconds", {}):
+                if k not in stage_names:
+                    stage_names.append(k)
+        if stage_names:
+            L += ["", "Run time per stage (seconds; the level stages summed over the coarse-to-fine levels):", "",
+                  "| model | R | levels | " + " | ".join(stage_names) + " | total | wall (process) |",
+                  "|" + "---|" * (len(stage_names) + 5)]
+            for r in self.rows:
+                st = r.get("stage_seconds", {})
+                L.append(f"| {r['model']} | {r['resolution']} | {','.join(map(str, r.get('levels', [])))} | "
+                         + " | ".join(_f(st.get(k), "{:.1f}") for k in stage_names)
+                         + f" | {_f(r.get('total_seconds'), '{:.1f}')} | {_f(r.get('wall_s'), '{:.1f}')} |")
+        if self.exponents:
+            L += ["", "Time exponent (log time ratio / log texel ratio, smallest to largest resolution): "
+                  + ", ".join(f"{m} {_f(v.get('exponent'), '{:.2f}')} ({v.get('from')}→{v.get('to')})"
+                              for m, v in self.exponents.items()) + "."]
+        if self.views:
+            L += ["", f"Views: lower (camera centre z below the largest gap) {', '.join(self.views.get('lower', [])) or 'none'}; "
+                  f"upper {', '.join(self.views.get('upper', []))}. Lower/upper errors: mean over the group of the "
+                  "per-view held-out rel. RMSE from fit.json."]
+        if self.plan_decisions:
+            L += ["", "Plan decisions (fit.json \"plan\" of the reference run):", ""]
+            for d in self.plan_decisions:
+                L.append(f"- {d['decision']}: {d.get('reason', '')}"
+                         + (f" (saving: {d['saving']})" if d.get("saving") else "")
+                         + f" — {d['switch']}")
+        if self.plan_checks:
+            L += ["", "Plan check (one extra run per switchable decision, against the reference run):", "",
+                  "| decision switched | run | time s | reference s | saving s | saving % | albedo Δ rel RMS "
+                  "| specular Δ rel | normal Δ mean ° (max) | normal Δ rel RMS | < 1 % | commit |",
+                  "|" + "---|" * 12]
+            for c in self.plan_checks:
+                ch = c.get("change", {})
+                L.append(f"| {c['label']} | {c['key']} | {_f(c.get('seconds'), '{:.1f}')} | {_f(c.get('reference_seconds'), '{:.1f}')} "
+                         f"| {_f(c.get('saving_s'), '{:.1f}')} | {_f(c.get('saving_pct'), '{:.1f}')} "
+                         f"| {_f(_pct(ch.get('albedo_rel_rms')), '{:.3f} %')} | {_f(_pct(ch.get('specular_rel_mean_abs')), '{:.3f} %')} "
+                         f"| {_f(ch.get('normal_mean_deg'), '{:.3f}')} ({_f(ch.get('normal_max_deg'), '{:.2f}')}) "
+                         f"| {_f(_pct(ch.get('normal_rel_rms')), '{:.3f} %')} | {c.get('below_1pct', '–')} "
+                         f"| {(c.get('commit') or '?')[:7]} |")
+            L += ["", "Δ: the switched run's maps against the reference's over the texels both solved "
+                  "(< 1 %: albedo, specular and normal Δ all below 1 %; normal Δ rel RMS = RMS |n − n_ref|)."]
+            L += [f"- {c['key']}: {c['note']}; {c['change'].get('mask_changed_texels', 0)} texels changed their "
+                  "solved/unsolved state." for c in self.plan_checks]
+        if self.failures:
+            L += ["", "Runs that failed:", ""] + [f"- {f['key']}: {f['error']}" for f in self.failures]
+        if self.targets:
+            L += ["", "Targets:", "", "| target | checked on | measured | verdict |", "|---|---|---|---|"]
+            for t in self.targets:
+                L.append(f"| {t['label']} | {t['on']} | {t['measured']} | {t['verdict']} |")
+        L += ["", "What ran:", ""] + [f"- {p}" for p in self.plan]
+        return "\n".join(L) + "\n"
+
+    def summary(self) -> str:
+        v = ", ".join(f"{t['label']}: {t['verdict']}" for t in self.targets)
+        return (f"bench fit: {len(self.rows)} fits + {len(self.plan_checks)} plan checks on {self.capture} in "
+                f"{self.time_s:.0f} s" + (f"; {len(self.failures)} failed" if self.failures else "")
+                + (f"; {v}" if v else ""))
+
+
+def _pct(x):
+    return None if x is None else 100.0 * x
+
+
+def _gib(x):
+    return None if x is None else x / 2 ** 30
+
+
+# --- running one fit --------------------------------------------------------------------------
+def fit_argv(capture, lights, model, R, holdout, out, overrides=None) -> list:
+    """The command line (after the interpreter) of one benchmark fit."""
+    overrides = dict(overrides or {})
+    if set(overrides) - {"shadow_samples"}:
+        opts = {"model": model, "resolution": R, "sss": False, "holdout": list(holdout), **overrides}
+        return ["-m", "facelight_addon.bench_fit", "fit-options", json.dumps(opts), str(capture), str(lights), str(out)]
+    argv = ["-m", "facelight_addon", "fit", str(capture), "--lights", str(lights), "--model", model,
+            "--resolution", str(R)]
+    if holdout:
+        argv += ["--holdout", ",".join(holdout)]
+    argv += ["--no-sss"]
+    if "shadow_samples" in overrides:
+        argv += ["--shadow-samples", str(overrides["shadow_samples"])]
+    return argv + ["--out", str(out)]
+
+
+def run_one(key, argv, run_dir: Path, progress, reuse=True) -> dict:
+    """Run (or reuse) one fit in a fresh process; returns run.json's content plus 'report'."""
+    run_dir = Path(run_dir)
+    maps, info_path = run_dir / "maps", run_dir / "run.json"
+    if reuse and info_path.exists() and (maps / "fit.json").exists():
+        try:
+            info = json.loads(info_path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            info = {}
+        if info.get("argv") == argv and info.get("rc") == 0:
+            info["report"] = json.loads((maps / "fit.json").read_text(encoding="utf-8"))
+            info["reused"] = True
+            progress(f"{key}: reusing the finished run in {run_dir} (commit {str(info.get('commit'))[:7]})")
+            return info
+    run_dir.mkdir(parents=True, exist_ok=True)
+    info = {"argv": argv, "commit": _git_commit(), "sources": _sources_hash()}
+    snap = run_dir / "sources"  # the fit sources as they were at the start (they may be uncommitted)
+    snap.mkdir(exist_ok=True)
+    for name in FIT_SOURCES:
+        (snap / name).write_bytes((Path(__file__).resolve().parent / name).read_bytes())
+    progress(f"{key}: {' '.join(['python'] + argv)}")
+    t0 = time.perf_counter()
+    with open(run_dir / "log.txt", "w", encoding="utf-8") as log:
+        rc = subprocess.run([sys.executable] + argv, stdout=log, stderr=subprocess.STDOUT,
+                            cwd=os.getcwd()).returncode
+    info["wall_s"] = time.perf_counter() - t0
+    info["rc"] = rc
+    info_path.write_text(json.dumps(info, indent=1), encoding="utf-8")
+    if rc != 0 or not (maps / "fit.json").exists():
+        lines = (run_dir / "log.txt").read_text(encoding="utf-8", errors="replace").strip().splitlines()
+        info["error"] = (lines[-1] if lines else f"exit code {rc}")[:300]
+        progress(f"{key}: failed ({info['error']})")
+        return info
+    info["report"] = json.loads((maps / "fit.json").read_text(encoding="utf-8"))
+    progress(f"{key}: {info['report'].get('total_seconds', 0):.1f} s")
+    return info
+
+
+def stage_seconds(report) -> dict:
+    """fit.json stages -> {name: seconds}, the per-level parts summed over the levels."""
+    out = {}
+    for st in report.get("stages", []):
+        name = st["name"]
+        if name.startswith("level "):
+            for k, v in st.items():
+                if k in ("name", "seconds", "total"):
+                    continue
+                if isinstance(v, (int, float)):
+                    out[k] = out.get(k, 0.0) + float(v)
+        else:
+            out[name] = out.get(name, 0.0) + float(st["seconds"])
+    return out
+
+
+def _row(key, model, R, info, gt, upper, lower):
+    rep = info["report"]
+    row = {"key": key, "model": model, "resolution": R, "commit": info.get("commit"),
+           "sources": info.get("sources"), "reused": bool(info.get("reused")),
+           "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
+           "levels": rep.get("levels"), "total_seconds": rep.get("total_seconds"), "wall_s": info.get("wall_s"),
+           "peak_memory_bytes": rep.get("peak_memory_bytes"), "stage_seconds": stage_seconds(rep),
+           "solved_texels": rep.get("solved_texels"), "maps": str(Path(info["argv"][-1]))}
+    views = rep.get("views", {})
+
+    def group(names, what):
+        vals = [views[n][what] for n in names if n in views and views[n].get(what) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    row["rerender"] = {"fit": rep.get("fit_rel_rmse"), "holdout": rep.get("holdout_rel_rmse"),
+                       "fit_lower": group(lower, "fit_rel_rmse"), "fit_upper": group(upper, "fit_rel_rmse"),
+                       "holdout_lower": group(lower, "holdout_rel_rmse"),
+                       "holdout_upper": group(upper, "holdout_rel_rmse"),
+                       "per_view": {n: {k: v.get(k) for k in ("fit_rel_rmse", "holdout_rel_rmse")}
+                                    for n, v in views.items()}}
+    row["errors"] = map_errors(read_maps(Path(info["argv"][-1])), gt)
+    return row
+
+
+_COMMITTED = {}
+
+
+def _committed_sources(commit):
+    """Blob hashes of the fit sources at `commit` (None when git cannot say)."""
+    if not commit:
+        return None
+    if commit not in _COMMITTED:
+        root = Path(__file__).resolve().parents[1]
+        try:
+            out = []
+            for name in FIT_SOURCES:
+                r = subprocess.run(["git", "rev-parse", f"{commit}:facelight_addon/{name}"], cwd=root,
+                                   capture_output=True, text=True, timeout=10)
+                out.append(r.stdout.strip())
+            _COMMITTED[commit] = out
+        except (OSError, subprocess.SubprocessError):
+            _COMMITTED[commit] = None
+    return _COMMITTED[commit]
+
+
+# --- targets ----------------------------------------------------------------------------------
+def _pick(rows, model, R):
+    for r in rows:
+        if r["model"] == model and r["resolution"] == R:
+            return r
+    return None
+
+
+def _cmp_res(rows, models):
+    """TARGET_RES when every model in `models` ran there, else the largest resolution where they all did."""
+    common = None
+    for m in models:
+        rs = {r["resolution"] for r in rows if r["model"] == m and r.get("errors", {}).get("texels")}
+        common = rs if common is None else common & rs
+    if not common:
+        return None
+    return TARGET_RES if TARGET_RES in common else max(common)
+
+
+def targets(rows) -> list:
+    out = []
+
+    def add(label, on, measured, ok):
+        out.append({"label": label, "on": on, "measured": measured,
+                    "verdict": "NOT RUN" if ok is None else ("PASS" if ok else "FAIL")})
+
+    p512 = _pick(rows, "polarized", TARGET_RES)
+    e = (p512 or {}).get("errors", {})
+    on = f"polarized {TARGET_RES}²" if p512 else f"polarized {TARGET_RES}² (not run)"
+    for label, k, lim, fmt in (("albedo RMSE ≤ 0.02", "albedo_rmse", 0.02, "{:.4f}"),
+                               ("specular rel. error ≤ 15 %", "specular_rel_error", 0.15, None),
+                               ("normal mean ≤ 3°", "normal_mean_deg", 3.0, "{:.2f}°")):
+        v = e.get(k)
+        txt = "–" if v is None else (f"{100 * v:.1f} %" if fmt is None else fmt.format(v))
+        add(label, on, txt, None if v is None else v <= lim)
+    R = _cmp_res(rows, ["positional", "baseline"])
+    if R is None:
+        add("positional beats baseline on held-out re-render error by ≥ 25 %", "not run", "–", None)
+    else:
+        b, p = _pick(rows, "baseline", R)["rerender"]["holdout"], _pick(rows, "positional", R)["rerender"]["holdout"]
+        gain = None if (b is None or p is None or b <= 0) else (b - p) / b
+        add("positional beats baseline on held-out re-render error by ≥ 25 %", f"{R}²",
+            "–" if gain is None else f"baseline {100 * b:.2f} %, positional {100 * p:.2f} %: {100 * gain:.1f} % lower",
+            None if gain is None else gain >= 0.25)
+    R = _cmp_res(rows, ["polarized", "positional"])
+    if R is None:
+        add("polarized beats positional on specular error", "not run", "–", None)
+        add("polarized beats positional on the lower views' held-out re-render error", "not run", "–", None)
+    else:
+        po, pz = _pick(rows, "positional", R), _pick(rows, "polarized", R)
+        a, b = po["errors"].get("specular_rel_error"), pz["errors"].get("specular_rel_error")
+        add("polarized beats positional on specular error", f"{R}²",
+            f"positional {100 * a:.1f} %, polarized {100 * b:.1f} %", b < a)
+        a, b = po["rerender"].get("holdout_lower"), pz["rerender"].get("holdout_lower")
+        add("polarized beats positional on the lower views' held-out re-render error", f"{R}²",
+            "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
+            None if a is None or b is None else b < a)
+    for R, lim in ((512, 60.0), (1024, 240.0)):
+        r = _pick(rows, "polarized", R)
+        t = None if r is None else r.get("total_seconds")
+        add(f"polarized {R}² ≤ {lim:.0f} s", f"polarized {R}²" + ("" if r else " (not run)"),
+            "–" if t is None else f"{t:.1f} s", None if t is None else t <= lim)
+    peaks = [(r["model"], r["peak_memory_bytes"]) for r in rows if r["resolution"] == 1024 and r.get("peak_memory_bytes")]
+    if peaks:
+        m, v = max(peaks, key=lambda x: x[1])
+        add("peak memory ≤ 6 GB at 1024²", f"max over {len(peaks)} models at 1024² ({m})",
+            f"{v / GB:.2f} GB ({v / 2 ** 30:.2f} GiB)", v <= 6 * GB)
+    else:
+        add("peak memory ≤ 6 GB at 1024²", "1024² not run", "–", None)
+    return out
+
+
+# --- plot -------------------------------------------------------------------------------------
+def plot(rows, path: Path, title: str) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    marks = {"baseline": ("o", "tab:gray"), "positional": ("s", "tab:blue"), "polarized": ("^", "tab:red")}
+    for model in dict.fromkeys(r["model"] for r in rows):
+        rs = sorted((r for r in rows if r["model"] == model and r.get("total_seconds")), key=lambda r: r["resolution"])
+        mk, col = marks.get(model, ("d", None))
+        for ax, get in ((axes[0], lambda r: _pct(r["rerender"].get("holdout"))),
+                        (axes[1], lambda r: r["errors"].get("albedo_rmse"))):
+            pts = [(r["total_seconds"], get(r), r["resolution"]) for r in rs if get(r) is not None]
+            if not pts:
+                continue
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=mk, color=col, label=model)
+            for x, y, R in pts:
+                ax.annotate(f"{R}²", (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+    axes[0].set_ylabel("held-out re-render rel. RMSE (%)")
+    axes[1].set_ylabel("diffuse albedo RMSE")
+    for ax in axes:
+        ax.set_xlabel("fit run time (s)")
+        ax.set_xscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- the run ----------------------------------------------------------------------------------
+def _resolve_lights(capture, args, plan):
+    if getattr(args, "lights", None):
+        plan.append(f"lights: {args.lights} (--lights)")
+        return Path(args.lights)
+    own = capture.root / "lights.json"
+    if own.exists():
+        plan.append(f"lights: {own} (the calibrated lights)")
+        return own
+    gt = (capture.ground_truth or {}).get("lights")
+    if gt and capture.path(gt).exists():
+        plan.append(f"lights: {capture.path(gt)} (ground truth: the capture has no calibrated lights.json)")
+        return capture.path(gt)
+    raise FaceLightError("no lights: the capture has no lights.json (run calibrate) and no ground-truth lights",
+                         str(capture.root))
+
+
+def _paths_of(args, capture):
+    out = getattr(args, "out", None)
+    if out:
+        out = Path(out)
+        if out.is_dir() or not out.suffix:
+            out = out / "bench_fit.json"
+    else:
+        out = capture.root / "report" / "bench_fit.json"
+    return out, out.parent / "runs"
+
+
+def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
+    from .capture import load_capture
+
+    t_all = time.perf_counter()
+    models = parse_list(getattr(args, "models", None) or ",".join(MODELS), str, "models")
+    bad = [m for m in models if m not in MODELS]
+    if bad:
+        raise FaceLightError(f"--models: unknown model {bad[0]!r} (expected {', '.join(MODELS)})")
+    resolutions = sorted(set(parse_list(getattr(args, "resolutions", None) or "256,512,1024", int, "resolutions")))
+    from .texture_space import _check_resolution
+
+    for R in resolutions:
+        _check_resolution(R)
+    seed = int(getattr(args, "seed", 0) or 0)
+    path = Path(getattr(args, "capture", None) or default_capture_path())
+    if not (path / "capture.json").exists() and not (path.is_file() and path.suffix == ".json"):
+        raise FaceLightError("no capture here (capture.json missing; make one with `synth`)", str(path))
+    capture = load_capture(path)
+    gt = read_gt(capture)
+    plan = []
+    lights = _resolve_lights(capture, args, plan)
+    out, runs = _paths_of(args, capture)
+    names = [f.name for f in capture.frames]
+    holdout = [h for h in HOLDOUT if h in names]
+    if len(holdout) == len(names):
+        holdout = holdout[:-1]
+    upper, lower = split_views(capture.cameras)
+    do_checks = bool(getattr(args, "plan_checks", True))
+    ref_model = "polarized" if "polarized" in models else models[0]
+    R0 = resolutions[0]
+    rec = BenchFitRecord(str(path), str(lights), models, resolutions, seed)
+    rec.views = {"upper": upper, "lower": lower,
+                 "z": {c.name: round(float(c.center[2]), 4) for c in capture.cameras}}
+    plan += [
+        f"fits: models {', '.join(models)} x resolutions {', '.join(map(str, resolutions))}, each in a fresh process "
+        "(`python -m facelight_addon fit ... --no-sss`), coarse to fine from 256",
+        "subsurface scattering off for every fit (--no-sss): the synthetic capture is rendered without it",
+        f"held out: {', '.join(holdout) or 'none'} (only re-rendered and scored); fitted: the other "
+        f"{len(names) - len(holdout)} frames",
+        f"ground truth: {', '.join(f'{k} {v.shape[1]}x{v.shape[0]}' for k, v in gt.items() if v is not None)}, "
+        "area-averaged to each fit resolution",
+        f"views: lower {', '.join(lower) or 'none'} / upper {', '.join(upper)} (split at the largest gap of the camera centres' z)",
+        (f"plan check: {ref_model} at {R0} with each switchable decision flipped: "
+         + "; ".join(v[2] for v in PLAN_CHECKS.values())) if do_checks else "plan check: skipped",
+        f"runs in {runs}; a finished run with the same command line is reused",
+    ]
+    for p in plan:
+        progress(p)
+    rec.plan = plan
+    rec.environment = {"cpus": os.cpu_count(), "python": sys.version.split()[0],
+                       "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+                       "commit_at_start": _git_commit()}
+    reuse = os.environ.get("FACELIGHT_BENCH_FRESH", "") in ("", "0")
+
+    # the reference model first at each resolution, the plan checks right after the smallest one
+    order = [ref_model] + [m for m in models if m != ref_model]
+    jobs = [(f"{m}_{R}", m, R, None) for R in resolutions for m in order]
+    if do_checks:
+        jobs[len(models):len(models)] = [(f"{ref_model}_{R0}_{k}", ref_model, R0, k) for k in PLAN_CHECKS]
+    infos = {}
+    for ji, (key, m, R, check) in enumerate(jobs):
+        if ji:  # the record so far, so a stopped bench still leaves every finished run's figures
+            _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=False)
+        argv = fit_argv(path, lights, m, R, holdout, runs / key / "maps",
+                        PLAN_CHECKS[check][1] if check else None)
+        info = run_one(key, argv, runs / key, progress, reuse=reuse)
+        infos[key] = info
+        if "report" not in info:
+            rec.failures.append({"key": key, "error": info.get("error", "no fit.json")})
+            continue
+        if check is None:
+            try:
+                rec.rows.append(_row(key, m, R, info, gt, upper, lower))
+            except FaceLightError as err:
+                rec.failures.append({"key": key, "error": f"scoring: {err}"})
+    return _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=True)
+
+
+def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final):
+    """Plan checks, exponents, targets, plot and the files, from the runs finished so far."""
+    rec.rows.sort(key=lambda r: (r["resolution"], models.index(r["model"])))
+    rec.plan_decisions, rec.plan_checks, rec.exponents = [], [], {}
+    ref_key = f"{ref_model}_{R0}"
+    if "report" in infos.get(ref_key, {}):
+        ref_rep = infos[ref_key]["report"]
+        ref_maps = read_maps(Path(infos[ref_key]["argv"][-1]))
+        for d in ref_rep.get("plan", []):
+            sw = [k for k, v in PLAN_CHECKS.items() if d.get("decision", "").lower().startswith(v[0].lower())]
+            rec.plan_decisions.append({
+                "decision": d.get("decision"), "reason": d.get("reason"), "saving": d.get("saving"),
+                "switch": (f"switchable: checked below ({sw[0]})" if sw and do_checks else
+                           "switchable" if sw else "not switchable from FitOptions / the fit CLI (not checked)")})
+        if do_checks:
+            for k, (dec, over, label) in PLAN_CHECKS.items():
+                info = infos.get(f"{ref_model}_{R0}_{k}", {})
+                if "report" not in info:
+                    continue
+                t_ref, t = ref_rep.get("total_seconds"), info["report"].get("total_seconds")
+                ch = map_change(ref_maps, read_maps(Path(info["argv"][-1])))
+                # the saving of the decision: time without it minus time with it
+                off_is_ref = k == "shadow0"  # shadows off is cheaper: the reference (1 sample) is the costly side
+                saving = (t - t_ref) if not off_is_ref else (t_ref - t)
+                base = t if not off_is_ref else t_ref
+                below = all(ch.get(x, 1.0) < 0.01 for x in ("albedo_rel_rms", "specular_rel_mean_abs", "normal_rel_rms"))
+                rec.plan_checks.append({
+                    "key": f"{ref_model}_{R0}_{k}", "decision": dec, "label": label, "options": over,
+                    "seconds": t, "reference_seconds": t_ref, "saving_s": saving,
+                    "saving_pct": 100.0 * saving / base if base else None, "change": ch,
+                    "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
+                    "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
+                    "stage_seconds": stage_seconds(info["report"]),
+                    "reference_stage_seconds": stage_seconds(ref_rep),
+                    "note": ("saving = time of the reference (1 shadow sample) minus time without shadow rays: what "
+                             "turning shadows off would save; the maps' change is what shadows contribute"
+                             if off_is_ref else "saving = time at the finer lattice minus the default's")})
+
+    for m in models:
+        pts = [(r["resolution"], r["total_seconds"]) for r in rec.rows if r["model"] == m]
+        if len(pts) >= 2:
+            pts.sort()
+            rec.exponents[m] = {"exponent": time_exponent(pts), "from": pts[0][0], "to": pts[-1][0],
+                                "seconds": dict((str(a), b) for a, b in pts)}
+    rec.targets = targets(rec.rows)
+    rec.time_s = time.perf_counter() - t_all
+    if hasattr(os, "getloadavg"):
+        rec.environment["load_average_at_end"] = list(os.getloadavg())
+    from .atomic import write_json_atomic, write_text_atomic
+
+    if rec.rows:
+        commits = sorted({(r.get("commit") or "?")[:7] for r in rec.rows})
+        rec.plot = str(plot(rec.rows, out.with_suffix(".png"),
+                            f"{path.name}: error against fit run time (no SSS; commit {', '.join(commits)})"))
+    md = rec.markdown()
+    write_json_atomic(out, dict(rec.to_dict(), complete=final))
+    write_text_atomic(out.with_suffix(".md"), "# bench fit\n\n" + ("" if final else "(partial: the bench is still "
+                      "running)\n\n") + md)
+    if final:
+        print(md)
+        progress(f"wrote {out}, {out.with_suffix('.md')}" + (f" and {rec.plot}" if rec.plot else ""))
+    return rec
+
+
+# --- `python -m facelight_addon.bench_fit fit-options OPTIONS_JSON CAPTURE LIGHTS OUT` ----------
+def _fit_options_main(argv) -> int:
+    """One fit with FitOptions fields the fit CLI has no switch for (the plan check), in its own
+    process like the CLI's, printing the same one-line summary."""
+    from .fit import FitOptions, run_fit
+
+    if len(argv) != 4:
+        print("usage: python -m facelight_addon.bench_fit fit-options OPTIONS_JSON CAPTURE LIGHTS OUT", file=sys.stderr)
+        return 2
+    try:
+        opts = FitOptions(**json.loads(argv[0]))
+        r = run_fit(argv[1], argv[2], opts, argv[3],
+                    progress=lambda f, m: print(f"facelight: {100 * f:5.1f} % {m}", file=sys.stderr, flush=True)).report
+    except FaceLightError as err:
+        print(f"facelight: error: {err}", file=sys.stderr)
+        return 1
+    print(f"facelight: {r['model']} at {r['resolution']}^2: {r['total_seconds']:.1f} s, peak "
+          f"{r['peak_memory_bytes'] / 2 ** 30:.2f} GiB", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 2 and sys.argv[1] == "fit-options":
+        sys.exit(_fit_options_main(sys.argv[2:]))
+    print("usage: python -m facelight_addon.bench_fit fit-options OPTIONS_JSON CAPTURE LIGHTS OUT", file=sys.stderr)
+    sys.exit(2)

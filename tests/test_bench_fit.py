@@ -1,0 +1,111 @@
+"""bench fit: the scoring pieces on hand-made maps, and one real bench run on the tiny synthetic
+capture (`synth --preset tiny --seed 0`, ~12 s) at 256² for one model without the plan check
+(~30-40 s on two shared cores). The run is skipped, not failed, when the capture cannot be made
+(no bpy / Cycles) or the fit itself stops for lack of something; it is what `bench fit` does on
+the sample, at the smallest size."""
+
+import json
+import subprocess
+import sys
+from argparse import Namespace
+
+import numpy as np
+import pytest
+
+from facelight_addon import bench_fit as bf
+from facelight_addon.errors import FaceLightError
+
+
+def test_area_average_blocks_and_mask_weights():
+    img = np.arange(16, dtype=float).reshape(4, 4)
+    out, cover = bf.area_average(img, 2)
+    assert np.allclose(out, [[2.5, 4.5], [10.5, 12.5]]) and np.allclose(cover, 1.0)
+    w = np.zeros((4, 4))
+    w[0, 0] = 1.0
+    out, cover = bf.area_average(img, 2, w)
+    assert out[0, 0] == 0.0 and cover[0, 0] == 0.25 and cover[1, 1] == 0.0
+    up, _ = bf.area_average(img, 8)
+    assert up.shape == (8, 8) and up[1, 1] == img[0, 0]
+    with pytest.raises(FaceLightError):
+        bf.area_average(np.zeros((6, 6)), 4)
+
+
+def _maps(R, albedo=0.3, spec=0.5, normal=(0, 0, 1)):
+    return {"diffuse": np.full((R, R, 3), albedo), "specular": np.full((R, R), spec),
+            "normal": np.broadcast_to(np.asarray(normal, float), (R, R, 3)).copy(), "mask": np.ones((R, R))}
+
+
+def test_map_errors_against_a_finer_ground_truth():
+    gt = _maps(8, albedo=0.3, spec=0.5)
+    fit = _maps(4, albedo=0.32, spec=0.6, normal=(0, np.sin(np.radians(2)), np.cos(np.radians(2))))
+    fit["mask"][0, 0] = 0.0
+    e = bf.map_errors(fit, gt)
+    assert e["texels"] == 15
+    assert e["albedo_rmse"] == pytest.approx(0.02)
+    assert e["specular_rel_error"] == pytest.approx(0.2) and e["specular_bias"] == pytest.approx(0.2)
+    assert e["normal_mean_deg"] == pytest.approx(2.0) and e["normal_median_deg"] == pytest.approx(2.0)
+    ch = bf.map_change(gt, gt)
+    assert ch["albedo_rel_rms"] == 0.0 and ch["specular_rel_mean_abs"] == 0.0 and ch["normal_mean_deg"] < 1e-6
+
+
+class _Cam:
+    def __init__(self, name, z):
+        self.name, self.center = name, np.array([0.0, -0.7, z])
+
+
+def test_views_split_at_the_largest_gap_and_time_exponent():
+    cams = [_Cam("a", 0.19), _Cam("b", 0.21), _Cam("c", -0.26), _Cam("d", -0.27)]
+    assert bf.split_views(cams) == (["a", "b"], ["c", "d"])
+    assert bf.split_views([_Cam("a", 0.2), _Cam("b", 0.203)]) == (["a", "b"], [])
+    assert bf.time_exponent([(256, 10.0), (512, 40.0), (1024, 160.0)]) == pytest.approx(1.0)
+    assert bf.time_exponent([(256, 10.0)]) is None
+
+
+def test_fit_command_lines():
+    argv = bf.fit_argv("cap", "cap/lights.json", "polarized", 256, ["pair03"], "out/maps")
+    assert argv == ["-m", "facelight_addon", "fit", "cap", "--lights", "cap/lights.json", "--model", "polarized",
+                    "--resolution", "256", "--holdout", "pair03", "--no-sss", "--out", "out/maps"]
+    assert bf.fit_argv("c", "l", "positional", 256, [], "o", {"shadow_samples": 0})[-4:] == \
+        ["--shadow-samples", "0", "--out", "o"]
+    argv = bf.fit_argv("c", "l", "polarized", 256, ["pair03"], "o", {"fresnel_cells": 10})
+    assert argv[:3] == ["-m", "facelight_addon.bench_fit", "fit-options"]
+    assert json.loads(argv[3]) == {"model": "polarized", "resolution": 256, "sss": False, "holdout": ["pair03"],
+                                   "fresnel_cells": 10}
+
+
+def test_targets_not_run_without_rows():
+    assert all(t["verdict"] == "NOT RUN" for t in bf.targets([]))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench_fit") / "tiny"
+    r = subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot make the tiny capture: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
+    return out
+
+
+def test_bench_fit_on_tiny(tiny, tmp_path):
+    args = Namespace(capture=str(tiny), models="polarized", resolutions="256", lights=None,
+                     out=str(tmp_path / "bench_fit.json"), seed=0, plan_checks=False)
+    rec = bf.run_bench_fit(args)
+    if not rec.rows:
+        pytest.skip(f"the fit did not run: {rec.failures[0]['error'] if rec.failures else '?'}")
+    row = rec.rows[0]
+    assert (row["model"], row["resolution"]) == ("polarized", 256)
+    assert "ground truth" in rec.plan[0]  # tiny has no calibrated lights.json
+    e = row["errors"]
+    assert e["texels"] > 1000 and np.isfinite(e["albedo_rmse"]) and e["normal_mean_deg"] >= 0
+    assert row["rerender"]["fit"] is not None and row["rerender"]["holdout"] is not None  # pair03 held out
+    assert row["total_seconds"] > 0 and row["peak_memory_bytes"] > 0 and row["stage_seconds"]
+    saved = json.loads((tmp_path / "bench_fit.json").read_text())
+    assert saved["complete"] and saved["sss"] is False and len(saved["rows"]) == 1
+    md = (tmp_path / "bench_fit.md").read_text()
+    assert "| polarized | 256 |" in md and "--no-sss" in md
+    assert (tmp_path / "bench_fit.png").stat().st_size > 1000
+    assert "bench fit: 1 fits" in rec.summary()
+    # a second bench on the same folder reuses the finished run
+    again = bf.run_bench_fit(args)
+    assert again.rows[0]["reused"] and again.rows[0]["total_seconds"] == row["total_seconds"]
