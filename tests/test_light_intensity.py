@@ -338,3 +338,24 @@ def test_faces_bad_input(face_scene):
         calibrate_from_faces(mesh, views, [("x", ["nope"])], names, rects)
     with pytest.raises(FaceLightError, match="at least one"):
         calibrate_from_faces(mesh, [], frames, names, rects)
+
+
+@pytest.mark.parametrize("want_stride", [4, 3])
+def test_face_samples_sit_at_their_block_centre(want_stride):
+    """The model point of a face sample must be where its observation (the block mean) is: for an
+    even stride half a pixel up-left of the block's centre-right pixel. Half a pixel off, the
+    shading gradient biased each frame by the side its light comes from (sample capture, GT bars:
+    max error 3.7 %, left bars high and right bars low; 2.5 % once centred)."""
+    from facelight_addon.light_intensity import _view_samples
+
+    mesh = bumpy_head()
+    cam = [c for c in rig_cameras(f=330.0, size=(84, 100)) if c.polarizer_angle_deg is not None][1]
+    rc = RayCaster(mesh)
+    hits = int(rc.intersect(*cam.rays(cam.pixel_grid())).hit.sum())
+    target = int(hits / (want_stride + 0.5) ** 2)
+    uv, x, n, fn, to_cam, ok, stride, block = _view_samples(rc, mesh, mesh.vertex_normals(), cam, target,
+                                                            FaceFitOptions())
+    assert stride == want_stride and ok.sum() > 20
+    bu, bv = block[ok] % cam.width, block[ok] // cam.width  # the block's pixels
+    centre = np.stack([bu.mean(axis=1), bv.mean(axis=1)], axis=1)
+    np.testing.assert_allclose(cam.project(x[ok]), centre, atol=1e-6)
