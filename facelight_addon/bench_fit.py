@@ -203,8 +203,31 @@ def read_gt(capture) -> dict:
     return out
 
 
-def _sources_hash() -> list:
-    here = Path(__file__).resolve().parent
+def export_commit(commit: str, base: Path) -> tuple[Path, str]:
+    """`git archive` of facelight_addon/ at `commit` into base/code_<sha>/ (made once); the fits
+    then run from there (`python -P` with PYTHONPATH), untouched by edits to the working tree."""
+    import io
+    import tarfile
+
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run(["git", "rev-parse", "--verify", f"{commit}^{{commit}}"], cwd=root, capture_output=True,
+                       text=True)
+    if r.returncode != 0:
+        raise FaceLightError(f"FACELIGHT_BENCH_COMMIT: no commit {commit!r} in {root}")
+    sha = r.stdout.strip()
+    dst = Path(base) / f"code_{sha[:12]}"
+    if not (dst / "facelight_addon" / "__init__.py").exists():
+        tar = subprocess.run(["git", "archive", "--format=tar", sha, "facelight_addon"], cwd=root,
+                             capture_output=True, check=True).stdout
+        tmp = dst.with_name(dst.name + ".tmp")
+        with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+            t.extractall(tmp, filter="data")
+        tmp.rename(dst)
+    return dst, sha
+
+
+def _sources_hash(code: Path | None = None) -> list:
+    here = (Path(code) / "facelight_addon") if code else Path(__file__).resolve().parent
     out = []
     for name in FIT_SOURCES:
         data = (here / name).read_bytes()
@@ -253,7 +276,7 @@ class BenchFitRecord:
              f"synthetic capture is rendered without it); bench total {self.time_s:.0f} s.", ""]
         L += ["| model | R | albedo RMSE | albedo bias R,G,B | specular rel. err | specular bias | normal mean ° "
               "| normal median ° | re-render fit % | held-out % | held-out lower views % | held-out upper views % "
-              "| time s | peak GiB | commit |", "|" + "---|" * 15]
+              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 16]
         for r in self.rows:
             e, rr = r.get("errors", {}), r.get("rerender", {})
             bias = e.get("albedo_bias_rgb")
@@ -264,7 +287,8 @@ class BenchFitRecord:
                      f"| {_f(_pct(rr.get('fit')), '{:.2f}')} | {_f(_pct(rr.get('holdout')), '{:.2f}')} "
                      f"| {_f(_pct(rr.get('holdout_lower')), '{:.2f}')} | {_f(_pct(rr.get('holdout_upper')), '{:.2f}')} "
                      f"| {_f(r.get('total_seconds'), '{:.1f}')} | {_f(_gib(r.get('peak_memory_bytes')), '{:.2f}')} "
-                     f"| {(r.get('commit') or '?')[:7]}{'*' if r.get('sources_differ') else ''} |")
+                     f"| {(r.get('commit') or '?')[:7]}{'*' if r.get('sources_differ') else ''} "
+                     f"| {_src_id(r.get('sources'))} |")
         if any(r.get("sources_differ") for r in self.rows + self.plan_checks):
             L += ["", "\\* the fit sources (fit.py, fit_terms.py, fit_solver.py) differed from that commit's "
                   "when the run was made (uncommitted changes)."]
@@ -308,7 +332,7 @@ class BenchFitRecord:
                          f"| {_f(_pct(ch.get('albedo_rel_rms')), '{:.3f} %')} | {_f(_pct(ch.get('specular_rel_mean_abs')), '{:.3f} %')} "
                          f"| {_f(ch.get('normal_mean_deg'), '{:.3f}')} ({_f(ch.get('normal_max_deg'), '{:.2f}')}) "
                          f"| {_f(_pct(ch.get('normal_rel_rms')), '{:.3f} %')} | {c.get('below_1pct', '–')} "
-                         f"| {(c.get('commit') or '?')[:7]} |")
+                         f"| {(c.get('commit') or '?')[:7]}{'' if c.get('same_sources_as_reference') else ' (fit sources differ from the reference run!)'} |")
             L += ["", "Δ: the switched run's maps against the reference's over the texels both solved "
                   "(< 1 %: albedo, specular and normal Δ all below 1 %; normal Δ rel RMS = RMS |n − n_ref|)."]
             L += [f"- {c['key']}: {c['note']}; {c['change'].get('mask_changed_texels', 0)} texels changed their "
@@ -327,6 +351,11 @@ class BenchFitRecord:
         return (f"bench fit: {len(self.rows)} fits + {len(self.plan_checks)} plan checks on {self.capture} in "
                 f"{self.time_s:.0f} s" + (f"; {len(self.failures)} failed" if self.failures else "")
                 + (f"; {v}" if v else ""))
+
+
+def _src_id(sources):
+    """A short id of the fit sources' blob hashes (fit.py, fit_terms.py, fit_solver.py)."""
+    return hashlib.sha1(" ".join(sources).encode()).hexdigest()[:7] if sources else "?"
 
 
 def _pct(x):
@@ -354,31 +383,38 @@ def fit_argv(capture, lights, model, R, holdout, out, overrides=None) -> list:
     return argv + ["--out", str(out)]
 
 
-def run_one(key, argv, run_dir: Path, progress, reuse=True) -> dict:
-    """Run (or reuse) one fit in a fresh process; returns run.json's content plus 'report'."""
+def run_one(key, argv, run_dir: Path, progress, reuse=True, code=None) -> dict:
+    """Run (or reuse) one fit in a fresh process; returns run.json's content plus 'report'.
+    `code`: (folder holding an exported facelight_addon, its commit) to run the fit from."""
     run_dir = Path(run_dir)
     maps, info_path = run_dir / "maps", run_dir / "run.json"
+    sources = _sources_hash(code[0] if code else None)
     if reuse and info_path.exists() and (maps / "fit.json").exists():
         try:
             info = json.loads(info_path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
             info = {}
-        if info.get("argv") == argv and info.get("rc") == 0:
+        if info.get("argv") == argv and info.get("rc") == 0 and info.get("sources") == sources:
             info["report"] = json.loads((maps / "fit.json").read_text(encoding="utf-8"))
             info["reused"] = True
             progress(f"{key}: reusing the finished run in {run_dir} (commit {str(info.get('commit'))[:7]})")
             return info
     run_dir.mkdir(parents=True, exist_ok=True)
-    info = {"argv": argv, "commit": _git_commit(), "sources": _sources_hash()}
+    info = {"argv": argv, "commit": code[1] if code else _git_commit(), "sources": sources,
+            "code": str(code[0]) if code else None}
     snap = run_dir / "sources"  # the fit sources as they were at the start (they may be uncommitted)
     snap.mkdir(exist_ok=True)
+    src = (Path(code[0]) / "facelight_addon") if code else Path(__file__).resolve().parent
     for name in FIT_SOURCES:
-        (snap / name).write_bytes((Path(__file__).resolve().parent / name).read_bytes())
-    progress(f"{key}: {' '.join(['python'] + argv)}")
+        (snap / name).write_bytes((src / name).read_bytes())
+    progress(f"{key}: {' '.join(['python'] + argv)}" + (f" (code of {code[1][:7]})" if code else ""))
+    env, cmd = None, [sys.executable] + argv
+    if code:
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code[0])] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+        cmd = [sys.executable, "-P"] + argv
     t0 = time.perf_counter()
     with open(run_dir / "log.txt", "w", encoding="utf-8") as log:
-        rc = subprocess.run([sys.executable] + argv, stdout=log, stderr=subprocess.STDOUT,
-                            cwd=os.getcwd()).returncode
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=os.getcwd(), env=env).returncode
     info["wall_s"] = time.perf_counter() - t0
     info["rc"] = rc
     info_path.write_text(json.dumps(info, indent=1), encoding="utf-8")
@@ -642,6 +678,12 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
                        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
                        "commit_at_start": _git_commit()}
     reuse = os.environ.get("FACELIGHT_BENCH_FRESH", "") in ("", "0")
+    code = None
+    if os.environ.get("FACELIGHT_BENCH_COMMIT"):
+        code = export_commit(os.environ["FACELIGHT_BENCH_COMMIT"], runs.parent)
+        rec.plan.append(f"fits run from `git archive` of commit {code[1][:12]} ({code[0]}), FACELIGHT_BENCH_COMMIT")
+        progress(rec.plan[-1])
+    rec.environment["fit_code_commit"] = code[1] if code else None
 
     # the reference model first at each resolution, the plan checks right after the smallest one
     order = [ref_model] + [m for m in models if m != ref_model]
@@ -654,7 +696,7 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
             _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=False)
         argv = fit_argv(path, lights, m, R, holdout, runs / key / "maps",
                         PLAN_CHECKS[check][1] if check else None)
-        info = run_one(key, argv, runs / key, progress, reuse=reuse)
+        info = run_one(key, argv, runs / key, progress, reuse=reuse, code=code)
         infos[key] = info
         if "report" not in info:
             rec.failures.append({"key": key, "error": info.get("error", "no fit.json")})
@@ -699,6 +741,7 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                     "saving_pct": 100.0 * saving / base if base else None, "change": ch,
                     "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
                     "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
+                    "same_sources_as_reference": info.get("sources") == infos[ref_key].get("sources"),
                     "stage_seconds": stage_seconds(info["report"]),
                     "reference_stage_seconds": stage_seconds(ref_rep),
                     "note": ("saving = time of the reference (1 shadow sample) minus time without shadow rays: what "
