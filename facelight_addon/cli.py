@@ -63,7 +63,8 @@ def cmd_fit(args) -> int:
     opts = FitOptions(model=args.model, resolution=args.resolution, sss=not args.no_sss,
                       holdout=[h for h in (args.holdout or "").split(",") if h],
                       frames=[f for f in args.frames.split(",") if f] if args.frames else None,
-                      shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness)
+                      shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness,
+                      specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness)
     if args.roughness is not None:
         opts.roughness = args.roughness
     state = {"last": -1.0}
@@ -169,8 +170,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
     p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
     p.add_argument("--roughness", type=float, default=None, help="global specular roughness (default 0.45)")
-    p.add_argument("--normal-prior", type=float, default=0.01, help="pull of normals towards the mesh's")
-    p.add_argument("--smoothness", type=float, default=0.0, help="pull of normals towards their neighbours'")
+    p.add_argument("--normal-prior", type=float, default=0.03, help="pull of normals towards the mesh's (0.03)")
+    p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
+    p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
+    p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
     p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("bench", help="benchmarks that print measured figures (lights, fit)",

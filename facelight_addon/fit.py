@@ -59,10 +59,16 @@ class FitOptions:
     outer_iterations: int = 3  # specular re-expansions at the coarsest level
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
-    normal_prior: float = 0.01
-    smoothness: float = 0.0
+    normal_prior: float = 0.03  # pull towards the starting normal (mesh, or the coarser level)
+    smoothness: float = 0.1  # pull towards the neighbours' mean normal (Jacobi, per outer iteration)
+    value_smoothness: float = 0.0  # the same for albedo and rho_s inside the LM
+    albedo_smoothness: float = 0.1  # first differences in the final linear solve
+    specular_smoothness: float = 10.0  # (the specular is the weakest signal: ~3 % of the light)
+    noise_weights: bool = True  # weigh frames by 1 / (their photos' noise)^2
+    robust: float = 3.0  # Cauchy scale in noise sigmas (0: plain least squares)
     max_view_angle_deg: float = ts.MAX_VIEW_ANGLE_DEG
     image_cache_bytes: int = 2 << 30
+    uv_window: tuple | None = None  # (u0, v0, u1, v1): fit only the texels inside (quick looks, tests)
 
     def check(self) -> None:
         if self.model not in MODELS:
@@ -151,6 +157,14 @@ def _neighbours(geom, texels):
     return out
 
 
+def _value_mean(x, neighbours):
+    """Mean of the neighbours' values (T, C) (the texel's own where it has none)."""
+    ok = neighbours >= 0
+    acc = np.where(ok[..., None], x[np.maximum(neighbours, 0)], 0.0).sum(axis=1)
+    k = ok.sum(axis=1)[:, None]
+    return np.where(k > 0, acc / np.maximum(k, 1), x)
+
+
 def _sample_map(geom_prev, values, geom, dilate=True):
     """Values (n_prev, C) of a coarser level, bilinearly at the texels of `geom`."""
     img = geom_prev.to_image(values, dilate=dilate)
@@ -203,6 +217,33 @@ def _sss_ratio(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
         ref = np.maximum(E[:, f], 1e-6 * max(float(E[:, f].max()), 1e-300))
         kappa[:, f] = np.clip(np.where(E[:, f] > 0, blurred / ref, 1.0), 0.25, 4.0)
     return kappa
+
+
+def photo_noise(img) -> float:
+    """Relative noise of a photo: 1.4826 MAD of (x - median3x3(x)) / median3x3(x) over the pixels
+    well above black (Monte Carlo or sensor noise is independent per pixel; edges are a minority).
+    The fit weighs each frame's observations by 1 / noise^2 (a 16-spp pair frame is 7x noisier
+    than the all-on frame of the same capture)."""
+    from scipy import ndimage
+
+    lum = np.nan_to_num(np.asarray(img, dtype=np.float64).mean(axis=-1) if img.ndim == 3 else img,
+                        nan=0.0, posinf=0.0, neginf=0.0)
+    med = ndimage.median_filter(lum, size=3, mode="nearest")
+    pos = med[med > 0]
+    if pos.size < 100:
+        return 1.0
+    sel = med > 0.1 * np.median(pos)
+    rel = (lum[sel] - med[sel]) / med[sel]
+    return float(max(1.4826 * np.median(np.abs(rel)), 1e-4))
+
+
+def _robust_weights(terms, state, base_w, noise_abs, c):
+    """Cauchy IRLS weights: base_w / (1 + (r / (c sigma))^2) per observation and frame, sigma the
+    expected noise of the observation (relative photo noise x frame scale)."""
+    D, S, _, _ = fs.evaluate(terms, state.ab, derivatives=False)
+    m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
+    r = np.abs(terms.y - m).mean(axis=2)
+    return base_w / (1.0 + (r / (c * noise_abs)) ** 2)
 
 
 def _frame_bars(capture):
@@ -336,6 +377,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
     levels = levels_for(opts.resolution, opts.coarse_to_fine)
     prev = None
     frame_scale = None
+    noise = None
     iterations = []
     level_stats = []
     n_levels = len(levels)
@@ -348,7 +390,12 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         t_geo = time.perf_counter() - tl
         all_obs = vis.weight() > 0
         n_views = all_obs.sum(axis=0)
-        observed = np.flatnonzero(n_views > 0)
+        inside = np.ones(geom.n_texels, bool)
+        if opts.uv_window is not None:
+            u0, v0, u1, v1 = opts.uv_window
+            uv = geom.uv()
+            inside = (uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1)
+        observed = np.flatnonzero((n_views > 0) & inside)
         if observed.size == 0:
             raise FaceLightError("no texel of the mesh is seen by any camera", str(capture.path(capture.mesh)))
         if prev is None:
@@ -381,7 +428,9 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             stats["seconds"]["sss"] = time.perf_counter() - t
         tiles = [observed[s:s + opts.tile_texels] for s in range(0, observed.size, opts.tile_texels)]
         iters = opts.iterations if li == 0 else opts.fine_iterations
-        sopt = fs.SolverOptions(iterations=iters, normal_prior=opts.normal_prior, smoothness=opts.smoothness)
+        sopt = fs.SolverOptions(iterations=iters, normal_prior=opts.normal_prior, smoothness=opts.smoothness,
+                                value_smoothness=opts.value_smoothness, albedo_smoothness=opts.albedo_smoothness,
+                                specular_smoothness=opts.specular_smoothness)
         for k, tex in enumerate(tiles):
             check_cancel()
             frac0 = (li + k / len(tiles)) / n_levels
@@ -420,13 +469,22 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                     vals = vals[vals > 0]
                     frame_scale[f] = float(np.median(vals)) if vals.size else 1.0
             terms.y[...] = np.where(valid[..., None], y, 0.0)
-            terms.w[...] = np.where(valid & fit_mask[None, :], ow[:, None] / frame_scale[None, :] ** 2, 0.0)
+            if noise is None:
+                noise = np.ones((len(cams), len(frames)))
+                if opts.noise_weights:
+                    for vi, cam in enumerate(cams):
+                        for f, fr in enumerate(frames):
+                            img = photos.get(fr, cam)
+                            noise[vi, f] = photo_noise(img) if img is not None else 1.0
+            noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
+            base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
+            terms.w[...] = base_w
             stats["seconds"]["terms"] += time.perf_counter() - t
             t = time.perf_counter()
             # texels whose fit frames carry any light and any observation
             sig = _reduce_any(terms, (np.abs(terms.M).sum(axis=(2, 3)) * (terms.w > 0)).sum(axis=1) > 0)
             state = fs.SolverState(np.zeros((len(tex), 2)), albedo0[tex].copy(), rhos0[tex].copy(), [])
-            nb = _neighbours(geom, tex) if opts.smoothness > 0 else None
+            nb = _neighbours(geom, tex)
             prior = normal0[tex].copy()
             outer = opts.outer_iterations if li == 0 else opts.fine_outer_iterations
             for oi_ in range(outer):
@@ -435,13 +493,18 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                     n_now = fs.normal_of(terms, state.ab)[0]
                     ft.expand_specular(terms, ls, n_now, hint, model.lobe, cancel=check_cancel)
                     state.ab = np.zeros((len(tex), 2))
+                    if opts.robust > 0:
+                        terms.w[...] = _robust_weights(terms, state, base_w, noise_abs, opts.robust)
                     stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
-                smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if nb is not None else None
+                smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if opts.smoothness > 0 else None
+                vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
+                    if opts.value_smoothness > 0 else None
                 prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
                         say(a + b * (o + f) / no, f"level {R}: {m}"))
-                fs.solve_texels(terms, state, sopt, prior=prior, smooth_target=smooth, cancel=check_cancel,
+                fs.solve_texels(terms, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
+                                cancel=check_cancel,
                                 progress=prog, label=f"{R}/{oi_}")
-            fs.solve_albedo(terms, state, sopt)
+            fs.solve_albedo(terms, state, sopt, neighbours=nb)
             stats["seconds"]["solve"] += time.perf_counter() - t
             level_iters.append(state.history)
             normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
@@ -460,6 +523,12 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         level_stats.append(stats)
         iterations.append(_merge_history(level_iters))
         clock.add(f"level {R}", stats["seconds"]["total"], **{k: round(v, 4) for k, v in stats["seconds"].items()})
+    if noise is not None:
+        plan.append({"decision": "frames weighted by their photos' noise",
+                     "reason": "weights 1 / (relative noise x frame scale)^2, Cauchy IRLS at "
+                               f"{opts.robust} sigma" if opts.robust > 0 else "weights 1 / noise^2",
+                     "relative_noise": {fr.name: round(float(np.median(noise[:, f])), 4)
+                                        for f, fr in enumerate(frames)}})
     check_cancel()
     report = _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask)
     t = time.perf_counter()

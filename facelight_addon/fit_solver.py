@@ -47,6 +47,9 @@ class SolverOptions:
     iterations: int = 8
     normal_prior: float = 0.01
     smoothness: float = 0.0
+    value_smoothness: float = 0.0  # pull of albedo and rho_s towards their neighbours' mean (LM)
+    albedo_smoothness: float = 0.0  # first-difference penalty in the final linear solve
+    specular_smoothness: float = 0.0
     albedo_max: float = 1.0
     specular_max: float = 4.0
     max_normal_step: float = 0.35  # radians per iteration
@@ -169,6 +172,15 @@ def _reg_terms(terms, ab, prior, scale, opts: SolverOptions, smooth_target=None)
     return cost, H, g
 
 
+def _value_terms(x, target, vscale, lam):
+    """Pull of (albedo RGB, rho_s) x (T, 4) towards `target` (T, 4): cost, H diagonal, g."""
+    if lam <= 0 or target is None:
+        return 0.0, None, None
+    w = lam * vscale
+    d = x - target
+    return (w * d * d).sum(axis=1), w, w * d
+
+
 def _scale(H):
     """Each texel's data weight on its normal (the regularizers' unit)."""
     s = 0.5 * (H[:, 4, 4] + H[:, 5, 5])
@@ -177,9 +189,10 @@ def _scale(H):
 
 
 def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior=None, smooth_target=None,
-                 cancel=None, progress=None, label: str = "") -> SolverState:
+                 value_target=None, cancel=None, progress=None, label: str = "") -> SolverState:
     """Levenberg-Marquardt over all texels at once (each texel its own damping). `prior`,
-    `smooth_target`: unit normals (T, 3) the regularizers pull towards."""
+    `smooth_target`: unit normals (T, 3) the regularizers pull towards; `value_target` (T, 4):
+    (albedo RGB, rho_s) the value smoothness pulls towards."""
     T = len(state.ab)
     if len(terms.texel_start) != T + 1 or np.any(np.diff(terms.texel_start) <= 0):
         raise FaceLightError("solve_texels: every texel needs at least one observation, sorted by texel")
@@ -188,7 +201,10 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
     cost, H, g = _data_system(terms, state, D, S, dD, dS)
     scale = _scale(H)
     rc, rH, rg = _reg_terms(terms, state.ab, prior, scale, opts, smooth_target)
-    total = cost + rc
+    vscale = np.maximum(np.einsum("tii->ti", H)[:, :4], 1e-30)
+    x_of = lambda st: np.concatenate([st.albedo, st.rho_s[:, None]], axis=1)
+    vc, vH, vg = _value_terms(x_of(state), value_target, vscale, opts.value_smoothness)
+    total = cost + rc + vc
     mu = np.full(T, opts.damping)
     state.history.append({"level": label, "iteration": 0, "cost": float(total.sum()), "accepted": 1.0,
                           "seconds": time.perf_counter() - t0})
@@ -200,6 +216,9 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         A[:, 4:, 4:] += rH
         b = g.copy()
         b[:, 4:] += rg
+        if vH is not None:
+            A[:, idx[:4], idx[:4]] += vH
+            b[:, :4] += vg
         diag = np.einsum("tii->ti", A).copy()
         A[:, idx, idx] += mu[:, None] * np.maximum(diag, 1e-12 * (diag.max(axis=1, keepdims=True) + 1e-30)) + 1e-300
         step = -np.linalg.solve(A, b[..., None])[..., 0]
@@ -211,7 +230,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         D, S, dD, dS = evaluate(terms, trial.ab)
         c_new, H_new, g_new = _data_system(terms, trial, D, S, dD, dS)
         rc_n, rH_n, rg_n = _reg_terms(terms, trial.ab, prior, scale, opts, smooth_target)
-        tot_new = c_new + rc_n
+        vc_n, _, vg_n = _value_terms(x_of(trial), value_target, vscale, opts.value_smoothness)
+        tot_new = c_new + rc_n + vc_n
         ok = np.isfinite(tot_new) & (tot_new <= total)
         state.ab = np.where(ok[:, None], trial.ab, state.ab)
         state.albedo = np.where(ok[:, None], trial.albedo, state.albedo)
@@ -220,6 +240,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         g = np.where(ok[:, None], g_new, g)
         rH = np.where(ok[:, None, None], rH_n, rH)
         rg = np.where(ok[:, None], rg_n, rg)
+        if vg is not None:
+            vg = np.where(ok[:, None], vg_n, vg)
         before = float(total.sum())
         total = np.where(ok, tot_new, total)
         mu = np.where(ok, np.maximum(mu / 3.0, 1e-9), np.minimum(mu * 4.0, 1e9))
@@ -233,10 +255,21 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
     return state
 
 
-def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions) -> SolverState:
-    """Bounded linear least squares for (rho_d RGB, rho_s) per texel with the normals fixed:
-    the unconstrained 4 x 4 solve, then the variables out of bounds clamped and the others solved
-    again (twice)."""
+def _laplacian_pairs(neighbours):
+    """Unique (i, j) texel pairs of 4-neighbours."""
+    i = np.repeat(np.arange(len(neighbours)), neighbours.shape[1])
+    j = neighbours.ravel()
+    keep = (j >= 0) & (j > i)
+    return i[keep], j[keep]
+
+
+def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbours=None) -> SolverState:
+    """Linear least squares for (rho_d RGB, rho_s) with the normals fixed, bounded to
+    [0, albedo_max] and [0, specular_max]. Without smoothness each texel is a 4 x 4 problem: the
+    unconstrained solve, then the out-of-bounds variables clamped and the others solved again.
+    With `albedo_smoothness` / `specular_smoothness` > 0 and `neighbours` the texels are coupled by
+    a first-difference penalty (weight x the median data weight of that variable) and the sparse
+    system of the tile is solved at once (scipy.sparse), then clamped."""
     D, S, _, _ = evaluate(terms, state.ab, derivatives=False)
     w = terms.w[..., None].astype(np.float64)
     y = terms.y.astype(np.float64)
@@ -254,26 +287,53 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions) -> Solve
     T = len(A)
     lo = np.zeros(4)
     hi = np.array([opts.albedo_max] * 3 + [opts.specular_max])
-    # a tiny ridge towards the current values keeps texels without a signal (unlit) where they are
     x0 = np.concatenate([state.albedo, state.rho_s[:, None]], axis=1)
     ridge = 1e-9 * np.maximum(np.einsum("tii->t", A), 1e-30)[:, None]
-    fixed = np.zeros((T, 4), bool)
-    x = x0.copy()
-    for _ in range(3):
-        Af = A + np.eye(4)[None] * ridge[:, None]
-        bf = b + ridge * x0
-        # fixed variables: identity rows, their value on the right, removed from the others' rows
-        xf = np.where(fixed, x, 0.0)
-        bf = bf - np.einsum("tij,tj->ti", Af, xf)
-        Af = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, Af)
-        Af[:, np.arange(4), np.arange(4)] = np.where(fixed, 1.0, Af[:, np.arange(4), np.arange(4)])
-        bf = np.where(fixed, x, bf)
-        sol = np.linalg.solve(Af, bf[..., None])[..., 0]
-        out = (sol < lo) | (sol > hi)
-        x = np.clip(sol, lo, hi)
-        if not np.any(out & ~fixed):
-            break
-        fixed |= out
+    lam = np.array([opts.albedo_smoothness] * 3 + [opts.specular_smoothness])
+    if neighbours is not None and np.any(lam > 0) and T > 1:
+        from scipy import sparse
+        from scipy.sparse.linalg import spsolve
+
+        i, j = _laplacian_pairs(neighbours)
+        diag = np.einsum("tii->ti", A)
+        rows, cols, vals = [], [], []
+        base = np.arange(T) * 4
+        for p in range(4):
+            for q in range(4):
+                rows.append(base + p)
+                cols.append(base + q)
+                vals.append(A[:, p, q] + (ridge[:, 0] if p == q else 0.0))
+        for p in range(4):
+            if lam[p] <= 0:
+                continue
+            wp = lam[p] * float(np.median(diag[:, p][diag[:, p] > 0])) if np.any(diag[:, p] > 0) else 0.0
+            ip, jp = base[i] + p, base[j] + p
+            rows += [ip, jp, ip, jp]
+            cols += [ip, jp, jp, ip]
+            vals += [np.full(ip.size, wp), np.full(ip.size, wp), np.full(ip.size, -wp), np.full(ip.size, -wp)]
+        K = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(4 * T, 4 * T))
+        rhs = (b + ridge * x0).ravel()
+        x = np.clip(spsolve(K, rhs).reshape(T, 4), lo, hi)
+        x = np.where(np.isfinite(x), x, x0)
+    else:
+        fixed = np.zeros((T, 4), bool)
+        x = x0.copy()
+        for _ in range(3):
+            Af = A + np.eye(4)[None] * ridge[:, None]
+            bf = b + ridge * x0
+            # fixed variables: identity rows, their value on the right, removed from the others' rows
+            xf = np.where(fixed, x, 0.0)
+            bf = bf - np.einsum("tij,tj->ti", Af, xf)
+            Af = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, Af)
+            Af[:, np.arange(4), np.arange(4)] = np.where(fixed, 1.0, Af[:, np.arange(4), np.arange(4)])
+            bf = np.where(fixed, x, bf)
+            sol = np.linalg.solve(Af, bf[..., None])[..., 0]
+            out = (sol < lo) | (sol > hi)
+            x = np.clip(sol, lo, hi)
+            if not np.any(out & ~fixed):
+                break
+            fixed |= out
     state.albedo = x[:, :3]
     state.rho_s = x[:, 3]
     return state
