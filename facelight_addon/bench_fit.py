@@ -353,6 +353,24 @@ class BenchFitRecord:
                 + (f"; {v}" if v else ""))
 
 
+#: decisions of fit.json's plan that are not work-saving switches, and what does switch them
+OTHER_SWITCHES = {"subsurface": "a model choice (--no-sss), not a work saving: not checked",
+                  "frames weighted": "an accuracy choice (FitOptions.noise_weights, robust), not a work saving: not checked",
+                  "frames": "the input (--holdout, --frames): not checked",
+                  "mueller": "follows from the capture and --model: not checked",
+                  "no mueller": "follows from the capture: not checked",
+                  "distant lights": "follows from --model: not checked",
+                  "near-field": "the per-bar transmission has no FitOptions switch: not checked"}
+
+
+def _other_switch(decision: str) -> str:
+    d = decision.lower()
+    for k in sorted(OTHER_SWITCHES, key=len, reverse=True):
+        if d.startswith(k):
+            return OTHER_SWITCHES[k]
+    return "no FitOptions switch: not checked"
+
+
 def _src_id(sources):
     """A short id of the fit sources' blob hashes (fit.py, fit_terms.py, fit_solver.py)."""
     return hashlib.sha1(" ".join(sources).encode()).hexdigest()[:7] if sources else "?"
@@ -722,7 +740,7 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
             rec.plan_decisions.append({
                 "decision": d.get("decision"), "reason": d.get("reason"), "saving": d.get("saving"),
                 "switch": (f"switchable: checked below ({sw[0]})" if sw and do_checks else
-                           "switchable" if sw else "not switchable from FitOptions / the fit CLI (not checked)")})
+                           "switchable" if sw else _other_switch(d.get("decision", "")))})
         if do_checks:
             for k, (dec, over, label) in PLAN_CHECKS.items():
                 info = infos.get(f"{ref_model}_{R0}_{k}", {})
