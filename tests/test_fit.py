@@ -1,0 +1,821 @@
+"""The appearance fit (facelight_addon.fit, fit_terms, fit_solver): exactness on photos made by
+FaceLight's own forward model, stiff cases, outputs and bad input (issue 4).
+
+Everything runs on the tiny synthetic capture (`synth --preset tiny --seed 0`, made once for this
+module) at 256^2, on small pieces of it:
+
+- terms level: Terms built for a few hundred texels of the head (bake, visibility, shadow rays,
+  `fit._observations`), y from `fit_solver.evaluate` at the ground-truth maps, solved with the
+  outer re-expansion loop of fit.py's tile loop;
+- `run_fit` on crops of the head mesh (a 3 cm horizontal strip: every azimuth, so grazing,
+  single-view and unlit texels are there; a frontal patch for the exactness run), so one fit
+  takes seconds.
+
+The tiny capture's three frames are all_on = pair03 + pair12: only two independent lighting
+conditions, which leave a texel's diffuse normal undetermined (2 equations, 3 unknowns per
+colour) whatever the solver. The exactness tests therefore light the texels with one frame per
+bar of gt/lights.json (4 frames), which determines albedo, rho_s and normal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facelight_addon import fit
+from facelight_addon import fit_solver as fs
+from facelight_addon import fit_terms as ft
+from facelight_addon import reflectance as rf
+from facelight_addon import texture_space as ts
+from facelight_addon.capture import load_capture
+from facelight_addon.errors import FaceLightError
+from facelight_addon.exr import read_exr, write_exr
+from facelight_addon.lights import load_lights
+from facelight_addon.mesh import Mesh, load_obj, write_obj
+from facelight_addon.raycast import RayCaster
+
+ROOT = Path(__file__).resolve().parents[1]
+R = 256
+#: the regularizers of FitOptions (those this version has) switched off: exact data, exact answer
+NO_REG = dict(normal_prior=0.0, smoothness=0.0, value_smoothness=0.0, albedo_smoothness=0.0,
+              specular_smoothness=0.0, robust=0.0)
+
+
+def _options(**kw) -> fit.FitOptions:
+    """FitOptions with the keywords this version of FitOptions knows (the others are dropped)."""
+    names = {f.name for f in dataclasses.fields(fit.FitOptions)}
+    return fit.FitOptions(**{k: v for k, v in kw.items() if k in names})
+
+
+def _fast(**kw) -> fit.FitOptions:
+    """A quick fit: 256^2, one frame, few iterations, no SSS (the stiff-case runs)."""
+    base = dict(resolution=R, sss=False, frames=["pair12"], iterations=3, outer_iterations=2)
+    base.update(kw)
+    return _options(**base)
+
+
+def _angle_deg(a, b):
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+
+
+def _crop_mesh(src: Path, dst: Path, keep_face) -> None:
+    m = load_obj(src)
+    fc = m.vertices[m.faces].mean(axis=1)
+    keep = keep_face(m, fc)
+    write_obj(dst, Mesh(m.vertices, m.faces[keep], m.uvs, m.face_uvs[keep]))
+
+
+def _digest(folder: Path) -> dict:
+    files = {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+             for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {"files": files, "siblings": sorted(p.name for p in folder.parent.iterdir())}
+
+
+def _maps(folder: Path, geom) -> dict:
+    """The fit's maps at the texels of `geom` (float64)."""
+    out = {}
+    for name in ("diffuse", "specular", "normal", "normal_tangent", "mask"):
+        out[name] = read_exr(folder / f"{name}.exr").astype(np.float64)
+    out["at"] = {k: geom.from_image(v) for k, v in out.items()}
+    return out
+
+
+def _assert_finite_maps(folder: Path):
+    for name in fit.MAP_FILES:
+        img = read_exr(folder / name, allow_nonfinite=True)
+        assert np.all(np.isfinite(img)), f"{name} has {int((~np.isfinite(img)).sum())} NaN/inf values"
+
+
+# --- fixtures ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_master(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("fit") / "tiny"
+    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
+                   cwd=ROOT, check=True, capture_output=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def strip_master(tiny_master, tmp_path_factory) -> Path:
+    """The tiny capture with its head cut to a 3 cm horizontal band (z in 0.02..0.05 m): ~4,100
+    observed texels at 256^2, ~230 of them seen by one view only, ~800 observations beyond 75
+    degrees, ~840 texels seen twice or more that no light of pair12 reaches."""
+    dst = tmp_path_factory.mktemp("fit") / "strip"
+    shutil.copytree(tiny_master, dst)
+    _crop_mesh(tiny_master / "geometry/face.obj", dst / "geometry/face.obj",
+               lambda m, fc: (fc[:, 2] > 0.02) & (fc[:, 2] < 0.05))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def strip_fit(strip_master, tmp_path_factory):
+    """One quick fit of the strip on pair12 (default regularizers), and its bake."""
+    work = tmp_path_factory.mktemp("fit") / "strip_fit"
+    shutil.copytree(strip_master, work)
+    res = fit.run_fit(work, work / "gt/lights.json", _fast(), work / "maps")
+    mesh = load_obj(work / "geometry/face.obj")
+    geom = ts.bake(mesh, R)
+    cap = load_capture(work)
+    vis = ts.visibility(geom, cap.cameras, RayCaster(mesh))
+    return {"dir": work, "result": res, "geom": geom, "vis": vis, "mesh": mesh, "capture": cap}
+
+
+def _per_bar_lightset(lights, capture):
+    """One frame per bar of `lights` (all its points on), polarized as the capture's bars."""
+    names = [b.name for b in lights.bars]
+    axes = {b.name: b.polarizer_axis for b in capture.bars}
+    base = ft.light_set_from_bars(lights, ["all"], lambda n: names, axes)
+    member = np.stack([base.group == g for g in range(len(names))])
+    return ft.LightSet("points", base.lights, member, base.group, base.group_position, base.group_axis,
+                       base.shadow_targets, list(names))
+
+
+@pytest.fixture(scope="module")
+def head(tiny_master):
+    """The tiny capture's full head at 256^2 with the ground-truth maps at its texels and the
+    per-bar light set (terms-level tests)."""
+    cap = load_capture(tiny_master)
+    lights = load_lights(tiny_master / "gt/lights.json")
+    mesh = load_obj(tiny_master / "geometry/face.obj")
+    rc = RayCaster(mesh)
+    views = [rf.View.from_camera(c) for c in cap.cameras]
+    model = rf.Model(lobe=rf.make_lobe("ggx", 0.45), ior=1.4, polarization="mueller")
+    ls = _per_bar_lightset(lights, cap)
+    geom = ts.bake(mesh, R)
+    vis = ts.visibility(geom, cap.cameras, rc)
+    gt = {"diffuse": geom.from_image(read_exr(tiny_master / "gt/diffuse.exr")).astype(np.float64),
+          "specular": geom.from_image(read_exr(tiny_master / "gt/specular.exr")).astype(np.float64),
+          "normal": fs._unit(geom.from_image(read_exr(tiny_master / "gt/normal.exr")).astype(np.float64))}
+    return {"capture": cap, "lights": lights, "mesh": mesh, "rc": rc, "views": views, "model": model, "ls": ls,
+            "fresnel": ft.FresnelGrid(mesh.vertices, views, ls, model, cells=5), "geom": geom, "vis": vis,
+            "n_views": (vis.weight() > 0).sum(axis=0), "gt": gt}
+
+
+def _well_lit(h, tex, margin=0.05):
+    """Texels (indices into tex) every light point reaches (no shadow) above the horizon of both
+    the mesh normal and the ground-truth normal: the per-bar frames determine them fully."""
+    pts = ts.LightPoints.from_lights(h["lights"])
+    shadow = ts.light_visibility(h["geom"], pts, h["rc"], 1, texels=tex).fraction()
+    l, E = h["ls"].lights.incident(h["geom"].position[tex])
+    c0 = np.einsum("tjk,tk->tj", l, h["geom"].normal[tex])
+    c1 = np.einsum("tjk,tk->tj", l, h["gt"]["normal"][tex])
+    return (np.minimum(c0, c1) > margin).all(axis=1) & (shadow.T > 0).all(axis=1) & (E.max(axis=2) > 0).all(axis=1)
+
+
+def _exact_terms(h, tex):
+    """Terms of texels `tex` as fit.py builds them (starting normal = the mesh's), with y the
+    exact model at the ground truth: the specular expanded at the true normal (where it is exact),
+    evaluated at ab = 0, times the true maps. Weights: the visibility weights."""
+    geom, gt = h["geom"], h["gt"]
+    pts = ts.LightPoints.from_lights(h["lights"])
+    shadow = ts.light_visibility(geom, pts, h["rc"], 1, texels=tex).fraction()
+    ot, ov, ow = fit._observations(h["vis"], tex, np.ones(len(h["views"]), bool))
+    terms = ft.build_terms(geom.position[tex], geom.normal[tex], ot, ov, h["views"], h["ls"], h["model"],
+                           h["fresnel"], shadow)
+    hint = geom.tangent[tex].astype(np.float64)
+    ft.expand_specular(terms, h["ls"], gt["normal"][tex], hint, h["model"].lobe)
+    D, S, _, _ = fs.evaluate(terms, np.zeros((len(tex), 2)), derivatives=False)
+    terms.y[...] = gt["diffuse"][tex][ot][:, None, :] * D + gt["specular"][tex][ot][:, None, None] * S
+    terms.w[...] = ow[:, None]
+    return terms, shadow, hint
+
+
+def _outer_loop(terms, ls, lobe, normal0, hint, outer, sopt, true_costs=None):
+    """fit.py's tile loop: expand the specular at the starting normal, LM, re-expand at the
+    current normal (ab back to 0) between outer iterations, then the linear albedo solve.
+    `true_costs` (a list) receives the data cost of the exact model after each outer iteration."""
+    T = len(normal0)
+    ft.expand_specular(terms, ls, normal0, hint, lobe)
+    state = fs.SolverState(np.zeros((T, 2)), np.full((T, 3), 0.5), np.full(T, 0.5), [])
+    for oi in range(outer):
+        if oi:
+            ft.expand_specular(terms, ls, fs.normal_of(terms, state.ab)[0], hint, lobe)
+            state.ab = np.zeros((T, 2))
+        fs.solve_texels(terms, state, sopt, prior=normal0)
+        if true_costs is not None:
+            true_costs.append(_exact_cost(terms, ls, lobe, state, hint))
+    fs.solve_albedo(terms, state, sopt)
+    return state, fs.normal_of(terms, state.ab)[0]
+
+
+def _exact_cost(terms, ls, lobe, state, hint):
+    """Per-texel weighted data cost of the exact model at the state's normal (terms restored)."""
+    saved = (terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG)
+    ft.expand_specular(terms, ls, fs.normal_of(terms, state.ab)[0], hint, lobe)
+    T = len(state.ab)
+    D, S, _, _ = fs.evaluate(terms, np.zeros((T, 2)), derivatives=False)
+    m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
+    per_obs = (terms.w[..., None] * (m - terms.y) ** 2).sum(axis=(1, 2))
+    terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = saved
+    return np.bincount(terms.obs_texel, weights=per_obs, minlength=T)
+
+
+# --- 1. solver exactness ----------------------------------------------------------------------
+def test_terms_of_the_ground_truth_are_the_forward_model(head):
+    """The y the exactness tests fit is FaceLight's forward model: reflectance.render with the
+    ground-truth maps and the same shadows gives the same radiance within the Fresnel lattice's
+    and the per-bar transmission's interpolation (texels lit by every light)."""
+    h = head
+    rng = np.random.default_rng(1)
+    cand = np.flatnonzero(h["n_views"] == 3)
+    tex = np.sort(rng.choice(cand, 400, replace=False))
+    tex = tex[_well_lit(h, tex)][:150]
+    terms, shadow, _ = _exact_terms(h, tex)
+    gt, ls = h["gt"], h["ls"]
+    ref = np.zeros_like(terms.y, dtype=np.float64)
+    for f in range(ls.member.shape[0]):
+        on = ls.member[f]
+        sub = rf.PointLights(ls.lights.position[on], ls.lights.intensity[on], ls.lights.normal[on],
+                             None if ls.lights.axis is None else ls.lights.axis[on])
+        for v, view in enumerate(h["views"]):
+            sel = np.flatnonzero(terms.obs_view == v)
+            t = terms.obs_texel[sel]
+            ref[sel, f] = rf.render(h["geom"].position[tex][t], gt["normal"][tex][t], gt["diffuse"][tex][t],
+                                    gt["specular"][tex][t], sub, [view], h["model"], visibility=shadow[on].T[t])[0].radiance
+    rel = np.abs(terms.y - ref) / np.abs(ref).max(axis=(1, 2), keepdims=True)
+    assert len(tex) >= 100
+    assert np.median(rel) < 1e-3, np.median(rel)
+    assert np.percentile(rel, 99) < 1e-2, np.percentile(rel, 99)
+
+
+def test_solver_recovers_exact_maps_from_the_mesh_normal(head):
+    """Photos made by the fit's own model (Terms at the ground truth) -> albedo RMSE <= 1e-3 and
+    normals <= 0.2 degrees, starting from the mesh normal and albedo 0.5, with fit.py's outer
+    loop (FitOptions' iteration counts) and the regularizers off. The linear specular needs the
+    re-expansions: one outer iteration alone does not reach the answer."""
+    h = head
+    rng = np.random.default_rng(0)
+    cand = np.flatnonzero(h["n_views"] == 3)
+    tex = np.sort(rng.choice(cand, 900, replace=False))
+    tex = tex[_well_lit(h, tex)][:300]
+    assert len(tex) == 300
+    terms, _, hint = _exact_terms(h, tex)
+    gt = h["gt"]
+    d = fit.FitOptions()
+    sopt = fs.SolverOptions(iterations=d.iterations, normal_prior=0.0)
+    tilt = _angle_deg(h["geom"].normal[tex], gt["normal"][tex])
+    assert np.percentile(tilt, 90) > 3.0  # the start is really off
+
+    state, n = _outer_loop(terms, h["ls"], h["model"].lobe, h["geom"].normal[tex], hint, d.outer_iterations, sopt)
+    err = _angle_deg(n, gt["normal"][tex])
+    alb_rmse = float(np.sqrt(np.mean((state.albedo - gt["diffuse"][tex]) ** 2)))
+    spec_rmse = float(np.sqrt(np.mean((state.rho_s - gt["specular"][tex]) ** 2)))
+    print(f"exact terms, {len(tex)} texels: normal RMS {np.sqrt(np.mean(err ** 2)):.2e} deg, median "
+          f"{np.median(err):.2e}, max {err.max():.3f}; albedo RMSE {alb_rmse:.2e}; rho_s RMSE {spec_rmse:.2e}")
+    assert alb_rmse <= 1e-3
+    assert np.sqrt(np.mean(err ** 2)) <= 0.2
+    assert np.median(err) <= 1e-3
+    assert np.all(np.isfinite(state.rho_s))
+
+    state1, n1 = _outer_loop(terms, h["ls"], h["model"].lobe, h["geom"].normal[tex], hint, 1, sopt)
+    assert np.sqrt(np.mean(_angle_deg(n1, gt["normal"][tex]) ** 2)) > 0.2  # without re-expansion: not exact
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "fit.py's outer loop is not a descent method on the exact model: within one outer iteration "
+    "solve_texels moves the normal by up to iterations x max_normal_step = 8 x 0.35 rad on a specular "
+    "that is only linear about the expansion normal, nothing checks the exact cost after a "
+    "re-expansion, so it can rise between outer iterations and texels settle 7-14 deg off on exact "
+    "data (tiny capture, rows 158-168, cols 104-111); with max_normal_step 0.03 the same texels "
+    "converge to 1e-5 deg"))
+def test_outer_loop_converges_on_every_well_lit_texel(head):
+    h = head
+    g = h["geom"]
+    sel = (g.rows >= 158) & (g.rows <= 168) & (g.cols >= 104) & (g.cols <= 111) & (h["n_views"] >= 2)
+    tex = np.flatnonzero(sel)
+    tex = tex[_well_lit(h, tex)]
+    assert len(tex) > 40
+    terms, _, hint = _exact_terms(h, tex)
+    costs = []
+    _, n = _outer_loop(terms, h["ls"], h["model"].lobe, g.normal[tex], hint, 6,
+                       fs.SolverOptions(iterations=fit.FitOptions().iterations, normal_prior=0.0), costs)
+    err = _angle_deg(n, h["gt"]["normal"][tex])
+    rises = [int(np.sum(b > a * (1 + 1e-6) + 1e-12)) for a, b in zip(costs, costs[1:])]
+    print(f"max normal error {err.max():.2f} deg, texels > 0.2 deg: {int((err > 0.2).sum())}, "
+          f"exact cost rises per re-expansion: {rises}")
+    assert err.max() <= 0.2
+    assert sum(rises) == 0
+
+
+# --- 1b. end to end: run_fit on photos made by the forward model ------------------------------
+SCALE = 4  # camera resolution factor of the exact capture
+
+
+@pytest.fixture(scope="module")
+def exact_capture(tiny_master, tmp_path_factory):
+    """A capture whose photos are FaceLight's own model: the frontal patch of the tiny head
+    (z in 0.01..0.05 m, faces turned to the cameras), the cameras at 4x resolution, one frame per
+    bar, and photos P (per camera and frame) solved so that bilinear sampling at every observed
+    texel's projection returns the exact model value (least-norm P = B^T (B B^T)^-1 y, B the
+    sparse bilinear-sampling matrix): the fit sees exactly y, whatever the pixel footprint."""
+    from scipy import sparse
+    from scipy.sparse.linalg import splu
+
+    src, dst = tiny_master, tmp_path_factory.mktemp("fit") / "exact"
+    (dst / "geometry").mkdir(parents=True)
+    shutil.copytree(src / "gt", dst / "gt")
+    (dst / "mirror").mkdir()
+    shutil.copy(src / "mirror/annotations.json", dst / "mirror/annotations.json")
+    doc = json.loads((src / "capture.json").read_text())
+    centre = np.mean([np.linalg.inv(np.array(c["world_to_camera"]))[:3, 3] for c in doc["cameras"]], axis=0)
+
+    def frontal(m, fc):
+        d = centre - fc
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return (np.sum(m.face_normals() * d, axis=1) > 0.6) & (fc[:, 2] > 0.01) & (fc[:, 2] < 0.05)
+
+    _crop_mesh(src / "geometry/face.obj", dst / "geometry/face.obj", frontal)
+    for c in doc["cameras"]:
+        K = np.array(c["K"])
+        K[:2, :2] *= SCALE
+        K[:2, 2] = SCALE * (K[:2, 2] + 0.5) - 0.5
+        c["K"], c["width"], c["height"] = K.tolist(), c["width"] * SCALE, c["height"] * SCALE
+        mirror = read_exr(src / "mirror" / f"{c['name']}.exr")
+        write_exr(dst / "mirror" / f"{c['name']}.exr", np.repeat(np.repeat(mirror, SCALE, 0), SCALE, 1))
+    bars = [b["name"] for b in doc["bars"]]
+    doc["frames"] = [{"name": b, "lights_on": [b], "images": {c["name"]: f"frames/{b}/{c['name']}.exr"
+                                                               for c in doc["cameras"]}} for b in bars]
+    doc["ground_truth"] = None
+    (dst / "capture.json").write_text(json.dumps(doc))
+    for f in doc["frames"]:  # placeholders, so that the capture loads
+        for c in doc["cameras"]:
+            write_exr(dst / f["images"][c["name"]], np.zeros((c["height"], c["width"], 3), np.float32))
+
+    cap = load_capture(dst)
+    lights = load_lights(dst / "gt/lights.json")
+    mesh = load_obj(dst / "geometry/face.obj")
+    rc = RayCaster(mesh)
+    cams = cap.cameras
+    views = [rf.View.from_camera(c) for c in cams]
+    ls, model = fit._plan_lights(cap, lights, fit.FitOptions(), [f.name for f in cap.frames], [])
+    fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=fit.FitOptions().fresnel_cells)
+    geom = ts.bake(mesh, R)
+    vis = ts.visibility(geom, cams, rc)
+    nv = (vis.weight() > 0).sum(axis=0)
+    obs = np.flatnonzero(nv > 0)
+    shadow = ts.light_visibility(geom, ts.LightPoints.from_lights(lights), rc, 1, texels=obs).fraction()
+    ot, ov, _ = fit._observations(vis, obs, np.ones(len(cams), bool))
+    gt = {"diffuse": geom.from_image(read_exr(dst / "gt/diffuse.exr")).astype(np.float64),
+          "specular": geom.from_image(read_exr(dst / "gt/specular.exr")).astype(np.float64),
+          "normal": fs._unit(geom.from_image(read_exr(dst / "gt/normal.exr")).astype(np.float64))}
+    terms = ft.build_terms(geom.position[obs], geom.normal[obs], ot, ov, views, ls, model, fresnel, shadow)
+    ft.expand_specular(terms, ls, gt["normal"][obs], geom.tangent[obs].astype(np.float64), model.lobe)
+    D, S, _, _ = fs.evaluate(terms, np.zeros((obs.size, 2)), derivatives=False)
+    Y = gt["diffuse"][obs][ot][:, None, :] * D + gt["specular"][obs][ot][:, None, None] * S
+    worst = 0.0
+    for v, cam in enumerate(cams):
+        sel = np.flatnonzero(ov == v)
+        pix = cam.project(geom.position[obs][ot[sel]])
+        H, W = cam.height, cam.width
+        x, y = np.clip(pix[:, 0], 0, W - 1), np.clip(pix[:, 1], 0, H - 1)
+        x0 = np.minimum(np.floor(x).astype(np.int64), W - 2)
+        y0 = np.minimum(np.floor(y).astype(np.int64), H - 2)
+        fx, fy = x - x0, y - y0
+        cols = np.stack([y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0, (y0 + 1) * W + x0 + 1], 1).ravel()
+        wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1).ravel()
+        B = sparse.csr_matrix((wts, (np.repeat(np.arange(len(sel)), 4), cols)), shape=(len(sel), H * W))
+        lu = splu((B @ B.T).tocsc())
+        for f, fr in enumerate(cap.frames):
+            photo = (B.T @ lu.solve(Y[sel, f])).reshape(H, W, 3).astype(np.float32)
+            write_exr(dst / fr.images[cam.name], photo)
+            back, _ = ts.bilinear(photo, pix)
+            worst = max(worst, float(np.abs(back - Y[sel, f]).max() / np.abs(Y[sel, f]).max()))
+    l, E = ls.lights.incident(geom.position[obs])
+    c0 = np.einsum("tjk,tk->tj", l, geom.normal[obs])
+    c1 = np.einsum("tjk,tk->tj", l, gt["normal"][obs])
+    determined = (np.minimum(c0, c1) > 0.05).all(1) & (shadow.T > 0).all(1) & (nv[obs] >= 2)
+    res = fit.run_fit(dst, dst / "gt/lights.json",
+                      _options(resolution=R, sss=False, noise_weights=False, **NO_REG), dst / "maps")
+    return {"dir": dst, "geom": geom, "obs": obs, "gt": gt, "determined": determined, "photo_error": worst,
+            "result": res, "maps": _maps(dst / "maps", geom)}
+
+
+def _exact_errors(ex):
+    at, obs, gt = ex["maps"]["at"], ex["obs"], ex["gt"]
+    sel = ex["determined"]
+    err = _angle_deg(at["normal"][obs][sel], gt["normal"][obs][sel])
+    alb = at["diffuse"][obs][sel] - gt["diffuse"][obs][sel]
+    spec = at["specular"][obs][sel] - gt["specular"][obs][sel]
+    return err, alb, spec, at["mask"][obs][sel]
+
+
+def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_capture):
+    """End to end (photos -> projection -> bilinear samples -> weights -> solver -> maps): on
+    photos that sample to the exact model, with the regularizers off and FitOptions' iteration
+    counts, the median determined texel comes back to 1e-4 deg and 99 % of them to 0.05 deg and
+    1e-4 albedo (the rest of the tail: 3 outer iterations, and the texels of the xfail below), and
+    every determined texel is flagged solved."""
+    ex = exact_capture
+    assert ex["photo_error"] < 1e-6  # the photos do sample to the model
+    err, alb, spec, mask = _exact_errors(ex)
+    n = int(ex["determined"].sum())
+    print(f"exact capture: {n} determined texels of {ex['obs'].size}; normal error median {np.median(err):.1e} "
+          f"deg, p99 {np.percentile(err, 99):.1e}, max {err.max():.2f}, RMS {np.sqrt(np.mean(err ** 2)):.3f}; "
+          f"albedo RMSE {np.sqrt(np.mean(alb ** 2)):.1e}, p99 |err| {np.percentile(np.abs(alb).max(1), 99):.1e}; "
+          f"rho_s median |err| {np.median(np.abs(spec)):.1e}; fit_rel_rmse {ex['result'].report['fit_rel_rmse']:.1e}")
+    assert n > 1500
+    assert np.all(mask == 1.0)
+    assert np.median(err) <= 1e-4
+    assert np.percentile(err, 99) <= 0.05
+    assert np.percentile(np.abs(alb).max(axis=1), 99) <= 1e-4
+    assert np.median(np.abs(spec)) <= 1e-4
+    assert ex["result"].report["fit_rel_rmse"] < 0.01
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "a few texels (6 of ~2,500 here) end 7-20 deg off on exact photos, because the outer "
+    "re-expansion loop can raise the exact cost (see test_outer_loop_converges_on_every_well_lit_texel): "
+    "normal RMS 0.5 deg and albedo RMSE 2.7e-3 over the determined texels instead of <= 0.2 deg and 1e-3"))
+def test_run_fit_on_forward_model_photos_meets_the_exactness_bounds(exact_capture):
+    err, alb, _, _ = _exact_errors(exact_capture)
+    assert np.sqrt(np.mean(alb ** 2)) <= 1e-3
+    assert np.sqrt(np.mean(err ** 2)) <= 0.2
+
+
+# --- 2. stiff cases: terms level ----------------------------------------------------------------
+def _plane_problem(light_dirs, view_dirs, ior=1.4, axes=None, T=12, seed=0, distance=1.0):
+    """T texels near the origin on the plane z = 0 (mesh normal +z, true normals tilted by
+    up to 3 deg), one point light per frame at `light_dirs` and cameras at `view_dirs` (unit,
+    from the origin), polarized lights along `axes` (or unpolarized), y = the exact model."""
+    rng = np.random.default_rng(seed)
+    P = np.c_[rng.uniform(-0.01, 0.01, (T, 2)), np.zeros(T)]
+    n0 = np.tile([0.0, 0.0, 1.0], (T, 1))
+    tilt = np.radians(rng.uniform(0, 3, T))
+    az = rng.uniform(0, 2 * np.pi, T)
+    n_gt = np.c_[np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)]
+    Ld = np.asarray(light_dirs, np.float64)
+    pos = distance * Ld
+    lights = rf.PointLights(pos, np.full((len(pos), 3), 1.0), -Ld,
+                            None if axes is None else np.asarray(axes, np.float64))
+    J = len(pos)
+    ls = ft.LightSet("points", lights, np.eye(J, dtype=bool), np.arange(J), pos.copy(),
+                     None if axes is None else np.asarray(axes, np.float64), pos.copy(), [f"f{j}" for j in range(J)])
+    views = [rf.View(distance * np.asarray(v, np.float64)) for v in view_dirs]
+    model = rf.Model(lobe=rf.make_lobe("ggx", 0.45), ior=ior, polarization="mueller" if axes is not None else "none")
+    fresnel = ft.FresnelGrid(np.r_[P, P + [0, 0, 1e-3]], views, ls, model, cells=2)
+    ot = np.repeat(np.arange(T), len(views))
+    ov = np.tile(np.arange(len(views)), T)
+    terms = ft.build_terms(P, n0, ot, ov, views, ls, model, fresnel)
+    hint = np.tile([1.0, 0.0, 0.0], (T, 1))
+    ft.expand_specular(terms, ls, n_gt, hint, model.lobe)
+    D, S, _, _ = fs.evaluate(terms, np.zeros((T, 2)), derivatives=False)
+    albedo = rng.uniform(0.2, 0.8, (T, 3))
+    rho_s = rng.uniform(0.3, 1.5, T)
+    terms.y[...] = albedo[ot][:, None, :] * D + rho_s[ot][:, None, None] * S
+    terms.w[...] = 1.0
+    return terms, ls, model, n0, hint, {"albedo": albedo, "rho_s": rho_s, "normal": n_gt}
+
+
+def _dir(polar_deg, azimuth_deg):
+    p, a = np.radians(polar_deg), np.radians(azimuth_deg)
+    return [np.sin(p) * np.cos(a), np.sin(p) * np.sin(a), np.cos(p)]
+
+
+def _solve_plane(terms, ls, model, n0, hint, prior=0.01):
+    sopt = fs.SolverOptions(iterations=8, normal_prior=prior)
+    costs = []
+    state, n = _outer_loop(terms, ls, model.lobe, n0, hint, 3, sopt, costs)
+    return state, n, costs
+
+
+def _assert_sane(state, n, sopt=fs.SolverOptions()):
+    for name, a in (("albedo", state.albedo), ("rho_s", state.rho_s), ("ab", state.ab), ("normal", n)):
+        assert np.all(np.isfinite(a)), f"{name} has NaN/inf"
+    assert np.all((state.albedo >= 0) & (state.albedo <= sopt.albedo_max))
+    assert np.all((state.rho_s >= 0) & (state.rho_s <= sopt.specular_max))
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+
+
+def test_grazing_views_and_lights_near_the_horizon_stay_finite():
+    """Views at 76-89.9 deg and lights 85-89.95 deg from the normal (and one exactly on the
+    horizon): finite, bounded, and the albedo still comes back where the data determine it."""
+    lights = [_dir(85, 0), _dir(88, 120), _dir(89.95, 240), _dir(90, 60), _dir(70, 300)]
+    views = [_dir(76, 180), _dir(85, 30), _dir(89.9, 270)]
+    terms, ls, model, n0, hint, gt = _plane_problem(lights, views)
+    assert np.all(np.isfinite(terms.M)) and np.all(np.isfinite(terms.S0)) and np.all(np.isfinite(terms.SG))
+    state, n, costs = _solve_plane(terms, ls, model, n0, hint)
+    _assert_sane(state, n)
+    assert np.all(np.isfinite(costs[-1]))
+    assert np.max(_angle_deg(n, n0)) < 30.0
+    # the diffuse ratios between colours are fixed by the data whatever the normal
+    ratio = state.albedo / state.albedo[:, :1]
+    np.testing.assert_allclose(ratio, gt["albedo"] / gt["albedo"][:, :1], rtol=0.05)
+
+
+@pytest.mark.parametrize("ior", [1.4, 1.0001, 1.0])
+def test_brewster_geometry_and_eta_to_one_stay_finite(ior):
+    """The light p-polarized and mirrored into the view about the normal at Brewster's angle
+    (atan 1.4 = 54.46 deg): the specular gain of that frame vanishes; with eta -> 1 it vanishes for
+    every frame (rho_s undetermined). The solver stays finite and bounded, rho_s stays where it
+    was when nothing determines it, and the albedo is recovered from the diffuse."""
+    tb = np.degrees(np.arctan(1.4))
+    l0 = np.array(_dir(tb, 0))
+    v0 = np.array(_dir(tb, 180))
+    p_axis = np.cross(l0, [0.0, 1.0, 0.0])  # in the plane of incidence (x-z), perpendicular to l
+    lights = [l0, _dir(30, 90), _dir(45, 200), _dir(20, 300)]
+    axes = [p_axis, [1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0]]
+    views = [v0, _dir(30, 150), _dir(10, 0)]
+    terms, ls, model, n0, hint, gt = _plane_problem(lights, views, ior=ior, axes=axes)
+    g = terms.spec_gain.reshape(-1, len(views), ls.n_lights)
+    if ior == 1.4:  # Brewster: no specular from light 0 into view 0
+        assert np.all(g[:, 0, 0] < 1e-3 * float(g.max()))
+    else:
+        assert float(g.max()) < 1e-7
+    state, n, costs = _solve_plane(terms, ls, model, n0, hint)
+    _assert_sane(state, n)
+    np.testing.assert_allclose(state.albedo, gt["albedo"], atol=0.02)
+    if ior == 1.4:
+        np.testing.assert_allclose(state.rho_s, gt["rho_s"], rtol=0.05)  # the other frames determine it
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "solve_texels throws an undetermined rho_s to its bounds: with eta -> 1 the specular column of the "
+    "Jacobian is ~1e-9 of the diffuse ones, the Marquardt damping is mu * max(diag, 1e-12 * max(diag)) so "
+    "that direction is undamped Newton on rounding-level residuals, and the first iteration already "
+    "clips rho_s to 0 or 4 (12 of 12 texels); expected: it stays at its start (0.5)"))
+def test_undetermined_specular_stays_at_its_start():
+    tb = np.degrees(np.arctan(1.4))
+    l0 = np.array(_dir(tb, 0))
+    lights = [l0, _dir(30, 90), _dir(45, 200), _dir(20, 300)]
+    axes = [np.cross(l0, [0.0, 1.0, 0.0]), [1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0]]
+    views = [_dir(tb, 180), _dir(30, 150), _dir(10, 0)]
+    terms, ls, model, n0, hint, gt = _plane_problem(lights, views, ior=1.0001, axes=axes)
+    state, n, _ = _solve_plane(terms, ls, model, n0, hint)
+    np.testing.assert_allclose(state.rho_s, 0.5, atol=0.1)
+
+
+# --- 2b. stiff cases through run_fit (the strip) ----------------------------------------------
+def _fit_copy(strip_master, tmp_path, edit=None, **kw):
+    work = tmp_path / "cap"
+    shutil.copytree(strip_master, work)
+    if edit is not None:
+        edit(work)
+    res = fit.run_fit(work, work / "gt/lights.json", _fast(**kw), work / "maps")
+    _assert_finite_maps(work / "maps")
+    for v in res.report["views"].values():
+        assert v["fit_rel_rmse"] is None or np.isfinite(v["fit_rel_rmse"])
+    return work, res
+
+
+def _assert_map_ranges(folder: Path, geom, albedo_max=1.0, specular_max=4.0):
+    m = _maps(folder, geom)["at"]
+    assert np.all((m["diffuse"] >= 0) & (m["diffuse"] <= albedo_max))
+    assert np.all((m["specular"] >= 0) & (m["specular"] <= specular_max))
+    solved = m["mask"] == 1.0
+    np.testing.assert_allclose(np.linalg.norm(m["normal"][solved], axis=1), 1.0, atol=1e-5)
+    return m
+
+
+@pytest.fixture(scope="module")
+def grazing_fit(strip_master, tmp_path_factory):
+    """The strip fitted with max_view_angle_deg = 89, warnings recorded."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        work, res = _fit_copy(strip_master, tmp_path_factory.mktemp("fit"), max_view_angle_deg=89.0)
+    return work, res, [str(w.message) for w in caught]
+
+
+def test_fit_with_grazing_views_up_to_89_degrees_is_finite(grazing_fit, strip_fit):
+    """max_view_angle_deg = 89: observations from 75 to 89 deg (the strip's flanks) enter the fit;
+    the maps stay finite and in range and most texels are still solved."""
+    vis = strip_fit["vis"]
+    cosv = vis.cos_view.astype(np.float64)
+    seen = vis.visible() & (cosv > 0)
+    assert int((seen & (cosv < np.cos(np.radians(80)))).sum()) > 100  # there are such observations
+    work, res, _ = grazing_fit
+    _assert_map_ranges(work / "maps", strip_fit["geom"])
+    assert res.report["level_stats"][-1]["observations"] > strip_fit["result"].report["level_stats"][-1]["observations"]
+    assert res.report["solved_texels"] >= 0.9 * strip_fit["result"].report["solved_texels"]
+    assert np.isfinite(res.report["fit_rel_rmse"])
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "solve_albedo's smoothness path (albedo_smoothness / specular_smoothness > 0) hands the whole tile's "
+    "sparse system to spsolve; with grazing observations it is exactly singular (MatrixRankWarning), "
+    "spsolve returns NaN for every unknown and `np.where(np.isfinite(x), x, x0)` silently keeps the LM "
+    "values for every texel of the tile: the final linear solve and the smoothing are skipped"))
+def test_grazing_fit_final_albedo_solve_is_not_singular(grazing_fit):
+    _, _, messages = grazing_fit
+    assert not [m for m in messages if "singular" in m.lower()], messages
+
+
+def test_fit_with_ior_near_one_is_finite(strip_master, strip_fit, tmp_path):
+    """FitOptions.ior = 1.0001 (no specular reflection at all): finite maps in range, the same
+    texels solved, the albedo within a few percent of the ordinary fit's (specular ~3 % of the
+    light)."""
+    work, res = _fit_copy(strip_master, tmp_path, ior=1.0001)
+    m = _assert_map_ranges(work / "maps", strip_fit["geom"])
+    ref = _maps(strip_fit["dir"] / "maps", strip_fit["geom"])["at"]
+    both = (m["mask"] == 1) & (ref["mask"] == 1)
+    assert both.sum() >= 0.95 * (ref["mask"] == 1).sum()
+    rel = np.abs(m["diffuse"][both] - ref["diffuse"][both]) / np.maximum(ref["diffuse"][both], 1e-3)
+    assert np.median(rel) < 0.1
+
+
+def test_texels_seen_by_one_view_are_regularized_and_flagged(strip_fit):
+    """min_views = 2 (default): a texel seen by one camera only is written with mask 0 and keeps
+    the prior normal (the mesh's, at the coarsest level)."""
+    geom, vis = strip_fit["geom"], strip_fit["vis"]
+    nv = (vis.weight() > 0).sum(axis=0)
+    one = nv == 1
+    assert one.sum() > 100
+    m = _maps(strip_fit["dir"] / "maps", geom)["at"]
+    assert np.all(m["mask"][one] == 0.0)
+    assert np.all(np.isfinite(m["diffuse"][one])) and np.all(np.isfinite(m["specular"][one]))
+    assert np.max(_angle_deg(m["normal"][one], geom.normal[one])) < 1.0
+    assert np.mean(m["mask"][nv >= 2] == 1.0) > 0.7  # the others are mostly solved (the rest: unlit in pair12)
+
+
+def test_unlit_texels_are_flagged_and_finite(strip_fit):
+    """Texels seen by two or more views that no light of the fitted frame (pair12) reaches
+    (below their horizon, behind the bar, or in shadow): mask 0, finite albedo in range."""
+    geom, cap = strip_fit["geom"], strip_fit["capture"]
+    lights = load_lights(strip_fit["dir"] / "gt/lights.json")
+    rc = RayCaster(strip_fit["mesh"])
+    nv = (strip_fit["vis"].weight() > 0).sum(axis=0)
+    names = [b.name for b in lights.bars]
+    on = set(cap.frame("pair12").bars_on(cap.bars))
+    keep = [b.name in on for b in lights.bars for _ in b.positions]
+    pts = ts.LightPoints.from_lights(lights, [n for n in names if n in on])
+    frac = ts.light_visibility(geom, pts, rc, 1).fraction()  # (P_on, N)
+    l, E = rf.PointLights.from_lights(lights, [n for n in names if n in on]).incident(geom.position)
+    lit = (frac.T > 0) & (np.einsum("tjk,tk->tj", l, geom.normal) > 0) & (E.max(axis=2) > 0)
+    unlit = ~lit.any(axis=1) & (nv >= 2)
+    assert len(keep) == len(lights.bars) * len(lights.bars[0].positions)
+    assert unlit.sum() > 100
+    m = _maps(strip_fit["dir"] / "maps", geom)["at"]
+    assert np.all(m["mask"][unlit] == 0.0)
+    assert np.all(np.isfinite(m["diffuse"][unlit]))
+    assert np.all((m["diffuse"][unlit] >= 0) & (m["diffuse"][unlit] <= 1))
+
+
+def test_nan_pixels_are_ignored(strip_master, strip_fit, tmp_path):
+    """A block of NaN pixels in one photo (cam00, pair12): the maps are finite, and the texels whose
+    cam00 sample touched the block (still seen by the other views) get about the albedo of the
+    clean fit, not the darker one a zero sample would give."""
+    cam = strip_fit["capture"].camera("cam00") if hasattr(strip_fit["capture"], "camera") else \
+        [c for c in strip_fit["capture"].cameras if c.name == "cam00"][0]
+    rel = strip_fit["capture"].frame("pair12").images["cam00"]
+    geom, vis = strip_fit["geom"], strip_fit["vis"]
+    v = [c.name for c in strip_fit["capture"].cameras].index("cam00")
+    seen = vis.weight(v) > 0
+    pix = cam.project(geom.position[seen])
+    x0, x1 = np.percentile(pix[:, 0], [30, 60]).astype(int)
+    y0, y1 = np.percentile(pix[:, 1], [30, 60]).astype(int)
+
+    def poke(work):
+        img = read_exr(work / rel)
+        img[y0:y1, x0:x1] = np.nan
+        write_exr(work / rel, img, allow_nonfinite=True)
+
+    work, res = _fit_copy(strip_master, tmp_path, edit=poke)
+    assert np.isnan(read_exr(work / rel, allow_nonfinite=True)).sum() > 0
+    hit = np.zeros(geom.n_texels, bool)
+    inside = (pix[:, 0] > x0 - 1) & (pix[:, 0] < x1) & (pix[:, 1] > y0 - 1) & (pix[:, 1] < y1)
+    hit[np.flatnonzero(seen)[inside]] = True
+    m = _maps(work / "maps", geom)["at"]
+    ref = _maps(strip_fit["dir"] / "maps", geom)["at"]
+    both = hit & (m["mask"] == 1) & (ref["mask"] == 1)
+    assert both.sum() > 50
+    d = np.abs(m["diffuse"][both] - ref["diffuse"][both]).mean(axis=1) / ref["diffuse"][both].mean(axis=1)
+    print(f"NaN block: {int(hit.sum())} texels, {int(both.sum())} solved in both; albedo change median "
+          f"{np.median(d):.3f}, p90 {np.percentile(d, 90):.3f}")
+    assert np.median(d) < 0.05
+    assert np.isfinite(res.report["fit_rel_rmse"])
+
+
+def test_extreme_hdr_photo_gives_finite_maps(strip_master, strip_fit, tmp_path):
+    """One photo (cam01, pair12) remapped so its pixels span 1e-6 .. 1e4 (log scale): finite
+    maps in range."""
+    rel = strip_fit["capture"].frame("pair12").images["cam01"]
+
+    def stretch(work):
+        img = read_exr(work / rel).astype(np.float64)
+        pos = img > 0
+        lg = np.log10(img[pos])
+        out = np.zeros_like(img)
+        out[pos] = 10.0 ** (-6.0 + 10.0 * (lg - lg.min()) / (lg.max() - lg.min()))
+        write_exr(work / rel, out.astype(np.float32))
+
+    work, res = _fit_copy(strip_master, tmp_path, edit=stretch)
+    img = read_exr(work / rel)
+    assert img[img > 0].min() <= 1.01e-6 and img.max() >= 0.99e4
+    _assert_map_ranges(work / "maps", strip_fit["geom"])
+    assert np.isfinite(res.report["fit_rel_rmse"])
+
+
+# --- 3. outputs -------------------------------------------------------------------------------
+def test_outputs_maps_and_fit_json(strip_fit):
+    folder, geom = strip_fit["dir"] / "maps", strip_fit["geom"]
+    for name in fit.MAP_FILES + ("fit.json",):
+        assert (folder / name).is_file(), name
+    m = _maps(folder, geom)
+    assert m["diffuse"].shape == (R, R, 3)
+    assert m["specular"].shape == (R, R)
+    assert m["normal"].shape == (R, R, 3) and m["normal_tangent"].shape == (R, R, 3)
+    assert m["mask"].shape == (R, R)
+    assert set(np.unique(m["mask"])) <= {0.0, 1.0}
+    assert np.all(m["mask"][geom.mask_image() == 0] == 0.0)  # mask = 1 only on baked texels
+    solved = m["at"]["mask"] == 1.0
+    assert solved.sum() > 1000
+    np.testing.assert_allclose(np.linalg.norm(m["at"]["normal"][solved], axis=1), 1.0, atol=1e-5)
+    # normal_tangent decodes to normal.exr through the bake's tangent frame
+    t = 2.0 * m["at"]["normal_tangent"] - 1.0
+    T, B, N = geom.tangent.astype(np.float64), geom.bitangent(), geom.normal
+    world = t[:, :1] * T + t[:, 1:2] * B + t[:, 2:] * N
+    err = np.abs(world[solved] - m["at"]["normal"][solved]).max()
+    assert err < 1e-3, err
+    # off the chart (neither texel nor gutter): the flat (0.5, 0.5, 1)
+    covered = geom.to_image(np.ones(geom.n_texels, np.float32), fill=0.0) > 0
+    assert (~covered).sum() > 1000
+    np.testing.assert_array_equal(m["normal_tangent"][~covered], np.tile([0.5, 0.5, 1.0], ((~covered).sum(), 1)))
+    doc = json.loads((folder / "fit.json").read_text())
+    for key in ("model", "plan", "stages", "iterations", "views", "peak_memory_bytes"):
+        assert key in doc, key
+    assert doc["model"] == "polarized"
+    assert doc["plan"] and all("decision" in p for p in doc["plan"])
+    assert doc["stages"] and all(isinstance(s["seconds"], (int, float)) and s["seconds"] >= 0 for s in doc["stages"])
+    assert doc["iterations"] and all(isinstance(it["seconds"], (int, float)) and it["seconds"] >= 0
+                                     for it in doc["iterations"])
+    assert set(doc["views"]) == {c.name for c in strip_fit["capture"].cameras}
+    assert doc["peak_memory_bytes"] > 50 << 20
+
+
+def test_cancel_keeps_the_previous_maps(strip_master, strip_fit, tmp_path):
+    work = tmp_path / "cap"
+    shutil.copytree(strip_master, work)
+    shutil.copytree(strip_fit["dir"] / "maps", work / "maps")
+    before = _digest(work / "maps")
+    calls = []
+
+    def progress(f, msg):
+        calls.append(msg)
+
+    with pytest.raises(fit.FitCancelled) as err:
+        fit.run_fit(work, work / "gt/lights.json", _fast(), work / "maps", progress=progress,
+                    cancel=lambda: len(calls) > 0)
+    assert isinstance(err.value, FaceLightError) and "\n" not in str(err.value)
+    assert calls
+    assert _digest(work / "maps") == before
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(tiny_master, tmp_path_factory):
+    work = tmp_path_factory.mktemp("fit") / "bad"
+    shutil.copytree(tiny_master, work)
+    doc = json.loads((work / "gt/lights.json").read_text())
+    doc["envmap"] = None
+    (work / "noenv.json").write_text(json.dumps(doc))
+    lights = str(work / "gt/lights.json")
+    return work, {  # name -> (run_fit kwargs, CLI args, a word the message must hold)
+        "missing lights.json": (dict(options=_fast()), [], "lights"),
+        "unknown holdout": (dict(lights_path=lights, options=_fast(holdout=["nope"])),
+                            ["--lights", lights, "--holdout", "nope"], "nope"),
+        "model full": (dict(lights_path=lights, options=_fast(model="full")), ["--lights", lights, "--model", "full"],
+                       "full"),
+        "resolution 100": (dict(lights_path=lights, options=_fast(resolution=100)),
+                           ["--lights", lights, "--resolution", "100"], "100"),
+        "baseline without envmap": (dict(lights_path=str(work / "noenv.json"), options=_fast(model="baseline")),
+                                    ["--lights", str(work / "noenv.json"), "--model", "baseline"], "env"),
+    }
+
+
+CASES = ["missing lights.json", "unknown holdout", "model full", "resolution 100", "baseline without envmap"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_bad_input_gives_one_clear_line(bad_inputs, case):
+    work, cases = bad_inputs
+    kw, _, word = cases[case]
+    with pytest.raises(FaceLightError) as err:
+        fit.run_fit(work, out_dir=work / "maps", **kw)
+    msg = str(err.value)
+    assert "\n" not in msg and word in msg, msg
+    assert not (work / "maps").exists()
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_cli_bad_input_exits_1_with_one_line(bad_inputs, case):
+    work, cases = bad_inputs
+    _, args, word = cases[case]
+    proc = subprocess.run([sys.executable, "-m", "facelight_addon", "fit", str(work), "--resolution", "256",
+                           "--no-sss", "--out", str(work / "maps")] + args,
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("facelight: error:")]
+    assert len(lines) == 1 and word in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == lines[0]
+    assert not (work / "maps").exists()
