@@ -404,7 +404,8 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
                 "sigma_over_rho_mrad": 1e3 * sigma / rho if rho > 0 else None,
                 "geometry": g, "per_bar": per_bar,
                 "sphere_mm": 1e3 * float(np.linalg.norm(fit.sphere_center - gt_center)),
-                "condition": float(fit.condition), "success": bool(fit.success), "message": fit.message,
+                "condition": float(fit.condition), "success": bool(fit.success),
+                "converged": bool(getattr(fit, "converged", True)), "message": fit.message,
                 "outliers": len(fit.outliers), "outlier_list": [list(o) for o in fit.outliers],
                 "fit": {"sphere_center": fit.sphere_center.tolist(), "stages": list(fit.stages),
                         "rectangles": {n: {"center": r.center.tolist(), "rotation": r.rotation.tolist()}
