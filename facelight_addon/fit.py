@@ -56,7 +56,7 @@ class FitOptions:
     coarse_to_fine: bool = True
     iterations: int = 8  # LM iterations per outer iteration at the coarsest level
     fine_iterations: int = 4  # ... at each finer level
-    outer_iterations: int = 3  # specular re-expansions at the coarsest level
+    outer_iterations: int = 4  # specular re-expansions at the coarsest level
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
     normal_prior: float = 0.03  # pull towards the starting normal (mesh, or the coarser level)
@@ -553,20 +553,22 @@ def _accumulate_errors(terms, state, valid, sums):
 
 
 def _merge_history(tile_histories):
-    """Per iteration of a level: the cost summed over tiles and the wall-clock time."""
-    if not tile_histories:
-        return []
-    n = max(len(h) for h in tile_histories)
+    """Per (outer iteration, LM iteration) of a level: the cost summed over tiles, the mean share
+    of accepted steps and the solver seconds summed over tiles."""
+    keys, acc = [], {}
+    for h in tile_histories:
+        for e in h:
+            k = (e["level"], e["iteration"])
+            if k not in acc:
+                keys.append(k)
+                acc[k] = {"level": e["level"], "iteration": e["iteration"], "cost": 0.0, "accepted": [], "seconds": 0.0}
+            acc[k]["cost"] += e["cost"]
+            acc[k]["accepted"].append(e["accepted"])
+            acc[k]["seconds"] += e["seconds"]
     out = []
-    offset = 0.0
-    ends = [0.0] * len(tile_histories)
-    for i in range(n):
-        cost = sum(h[min(i, len(h) - 1)]["cost"] for h in tile_histories)
-        acc = np.mean([h[min(i, len(h) - 1)]["accepted"] for h in tile_histories])
-        secs = sum(h[min(i, len(h) - 1)]["seconds"] for h in tile_histories)
-        out.append({"level": tile_histories[0][0]["level"], "iteration": i, "cost": cost, "accepted": float(acc),
-                    "seconds": round(secs, 4)})
-    del offset, ends
+    for k in keys:
+        e = acc[k]
+        out.append({**e, "accepted": float(np.mean(e["accepted"])), "seconds": round(e["seconds"], 4)})
     return out
 
 

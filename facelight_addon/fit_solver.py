@@ -53,6 +53,7 @@ class SolverOptions:
     albedo_max: float = 1.0
     specular_max: float = 4.0
     max_normal_step: float = 0.35  # radians per iteration
+    max_outer_step: float = 0.08  # trust radius about the expansion normal (the specular is linear about it)
     damping: float = 1e-3  # initial Marquardt factor
     tolerance: float = 1e-5  # relative cost decrease that ends the iterations
 
@@ -86,21 +87,21 @@ def coordinates_of(terms: Terms, normal):
 def evaluate(terms: Terms, ab, derivatives: bool = True):
     """Diffuse shading D (O, F, 3), specular S (O, F, 3) at coordinates `ab` (T, 2); with
     derivatives also dD, dS (O, F, 3, 2) along (a, b)."""
+    O, F = terms.n_obs, terms.n_frames
     n, d1, d2 = normal_of(terms, ab)
     ti = terms.obs_texel
-    Dlin = np.einsum("ofck,ok->ofc", terms.M, n[ti])
-    pos = Dlin > 0
-    D = np.where(pos, Dlin, 0.0)
-    abo = ab[ti][:, None, None, :]
-    Slin = terms.S0 + (terms.SG * abo).sum(axis=-1)
+    basis = np.stack([n[ti], d1[ti], d2[ti]], axis=2) if derivatives else n[ti][:, :, None]
+    Q = np.matmul(terms.M.reshape(O, F * 3, 3), basis)  # (O, F3, 1 or 3)
+    pos = Q[..., 0] > 0
+    D = np.where(pos, Q[..., 0], 0.0).reshape(O, F, 3)
+    SG = terms.SG.reshape(O, F * 3, 2)
+    Slin = terms.S0.reshape(O, F * 3) + np.matmul(SG, ab[ti][:, :, None])[..., 0]
     spos = Slin > 0
-    S = np.where(spos, Slin, 0.0)
+    S = np.where(spos, Slin, 0.0).reshape(O, F, 3)
     if not derivatives:
         return D, S, None, None
-    dD = np.empty(D.shape + (2,))
-    for k, dk in enumerate((d1, d2)):
-        dD[..., k] = np.where(pos, np.einsum("ofck,ok->ofc", terms.M, dk[ti]), 0.0)
-    dS = np.where(spos[..., None], terms.SG, 0.0)
+    dD = np.where(pos[..., None], Q[..., 1:], 0.0).reshape(O, F, 3, 2)
+    dS = np.where(spos[..., None], SG, 0.0).reshape(O, F, 3, 2)
     return D, S, dD, dS
 
 
@@ -109,35 +110,28 @@ def _reduce(terms: Terms, per_obs):
     return np.add.reduceat(per_obs, terms.texel_start[:-1], axis=0)
 
 
+_CHANNEL = np.eye(3)
+
+
 def _data_system(terms: Terms, state: SolverState, D, S, dD, dS):
     """Per texel: cost (T,), H (T, 6, 6), g (T, 6) of the weighted data term (cost = sum w r^2,
-    g = J^T W r, H = J^T W J)."""
+    g = J^T W r, H = J^T W J), with J the (F x 3) x 6 Jacobian of each observation stacked."""
+    O, F = terms.n_obs, terms.n_frames
     rho = state.albedo[terms.obs_texel][:, None, :]  # (O, 1, 3)
     rs = state.rho_s[terms.obs_texel][:, None, None]
-    w = terms.w[..., None].astype(np.float64)  # (O, F, 1)
-    r = rho * D + rs * S - terms.y
-    cost = _reduce(terms, (w * r * r).sum(axis=(1, 2)))
+    r = (rho * D + rs * S - terms.y).reshape(O, F * 3)
+    w = np.repeat(terms.w.astype(np.float64), 3, axis=1)  # (O, F3)
+    cost = _reduce(terms, (w * r * r).sum(axis=1))
     if dD is None:
         return cost, None, None
-    G = rho[..., None] * dD + rs[..., None] * dS  # (O, F, 3, 2)
-    wD, wS = w * D, w * S
-    O = terms.n_obs
-    H = np.zeros((O, 6, 6))
-    g = np.zeros((O, 6))
-    for c in range(3):
-        H[:, c, c] = (wD[..., c] * D[..., c]).sum(axis=1)
-        H[:, c, 3] = H[:, 3, c] = (wD[..., c] * S[..., c]).sum(axis=1)
-        for k in range(2):
-            H[:, c, 4 + k] = H[:, 4 + k, c] = (wD[..., c] * G[..., c, k]).sum(axis=1)
-        g[:, c] = (wD[..., c] * r[..., c]).sum(axis=1)
-    H[:, 3, 3] = (wS * S).sum(axis=(1, 2))
-    g[:, 3] = (wS * r).sum(axis=(1, 2))
-    wG = w[..., None] * G
-    for k in range(2):
-        H[:, 3, 4 + k] = H[:, 4 + k, 3] = (wS * G[..., k]).sum(axis=(1, 2))
-        g[:, 4 + k] = (wG[..., k] * r).sum(axis=(1, 2))
-        for m in range(k, 2):
-            H[:, 4 + k, 4 + m] = H[:, 4 + m, 4 + k] = (wG[..., k] * G[..., m]).sum(axis=(1, 2))
+    J = np.empty((O, F, 3, 6))
+    J[..., :3] = D[..., None] * _CHANNEL
+    J[..., 3] = S
+    J[..., 4:] = rho[..., None] * dD + rs[..., None] * dS
+    J = J.reshape(O, F * 3, 6)
+    WJ = J * w[..., None]
+    H = np.matmul(WJ.transpose(0, 2, 1), J)
+    g = np.matmul(WJ.transpose(0, 2, 1), r[..., None])[..., 0]
     return cost, _reduce(terms, H), _reduce(terms, g)
 
 
@@ -220,12 +214,18 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
             A[:, idx[:4], idx[:4]] += vH
             b[:, :4] += vg
         diag = np.einsum("tii->ti", A).copy()
-        A[:, idx, idx] += mu[:, None] * np.maximum(diag, 1e-12 * (diag.max(axis=1, keepdims=True) + 1e-30)) + 1e-300
+        # Marquardt scaling with a floor at 1e-6 of the texel's mean diagonal: a direction the data
+        # do not see (rho_s when eta -> 1) is damped, not thrown to its bound
+        floor = 1e-6 * (diag.mean(axis=1, keepdims=True) + 1e-30)
+        A[:, idx, idx] += mu[:, None] * np.maximum(diag, floor) + floor
         step = -np.linalg.solve(A, b[..., None])[..., 0]
         dab = step[:, 4:]
         norm = np.linalg.norm(dab, axis=1)
         dab *= np.minimum(1.0, opts.max_normal_step / np.maximum(norm, 1e-300))[:, None]
-        trial = SolverState(state.ab + dab, np.clip(state.albedo + step[:, :3], 0.0, opts.albedo_max),
+        ab_new = state.ab + dab
+        rad = np.linalg.norm(ab_new, axis=1)
+        ab_new *= np.minimum(1.0, opts.max_outer_step / np.maximum(rad, 1e-300))[:, None]
+        trial = SolverState(ab_new, np.clip(state.albedo + step[:, :3], 0.0, opts.albedo_max),
                             np.clip(state.rho_s + step[:, 3], 0.0, opts.specular_max), state.history)
         D, S, dD, dS = evaluate(terms, trial.ab)
         c_new, H_new, g_new = _data_system(terms, trial, D, S, dD, dS)
@@ -296,13 +296,17 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
 
         i, j = _laplacian_pairs(neighbours)
         diag = np.einsum("tii->ti", A)
+        # a ridge towards the current values at 1e-6 of each variable's median data weight keeps
+        # the system regular where a texel has no data for a variable
+        med = np.array([np.median(diag[:, p][diag[:, p] > 0]) if np.any(diag[:, p] > 0) else 1.0 for p in range(4)])
+        ridge = np.maximum(ridge, 1e-6 * med[None, :])
         rows, cols, vals = [], [], []
         base = np.arange(T) * 4
         for p in range(4):
             for q in range(4):
                 rows.append(base + p)
                 cols.append(base + q)
-                vals.append(A[:, p, q] + (ridge[:, 0] if p == q else 0.0))
+                vals.append(A[:, p, q] + (ridge[:, p] if p == q else 0.0))
         for p in range(4):
             if lam[p] <= 0:
                 continue
@@ -315,7 +319,10 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
                               shape=(4 * T, 4 * T))
         rhs = (b + ridge * x0).ravel()
         x = np.clip(spsolve(K, rhs).reshape(T, 4), lo, hi)
-        x = np.where(np.isfinite(x), x, x0)
+        bad = ~np.all(np.isfinite(x), axis=1)
+        if np.any(bad):  # per texel fallback: its own 4 x 4 system
+            Ab = A[bad] + np.eye(4)[None] * ridge[bad][:, None]
+            x[bad] = np.clip(np.linalg.solve(Ab, (b[bad] + ridge[bad] * x0[bad])[..., None])[..., 0], lo, hi)
     else:
         fixed = np.zeros((T, 4), bool)
         x = x0.copy()

@@ -312,18 +312,20 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
             cancel()
         oi = slice(s, s + step)
         ti = terms.obs_texel[oi]
-        l = terms.light_l[ti].astype(np.float64)
+        # float32: the specular values need 1e-6, not 1e-15, and this loop is the fit's hot spot
+        l = terms.light_l[ti]
         E = terms.light_E[ti]
-        v = terms.to_view[oi]
-        h = _unit(l + v[:, None, :])
-        nn = n[ti]
+        v = terms.to_view[oi].astype(np.float32)
+        h = l + v[:, None, :]
+        h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), np.float32(1e-30))
+        nn = n[ti].astype(np.float32)
         ci = np.einsum("ojk,ok->oj", l, nn)
         co = np.broadcast_to(np.einsum("ok,ok->o", v, nn)[:, None], ci.shape)
         ch = np.einsum("ojk,ok->oj", h, nn)
         Pv, dPh, dPi, dPo = lobe.projected(ch, ci, co)
         gE = (terms.spec_gain[oi][:, grp])[..., None] * E  # (o, J, 3)
         parts = [Pv[..., None] * gE]
-        for tk in (t1[ti], t2[ti]):
+        for tk in (t1[ti].astype(np.float32), t2[ti].astype(np.float32)):
             dP = (dPi * np.einsum("ojk,ok->oj", l, tk) + dPh * np.einsum("ojk,ok->oj", h, tk)
                   + (dPo[:, :1] * np.einsum("ok,ok->o", v, tk)[:, None]))
             parts.append(dP[..., None] * gE)

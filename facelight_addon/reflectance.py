@@ -94,7 +94,7 @@ class Lobe:
         li, dli = self.smith_lambda(ci)
         lo, dlo = self.smith_lambda(co)
         Q = ci * co + co * li + ci * lo
-        invQ = np.where(ok, 1.0 / np.maximum(Q, _TINY), 0.0)
+        invQ = np.where(ok, 1.0 / np.maximum(Q, np.finfo(np.result_type(Q, np.float32)).tiny), 0.0)
         P = 0.25 * D * ci * invQ
         dP_dh = 0.25 * dD * ci * invQ
         dP_di = 0.25 * D * invQ - P * (co + co * dli + lo) * invQ

@@ -281,13 +281,6 @@ def test_solver_recovers_exact_maps_from_the_mesh_normal(head):
     assert np.sqrt(np.mean(_angle_deg(n1, gt["normal"][tex]) ** 2)) > 0.2  # without re-expansion: not exact
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "fit.py's outer loop is not a descent method on the exact model: within one outer iteration "
-    "solve_texels moves the normal by up to iterations x max_normal_step = 8 x 0.35 rad on a specular "
-    "that is only linear about the expansion normal, nothing checks the exact cost after a "
-    "re-expansion, so it can rise between outer iterations and texels settle 7-14 deg off on exact "
-    "data (tiny capture, rows 158-168, cols 104-111); with max_normal_step 0.03 the same texels "
-    "converge to 1e-5 deg"))
 def test_outer_loop_converges_on_every_well_lit_texel(head):
     h = head
     g = h["geom"]
@@ -413,7 +406,7 @@ def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_captur
     """End to end (photos -> projection -> bilinear samples -> weights -> solver -> maps): on
     photos that sample to the exact model, with the regularizers off and FitOptions' iteration
     counts, the median determined texel comes back to 1e-4 deg and 99 % of them to 0.05 deg and
-    1e-4 albedo (the rest of the tail: 3 outer iterations, and the texels of the xfail below), and
+    1e-4 albedo, and
     every determined texel is flagged solved."""
     ex = exact_capture
     assert ex["photo_error"] < 1e-6  # the photos do sample to the model
@@ -432,10 +425,6 @@ def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_captur
     assert ex["result"].report["fit_rel_rmse"] < 0.01
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a few texels (6 of ~2,500 here) end 7-20 deg off on exact photos, because the outer "
-    "re-expansion loop can raise the exact cost (see test_outer_loop_converges_on_every_well_lit_texel): "
-    "normal RMS 0.5 deg and albedo RMSE 2.7e-3 over the determined texels instead of <= 0.2 deg and 1e-3"))
 def test_run_fit_on_forward_model_photos_meets_the_exactness_bounds(exact_capture):
     err, alb, _, _ = _exact_errors(exact_capture)
     assert np.sqrt(np.mean(alb ** 2)) <= 1e-3
@@ -538,11 +527,6 @@ def test_brewster_geometry_and_eta_to_one_stay_finite(ior):
         np.testing.assert_allclose(state.rho_s, gt["rho_s"], rtol=0.05)  # the other frames determine it
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "solve_texels throws an undetermined rho_s to its bounds: with eta -> 1 the specular column of the "
-    "Jacobian is ~1e-9 of the diffuse ones, the Marquardt damping is mu * max(diag, 1e-12 * max(diag)) so "
-    "that direction is undamped Newton on rounding-level residuals, and the first iteration already "
-    "clips rho_s to 0 or 4 (12 of 12 texels); expected: it stays at its start (0.5)"))
 def test_undetermined_specular_stays_at_its_start():
     tb = np.degrees(np.arctan(1.4))
     l0 = np.array(_dir(tb, 0))
@@ -601,11 +585,6 @@ def test_fit_with_grazing_views_up_to_89_degrees_is_finite(grazing_fit, strip_fi
     assert np.isfinite(res.report["fit_rel_rmse"])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "solve_albedo's smoothness path (albedo_smoothness / specular_smoothness > 0) hands the whole tile's "
-    "sparse system to spsolve; with grazing observations it is exactly singular (MatrixRankWarning), "
-    "spsolve returns NaN for every unknown and `np.where(np.isfinite(x), x, x0)` silently keeps the LM "
-    "values for every texel of the tile: the final linear solve and the smoothing are skipped"))
 def test_grazing_fit_final_albedo_solve_is_not_singular(grazing_fit):
     _, _, messages = grazing_fit
     assert not [m for m in messages if "singular" in m.lower()], messages
