@@ -16,8 +16,11 @@ What runs (exactly; `plan` in the record says the same for a given run):
   fresnel_cells 10 instead of the default 5, run through `python -m facelight_addon.bench_fit
   fit-options` since the fit CLI has no switch for it), reporting the time saved and how much the
   maps change.
-- Runs already finished in RUNS (same command line, exit 0, a fit.json) are reused, not re-run;
-  each row records the commit and the fit sources' blob hashes it ran with.
+- Runs already finished in RUNS (same command line and fit sources, exit 0, a fit.json) are
+  reused, not re-run; each row records the commit and the fit sources' blob hashes it ran with.
+  Environment: FACELIGHT_BENCH_COMMIT=<commit> runs the fits from a `git archive` of that commit
+  (not the working tree, which may be mid-edit); FACELIGHT_BENCH_FRESH=1 re-runs everything;
+  FACELIGHT_BENCH_NO_RUN=1 only scores the finished runs (the others are listed as not run).
 
 Errors over the observed skin texels (fit mask.exr > 0.5 and ground-truth mask coverage >= 0.5),
 the ground-truth maps area-averaged down to the fit resolution (block means weighted by the
@@ -275,8 +278,9 @@ class BenchFitRecord:
         L = [f"Capture `{self.capture}`, lights `{self.lights}`, subsurface scattering off (`--no-sss`: the "
              f"synthetic capture is rendered without it); bench total {self.time_s:.0f} s.", ""]
         L += ["| model | R | albedo RMSE | albedo bias R,G,B | specular rel. err | specular bias | normal mean ° "
-              "| normal median ° | re-render fit % | held-out % | held-out lower views % | held-out upper views % "
-              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 16]
+              "| normal median ° | re-render fit % | held-out % | held-out photo noise % | held-out lower views % "
+              "| held-out upper views % "
+              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 17]
         for r in self.rows:
             e, rr = r.get("errors", {}), r.get("rerender", {})
             bias = e.get("albedo_bias_rgb")
@@ -285,6 +289,7 @@ class BenchFitRecord:
                      f"| {_f(_pct(e.get('specular_rel_error')), '{:.1f} %')} | {_f(_pct(e.get('specular_bias')), '{:+.1f} %')} "
                      f"| {_f(e.get('normal_mean_deg'), '{:.2f}')} | {_f(e.get('normal_median_deg'), '{:.2f}')} "
                      f"| {_f(_pct(rr.get('fit')), '{:.2f}')} | {_f(_pct(rr.get('holdout')), '{:.2f}')} "
+                     f"| {_f(_pct(rr.get('holdout_photo_noise')), '{:.1f}')} "
                      f"| {_f(_pct(rr.get('holdout_lower')), '{:.2f}')} | {_f(_pct(rr.get('holdout_upper')), '{:.2f}')} "
                      f"| {_f(r.get('total_seconds'), '{:.1f}')} | {_f(_gib(r.get('peak_memory_bytes')), '{:.2f}')} "
                      f"| {(r.get('commit') or '?')[:7]}{'*' if r.get('sources_differ') else ''} "
@@ -310,6 +315,10 @@ class BenchFitRecord:
             L += ["", "Time exponent (log time ratio / log texel ratio, smallest to largest resolution): "
                   + ", ".join(f"{m} {_f(v.get('exponent'), '{:.2f}')} ({v.get('from')}→{v.get('to')})"
                               for m, v in self.exponents.items()) + "."]
+        if any(r.get("rerender", {}).get("holdout_photo_noise") for r in self.rows):
+            L += ["", "Held-out photo noise: the RMS over the held-out frames of the relative noise the fit "
+                  "measured in their photos (fit.json plan, 'frames weighted by their photos' noise'): a re-render "
+                  "error against these photos cannot go far below it."]
         if self.views:
             L += ["", f"Views: lower (camera centre z below the largest gap) {', '.join(self.views.get('lower', [])) or 'none'}; "
                   f"upper {', '.join(self.views.get('upper', []))}. Lower/upper errors: mean over the group of the "
@@ -417,6 +426,8 @@ def run_one(key, argv, run_dir: Path, progress, reuse=True, code=None) -> dict:
             info["reused"] = True
             progress(f"{key}: reusing the finished run in {run_dir} (commit {str(info.get('commit'))[:7]})")
             return info
+    if os.environ.get("FACELIGHT_BENCH_NO_RUN", "") not in ("", "0"):
+        return {"argv": argv, "error": "not run (FACELIGHT_BENCH_NO_RUN: score finished runs only)"}
     run_dir.mkdir(parents=True, exist_ok=True)
     info = {"argv": argv, "commit": code[1] if code else _git_commit(), "sources": sources,
             "code": str(code[0]) if code else None}
@@ -482,6 +493,13 @@ def _row(key, model, R, info, gt, upper, lower):
                        "holdout_upper": group(upper, "holdout_rel_rmse"),
                        "per_view": {n: {k: v.get(k) for k in ("fit_rel_rmse", "holdout_rel_rmse")}
                                     for n, v in views.items()}}
+    # the photos' own noise (fit.json's plan, when the fit measured it): the floor of a re-render error
+    noise = next((d.get("relative_noise") for d in rep.get("plan", []) if isinstance(d.get("relative_noise"), dict)), None)
+    if noise:
+        frames = rep.get("frames", {})
+        held = [noise[n] for n, f in frames.items() if not f.get("fit") and n in noise]
+        row["rerender"]["holdout_photo_noise"] = float(np.sqrt(np.mean(np.square(held)))) if held else None
+        row["rerender"]["photo_noise"] = dict(noise)
     row["errors"] = map_errors(read_maps(Path(info["argv"][-1])), gt)
     return row
 
