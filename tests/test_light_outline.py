@@ -71,7 +71,10 @@ def test_outline_stage_beats_corners(small_rig):
     second = refine_with_outlines(first, cams, images, RADIUS, circles)
     c1, n1 = _errors(first, rects, names)
     c2, n2 = _errors(second, rects, names)
+    print(f"\noutline stage on the small rig: corners {c1:.2f} -> {c2:.2f} mm, normal {n1:.2f} -> {n2:.2f}°; "
+          f"{second.message}")
     assert second.stages == ["corners", "outlines"]
+    assert second.converged and second.success, second.message  # the joint solve ends it (block sweeps alone hit their cap)
     assert np.isfinite(second.condition) and second.condition < 1e6
     assert c2 < 0.5 * c1, (c1, c2)
     assert c2 < 4.0 and n2 < 2.0, (c2, n2)
