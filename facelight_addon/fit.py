@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import resource
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,8 +54,8 @@ class FitOptions:
     min_views: int = 2
     tile_texels: int = 1 << 15
     coarse_to_fine: bool = True
-    iterations: int = 8  # LM iterations per outer iteration at the coarsest level
-    fine_iterations: int = 4  # ... at each finer level
+    iterations: int = 5  # LM iterations per outer iteration at the coarsest level
+    fine_iterations: int = 3  # ... at each finer level
     outer_iterations: int = 4  # specular re-expansions at the coarsest level
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
@@ -487,24 +487,27 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             nb = _neighbours(geom, tex)
             prior = normal0[tex].copy()
             outer = opts.outer_iterations if li == 0 else opts.fine_outer_iterations
+            fi = np.flatnonzero(fit_mask)
+            tf = _fit_view(terms, fi)  # the solver sees the fit frames only (held-out ones are only scored)
             for oi_ in range(outer):
                 if oi_:
                     ts_ = time.perf_counter()
                     n_now = fs.normal_of(terms, state.ab)[0]
                     ft.expand_specular(terms, ls, n_now, hint, model.lobe, cancel=check_cancel)
                     state.ab = np.zeros((len(tex), 2))
+                    tf = _fit_view(terms, fi)
                     if opts.robust > 0:
-                        terms.w[...] = _robust_weights(terms, state, base_w, noise_abs, opts.robust)
+                        tf.w = _robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
                     stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
                 smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if opts.smoothness > 0 else None
                 vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
                     if opts.value_smoothness > 0 else None
                 prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
                         say(a + b * (o + f) / no, f"level {R}: {m}"))
-                fs.solve_texels(terms, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
+                fs.solve_texels(tf, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
                                 cancel=check_cancel,
                                 progress=prog, label=f"{R}/{oi_}")
-            fs.solve_albedo(terms, state, sopt, neighbours=nb)
+            fs.solve_albedo(tf, state, sopt, neighbours=nb)
             stats["seconds"]["solve"] += time.perf_counter() - t
             level_iters.append(state.history)
             normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
@@ -534,6 +537,14 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
     t = time.perf_counter()
     maps = _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t)
     return FitResult(out_dir, report, maps)
+
+
+def _fit_view(terms, frames):
+    """The terms restricted to the given frame indices (the same object when that is all)."""
+    if len(frames) == terms.n_frames:
+        return terms
+    return replace(terms, M=terms.M[:, frames], y=terms.y[:, frames], w=np.ascontiguousarray(terms.w[:, frames]),
+                   S0=terms.S0[:, frames], SG=terms.SG[:, frames])
 
 
 def _reduce_any(terms, per_obs_bool):
