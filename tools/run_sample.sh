@@ -2,8 +2,10 @@
 # The main job on the embedded sample capture, as far as the pipeline exists:
 # make the capture if it is not there yet (deterministic), validate it, reconstruct the LED bars
 # as near-field lights from its mirror-sphere photos (lights.json, with reprojection previews),
-# then import it into Blender (bpy module) and render a camera in Cycles under those lights
-# beside its photo.
+# fit the appearance maps under those lights (maps/, fit.json; 256^2 so that the job stays
+# within a quarter of an hour on 2 cores; the synthetic photos have no subsurface scattering),
+# then import it into Blender (bpy module) and render a camera in Cycles with the fitted maps
+# under those lights beside its photo.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -14,4 +16,6 @@ if [[ ! -f $capture/capture.json ]]; then
 fi
 "$py" -m facelight_addon validate "$capture"
 "$py" -m facelight_addon calibrate "$capture" --preview
-"$py" -m facelight_addon compare "$capture" --lights "$capture/lights.json"
+"$py" -m facelight_addon fit "$capture" --lights "$capture/lights.json" --model polarized --resolution 256 --no-sss \
+  --holdout pair03,pair07,pair11,pair15
+"$py" -m facelight_addon compare "$capture" --lights "$capture/lights.json" --maps "$capture/maps"
