@@ -68,6 +68,7 @@ class FitOptions:
     robust: float = 3.0  # Cauchy scale in noise sigmas (0: plain least squares)
     max_view_angle_deg: float = ts.MAX_VIEW_ANGLE_DEG
     image_cache_bytes: int = 2 << 30
+    distant_tolerance: float = 0.01  # the plan's test of the distant model (relative irradiance)
     uv_window: tuple | None = None  # (u0, v0, u1, v1): fit only the texels inside (quick looks, tests)
 
     def check(self) -> None:
@@ -255,7 +256,28 @@ def _frame_bars(capture):
     return bars_of
 
 
-def _plan_lights(capture, lights, opts, frames, plan):
+def _plan_distance(lights, mesh, opts, plan, samples: int = 2000):
+    """Would the distant model do? The per-bar irradiance error of the ideal env map of these
+    lights (seen from the sphere centre) over the face's vertices, against `distant_tolerance`."""
+    from .envmap import distant_model_errors
+
+    rng = np.random.default_rng(0)
+    V = np.asarray(mesh.vertices, dtype=np.float64)
+    Nv = mesh.vertex_normals()
+    pick = rng.choice(len(V), min(samples, len(V)), replace=False)
+    err = distant_model_errors(V[pick], Nv[pick], lights)["total"].get("bar_irradiance_error_percent_rms")
+    if err is None:
+        return
+    near = err > 100 * opts.distant_tolerance
+    plan.append({"decision": "near-field lights kept" if near else "distant model within tolerance",
+                 "reason": f"the distant model's per-bar irradiance error over the face is {err:.2f} % rms "
+                           f"({'>' if near else '<='} {100 * opts.distant_tolerance:.1f} %)",
+                 "distant_irradiance_error_percent_rms": round(float(err), 3),
+                 "note": None if near else "the point lights are evaluated all the same (the distant model "
+                                           "saves nothing in this implementation: both are per texel x light)"})
+
+
+def _plan_lights(capture, lights, opts, frames, plan, mesh):
     """The LightSet and reflectance Model of the chosen variant, with their plan decisions."""
     kind, mode = MODELS[opts.model]
     polarized_views = [c.name for c in capture.cameras if c.polarizer_angle_deg is not None]
@@ -282,6 +304,7 @@ def _plan_lights(capture, lights, opts, frames, plan):
         if missing:
             raise FaceLightError(f"lights.json has no bar {missing[0]} of the capture")
         ls = ft.light_set_from_bars(lights, frames, bars_of, axes if mode == "mueller" else None)
+        _plan_distance(lights, mesh, opts, plan)
         plan.append({"decision": "near-field point lights",
                      "reason": f"{len(lights.bars)} bars x {ls.n_lights // max(len(lights.bars), 1)} points",
                      "fresnel_per_bar": True,
@@ -357,7 +380,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
     mesh = load_obj(capture.path(capture.mesh))
     rc = RayCaster(mesh)
     plan = []
-    ls, model = _plan_lights(capture, lights, opts, frame_names, plan)
+    ls, model = _plan_lights(capture, lights, opts, frame_names, plan, mesh)
     plan.append({"decision": "frames", "reason": f"fit {len(fit_names)}, held out {len(frame_names) - len(fit_names)}",
                  "fit": fit_names, "holdout": [n for n in frame_names if n not in fit_names]})
     if opts.sss:
