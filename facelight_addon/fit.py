@@ -277,7 +277,7 @@ def _plan_distance(lights, mesh, opts, plan, samples: int = 2000):
                                            "saves nothing in this implementation: both are per texel x light)"})
 
 
-def _plan_lights(capture, lights, opts, frames, plan, mesh):
+def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
     """The LightSet and reflectance Model of the chosen variant, with their plan decisions."""
     kind, mode = MODELS[opts.model]
     polarized_views = [c.name for c in capture.cameras if c.polarizer_angle_deg is not None]
@@ -304,7 +304,8 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh):
         if missing:
             raise FaceLightError(f"lights.json has no bar {missing[0]} of the capture")
         ls = ft.light_set_from_bars(lights, frames, bars_of, axes if mode == "mueller" else None)
-        _plan_distance(lights, mesh, opts, plan)
+        if mesh is not None:
+            _plan_distance(lights, mesh, opts, plan)
         plan.append({"decision": "near-field point lights",
                      "reason": f"{len(lights.bars)} bars x {ls.n_lights // max(len(lights.bars), 1)} points",
                      "fresnel_per_bar": True,
