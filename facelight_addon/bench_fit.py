@@ -603,6 +603,7 @@ def plot(rows, path: Path, title: str) -> Path | None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     marks = {"baseline": ("o", "tab:gray"), "positional": ("s", "tab:blue"), "polarized": ("^", "tab:red")}
@@ -617,11 +618,18 @@ def plot(rows, path: Path, title: str) -> Path | None:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=mk, color=col, label=model)
             for x, y, R in pts:
                 ax.annotate(f"{R}²", (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+    noise = [r["rerender"].get("holdout_photo_noise") for r in rows if r["rerender"].get("holdout_photo_noise")]
+    if noise:
+        axes[0].axhline(100 * float(np.mean(noise)), color="k", ls="--", lw=0.8,
+                        label="held-out photos' own noise")
     axes[0].set_ylabel("held-out re-render rel. RMSE (%)")
+    ts = [r["total_seconds"] for r in rows if r.get("total_seconds")]
     axes[1].set_ylabel("diffuse albedo RMSE")
     for ax in axes:
         ax.set_xlabel("fit run time (s)")
-        ax.set_xscale("log")
+        if ts and max(ts) > 8 * min(ts):  # log time axis only when the times span a decade
+            ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
