@@ -59,6 +59,8 @@ PLAN_CHECKS = {
     "fresnel10": ("Fresnel terms on a coarse lattice", {"fresnel_cells": 10},
                   "fresnel_cells 10 (11^3 lattice nodes) vs 5 (6^3)"),
 }
+#: the fit.json stage each decision's own work is timed in
+PLAN_CHECK_STAGE = {"shadow0": "shadows", "fresnel10": "fresnel_grid"}
 
 
 def default_capture_path() -> Path:
@@ -331,18 +333,21 @@ class BenchFitRecord:
                          + f" — {d['switch']}")
         if self.plan_checks:
             L += ["", "Plan check (one extra run per switchable decision, against the reference run):", "",
-                  "| decision switched | run | time s | reference s | saving s | saving % | albedo Δ rel RMS "
-                  "| specular Δ rel | normal Δ mean ° (max) | normal Δ rel RMS | < 1 % | commit |",
-                  "|" + "---|" * 12]
+                  "| decision switched | run | time s | reference s | saving s | saving % | its stage: reference → run s "
+                  "| albedo Δ rel RMS | specular Δ rel | normal Δ mean ° (max) | normal Δ rel RMS | < 1 % | commit |",
+                  "|" + "---|" * 13]
             for c in self.plan_checks:
                 ch = c.get("change", {})
                 L.append(f"| {c['label']} | {c['key']} | {_f(c.get('seconds'), '{:.1f}')} | {_f(c.get('reference_seconds'), '{:.1f}')} "
                          f"| {_f(c.get('saving_s'), '{:.1f}')} | {_f(c.get('saving_pct'), '{:.1f}')} "
+                         f"| {c.get('stage', '?')}: {_f(c.get('reference_stage_s'), '{:.2f}')} → {_f(c.get('stage_s'), '{:.2f}')} "
                          f"| {_f(_pct(ch.get('albedo_rel_rms')), '{:.3f} %')} | {_f(_pct(ch.get('specular_rel_mean_abs')), '{:.3f} %')} "
                          f"| {_f(ch.get('normal_mean_deg'), '{:.3f}')} ({_f(ch.get('normal_max_deg'), '{:.2f}')}) "
                          f"| {_f(_pct(ch.get('normal_rel_rms')), '{:.3f} %')} | {c.get('below_1pct', '–')} "
                          f"| {(c.get('commit') or '?')[:7]}{'' if c.get('same_sources_as_reference') else ' (fit sources differ from the reference run!)'} |")
-            L += ["", "Δ: the switched run's maps against the reference's over the texels both solved "
+            L += ["", "The total times of two runs differ also by the load of the shared machine; the decision's "
+                  "own stage (fit.json stages) is the direct measure of its cost.",
+                  "", "Δ: the switched run's maps against the reference's over the texels both solved "
                   "(< 1 %: albedo, specular and normal Δ all below 1 %; normal Δ rel RMS = RMS |n − n_ref|)."]
             L += [f"- {c['key']}: {c['note']}; {c['change'].get('mask_changed_texels', 0)} texels changed their "
                   "solved/unsolved state." for c in self.plan_checks]
@@ -786,6 +791,9 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                     "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
                     "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
                     "same_sources_as_reference": info.get("sources") == infos[ref_key].get("sources"),
+                    "stage": PLAN_CHECK_STAGE.get(k),
+                    "stage_s": stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0),
+                    "reference_stage_s": stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0),
                     "stage_seconds": stage_seconds(info["report"]),
                     "reference_stage_seconds": stage_seconds(ref_rep),
                     "note": ("saving = time of the reference (1 shadow sample) minus time without shadow rays: what "
