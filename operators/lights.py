@@ -4,8 +4,9 @@ saving and loading the capture's annotations file, and reconstructing the LED ba
 Thin: each operator converts between the scene state and the core's documents and calls one
 core function (`corner_detect.detect_corners`, `calibrate.run_calibrate`) or one blender_render
 function (`lights_scene.build_lights`). The reconstruction runs in a worker thread that never
-touches bpy; a modal timer drains its queue on the main thread (progress in the status bar and
-the panel, Esc cancels and keeps the earlier lights). In background mode it runs in execute().
+touches bpy (`worker.JobOperator`): a modal timer drains its queue on the main thread (progress in
+the status bar and the panel, Esc cancels and keeps the earlier lights). In background mode it runs
+in execute().
 """
 
 from __future__ import annotations
@@ -13,10 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import queue
-import threading
 import time
-import traceback
 from pathlib import Path
 
 import bpy
@@ -29,6 +27,7 @@ from ..blender_render import lights_scene
 from ..facelight_addon.atomic import atomic_path
 from ..facelight_addon.capture import CAPTURE_FILE, load_capture, validate_annotations
 from ..facelight_addon.errors import FaceLightError
+from . import worker
 
 #: Where annotations go when the capture names no annotations file (design.md's usual place).
 DEFAULT_ANNOTATIONS = "mirror/annotations.json"
@@ -364,51 +363,42 @@ class FACELIGHT_OT_load_annotations(bpy.types.Operator):
 
 
 # --- reconstruction -----------------------------------------------------------------------------------
-class _Cancelled(Exception):
-    pass
-
-
 #: Rough share of the run time per stage (sample capture: outlines dominate), for the progress bar.
 _STAGES = (("detecting", "detect", 0.05), ("geometry from", "corners", 0.06), ("refining", "outlines", 0.72),
            ("calibrating point-light", "intensities", 0.17))
 
 
-class _Job:
-    """A calibration in a worker thread; talks to the main thread only through `events`."""
+class _Job(worker.Job):
+    """A calibration in a worker thread (it stops at calibrate's next progress report once
+    cancelled, and removes the lights.json it was writing)."""
 
-    def __init__(self, capture_path: str, options, out: Path):
+    thread_name = "FaceLight calibrate"
+
+    def __init__(self, capture_path: str, options, out: Path, echo: bool = False):
         self.capture_path, self.options, self.out = capture_path, options, out
-        self.events: queue.Queue = queue.Queue()
-        self.cancel = threading.Event()
-        self.started = time.perf_counter()
-        self.thread = threading.Thread(target=self.run, name="FaceLight calibrate", daemon=True)
+        super().__init__(echo)
 
     def progress(self, msg: str) -> None:
         if self.cancel.is_set():
-            raise _Cancelled()
-        self.events.put(("progress", msg))
+            raise worker.Cancelled()
+        self.post(msg)
 
-    def run(self) -> None:  # worker thread: no bpy here
+    def work(self) -> tuple:  # worker thread: no bpy here
         from ..facelight_addon.calibrate import run_calibrate
 
         try:
             record = run_calibrate(self.capture_path, out=self.out, options=self.options, progress=self.progress)
             if self.cancel.is_set():
-                raise _Cancelled()
-            self.events.put(("progress", "reprojecting the bars for the overlay"))
-            outlines = overlay.compute_outlines(load_capture(self.capture_path), record.lights)
-            self.events.put(("done", record, outlines))
-        except _Cancelled:
-            self.events.put(("cancelled",))
-        except FaceLightError as err:
-            self.events.put(("error", str(err)))
-        except Exception as err:  # noqa: BLE001 - reported in Blender, with the traceback on stderr
-            traceback.print_exc()
-            self.events.put(("error", f"{type(err).__name__}: {err}"))
+                raise worker.Cancelled()
+            self.post("reprojecting the bars for the overlay")
+            return record, overlay.compute_outlines(load_capture(self.capture_path), record.lights)
         finally:
             if self.cancel.is_set():
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(self.out)
+                self.stopped()
+
+    def stopped(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.out)
 
 
 def stage_fraction(msg: str, options) -> float | None:
@@ -423,23 +413,11 @@ def stage_fraction(msg: str, options) -> float | None:
     return None
 
 
-_ACTIVE: dict = {}
-#: Cancelled jobs whose worker has not stopped yet (it stops at calibrate's next stage).
-_STOPPING: list = []
+#: The running reconstruction, and the cancelled ones still stopping (at calibrate's next stage).
+JOBS = worker.Jobs()
 
 
-def _reap_stopping():
-    """Timer: forget cancelled workers once they have stopped, and remove what they wrote.
-    (Running Python on the main thread now and then also lets the worker have the GIL.)"""
-    for job in list(_STOPPING):
-        if not job.thread.is_alive():
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(job.out)
-            _STOPPING.remove(job)
-    return 0.5 if _STOPPING else None
-
-
-class FACELIGHT_OT_reconstruct_lights(bpy.types.Operator):
+class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
     """Reconstruct the LED bars from the annotated corners (saved first if changed): bar rectangles,
     point-light intensities, lights.json, and an area light per bar in "FaceLight Lights".
     Runs in the background; Esc cancels and keeps the earlier lights"""
@@ -450,19 +428,16 @@ class FACELIGHT_OT_reconstruct_lights(bpy.types.Operator):
 
     points_per_bar: IntProperty(name="Points per Bar", default=10, min=1, max=200)
 
+    jobs, state_name, noun, status_prefix = JOBS, "facelight_lights", "reconstruction", "FaceLight"
+    cancelled_text = "cancelled: earlier lights kept"
+    cancelled_report = "Reconstruction cancelled; the earlier lights and lights.json are unchanged"
+    redraw = staticmethod(redraw_editors)
+
     @classmethod
     def poll(cls, context):
-        if not _capture_or_poll(cls, context):
-            return False
-        if _ACTIVE:
-            cls.poll_message_set("A reconstruction is running (Esc cancels it)")
-            return False
-        if _STOPPING:
-            cls.poll_message_set("The cancelled reconstruction is still stopping")
-            return False
-        return True
+        return _capture_or_poll(cls, context) and cls.poll_idle(context)
 
-    def _prepare(self, context):
+    def make_job(self, context, echo: bool):
         """Save changed annotations, and the job's options; returns the job or None (reported)."""
         from ..facelight_addon.calibrate import CalibrateOptions
 
@@ -487,16 +462,23 @@ class FACELIGHT_OT_reconstruct_lights(bpy.types.Operator):
             self.report({"ERROR"}, f"No annotations yet ({target} is missing): annotate or detect corners first")
             return None
         opts = CalibrateOptions(points_per_bar=self.points_per_bar, outline=state.use_outline, faces=state.use_faces)
-        return _Job(path, opts, Path(path) / PENDING_LIGHTS)
+        return _Job(path, opts, Path(path) / PENDING_LIGHTS, echo=echo)
 
-    def _finish(self, context, record, outlines, job) -> set:
+    def on_progress(self, state, job, msg) -> None:
+        msg = msg.strip()
+        f = stage_fraction(msg, job.options)
+        if f is not None:
+            state.progress = f
+        state.progress_text = msg[:90]
+
+    def finish(self, context, job, record, outlines) -> set:
         path = Path(job.capture_path)
         final = path / "lights.json"
         os.replace(job.out, final)
         built = apply_lights(context, record.lights, str(final), outlines, record.geometry.outliers)
         state = context.scene.facelight_lights
         state.summary = record.summary().replace(str(job.out), str(final))
-        state.progress, state.progress_text = 1.0, f"done in {time.perf_counter() - job.started:.1f} s"
+        state.progress, state.progress_text = 1.0, f"done in {job.elapsed:.1f} s"
         for d in record.decisions:
             self.report({"INFO"}, d)
         flagged = [b.name for b in state.bars if b.outlier]
@@ -506,101 +488,6 @@ class FACELIGHT_OT_reconstruct_lights(bpy.types.Operator):
                     + f"; median residual {state.median_residual:.3f} px"
                     + (f"; flagged: {', '.join(flagged)}" if flagged else ""))
         return {"FINISHED"}
-
-    def execute(self, context):  # background mode, or called with EXEC_DEFAULT: run to completion
-        job = self._prepare(context)
-        if job is None:
-            return {"CANCELLED"}
-        state = context.scene.facelight_lights
-        state.running = True
-        try:
-            job.run()
-        finally:
-            state.running = False
-        kind, rest = "error", ["no result"]
-        while not job.events.empty():
-            event = job.events.get()
-            if event[0] == "progress":
-                print(f"facelight: {event[1]}")
-            else:
-                kind, *rest = event
-        if kind != "done":
-            self.report({"ERROR"}, f"Reconstruction failed: {rest[0] if rest else kind}")
-            return {"CANCELLED"}
-        return self._finish(context, rest[0], rest[1], job)
-
-    def invoke(self, context, event):
-        if bpy.app.background:
-            return self.execute(context)
-        job = self._prepare(context)
-        if job is None:
-            return {"CANCELLED"}
-        state = context.scene.facelight_lights
-        state.running, state.progress, state.progress_text = True, 0.0, "starting"
-        self._job = job
-        _ACTIVE["job"] = job
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.progress_begin(0.0, 1.0)
-        wm.modal_handler_add(self)
-        job.thread.start()
-        self._status(context, "starting")
-        return {"RUNNING_MODAL"}
-
-    def _status(self, context, text):
-        with contextlib.suppress(AttributeError, TypeError):
-            context.workspace.status_text_set(f"FaceLight: {text}  (Esc to cancel)")
-
-    def _end(self, context):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        with contextlib.suppress(AttributeError, TypeError):
-            context.workspace.status_text_set(None)
-        _ACTIVE.clear()
-        context.scene.facelight_lights.running = False
-        redraw_editors(context)
-
-    def modal(self, context, event):
-        job, state = self._job, context.scene.facelight_lights
-        if event.type == "ESC" and event.value == "PRESS":
-            job.cancel.set()
-            self._end(context)
-            _STOPPING.append(job)
-            if not bpy.app.timers.is_registered(_reap_stopping):
-                bpy.app.timers.register(_reap_stopping, first_interval=0.5)
-            state.progress_text = "cancelled: earlier lights kept"
-            self.report({"WARNING"}, "Reconstruction cancelled; the earlier lights and lights.json are unchanged")
-            return {"CANCELLED"}
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        elapsed = time.perf_counter() - job.started
-        while True:
-            try:
-                kind, *rest = job.events.get_nowait()
-            except queue.Empty:
-                break
-            if kind == "progress":
-                msg = rest[0].strip()
-                f = stage_fraction(msg, job.options)
-                if f is not None:
-                    state.progress = f
-                state.progress_text = msg[:90]
-                continue
-            self._end(context)
-            if kind == "done":
-                try:
-                    return self._finish(context, rest[0], rest[1], job)
-                except (FaceLightError, OSError) as err:
-                    self.report({"ERROR"}, f"Reconstruction finished but could not be applied: {err}")
-                    return {"CANCELLED"}
-            state.progress_text = "failed"
-            self.report({"ERROR"}, f"Reconstruction failed: {rest[0] if rest else kind}")
-            return {"CANCELLED"}
-        context.window_manager.progress_update(state.progress)
-        self._status(context, f"{state.progress_text} ({elapsed:.0f} s)")
-        redraw_editors(context)
-        return {"PASS_THROUGH"}
 
 
 class FACELIGHT_OT_load_lights(bpy.types.Operator):

@@ -9,7 +9,8 @@ import bpy
 
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
-from ..operators.lights import _ACTIVE, capture_info
+from ..operators.lights import JOBS, capture_info
+from .common import ViewPanel, draw_job
 
 #: Bars listed one per row before the list is cut short.
 MAX_BARS_LISTED = 40
@@ -48,22 +49,13 @@ def draw_reconstruct(layout, state) -> None:
     col.prop(state, "use_outline")
     col.prop(state, "use_faces")
     col.prop(state, "point_lights")
-    if _ACTIVE and state.running:
-        box.progress(factor=state.progress, type="BAR", text=state.progress_text or "running")
-        box.label(text="Esc cancels (earlier lights are kept)", icon="CANCEL")
-    else:
-        box.operator("facelight.reconstruct_lights", icon="LIGHT_AREA")
-        if state.progress_text:
-            box.label(text=state.progress_text, icon="INFO")
+    draw_job(box, state, JOBS, "facelight.reconstruct_lights", "LIGHT_AREA", "lights")
     box.operator("facelight.load_lights", icon="IMPORT", text="Load lights.json")
 
 
-class FACELIGHT_PT_lights(bpy.types.Panel):
+class FACELIGHT_PT_lights(ViewPanel, bpy.types.Panel):
     bl_idname = "FACELIGHT_PT_lights"
     bl_label = "Lights"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "FaceLight"
 
     def draw(self, context):
         layout = self.layout
