@@ -2,21 +2,18 @@
 (`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
 (`facelight.load_maps`).
 
-Thin: the fit is one call of the core's `fit.run_fit` in a worker thread that never touches bpy;
-a modal timer (0.1 s) drains its queue on the main thread (progress in the panel, the status bar
-and the window's progress cursor); Esc (or Cancel Fit) asks the core to stop, which leaves the
-output folder exactly as it was (the core writes it atomically), so the earlier maps and material
-stay. In background mode, or called from a script (EXEC), it runs to completion in execute().
+Thin: the fit is one call of the core's `fit.run_fit` in a worker thread that never touches bpy
+(`worker.JobOperator`); a modal timer (0.1 s) drains its queue on the main thread (progress in the
+panel, the status bar and the window's progress cursor); Esc (or Cancel Fit) asks the core to stop,
+which leaves the output folder exactly as it was (the core writes it atomically), so the earlier
+maps and material stay. In background mode, or called from a script (EXEC), it runs to completion
+in execute().
 The result becomes images and a material through `blender_render.fit_material`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import queue
-import threading
-import time
-import traceback
 from pathlib import Path
 
 import bpy
@@ -24,6 +21,7 @@ from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatPrope
 
 from ..blender_render import fit_material
 from ..facelight_addon.errors import FaceLightError
+from . import worker
 
 MODELS = (
     ("baseline", "Baseline", "Distant lights (the env map of lights.json), perfect polarization separation"),
@@ -174,38 +172,32 @@ def apply_maps(context, folder: Path) -> fit_material.MapsMaterial:
 
 
 # --- the fit ------------------------------------------------------------------------------------------
-class _Job:
-    """One run_fit in a worker thread; talks to the main thread only through `events`."""
+class _Job(worker.Job):
+    """One run_fit in a worker thread (the core checks `cancel` and stops, leaving the output folder
+    as it was)."""
+
+    thread_name = "FaceLight fit"
 
     def __init__(self, capture: str, lights: Path, options, out: Path, echo: bool = False):
-        self.capture, self.lights, self.options, self.out, self.echo = capture, lights, options, out, echo
-        self.events: queue.Queue = queue.Queue()
-        self.cancel = threading.Event()
-        self.started = time.perf_counter()
-        self.thread = threading.Thread(target=self.run, name="FaceLight fit", daemon=True)
+        self.capture, self.lights, self.options, self.out = capture, lights, options, out
+        super().__init__(echo)
 
     def progress(self, fraction: float, message: str) -> None:  # called by the core, worker thread
-        self.events.put(("progress", float(fraction), str(message)))
-        if self.echo:
-            print(f"facelight: fit {100 * float(fraction):5.1f} % {message}", flush=True)
+        self.post(float(fraction), str(message))
 
-    def run(self) -> None:  # worker thread: no bpy here
+    def describe(self, fraction, message) -> str:
+        return f"fit {100 * fraction:5.1f} % {message}"
+
+    def work(self) -> tuple:  # worker thread: no bpy here
         try:
             from ..facelight_addon.fit import FitCancelled, run_fit
         except ImportError as err:
-            self.events.put(("error", f"the appearance fit is not available in this build ({err})"))
-            return
+            raise FaceLightError(f"the appearance fit is not available in this build ({err})") from None
         try:
-            result = run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
-                             cancel=self.cancel.is_set)
-            self.events.put(("done", result))
+            return (run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
+                            cancel=self.cancel.is_set),)
         except FitCancelled:
-            self.events.put(("cancelled",))
-        except FaceLightError as err:
-            self.events.put(("error", str(err)))
-        except Exception as err:  # noqa: BLE001 - reported in Blender, traceback on stderr
-            traceback.print_exc()
-            self.events.put(("error", f"{type(err).__name__}: {err}"))
+            raise worker.Cancelled() from None
 
 
 def make_options(model: str, resolution: int, sss: bool):
@@ -236,26 +228,12 @@ def model_refusal(model: str) -> str | None:
     return REFUSED[model]
 
 
-_ACTIVE: dict = {}
-#: Cancelled jobs whose worker has not stopped yet (the core stops at its next cancel check).
-_STOPPING: list = []
+#: The running fit, and the cancelled ones still stopping (the core stops at its next cancel check).
+JOBS = worker.Jobs(on_reap=redraw)
+_one_line = worker.one_line
 
 
-def _reap_stopping():
-    """Timer: forget cancelled workers once they have stopped (running Python on the main thread
-    now and then also lets the worker have the GIL)."""
-    for job in list(_STOPPING):
-        if not job.thread.is_alive():
-            _STOPPING.remove(job)
-    redraw()
-    return 0.5 if _STOPPING else None
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
-class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
+class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
     """Fit diffuse albedo, specular intensity and normal maps to the capture's photos under the
     calibrated lights, write the maps folder and build the material on the face mesh.
     Runs in the background; Esc cancels and keeps the earlier maps"""
@@ -264,15 +242,15 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
     bl_label = "Fit Appearance"
     bl_options = {"REGISTER"}
 
+    jobs, state_name, noun, status_prefix = JOBS, "facelight_fit", "fit", "FaceLight fit"
+    cancelled_text = "cancelled: earlier maps kept"
+    cancelled_report = "Fit cancelled; the earlier maps folder and material are unchanged"
+    one_line_errors = True
+    redraw = staticmethod(redraw)
+
     @classmethod
     def poll(cls, context):
-        if not _capture_or_poll(cls, context):
-            return False
-        if _ACTIVE:
-            cls.poll_message_set("A fit is running (Esc cancels it)")
-            return False
-        if _STOPPING:
-            cls.poll_message_set("The cancelled fit is still stopping")
+        if not (_capture_or_poll(cls, context) and cls.poll_idle(context)):
             return False
         model = context.scene.facelight_fit.model
         why = model_refusal(model)
@@ -281,7 +259,7 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             return False
         return True
 
-    def _prepare(self, context, echo: bool = False):
+    def make_job(self, context, echo: bool):
         scene = context.scene
         state, capture = scene.facelight_fit, scene.facelight.capture_path
         lights = lights_file(state, capture)
@@ -300,9 +278,16 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
             return None
         return _Job(capture, lights, opts, out, echo=echo)
 
-    def _finish(self, context, result, job) -> set:
+    def on_progress(self, state, job, fraction, message) -> None:
+        state.progress = min(max(fraction, 0.0), 1.0)
+        state.progress_text = message.strip()[:90]
+
+    def status(self, state, elapsed: float) -> str:
+        return f"{100 * state.progress:.0f} % {state.progress_text} ({elapsed:.0f} s)"
+
+    def finish(self, context, job, result) -> set:
         state = context.scene.facelight_fit
-        elapsed = time.perf_counter() - job.started
+        elapsed = job.elapsed
         report = getattr(result, "report", None) or {}
         out = Path(getattr(result, "out_dir", job.out))
         state.progress, state.progress_text = 1.0, f"done in {elapsed:.1f} s"
@@ -325,112 +310,6 @@ class FACELIGHT_OT_fit_appearance(bpy.types.Operator):
                               f" in {elapsed:.1f} s{err}: {out}{material}")
         return {"FINISHED"}
 
-    def _failed(self, context, message: str) -> set:
-        state = context.scene.facelight_fit
-        state.progress_text = "failed"
-        self.report({"ERROR"}, f"Fit failed: {_one_line(message)}")
-        return {"CANCELLED"}
-
-    def execute(self, context):  # background mode, or called with EXEC_DEFAULT: run to completion
-        job = self._prepare(context, echo=True)
-        if job is None:
-            return {"CANCELLED"}
-        state = context.scene.facelight_fit
-        state.running, state.progress, state.progress_text = True, 0.0, "starting"
-        try:
-            job.run()
-        finally:
-            state.running = False
-        kind, rest = "error", ["no result"]
-        while not job.events.empty():
-            event = job.events.get()
-            if event[0] == "progress":
-                state.progress, state.progress_text = event[1], event[2][:90]
-            else:
-                kind, *rest = event
-        if kind == "done":
-            return self._finish(context, rest[0], job)
-        if kind == "cancelled":
-            self.report({"WARNING"}, "Fit cancelled; the earlier maps are unchanged")
-            return {"CANCELLED"}
-        return self._failed(context, rest[0] if rest else kind)
-
-    def invoke(self, context, event):
-        if bpy.app.background:
-            return self.execute(context)
-        job = self._prepare(context)
-        if job is None:
-            return {"CANCELLED"}
-        state = context.scene.facelight_fit
-        state.running, state.progress, state.progress_text = True, 0.0, "starting"
-        self._job, self._shown_second = job, -1
-        _ACTIVE["job"] = job
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.progress_begin(0.0, 1.0)
-        wm.modal_handler_add(self)
-        job.thread.start()
-        self._status(context, "starting")
-        return {"RUNNING_MODAL"}
-
-    def _status(self, context, text):
-        with contextlib.suppress(AttributeError, TypeError):
-            context.workspace.status_text_set(f"FaceLight fit: {text}  (Esc to cancel)")
-
-    def _end(self, context):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        with contextlib.suppress(AttributeError, TypeError):
-            context.workspace.status_text_set(None)
-        _ACTIVE.clear()
-        context.scene.facelight_fit.running = False
-        redraw(context)
-
-    def _cancel(self, context) -> set:
-        job = self._job
-        job.cancel.set()
-        self._end(context)
-        _STOPPING.append(job)
-        if not bpy.app.timers.is_registered(_reap_stopping):
-            bpy.app.timers.register(_reap_stopping, first_interval=0.5)
-        context.scene.facelight_fit.progress_text = "cancelled: earlier maps kept"
-        self.report({"WARNING"}, "Fit cancelled; the earlier maps folder and material are unchanged")
-        return {"CANCELLED"}
-
-    def modal(self, context, event):
-        job, state = self._job, context.scene.facelight_fit
-        if (event.type == "ESC" and event.value == "PRESS") or job.cancel.is_set():
-            return self._cancel(context)
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        changed = False
-        while True:
-            try:
-                kind, *rest = job.events.get_nowait()
-            except queue.Empty:
-                break
-            if kind == "progress":
-                state.progress = min(max(rest[0], 0.0), 1.0)
-                state.progress_text = rest[1].strip()[:90]
-                changed = True
-                continue
-            self._end(context)
-            if kind == "done":
-                return self._finish(context, rest[0], job)
-            if kind == "cancelled":
-                state.progress_text = "cancelled: earlier maps kept"
-                self.report({"WARNING"}, "Fit cancelled; the earlier maps are unchanged")
-                return {"CANCELLED"}
-            return self._failed(context, rest[0] if rest else kind)
-        elapsed = time.perf_counter() - job.started
-        if changed or int(elapsed) != self._shown_second:  # the panel only when something changed
-            self._shown_second = int(elapsed)
-            context.window_manager.progress_update(state.progress)
-            self._status(context, f"{100 * state.progress:.0f} % {state.progress_text} ({elapsed:.0f} s)")
-            redraw(context)
-        return {"PASS_THROUGH"}
-
 
 class FACELIGHT_OT_cancel_fit(bpy.types.Operator):
     """Stop the running fit (like Esc): the earlier maps folder and material stay as they were"""
@@ -441,13 +320,13 @@ class FACELIGHT_OT_cancel_fit(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not _ACTIVE:
+        if JOBS.active is None:
             cls.poll_message_set("No fit is running")
             return False
         return True
 
     def execute(self, context):
-        job = _ACTIVE.get("job")
+        job = JOBS.active
         if job is not None:
             job.cancel.set()  # the modal operator sees it at its next timer tick
         return {"FINISHED"}

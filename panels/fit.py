@@ -8,7 +8,8 @@ from pathlib import Path
 
 import bpy
 
-from ..operators.fit import MODELS, _ACTIVE, _STOPPING, lights_file, maps_folder, model_refusal, output_folder
+from ..operators.fit import JOBS, MODELS, lights_file, maps_folder, model_refusal, output_folder
+from .common import ViewPanel, draw_job
 
 
 def _wrap(text: str, width: int) -> list[str]:
@@ -22,12 +23,9 @@ def _wrap(text: str, width: int) -> list[str]:
     return lines + ([line] if line else [])
 
 
-class FACELIGHT_PT_fit(bpy.types.Panel):
+class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
     bl_idname = "FACELIGHT_PT_fit"
     bl_label = "Appearance"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "FaceLight"
 
     def draw(self, context):
         layout = self.layout
@@ -67,17 +65,8 @@ class FACELIGHT_PT_fit(bpy.types.Panel):
         if not state.out_dir:
             col.label(text=f"  {output_folder(state, capture).name}/ of the capture", icon="FILE_FOLDER")
 
-        if _ACTIVE and state.running:
-            box.progress(factor=state.progress, type="BAR", text=state.progress_text or "running")
-            row = box.row()
-            row.label(text="Esc cancels (earlier maps are kept)", icon="CANCEL")
-            row.operator("facelight.cancel_fit", text="", icon="X")
-        else:
-            box.operator("facelight.fit_appearance", icon="SHADING_TEXTURE")
-            if _STOPPING:
-                box.label(text="Stopping the cancelled fit ...", icon="SORTTIME")
-            elif state.progress_text:
-                box.label(text=state.progress_text, icon="INFO")
+        draw_job(box, state, JOBS, "facelight.fit_appearance", "SHADING_TEXTURE", "maps",
+                 cancel_operator="facelight.cancel_fit", stopping="Stopping the cancelled fit ...")
 
         self.draw_result(layout, state)
         self.draw_load(layout, state, capture)
