@@ -5,6 +5,7 @@ from __future__ import annotations
 import bpy
 
 from ..blender_render import images as photos
+from .common import ViewPanel
 
 #: Cameras listed with a "look through" button before the list is cut short.
 MAX_CAMERAS_LISTED = 16
@@ -16,12 +17,9 @@ def _yes_no(layout, label: str, value: bool, missing: str = "missing") -> None:
     row.label(text="yes" if value else missing, icon="CHECKMARK" if value else "X")
 
 
-class FACELIGHT_PT_capture(bpy.types.Panel):
+class FACELIGHT_PT_capture(ViewPanel, bpy.types.Panel):
     bl_idname = "FACELIGHT_PT_capture"
     bl_label = "Capture"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "FaceLight"
 
     def draw(self, context):
         layout = self.layout
