@@ -1,10 +1,15 @@
 """The repository root loaded as the extension package inside the bpy module, for the Blender
-tests (one loaded copy, shared by every test module that imports this)."""
+tests (one loaded copy, shared by every test module that imports this), and their fixtures: `ext`
+(Blender with the extension registered) and `tiny` (a fresh copy per test of the capture
+`synth --preset tiny --seed 0`, made once per session). A test module imports the fixtures it
+uses."""
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -45,3 +50,20 @@ def submodule(name: str):
     """A module of the loaded extension, e.g. "blender_render.lights_scene"."""
     load_extension()
     return importlib.import_module(f"{PACKAGE}.{name}")
+
+
+@pytest.fixture(scope="session")
+def tiny_master(tmp_path_factory) -> Path:
+    """`synth --preset tiny --seed 0` (3 cameras, 4 bars, ground-truth annotations and maps)."""
+    out = tmp_path_factory.mktemp("blender") / "tiny"
+    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
+                   cwd=ROOT, check=True, capture_output=True)
+    return out
+
+
+@pytest.fixture
+def tiny(tiny_master, tmp_path) -> Path:
+    """A fresh copy of the tiny capture per test (tests write into it)."""
+    dst = tmp_path / "tiny"
+    shutil.copytree(tiny_master, dst)
+    return dst

@@ -16,8 +16,6 @@ import importlib.util
 import json
 import os
 import shutil
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -28,28 +26,13 @@ bpy = pytest.importorskip("bpy")
 
 from facelight_addon.exr import read_exr  # noqa: E402
 
-from blender_extension import ext, submodule as _sub  # noqa: E402,F401  (ext is a fixture)
+from blender_extension import ext, submodule as _sub, tiny, tiny_master  # noqa: E402,F401  (ext, tiny: fixtures)
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = Path(os.environ.get("FACELIGHT_SAMPLE", ROOT / "sample_scenes" / "sample"))
 HAS_FIT = importlib.util.find_spec("facelight_addon.fit") is not None
 needs_fit = pytest.mark.skipif(not HAS_FIT, reason="the core has no facelight_addon.fit yet")
 ROLES = ("diffuse", "specular", "normal_tangent", "mask")
-
-
-@pytest.fixture(scope="session")
-def tiny_master(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("fit") / "tiny"
-    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
-                   cwd=ROOT, check=True, capture_output=True)
-    return out
-
-
-@pytest.fixture
-def tiny(tiny_master, tmp_path) -> Path:
-    dst = tmp_path / "tiny"
-    shutil.copytree(tiny_master, dst)
-    return dst
 
 
 def _import(path: Path):

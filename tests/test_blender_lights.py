@@ -11,9 +11,6 @@ made once per session; ground-truth annotations), reconstructed by the operator 
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,26 +23,8 @@ from facelight_addon.lights import BarLight, Lights, Rectangle, load_lights  # n
 from facelight_addon.mirror_render import render_mirror_sphere  # noqa: E402
 from facelight_addon.mirror_sphere import project_reflection  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-from blender_extension import PACKAGE, ext, load_extension, submodule as _sub  # noqa: E402,F401  (ext is a fixture)
-
-
-
-
-@pytest.fixture(scope="session")
-def tiny_master(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("lights") / "tiny"
-    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny"], cwd=ROOT,
-                   check=True, capture_output=True)
-    return out
-
-
-@pytest.fixture
-def tiny(tiny_master, tmp_path) -> Path:
-    """A fresh copy of the tiny capture per test (tests write into it)."""
-    dst = tmp_path / "tiny"
-    shutil.copytree(tiny_master, dst)
-    return dst
+from blender_extension import (PACKAGE, ext, load_extension, submodule as _sub, tiny,  # noqa: E402,F401
+                               tiny_master)  # (ext, tiny and tiny_master are fixtures)
 
 
 def _import(path: Path):
