@@ -333,26 +333,29 @@ class BenchFitRecord:
                          + f" — {d['switch']}")
         if self.plan_checks:
             L += ["", "Plan check (one extra run per switchable decision, against the reference run):", "",
-                  "| decision switched | run | time s | reference s | saving s | saving % | its stage: reference → run s "
+                  "| decision switched | run | time s | reference s | total Δ s | its stage: reference → run s | saving s "
+                  "| saving % of the run "
                   "| albedo Δ rel RMS | specular Δ rel | normal Δ mean ° (max) | normal Δ rel RMS | < 1 % | commit |",
                   "|" + "---|" * 13]
             for c in self.plan_checks:
                 ch = c.get("change", {})
                 L.append(f"| {c['label']} | {c['key']} | {_f(c.get('seconds'), '{:.1f}')} | {_f(c.get('reference_seconds'), '{:.1f}')} "
-                         f"| {_f(c.get('saving_s'), '{:.1f}')} | {_f(c.get('saving_pct'), '{:.1f}')} "
+                         f"| {_f(c.get('total_saving_s'), '{:+.1f}')} "
                          f"| {c.get('stage', '?')}: {_f(c.get('reference_stage_s'), '{:.2f}')} → {_f(c.get('stage_s'), '{:.2f}')} "
+                         f"| {_f(c.get('saving_s'), '{:.2f}')} | {_f(c.get('saving_pct'), '{:.2f} %')} "
                          f"| {_f(_pct(ch.get('albedo_rel_rms')), '{:.3f} %')} | {_f(_pct(ch.get('specular_rel_mean_abs')), '{:.3f} %')} "
                          f"| {_f(ch.get('normal_mean_deg'), '{:.3f}')} ({_f(ch.get('normal_max_deg'), '{:.2f}')}) "
                          f"| {_f(_pct(ch.get('normal_rel_rms')), '{:.3f} %')} | {c.get('below_1pct', '–')} "
                          f"| {(c.get('commit') or '?')[:7]}{'' if c.get('same_sources_as_reference') else ' (fit sources differ from the reference run!)'} |")
-            L += ["", "The total times of two runs differ also by the load of the shared machine; the decision's "
-                  "own stage (fit.json stages) is the direct measure of its cost.",
+            L += ["", "Saving: the time of the decision's own stage (fit.json stages), without the decision minus with "
+                  "it, and as a share of that run's total. The totals (and 'total Δ') also move with the load of the "
+                  "shared machine between runs, by more than these savings.",
                   "", "Δ: the switched run's maps against the reference's over the texels both solved "
                   "(< 1 %: albedo, specular and normal Δ all below 1 %; normal Δ rel RMS = RMS |n − n_ref|)."]
             L += [f"- {c['key']}: {c['note']}; {c['change'].get('mask_changed_texels', 0)} texels changed their "
                   "solved/unsolved state." for c in self.plan_checks]
         if self.failures:
-            L += ["", "Runs that failed:", ""] + [f"- {f['key']}: {f['error']}" for f in self.failures]
+            L += ["", "Runs that failed or were not run:", ""] + [f"- {f['key']}: {f['error']}" for f in self.failures]
         if self.targets:
             L += ["", "Targets:", "", "| target | checked on | measured | verdict |", "|---|---|---|---|"]
             for t in self.targets:
@@ -781,12 +784,16 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                 ch = map_change(ref_maps, read_maps(Path(info["argv"][-1])))
                 # the saving of the decision: time without it minus time with it
                 off_is_ref = k == "shadow0"  # shadows off is cheaper: the reference (1 sample) is the costly side
-                saving = (t - t_ref) if not off_is_ref else (t_ref - t)
+                total_saving = (t - t_ref) if not off_is_ref else (t_ref - t)
+                st_ref = stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0)
+                st = stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0)
+                # the saving: the decision's own stage (the totals also move with the machine's load)
+                saving = (st - st_ref) if not off_is_ref else (st_ref - st)
                 base = t if not off_is_ref else t_ref
                 below = all(ch.get(x, 1.0) < 0.01 for x in ("albedo_rel_rms", "specular_rel_mean_abs", "normal_rel_rms"))
                 rec.plan_checks.append({
                     "key": f"{ref_model}_{R0}_{k}", "decision": dec, "label": label, "options": over,
-                    "seconds": t, "reference_seconds": t_ref, "saving_s": saving,
+                    "seconds": t, "reference_seconds": t_ref, "saving_s": saving, "total_saving_s": total_saving,
                     "saving_pct": 100.0 * saving / base if base else None, "change": ch,
                     "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
                     "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
@@ -796,9 +803,9 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                     "reference_stage_s": stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0),
                     "stage_seconds": stage_seconds(info["report"]),
                     "reference_stage_seconds": stage_seconds(ref_rep),
-                    "note": ("saving = time of the reference (1 shadow sample) minus time without shadow rays: what "
-                             "turning shadows off would save; the maps' change is what shadows contribute"
-                             if off_is_ref else "saving = time at the finer lattice minus the default's")})
+                    "note": ("the saving is what turning shadows off would save (the reference casts them); the maps' "
+                             "change is what shadows contribute"
+                             if off_is_ref else "the saving is what the default lattice saves against the finer one")})
 
     for m in models:
         pts = [(r["resolution"], r["total_seconds"]) for r in rec.rows if r["model"] == m]
