@@ -305,34 +305,47 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     order, starts, class_member = lightset.classes()
     S0 = np.zeros((O, F, 3))
     SG = np.zeros((O, F, 3, 2))
-    step = max(1, chunk_pairs // max(J, 1))
+    C = len(starts)
+    cls_of = np.empty(J, np.int64)
+    cls_of[order] = np.repeat(np.arange(C), np.diff(np.r_[starts, J]))
     grp = lightset.group
+    lit = np.any(terms.light_E > 0, axis=2)  # (T, J): only lit pairs are evaluated
+    n32, t1_32, t2_32 = (a.astype(np.float32) for a in (n, t1, t2))
+    step = max(1, chunk_pairs // max(J, 1))
+    evaluated = 0
     for s in range(0, O, step):
         if cancel is not None:
             cancel()
         oi = slice(s, s + step)
         ti = terms.obs_texel[oi]
+        o = len(ti)
+        r, j = np.nonzero(lit[ti])  # the chunk's lit (observation, light) pairs, flat
+        evaluated += r.size
+        tp = ti[r]
         # float32: the specular values need 1e-6, not 1e-15, and this loop is the fit's hot spot
-        l = terms.light_l[ti]
-        E = terms.light_E[ti]
-        v = terms.to_view[oi].astype(np.float32)
-        h = l + v[:, None, :]
-        h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), np.float32(1e-30))
-        nn = n[ti].astype(np.float32)
-        ci = np.einsum("ojk,ok->oj", l, nn)
-        co = np.broadcast_to(np.einsum("ok,ok->o", v, nn)[:, None], ci.shape)
-        ch = np.einsum("ojk,ok->oj", h, nn)
+        l = terms.light_l[tp, j]
+        v = terms.to_view[oi][r].astype(np.float32)
+        h = l + v
+        h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), np.float32(1e-30))
+        nn = n32[tp]
+        ci = np.einsum("pk,pk->p", l, nn)
+        co = np.einsum("pk,pk->p", v, nn)
+        ch = np.einsum("pk,pk->p", h, nn)
         Pv, dPh, dPi, dPo = lobe.projected(ch, ci, co)
-        gE = (terms.spec_gain[oi][:, grp])[..., None] * E  # (o, J, 3)
-        parts = [Pv[..., None] * gE]
-        for tk in (t1[ti].astype(np.float32), t2[ti].astype(np.float32)):
-            dP = (dPi * np.einsum("ojk,ok->oj", l, tk) + dPh * np.einsum("ojk,ok->oj", h, tk)
-                  + (dPo[:, :1] * np.einsum("ok,ok->o", v, tk)[:, None]))
-            parts.append(dP[..., None] * gE)
-        X = np.concatenate(parts, axis=2)  # (o, J, 9): value rgb, d1 rgb, d2 rgb
-        sums = _frame_sum(lightset, order, starts, class_member, X)  # (o, F, 9)
+        gE = terms.spec_gain[oi][r, grp[j]][:, None] * terms.light_E[tp, j]  # (P, 3)
+        weights = [Pv]
+        for tk in (t1_32[tp], t2_32[tp]):
+            weights.append(dPi * np.einsum("pk,pk->p", l, tk) + dPh * np.einsum("pk,pk->p", h, tk)
+                           + dPo * np.einsum("pk,pk->p", v, tk))
+        key = r * C + cls_of[j]
+        Xc = np.empty((o * C, 9))
+        for q, wq in enumerate(weights):
+            for c in range(3):
+                Xc[:, 3 * q + c] = np.bincount(key, weights=wq * gE[:, c], minlength=o * C)
+        sums = np.matmul(class_member, Xc.reshape(o, C, 9))  # (o, F, 9): value rgb, d1 rgb, d2 rgb
         S0[oi] = sums[..., 0:3]
         SG[oi, :, :, 0] = sums[..., 3:6]
         SG[oi, :, :, 1] = sums[..., 6:9]
+    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(evaluated)
     terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
     terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0

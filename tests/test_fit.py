@@ -248,6 +248,27 @@ def test_terms_of_the_ground_truth_are_the_forward_model(head):
     assert np.percentile(rel, 99) < 1e-2, np.percentile(rel, 99)
 
 
+def test_specular_expansion_derivative_is_the_exact_one(head):
+    """SG (the specular's derivative along t1, t2 at the expansion normal) equals the central
+    difference of exact expansions at n +- eps t_k (not just the linear model's own slope)."""
+    rng = np.random.default_rng(3)
+    tex = np.sort(rng.choice(np.flatnonzero(head["n_views"] >= 2), 200, replace=False))
+    terms, _, hint = _exact_terms(head, tex)
+    lobe = head["model"].lobe
+    n = head["gt"]["normal"][tex]
+    ft.expand_specular(terms, head["ls"], n, hint, lobe)
+    SG, t1, t2 = terms.SG.copy(), terms.t1.copy(), terms.t2.copy()
+    eps = 1e-3
+    for k, tk in enumerate((t1, t2)):
+        ft.expand_specular(terms, head["ls"], fs._unit(n + eps * tk), hint, lobe)
+        up = terms.S0.copy()
+        ft.expand_specular(terms, head["ls"], fs._unit(n - eps * tk), hint, lobe)
+        fd = (up - terms.S0) / (2 * eps)
+        scale = np.abs(SG[..., k]).max()
+        assert scale > 0
+        assert np.abs(fd - SG[..., k]).max() < 2e-3 * scale
+
+
 def test_solver_recovers_exact_maps_from_the_mesh_normal(head):
     """Photos made by the fit's own model (Terms at the ground truth) -> albedo RMSE <= 1e-3 and
     normals <= 0.2 degrees, starting from the mesh normal and albedo 0.5, with fit.py's outer
