@@ -511,6 +511,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             nb = _neighbours(geom, tex)
             prior = normal0[tex].copy()
             outer = opts.outer_iterations if li == 0 else opts.fine_outer_iterations
+            re0 = stats["seconds"]["specular_reexpand"]
             fi = np.flatnonzero(fit_mask)
             tf = _fit_view(terms, fi)  # the solver sees the fit frames only (held-out ones are only scored)
             for oi_ in range(outer):
@@ -532,7 +533,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                                 cancel=check_cancel,
                                 progress=prog, label=f"{R}/{oi_}")
             fs.solve_albedo(tf, state, sopt, neighbours=nb)
-            stats["seconds"]["solve"] += time.perf_counter() - t
+            # the solve's own time: the re-expansions inside the loop are their own stage
+            stats["seconds"]["solve"] += time.perf_counter() - t - (stats["seconds"]["specular_reexpand"] - re0)
             level_iters.append(state.history)
             normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
             enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
