@@ -437,7 +437,6 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         albedo = albedo0.copy()
         rho_s = rhos0.copy()
         solved = np.zeros(geom.n_texels, bool)
-        lit_any = np.zeros(geom.n_texels, bool)
         sums = {"view_err": np.zeros((len(cams), len(frames))), "view_ref": np.zeros((len(cams), len(frames))),
                 "view_n": np.zeros((len(cams), len(frames)))}
         stats = {"resolution": R, "texels": geom.n_texels, "observed_texels": int(observed.size),
@@ -539,7 +538,6 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
             enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
             solved[tex] = enough & sig
-            lit_any[tex] = sig
             _accumulate_errors(terms, state, valid, sums)
         # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
         normal = np.where(solved[:, None], normal, geom.normal)

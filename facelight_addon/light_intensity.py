@@ -957,7 +957,7 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
                         for a in polarizer_axes])
         pol_flat = np.repeat(pol, L, axis=0)
 
-    Ys, Ws, As, Ms, view_of = [], [], [], [], []
+    Ys, As, Ms, view_of = [], [], [], []
     per_view = {}
     for vi, view in enumerate(views):
         cam = view.camera
