@@ -750,9 +750,9 @@ def _solve_homogeneous(H, active):
     return out
 
 
-def _als_step(A, S, y, W, I, active, Q, B, L, smoothness, prior=None):
-    """One alternating step: albedo in closed form, then the intensities by NNLS."""
-    rho, _ = _albedo(A, S, I, y, W)
+def _frame_normal_matrix(A, S, W, rho, y=None):
+    """H = sum_f A_fᵀ diag(W_f ρ²) A_f over each frame's lit columns, and with `y` also
+    g = sum_f A_fᵀ (W_f ρ y_f): the intensities' normal equations for fixed albedo ρ."""
     P = A.shape[1]
     H = np.zeros((P, P))
     g = np.zeros(P)
@@ -764,7 +764,15 @@ def _als_step(A, S, y, W, I, active, Q, B, L, smoothness, prior=None):
         cols = np.flatnonzero(S[f])
         Af = A[np.ix_(sel, cols)]
         H[np.ix_(cols, cols)] += Af.T @ (Af * w[sel, None])
-        g[cols] += Af.T @ (W[sel, f] * rho[sel] * y[sel, f])
+        if y is not None:
+            g[cols] += Af.T @ (W[sel, f] * rho[sel] * y[sel, f])
+    return H, g
+
+
+def _als_step(A, S, y, W, I, active, Q, B, L, smoothness, prior=None):
+    """One alternating step: albedo in closed form, then the intensities by NNLS."""
+    rho, _ = _albedo(A, S, I, y, W)
+    H, g = _frame_normal_matrix(A, S, W, rho, y)
     return _nnls_normal(_regularized(H, Q, B, L, smoothness, prior), g, active)
 
 
@@ -786,15 +794,7 @@ def _gn_step(A, S, y, W, I, active, Q, B, L, smoothness, prior=None):
     rho, G = _albedo(A, S, I, y, W)
     r = y - rho[:, None] * G
     P = A.shape[1]
-    H = np.zeros((P, P))
-    for f in range(S.shape[0]):
-        w = W[:, f] * rho * rho
-        sel = np.flatnonzero(w > 0)
-        if sel.size == 0:
-            continue
-        cols = np.flatnonzero(S[f])
-        Af = A[np.ix_(sel, cols)]
-        H[np.ix_(cols, cols)] += Af.T @ (Af * w[sel, None])
+    H, _ = _frame_normal_matrix(A, S, W, rho)
     Sf = S.astype(float)
     D = np.sum(W * G * G, axis=1)
     use = D > 0
