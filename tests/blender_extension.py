@@ -9,7 +9,6 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -50,15 +49,6 @@ def submodule(name: str):
     """A module of the loaded extension, e.g. "blender_render.lights_scene"."""
     load_extension()
     return importlib.import_module(f"{PACKAGE}.{name}")
-
-
-@pytest.fixture(scope="session")
-def tiny_master(tmp_path_factory) -> Path:
-    """`synth --preset tiny --seed 0` (3 cameras, 4 bars, ground-truth annotations and maps)."""
-    out = tmp_path_factory.mktemp("blender") / "tiny"
-    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
-                   cwd=ROOT, check=True, capture_output=True)
-    return out
 
 
 @pytest.fixture

@@ -2,6 +2,7 @@
 bpy-side packages (`blender_render`, `operators`, `panels`) import as top-level packages."""
 
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -19,3 +20,13 @@ if str(ROOT) not in sys.path:
 @pytest.fixture
 def repo_root() -> Path:
     return ROOT
+
+
+@pytest.fixture(scope="session")
+def tiny_master(tmp_path_factory) -> Path:
+    """`synth --preset tiny --seed 0` (3 cameras, 4 bars, ground-truth annotations and maps), made
+    once per session; tests copy it before changing anything."""
+    out = tmp_path_factory.mktemp("tiny_master") / "tiny"
+    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
+                   cwd=ROOT, check=True, capture_output=True)
+    return out

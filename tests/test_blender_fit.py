@@ -26,7 +26,7 @@ bpy = pytest.importorskip("bpy")
 
 from facelight_addon.exr import read_exr  # noqa: E402
 
-from blender_extension import ext, submodule as _sub, tiny, tiny_master  # noqa: E402,F401  (ext, tiny: fixtures)
+from blender_extension import ext, submodule as _sub, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = Path(os.environ.get("FACELIGHT_SAMPLE", ROOT / "sample_scenes" / "sample"))

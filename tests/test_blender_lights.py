@@ -23,8 +23,7 @@ from facelight_addon.lights import BarLight, Lights, Rectangle, load_lights  # n
 from facelight_addon.mirror_render import render_mirror_sphere  # noqa: E402
 from facelight_addon.mirror_sphere import project_reflection  # noqa: E402
 
-from blender_extension import (PACKAGE, ext, load_extension, submodule as _sub, tiny,  # noqa: E402,F401
-                               tiny_master)  # (ext, tiny and tiny_master are fixtures)
+from blender_extension import PACKAGE, ext, load_extension, submodule as _sub, tiny  # noqa: E402,F401  (fixtures)
 
 
 def _import(path: Path):

@@ -98,14 +98,6 @@ def _assert_finite_maps(folder: Path):
 
 # --- fixtures ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def tiny_master(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("fit") / "tiny"
-    subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
-                   cwd=ROOT, check=True, capture_output=True)
-    return out
-
-
-@pytest.fixture(scope="module")
 def strip_master(tiny_master, tmp_path_factory) -> Path:
     """The tiny capture with its head cut to a 3 cm horizontal band (z in 0.02..0.05 m): ~4,100
     observed texels at 256^2, ~230 of them seen by one view only, ~800 observations beyond 75
