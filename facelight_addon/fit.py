@@ -513,6 +513,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             re0 = stats["seconds"]["specular_reexpand"]
             fi = np.flatnonzero(fit_mask)
             tf = _fit_view(terms, fi)  # the solver sees the fit frames only (held-out ones are only scored)
+            Z = None
             for oi_ in range(outer):
                 if oi_:
                     ts_ = time.perf_counter()
@@ -523,15 +524,15 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                     if opts.robust > 0:
                         tf.w = _robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
                     stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
+                Z = fs.data_moments(tf)
                 smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if opts.smoothness > 0 else None
                 vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
                     if opts.value_smoothness > 0 else None
                 prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
                         say(a + b * (o + f) / no, f"level {R}: {m}"))
                 fs.solve_texels(tf, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
-                                cancel=check_cancel,
-                                progress=prog, label=f"{R}/{oi_}")
-            fs.solve_albedo(tf, state, sopt, neighbours=nb)
+                                cancel=check_cancel, progress=prog, label=f"{R}/{oi_}", moments=Z)
+            fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z)
             # the solve's own time: the re-expansions inside the loop are their own stage
             stats["seconds"]["solve"] += time.perf_counter() - t - (stats["seconds"]["specular_reexpand"] - re0)
             level_iters.append(state.history)

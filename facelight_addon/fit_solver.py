@@ -110,29 +110,81 @@ def _reduce(terms: Terms, per_obs):
     return np.add.reduceat(per_obs, terms.texel_start[:-1], axis=0)
 
 
-_CHANNEL = np.eye(3)
+_NZ = 7  # moment vector z = (p (3), q (3), y): see data_moments
 
 
-def _data_system(terms: Terms, state: SolverState, D, S, dD, dS):
-    """Per texel: cost (T,), H (T, 6, 6), g (T, 6) of the weighted data term (cost = sum w r^2,
-    g = J^T W r, H = J^T W J), with J the (F x 3) x 6 Jacobian of each observation stacked."""
-    O, F = terms.n_obs, terms.n_frames
-    rho = state.albedo[terms.obs_texel][:, None, :]  # (O, 1, 3)
-    rs = state.rho_s[terms.obs_texel][:, None, None]
-    r = (rho * D + rs * S - terms.y).reshape(O, F * 3)
-    w = np.repeat(terms.w.astype(np.float64), 3, axis=1)  # (O, F3)
-    cost = _reduce(terms, (w * r * r).sum(axis=1))
-    if dD is None:
+def data_moments(terms: Terms, *, texel_chunk: int = 2048) -> np.ndarray:
+    """Per texel and colour channel, Z = sum over its observations and frames of w z z^T (T, 3, 7, 7),
+    float64, with z = (p, q, y): p = (M n_e, M t1, M t2) the diffuse row in the expansion frame
+    (zero where M n_e <= 0: the clamp of the diffuse at the expansion normal), q = (S0, SG) the
+    linear specular, y the photo value.
+
+    Each row's model is rho_c p.u/|u| + rho_s q.u with u = (1, a, b), so the weighted cost of a
+    texel is sum_c x_c^T Z_c x_c with x_c = (rho_c u/|u|, rho_s u, -1): the Levenberg-Marquardt
+    iterations and the albedo solve then cost a few 7 x 7 products per texel, whatever the number
+    of observations and frames. Rows of a texel are padded to its most-observed count per chunk."""
+    T, F = len(terms.texel_start) - 1, terms.n_frames
+    B = np.stack([terms.n_e, terms.t1, terms.t2], axis=2)  # (T, xyz, basis)
+    Z = np.zeros((T, 3, _NZ, _NZ))
+    counts = np.diff(terms.texel_start)
+    for t0 in range(0, T, texel_chunk):
+        t1_ = min(t0 + texel_chunk, T)
+        o0, o1 = int(terms.texel_start[t0]), int(terms.texel_start[t1_])
+        sl = slice(o0, o1)
+        ti = terms.obs_texel[sl]
+        o = o1 - o0
+        p = np.matmul(terms.M[sl].reshape(o, F * 3, 3).astype(np.float64), B[ti]).reshape(o, F, 3, 3)
+        p *= (p[..., :1] > 0)
+        z = np.empty((o, F, 3, _NZ))
+        z[..., 0:3] = p
+        z[..., 3] = terms.S0[sl]
+        z[..., 4:6] = terms.SG[sl]
+        z[..., 6] = terms.y[sl]
+        wz = z * terms.w[sl].astype(np.float64)[:, :, None, None]
+        # pad each texel's rows to the chunk's largest observation count: one product per texel
+        k = int(counts[t0:t1_].max())
+        slot = np.arange(o) - (terms.texel_start[ti] - o0)
+        lt = ti - t0
+        zp = np.zeros((t1_ - t0, k, F, 3, _NZ))
+        wzp = np.zeros_like(zp)
+        zp[lt, slot] = z
+        wzp[lt, slot] = wz
+        zp = zp.transpose(0, 3, 1, 2, 4).reshape(t1_ - t0, 3, k * F, _NZ)
+        wzp = wzp.transpose(0, 3, 1, 2, 4).reshape(t1_ - t0, 3, k * F, _NZ)
+        Z[t0:t1_] = np.matmul(wzp.transpose(0, 1, 3, 2), zp)
+    return Z
+
+
+_E = np.eye(3)
+
+
+def _moment_system(Z, albedo, rho_s, ab, derivatives: bool = True):
+    """Cost (T,), and with derivatives the Gauss-Newton H (T, 6, 6) and g = J^T W r (T, 6) over
+    (rho_d RGB, rho_s, a, b), of the data term from its moments (`data_moments`)."""
+    T = len(ab)
+    u = np.concatenate([np.ones((T, 1)), ab], axis=1)
+    s = np.linalg.norm(u, axis=1, keepdims=True)
+    uh = u / s
+    x = np.empty((T, 3, _NZ))
+    x[:, :, 0:3] = albedo[:, :, None] * uh[:, None, :]
+    x[:, :, 3:6] = rho_s[:, None, None] * u[:, None, :]
+    x[:, :, 6] = -1.0
+    Zx = np.matmul(Z, x[..., None])[..., 0]  # (T, 3, 7)
+    cost = np.einsum("tci,tci->t", x, Zx)
+    if not derivatives:
         return cost, None, None
-    J = np.empty((O, F, 3, 6))
-    J[..., :3] = D[..., None] * _CHANNEL
-    J[..., 3] = S
-    J[..., 4:] = rho[..., None] * dD + rs[..., None] * dS
-    J = J.reshape(O, F * 3, 6)
-    WJ = J * w[..., None]
-    H = np.matmul(WJ.transpose(0, 2, 1), J)
-    g = np.matmul(WJ.transpose(0, 2, 1), r[..., None])[..., 0]
-    return cost, _reduce(terms, H), _reduce(terms, g)
+    X = np.zeros((T, 3, _NZ, 6))
+    for c in range(3):
+        X[:, c, 0:3, c] = uh
+    X[:, :, 3:6, 3] = u[:, None, :]
+    for k in (1, 2):  # a, b: d(u/|u|)/da = (e_k - uh uh_k) / |u|; d(rho_s u)/da = rho_s e_k
+        duh = (_E[k][None, :] - uh * uh[:, k:k + 1]) / s
+        X[:, :, 0:3, 3 + k] = albedo[:, :, None] * duh[:, None, :]
+        X[:, :, 3 + k, 3 + k] = rho_s[:, None]
+    g = np.einsum("tcik,tci->tk", X, Zx)
+    ZX = np.matmul(Z, X)
+    H = np.einsum("tcil,tcik->tlk", X, ZX)
+    return cost, H, g
 
 
 def neighbour_mean(normal, neighbours):
@@ -183,16 +235,17 @@ def _scale(H):
 
 
 def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior=None, smooth_target=None,
-                 value_target=None, cancel=None, progress=None, label: str = "") -> SolverState:
-    """Levenberg-Marquardt over all texels at once (each texel its own damping). `prior`,
-    `smooth_target`: unit normals (T, 3) the regularizers pull towards; `value_target` (T, 4):
-    (albedo RGB, rho_s) the value smoothness pulls towards."""
+                 value_target=None, cancel=None, progress=None, label: str = "", moments=None) -> SolverState:
+    """Levenberg-Marquardt over all texels at once (each texel its own damping), on the data
+    term's moments (`data_moments`, made here unless given). `prior`, `smooth_target`: unit
+    normals (T, 3) the regularizers pull towards; `value_target` (T, 4): (albedo RGB, rho_s) the
+    value smoothness pulls towards."""
     T = len(state.ab)
     if len(terms.texel_start) != T + 1 or np.any(np.diff(terms.texel_start) <= 0):
         raise FaceLightError("solve_texels: every texel needs at least one observation, sorted by texel")
     t0 = time.perf_counter()
-    D, S, dD, dS = evaluate(terms, state.ab)
-    cost, H, g = _data_system(terms, state, D, S, dD, dS)
+    Z = data_moments(terms) if moments is None else moments
+    cost, H, g = _moment_system(Z, state.albedo, state.rho_s, state.ab)
     scale = _scale(H)
     rc, rH, rg = _reg_terms(terms, state.ab, prior, scale, opts, smooth_target)
     vscale = np.maximum(np.einsum("tii->ti", H)[:, :4], 1e-30)
@@ -227,8 +280,7 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         ab_new *= np.minimum(1.0, opts.max_outer_step / np.maximum(rad, 1e-300))[:, None]
         trial = SolverState(ab_new, np.clip(state.albedo + step[:, :3], 0.0, opts.albedo_max),
                             np.clip(state.rho_s + step[:, 3], 0.0, opts.specular_max), state.history)
-        D, S, dD, dS = evaluate(terms, trial.ab)
-        c_new, H_new, g_new = _data_system(terms, trial, D, S, dD, dS)
+        c_new, H_new, g_new = _moment_system(Z, trial.albedo, trial.rho_s, trial.ab)
         rc_n, rH_n, rg_n = _reg_terms(terms, trial.ab, prior, scale, opts, smooth_target)
         vc_n, _, vg_n = _value_terms(x_of(trial), value_target, vscale, opts.value_smoothness)
         tot_new = c_new + rc_n + vc_n
@@ -263,27 +315,29 @@ def _laplacian_pairs(neighbours):
     return i[keep], j[keep]
 
 
-def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbours=None) -> SolverState:
+def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbours=None,
+                 moments=None) -> SolverState:
     """Linear least squares for (rho_d RGB, rho_s) with the normals fixed, bounded to
     [0, albedo_max] and [0, specular_max]. Without smoothness each texel is a 4 x 4 problem: the
     unconstrained solve, then the out-of-bounds variables clamped and the others solved again.
     With `albedo_smoothness` / `specular_smoothness` > 0 and `neighbours` the texels are coupled by
     a first-difference penalty (weight x the median data weight of that variable) and the sparse
     system of the tile is solved at once (scipy.sparse), then clamped."""
-    D, S, _, _ = evaluate(terms, state.ab, derivatives=False)
-    w = terms.w[..., None].astype(np.float64)
-    y = terms.y.astype(np.float64)
-    O = terms.n_obs
-    A = np.zeros((O, 4, 4))
-    b = np.zeros((O, 4))
+    Z = data_moments(terms) if moments is None else moments
+    T = len(Z)
+    u = np.concatenate([np.ones((T, 1)), state.ab], axis=1)
+    uh = u / np.linalg.norm(u, axis=1, keepdims=True)
+    # with the normal fixed each channel's row is rho_c (p.uh) + rho_s (q.u): the 4 x 4 normal
+    # equations are quadratic forms of the moments
+    A = np.zeros((T, 4, 4))
+    b = np.zeros((T, 4))
     for c in range(3):
-        A[:, c, c] = (w[..., 0] * D[..., c] ** 2).sum(axis=1)
-        A[:, c, 3] = A[:, 3, c] = (w[..., 0] * D[..., c] * S[..., c]).sum(axis=1)
-        b[:, c] = (w[..., 0] * D[..., c] * y[..., c]).sum(axis=1)
-    A[:, 3, 3] = (w * S * S).sum(axis=(1, 2))
-    b[:, 3] = (w * S * y).sum(axis=(1, 2))
-    A = _reduce(terms, A)
-    b = _reduce(terms, b)
+        Zc = Z[:, c]
+        A[:, c, c] = np.einsum("ti,tij,tj->t", uh, Zc[:, 0:3, 0:3], uh)
+        A[:, c, 3] = A[:, 3, c] = np.einsum("ti,tij,tj->t", uh, Zc[:, 0:3, 3:6], u)
+        A[:, 3, 3] += np.einsum("ti,tij,tj->t", u, Zc[:, 3:6, 3:6], u)
+        b[:, c] = np.einsum("ti,ti->t", uh, Zc[:, 0:3, 6])
+        b[:, 3] += np.einsum("ti,ti->t", u, Zc[:, 3:6, 6])
     T = len(A)
     lo = np.zeros(4)
     hi = np.array([opts.albedo_max] * 3 + [opts.specular_max])

@@ -65,16 +65,6 @@ class LightSet:
     def n_lights(self) -> int:
         return int(self.member.shape[1])
 
-    def classes(self):
-        """Lights grouped by identical frame membership: (order, starts, class_member (F, C)):
-        `order` sorts the lights so each class is contiguous, `starts` its first index."""
-        cols = self.member.T  # (J, F)
-        uniq, inv = np.unique(cols, axis=0, return_inverse=True)
-        inv = np.asarray(inv).ravel()
-        order = np.argsort(inv, kind="stable")
-        starts = np.searchsorted(inv[order], np.arange(len(uniq)))
-        return order, starts, uniq.T.astype(np.float64)
-
 
 def light_set_from_bars(lights, frames, bars_of_frame, polarizer_axes: dict | None) -> LightSet:
     """Point lights of every bar of `lights` (lights.Lights). `frames`: frame names;
@@ -183,8 +173,9 @@ class Terms:
     matrices; specular, linear about the expansion normals `n_e` (T, 3) with the frame
     `t1`, `t2` (T, 3): `S0` (O, F, 3), `SG` (O, F, 3, 2) (value and derivative along t1, t2);
     `y` (O, F, 3) float32 photo values; `w` (O, F) float32 weights (0: unobserved or held out).
-    `light_l`, `light_E` (T, J, 3) float32: direction to each light and its irradiance at normal
-    incidence (shadows and the starting horizon applied); `tg` (O, G) specular gains per group.
+    `light_l` (T, J, 3) float32: direction to each light; its irradiance at normal incidence is
+    `light_e` (T, J) float32 (shadows and the starting horizon applied) times its colour
+    `light_col` (J, 3); `spec_gain` (O, G) specular gains per group.
     """
 
     obs_texel: np.ndarray
@@ -195,7 +186,8 @@ class Terms:
     y: np.ndarray
     w: np.ndarray
     light_l: np.ndarray
-    light_E: np.ndarray
+    light_e: np.ndarray
+    light_col: np.ndarray
     spec_gain: np.ndarray
     n_e: np.ndarray | None = None
     t1: np.ndarray | None = None
@@ -214,15 +206,8 @@ class Terms:
 
     def nbytes(self) -> int:
         arrays = [self.obs_texel, self.obs_view, self.texel_start, self.to_view, self.M, self.y, self.w,
-                  self.light_l, self.light_E, self.spec_gain, self.S0, self.SG]
+                  self.light_l, self.light_e, self.spec_gain, self.S0, self.SG]
         return int(sum(a.nbytes for a in arrays if a is not None))
-
-
-def _frame_sum(lightset: LightSet, order, starts, class_member, X):
-    """Per-frame sums (o, F, k) of per-light values X (o, J, k) (lights of a class summed first)."""
-    o, J = X.shape[:2]
-    Xc = np.add.reduceat(X[:, order].reshape(o, J, -1), starts, axis=1)  # (o, C, k)
-    return np.matmul(class_member, Xc)
 
 
 def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
@@ -239,21 +224,23 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     O, F, J, T = len(obs_texel), lightset.member.shape[0], lightset.n_lights, len(P)
     if O and np.any(np.diff(obs_texel) < 0):
         raise FaceLightError("build_terms: observations must be sorted by texel")
-    order, starts, class_member = lightset.classes()
+    col = _light_colours(lightset)
     light_l = np.zeros((T, J, 3), np.float32)
-    light_E = np.zeros((T, J, 3), np.float32)
+    light_e = np.zeros((T, J), np.float32)
     lit_pairs = 0
     step = max(1, chunk_pairs // max(J, 1))
     for s in range(0, T, step):
         sl = slice(s, s + step)
         l, E = lightset.lights.incident(P[sl])
-        l, E = np.array(l), np.array(E)
+        l = np.array(l)
+        # E_j = e_j colour_j: the irradiance is the light's colour times a scalar
+        e = np.asarray(E).sum(axis=-1) / np.maximum(col.sum(axis=1), 1e-300)[None, :]
         if shadow is not None:
-            E *= shadow[:, sl].T[..., None]
+            e = e * shadow[:, sl].T
         lit = np.einsum("ojk,ok->oj", l, N0[sl]) > 0
-        E *= lit[..., None]
-        lit_pairs += int(np.count_nonzero(lit & np.any(E > 0, axis=-1)))
-        light_l[sl], light_E[sl] = l, E
+        e = np.where(lit, e, 0.0)
+        lit_pairs += int(np.count_nonzero(e > 0))
+        light_l[sl], light_e[sl] = l, e
     t_light = time.perf_counter() - t0
     # per texel and light group: A = sum_j E_j l_j^T (view-independent)
     grp = lightset.group
@@ -264,7 +251,7 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     A = np.zeros((T, len(gstarts), 9), np.float32)
     for s in range(0, T, step):
         sl = slice(s, s + step)
-        X = light_E[sl][..., :, None] * light_l[sl][..., None, :]  # (t, J, 3, 3)
+        X = (light_e[sl][..., None, None] * col[None, :, :, None]) * light_l[sl][..., None, :]  # (t, J, 3, 3)
         A[sl] = np.add.reduceat(X.reshape(X.shape[0], J, 9), gstarts, axis=1)
     M = np.zeros((O, F, 3, 3), np.float32)
     G = fresnel.t.shape[1]
@@ -287,65 +274,151 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
              "seconds_lights": t_light, "seconds_diffuse": time.perf_counter() - t0 - t_light}
     tstart = np.searchsorted(obs_texel, np.arange(T + 1))
     return Terms(obs_texel, obs_view, tstart, to_view, M, np.zeros((O, F, 3), np.float32),
-                 np.zeros((O, F), np.float32), light_l, light_E, spec_gain, stats=stats)
+                 np.zeros((O, F), np.float32), light_l, light_e, col, spec_gain, stats=stats)
 
 
-def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 20,
-                    cancel=None) -> None:
+def _light_colours(lightset: LightSet) -> np.ndarray:
+    """(J, 3) each light's colour: its intensity (points) or irradiance (directions), float64."""
+    lights = lightset.lights
+    col = lights.intensity if hasattr(lights, "intensity") else lights.irradiance
+    return np.asarray(col, dtype=np.float64).reshape(-1, 3)
+
+
+def _lobe_parts(lobe):
+    """(weight, component lobe) pairs of a lobe or a LobeMix."""
+    if isinstance(lobe, rf.LobeMix):
+        return list(zip(lobe.weights, lobe.lobes))
+    return [(1.0, lobe)]
+
+
+def _specular_chunk(lobe_parts, c, obs_c, v_c):
+    """Value and derivatives along t1, t2 (each (o, J), float32) of every light's specular at the
+    chunk's observations, before the light's irradiance and Fresnel gain: P(h.n, l.n, v.n) of the
+    module docstring. `c`: per-texel-and-light arrays of the chunk's observations (o, J): ci, lt1,
+    lt2 and per lobe (li, 1 + dli); `obs_c` (o, 1) arrays: co, vt1, vt2 and per lobe (lo, 1 + dlo);
+    `v_c` (o, 1) x 3: the view direction."""
+    lx, ly, lz = c["lx"], c["ly"], c["lz"]
+    vx, vy, vz = v_c
+    ih = lx * vx
+    ih += ly * vy
+    ih += lz * vz
+    ih *= np.float32(2.0)
+    ih += np.float32(2.0)
+    np.maximum(ih, np.float32(1e-12), out=ih)
+    np.sqrt(ih, out=ih)
+    np.reciprocal(ih, out=ih)  # 1 / |l + v|
+    ci, co = c["ci"], obs_c["co"]
+    ch = (ci + co) * ih
+    ht1 = (c["lt1"] + obs_c["vt1"]) * ih
+    ht2 = (c["lt2"] + obs_c["vt2"]) * ih
+    P = dPh = dPi = dPo = None
+    for k, (wgt, lb) in enumerate(lobe_parts):
+        D, dD = lb.distribution(ch)
+        li, dli1 = c[f"li{k}"], c[f"dli1{k}"]
+        lo, dlo1 = obs_c[f"lo{k}"], obs_c[f"dlo1{k}"]
+        iQ = ci * (co + lo)
+        iQ += co * li
+        np.maximum(iQ, np.float32(1e-30), out=iQ)
+        np.reciprocal(iQ, out=iQ)
+        Dw = (np.float32(0.25 * wgt) * D) * iQ  # D / (4 Q)
+        p = Dw * ci
+        ph = (np.float32(0.25 * wgt) * dD) * iQ
+        ph *= ci
+        pi_ = Dw - p * (co * dli1 + lo) * iQ
+        po = -p * (ci * dlo1 + li) * iQ
+        if P is None:
+            P, dPh, dPi, dPo = p, ph, pi_, po
+        else:
+            P += p
+            dPh += ph
+            dPi += pi_
+            dPo += po
+    d1 = dPi * c["lt1"]
+    d1 += dPh * ht1
+    d1 += dPo * obs_c["vt1"]
+    d2 = dPi * c["lt2"]
+    d2 += dPh * ht2
+    d2 += dPo * obs_c["vt2"]
+    return P, d1, d2
+
+
+def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 17,
+                    cancel=None, threads: int | None = None) -> None:
     """(Re)compute the specular terms about `normal` (T, 3): S0 and its derivatives SG along the
     frame (t1, t2) built from `tangent_hint`. The specular is exact at the expansion normal and
-    linear about it; the fit re-expands at each level (and between outer iterations)."""
+    linear about it; the fit re-expands at each level (and between outer iterations).
+
+    Dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs, on `threads`
+    threads (numpy releases the GIL; default: the CPU count, at most 4): the view-independent
+    parts (l.n, l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once per texel, the
+    per-observation part is a few dozen array passes, and the sums over lights into frames and
+    colours are one matrix product per chunk. Unlit pairs carry zero irradiance and add nothing."""
+    from concurrent.futures import ThreadPoolExecutor
+    import os
+
     from .fit_solver import tangent_basis
 
     t0 = time.perf_counter()
     n = _unit(np.asarray(normal, dtype=np.float64))
     t1, t2 = tangent_basis(n, np.asarray(tangent_hint, dtype=np.float64))
     O, F = terms.n_obs, terms.n_frames
-    J = terms.light_l.shape[1]
-    order, starts, class_member = lightset.classes()
-    S0 = np.zeros((O, F, 3))
-    SG = np.zeros((O, F, 3, 2))
-    C = len(starts)
-    cls_of = np.empty(J, np.int64)
-    cls_of[order] = np.repeat(np.arange(C), np.diff(np.r_[starts, J]))
+    T, J = terms.light_e.shape
+    parts = _lobe_parts(lobe)
+    f32 = np.float32
+    # per texel and light (view-independent), float32 (T, J) each
+    L = terms.light_l
+    per_t = {"lx": np.ascontiguousarray(L[..., 0]), "ly": np.ascontiguousarray(L[..., 1]),
+             "lz": np.ascontiguousarray(L[..., 2])}
+    dot = lambda a: (per_t["lx"] * a[:, None, 0].astype(f32) + per_t["ly"] * a[:, None, 1].astype(f32)
+                     + per_t["lz"] * a[:, None, 2].astype(f32))
+    ci = dot(n)
+    lit = ci > 0
+    per_t["ci"] = np.maximum(ci, f32(0.0))
+    per_t["lt1"], per_t["lt2"] = dot(t1), dot(t2)
+    for k, (_, lb) in enumerate(parts):
+        li, dli = lb.smith_lambda(per_t["ci"].astype(np.float64))
+        per_t[f"li{k}"], per_t[f"dli1{k}"] = li.astype(f32), (1.0 + dli).astype(f32)
+    # irradiance x (light above the current horizon): every lit light of the start normal's set
+    e_eff = np.where(lit, terms.light_e, f32(0.0))
     grp = lightset.group
-    lit = np.any(terms.light_E > 0, axis=2)  # (T, J): only lit pairs are evaluated
-    n32, t1_32, t2_32 = (a.astype(np.float32) for a in (n, t1, t2))
-    step = max(1, chunk_pairs // max(J, 1))
-    evaluated = 0
-    for s in range(0, O, step):
+    # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
+    K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
+    v_all = terms.to_view
+    S0 = np.zeros((O, F, 3), f32)
+    SG = np.zeros((O, F, 3, 2), f32)
+    step = max(16, chunk_pairs // max(J, 1))
+    chunks = [slice(s, min(s + step, O)) for s in range(0, O, step)]
+
+    def work(oi):
         if cancel is not None:
             cancel()
-        oi = slice(s, s + step)
         ti = terms.obs_texel[oi]
+        v = v_all[oi]
+        vcols = [v[:, k:k + 1].astype(f32) for k in range(3)]
+        co = np.einsum("ok,ok->o", v, n[ti])
+        front = co > 1e-6
+        obs_c = {"co": np.maximum(co, 1e-6)[:, None].astype(f32),
+                 "vt1": np.einsum("ok,ok->o", v, t1[ti])[:, None].astype(f32),
+                 "vt2": np.einsum("ok,ok->o", v, t2[ti])[:, None].astype(f32)}
+        for k, (_, lb) in enumerate(parts):
+            lo, dlo = lb.smith_lambda(obs_c["co"].astype(np.float64))
+            obs_c[f"lo{k}"], obs_c[f"dlo1{k}"] = lo.astype(f32), (1.0 + dlo).astype(f32)
+        c = {key: a[ti] for key, a in per_t.items()}
+        P, d1, d2 = _specular_chunk(parts, c, obs_c, vcols)
+        W = e_eff[ti] * terms.spec_gain[oi][:, grp]
+        W *= front[:, None]
         o = len(ti)
-        r, j = np.nonzero(lit[ti])  # the chunk's lit (observation, light) pairs, flat
-        evaluated += r.size
-        tp = ti[r]
-        # float32: the specular values need 1e-6, not 1e-15, and this loop is the fit's hot spot
-        l = terms.light_l[tp, j]
-        v = terms.to_view[oi][r].astype(np.float32)
-        h = l + v
-        h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), np.float32(1e-30))
-        nn = n32[tp]
-        ci = np.einsum("pk,pk->p", l, nn)
-        co = np.einsum("pk,pk->p", v, nn)
-        ch = np.einsum("pk,pk->p", h, nn)
-        Pv, dPh, dPi, dPo = lobe.projected(ch, ci, co)
-        gE = terms.spec_gain[oi][r, grp[j]][:, None] * terms.light_E[tp, j]  # (P, 3)
-        weights = [Pv]
-        for tk in (t1_32[tp], t2_32[tp]):
-            weights.append(dPi * np.einsum("pk,pk->p", l, tk) + dPh * np.einsum("pk,pk->p", h, tk)
-                           + dPo * np.einsum("pk,pk->p", v, tk))
-        key = r * C + cls_of[j]
-        Xc = np.empty((o * C, 9))
-        for q, wq in enumerate(weights):
-            for c in range(3):
-                Xc[:, 3 * q + c] = np.bincount(key, weights=wq * gE[:, c], minlength=o * C)
-        sums = np.matmul(class_member, Xc.reshape(o, C, 9))  # (o, F, 9): value rgb, d1 rgb, d2 rgb
-        S0[oi] = sums[..., 0:3]
-        SG[oi, :, :, 0] = sums[..., 3:6]
-        SG[oi, :, :, 1] = sums[..., 6:9]
-    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(evaluated)
+        S0[oi] = ((P * W) @ K).reshape(o, F, 3)
+        SG[oi, :, :, 0] = ((d1 * W) @ K).reshape(o, F, 3)
+        SG[oi, :, :, 1] = ((d2 * W) @ K).reshape(o, F, 3)
+
+    n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
+    if n_threads > 1 and len(chunks) > 1:
+        with ThreadPoolExecutor(n_threads) as pool:
+            list(pool.map(work, chunks))
+    else:
+        for oi in chunks:
+            work(oi)
+    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)
     terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
     terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
