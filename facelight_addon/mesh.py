@@ -78,9 +78,30 @@ def _index(token: str, count: int, path: Path, lineno: int) -> int:
     return i
 
 
+_LAST_OBJ: dict = {}  # (path, mtime, size) -> Mesh of the last file parsed (validate, then fit, read it twice)
+
+
 def load_obj(path: str | Path) -> Mesh:
-    """Read positions, one UV set and faces; normals, groups and materials are ignored."""
+    """Read positions, one UV set and faces; normals, groups and materials are ignored. The last
+    file parsed is remembered (keyed by path, modification time and size) and returned as a copy."""
     path = Path(path)
+    try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None
+    if key is not None and key in _LAST_OBJ:
+        m = _LAST_OBJ[key]
+        return Mesh(m.vertices.copy(), m.faces.copy(), m.uvs.copy(), m.face_uvs.copy())
+    mesh = _parse_obj(path)
+    _LAST_OBJ.clear()
+    if key is not None:
+        _LAST_OBJ[key] = mesh
+        return Mesh(mesh.vertices.copy(), mesh.faces.copy(), mesh.uvs.copy(), mesh.face_uvs.copy())
+    return mesh
+
+
+def _parse_obj(path: Path) -> Mesh:
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
     except FileNotFoundError:
