@@ -23,6 +23,12 @@ two-sided (back faces hit too).
 
 Directions need not be unit length: they are normalized here, and t, tnear, tfar are distances
 (metres) along the unit direction. Zero or non-finite directions or origins raise FaceLightError.
+
+Bulk occlusion. `occluded_f32` is the unchecked core of `occluded` for callers that build their
+rays themselves (shadow rays, texture_space.light_visibility): float32 origins already in Embree's
+frame (world minus `offset`), float32 unit directions and float32 tfar, passed to Embree as they
+are. The scene is committed when the RayCaster is built, so queries may run on several threads at
+once (embreex releases the GIL while it traces).
 """
 
 from __future__ import annotations
@@ -85,10 +91,22 @@ def _as_rays(origins, dirs, where: str) -> tuple[np.ndarray, np.ndarray, tuple]:
     d = np.broadcast_to(d, shape + (3,)).reshape(-1, 3)
     if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d))):
         raise FaceLightError(f"{where}: ray origins or directions are NaN/inf")
-    n = np.linalg.norm(d, axis=1)
+    n = _row_norms(d)
     if n.size and not np.all(n > 0):
         raise FaceLightError(f"{where}: {int(np.sum(~(n > 0)))} ray directions have zero length")
-    return o, d / np.where(n > 0, n, 1.0)[:, None], shape
+    u = np.empty_like(d)
+    for c in range(3):  # d / n[:, None], a column at a time (same values, no length-3 inner loop)
+        np.divide(d[:, c], n, out=u[:, c])
+    return o, u, shape
+
+
+def _row_norms(d: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(d, axis=1) of an (n, 3) array, bit for bit (numpy adds a row's three squares
+    left to right), without numpy's slow length-3 reduction."""
+    r = d[:, 0] * d[:, 0]
+    r += d[:, 1] * d[:, 1]
+    r += d[:, 2] * d[:, 2]
+    return np.sqrt(r, out=r)
 
 
 def _as_dist(value, shape, where: str, name: str) -> np.ndarray:
@@ -137,6 +155,9 @@ class RayCaster:
             self._v32 = np.ascontiguousarray(V - self.offset, dtype=np.float32)
             self._f32 = np.ascontiguousarray(F, dtype=np.int32)
             self._geometry = mesh_construction.TriangleMesh(self._scene, self._v32, self._f32)
+            # commit now (embreex commits lazily on the first query, which two threads could race)
+            z = np.zeros((0, 3), np.float32)
+            self._scene.run(z, z, dists=np.zeros(0, np.float32), query="OCCLUDED")
 
     def offset_points(self, points, normals, sign: float = 1.0) -> np.ndarray:
         """Points moved by `epsilon` along their normals (the side rays will leave from)."""
@@ -173,21 +194,39 @@ class RayCaster:
                 out[sl] = self._occluded_chunk(o[sl], d[sl], t0[sl], t1[sl])
         return out.reshape(shape)
 
+    def occluded_f32(self, start: np.ndarray, dirs: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+        """`occluded` without the checks and conversions: start (n, 3) float32 origins in Embree's
+        frame (world minus `offset`, tnear already applied), dirs (n, 3) float32 unit directions,
+        tfar (n,) float32 >= 0. Returns bool (n,), equal to what `occluded` gives for the same
+        float32 rays. Thread-safe (the scene is committed at construction)."""
+        n = len(start)
+        if self._scene is None or n == 0:
+            return np.zeros(n, dtype=bool)
+        if n <= self.chunk:
+            return self._scene.run(start, dirs, dists=tfar, query="OCCLUDED") != -1
+        out = np.empty(n, dtype=bool)
+        for s in range(0, n, self.chunk):
+            sl = slice(s, s + self.chunk)
+            out[sl] = self._scene.run(start[sl], dirs[sl], dists=tfar[sl], query="OCCLUDED") != -1
+        return out
+
     # --- internals --------------------------------------------------------------------------
     def _prepare(self, o, d, t0, t1):
         """Embree has no tnear here: start the rays at tnear, shorten tfar by it."""
         t0 = np.maximum(t0, 0.0)
-        start = o - self.offset + t0[:, None] * d
+        start = np.empty((len(o), 3), np.float32)
+        for c in range(3):  # (o - offset + t0 d) in float64, a column at a time, then to float32
+            col = o[:, c] - self.offset[c]
+            col += t0 * d[:, c]
+            start[:, c] = col
         length = t1 - t0
         valid = length >= 0
         dist = np.clip(length, 0.0, _F32_MAX).astype(np.float32)
-        return (np.ascontiguousarray(start, dtype=np.float32), np.ascontiguousarray(d, dtype=np.float32),
-                dist, valid, t0)
+        return start, np.ascontiguousarray(d, dtype=np.float32), dist, valid, t0
 
     def _occluded_chunk(self, o, d, t0, t1):
         start, d32, dist, valid, _ = self._prepare(o, d, t0, t1)
-        res = self._scene.run(start, d32, dists=dist, query="OCCLUDED")
-        return (np.asarray(res) != -1) & valid
+        return self.occluded_f32(start, d32, dist) & valid
 
     def _intersect_chunk(self, o, d, t0, t1):
         start, d32, dist, valid, t0 = self._prepare(o, d, t0, t1)
