@@ -107,9 +107,11 @@ def area_average(img, R, weight=None):
     return (out if img.ndim == 3 else out[..., 0]), den / (k * k)
 
 
-def map_errors(fit: dict, gt: dict) -> dict:
+def map_errors(fit: dict, gt: dict, mesh_normal=None) -> dict:
     """Errors of fitted maps against ground truth (dicts of diffuse, specular, normal, mask images;
-    gt at its own resolution, area-averaged here)."""
+    gt at its own resolution, area-averaged here). `mesh_normal` (R, R, 3): the mesh's own
+    normals, scored over the same texels (the fit's starting point and prior: a fit that adds
+    nothing scores the same)."""
     R = fit["diffuse"].shape[0]
     gmask = gt.get("mask")
     gmask = np.ones(gt["diffuse"].shape[:2]) if gmask is None else (np.asarray(gmask) > 0.5).astype(np.float64)
@@ -138,7 +140,24 @@ def map_errors(fit: dict, gt: dict) -> dict:
     out["normal_mean_deg"] = float(np.mean(ang))
     out["normal_median_deg"] = float(np.median(ang))
     out["normal_p95_deg"] = float(np.percentile(ang, 95))
+    if mesh_normal is not None:
+        out["mesh_normal_mean_deg"] = float(np.mean(angles_deg(np.asarray(mesh_normal, np.float64)[sel], gn)))
     return out
+
+
+_MESH_NORMALS: dict = {}
+
+
+def mesh_normal_image(capture, R) -> np.ndarray:
+    """(R, R, 3) the mesh's interpolated normals baked at R (cached per capture and R)."""
+    from .mesh import load_obj
+    from .texture_space import bake
+
+    key = (str(capture.root), int(R))
+    if key not in _MESH_NORMALS:
+        geom = bake(load_obj(capture.path(capture.mesh)), int(R))
+        _MESH_NORMALS[key] = geom.to_image(geom.normal)
+    return _MESH_NORMALS[key]
 
 
 def angles_deg(a, b):
@@ -280,9 +299,9 @@ class BenchFitRecord:
         L = [f"Capture `{self.capture}`, lights `{self.lights}`, subsurface scattering off (`--no-sss`: the "
              f"synthetic capture is rendered without it); bench total {self.time_s:.0f} s.", ""]
         L += ["| model | R | albedo RMSE | albedo bias R,G,B | specular rel. err | specular bias | normal mean ° "
-              "| normal median ° | re-render fit % | held-out % | held-out photo noise % | held-out lower views % "
-              "| held-out upper views % "
-              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 17]
+              "| normal median ° | mesh normal ° | re-render fit % | held-out % | held-out photo noise % "
+              "| held-out lower views % | held-out upper views % "
+              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 18]
         for r in self.rows:
             e, rr = r.get("errors", {}), r.get("rerender", {})
             bias = e.get("albedo_bias_rgb")
@@ -290,6 +309,7 @@ class BenchFitRecord:
                      f"| {', '.join(f'{b:+.3f}' for b in bias) if bias else '–'} "
                      f"| {_f(_pct(e.get('specular_rel_error')), '{:.1f} %')} | {_f(_pct(e.get('specular_bias')), '{:+.1f} %')} "
                      f"| {_f(e.get('normal_mean_deg'), '{:.2f}')} | {_f(e.get('normal_median_deg'), '{:.2f}')} "
+                     f"| {_f(e.get('mesh_normal_mean_deg'), '{:.2f}')} "
                      f"| {_f(_pct(rr.get('fit')), '{:.2f}')} | {_f(_pct(rr.get('holdout')), '{:.2f}')} "
                      f"| {_f(_pct(rr.get('holdout_photo_noise')), '{:.1f}')} "
                      f"| {_f(_pct(rr.get('holdout_lower')), '{:.2f}')} | {_f(_pct(rr.get('holdout_upper')), '{:.2f}')} "
@@ -481,7 +501,7 @@ def stage_seconds(report) -> dict:
     return out
 
 
-def _row(key, model, R, info, gt, upper, lower):
+def _row(key, model, R, info, gt, upper, lower, mesh_normal=None):
     rep = info["report"]
     row = {"key": key, "model": model, "resolution": R, "commit": info.get("commit"),
            "sources": info.get("sources"), "reused": bool(info.get("reused")),
@@ -508,7 +528,7 @@ def _row(key, model, R, info, gt, upper, lower):
         held = [noise[n] for n, f in frames.items() if not f.get("fit") and n in noise]
         row["rerender"]["holdout_photo_noise"] = float(np.sqrt(np.mean(np.square(held)))) if held else None
         row["rerender"]["photo_noise"] = dict(noise)
-    row["errors"] = map_errors(read_maps(Path(info["argv"][-1])), gt)
+    row["errors"] = map_errors(read_maps(Path(info["argv"][-1])), gt, mesh_normal)
     return row
 
 
@@ -755,7 +775,7 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
             continue
         if check is None:
             try:
-                rec.rows.append(_row(key, m, R, info, gt, upper, lower))
+                rec.rows.append(_row(key, m, R, info, gt, upper, lower, mesh_normal_image(capture, R)))
             except FaceLightError as err:
                 rec.failures.append({"key": key, "error": f"scoring: {err}"})
     return _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=True)

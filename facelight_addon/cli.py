@@ -64,6 +64,7 @@ def cmd_fit(args) -> int:
                       holdout=[h for h in (args.holdout or "").split(",") if h],
                       frames=[f for f in args.frames.split(",") if f] if args.frames else None,
                       shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness,
+                      normal_prior_deg=args.normal_prior_deg or None, alternate=args.alternate,
                       specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness)
     if args.roughness is not None:
         opts.roughness = args.roughness
@@ -170,9 +171,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
     p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
     p.add_argument("--roughness", type=float, default=None, help="global specular roughness (default 0.45)")
-    p.add_argument("--normal-prior", type=float, default=0.03, help="pull of normals towards the mesh's (0.03)")
+    p.add_argument("--normal-prior", type=float, default=0.03,
+                   help="relative pull of normals towards the mesh's, used without --normal-prior-deg (0.03)")
+    p.add_argument("--normal-prior-deg", type=float, default=2.0,
+                   help="standard deviation in degrees of the normals' Gaussian prior about the mesh's (2; 0: "
+                        "the relative --normal-prior instead)")
     p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
-    p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
+    p.add_argument("--alternate", action="store_true",
+                   help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
+                        "(default: LM on normals and values together, then the smooth linear solve)")
+    p.add_argument("--specular-smoothness", type=float, default=100.0, help="first-difference penalty on rho_s (100)")
     p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
     p.set_defaults(func=cmd_fit)
 

@@ -59,11 +59,17 @@ class FitOptions:
     outer_iterations: int = 4  # specular re-expansions at the coarsest level
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
+    fresnel_per_light: bool = True  # specular gain per light point (False: per bar, at its centre)
     normal_prior: float = 0.03  # pull towards the starting normal (mesh, or the coarser level)
     smoothness: float = 0.1  # pull towards the neighbours' mean normal (Jacobi, per outer iteration)
+    # absolute priors (degrees; with noise weights the cost is a chi^2, so these are standard
+    # deviations): they replace the relative weights above when set
+    normal_prior_deg: float | None = 2.0
+    smoothness_deg: float | None = None
+    alternate: bool = False  # each outer iteration: smooth linear solve of the values, then LM on the normals
     value_smoothness: float = 0.0  # the same for albedo and rho_s inside the LM
     albedo_smoothness: float = 0.1  # first differences in the final linear solve
-    specular_smoothness: float = 10.0  # (the specular is the weakest signal: ~3 % of the light)
+    specular_smoothness: float = 100.0  # (the specular is the weakest signal: ~3 % of the light)
     noise_weights: bool = True  # weigh frames by 1 / (their photos' noise)^2
     robust: float = 3.0  # Cauchy scale in noise sigmas (0: plain least squares)
     max_view_angle_deg: float = ts.MAX_VIEW_ANGLE_DEG
@@ -308,9 +314,12 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
             _plan_distance(lights, mesh, opts, plan)
         plan.append({"decision": "near-field point lights",
                      "reason": f"{len(lights.bars)} bars x {ls.n_lights // max(len(lights.bars), 1)} points",
-                     "fresnel_per_bar": True,
+                     "transmission_per_bar": True, "specular_gain_per_point": bool(opts.fresnel_per_light),
                      "saving": f"diffuse transmission evaluated for {len(lights.bars)} bar centres instead of "
-                               f"{ls.n_lights} points (it varies smoothly and linearly over a bar)"})
+                               f"{ls.n_lights} points (1 - s0 is within a few % of 1 and varies smoothly over a "
+                               f"bar); the specular gain is "
+                               + ("per point (it turns with the plane of incidence along the bar)"
+                                  if opts.fresnel_per_light else "per bar centre (--fresnel-per-bar)")})
     return ls, model
 
 
@@ -392,7 +401,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
     clock.add("load", clock.elapsed())
     photos = _Photos(capture, opts.image_cache_bytes)
     t = time.perf_counter()
-    fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=opts.fresnel_cells)
+    fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=opts.fresnel_cells,
+                             per_light_gain=opts.fresnel_per_light)
     clock.add("fresnel_grid", time.perf_counter() - t)
     plan.append({"decision": "Fresnel terms on a coarse lattice",
                  "reason": f"t and g vary smoothly over the face: {opts.fresnel_cells + 1}^3 lattice nodes per view "
@@ -451,7 +461,10 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             stats["seconds"]["sss"] = time.perf_counter() - t
         tiles = [observed[s:s + opts.tile_texels] for s in range(0, observed.size, opts.tile_texels)]
         iters = opts.iterations if li == 0 else opts.fine_iterations
+        rad = lambda d: None if d is None else float(np.radians(d))  # noqa: E731
         sopt = fs.SolverOptions(iterations=iters, normal_prior=opts.normal_prior, smoothness=opts.smoothness,
+                                normal_sigma=rad(opts.normal_prior_deg), smoothness_sigma=rad(opts.smoothness_deg),
+                                normals_only=opts.alternate,
                                 value_smoothness=opts.value_smoothness, albedo_smoothness=opts.albedo_smoothness,
                                 specular_smoothness=opts.specular_smoothness)
         for k, tex in enumerate(tiles):
@@ -525,6 +538,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                         tf.w = _robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
                     stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
                 Z = fs.data_moments(tf)
+                if opts.alternate:
+                    fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z)
                 smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if opts.smoothness > 0 else None
                 vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
                     if opts.value_smoothness > 0 else None

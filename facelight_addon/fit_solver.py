@@ -47,6 +47,11 @@ class SolverOptions:
     iterations: int = 8
     normal_prior: float = 0.01
     smoothness: float = 0.0
+    # absolute alternatives (radians), in the units of a cost in chi^2 (weights 1 / noise^2): a
+    # Gaussian prior of this standard deviation on the angle to the prior / to the neighbours' mean
+    normal_sigma: float | None = None
+    smoothness_sigma: float | None = None
+    normals_only: bool = False  # LM moves the normals only (values from the smooth linear solve)
     value_smoothness: float = 0.0  # pull of albedo and rho_s towards their neighbours' mean (LM)
     albedo_smoothness: float = 0.0  # first-difference penalty in the final linear solve
     specular_smoothness: float = 0.0
@@ -205,10 +210,11 @@ def _reg_terms(terms, ab, prior, scale, opts: SolverOptions, smooth_target=None)
     cost = np.zeros(T)
     H = np.zeros((T, 2, 2))
     g = np.zeros((T, 2))
-    for lam, target in ((opts.normal_prior, prior), (opts.smoothness, smooth_target)):
-        if lam <= 0 or target is None:
+    for lam, sigma, target in ((opts.normal_prior, opts.normal_sigma, prior),
+                               (opts.smoothness, opts.smoothness_sigma, smooth_target)):
+        if target is None or (sigma is None and lam <= 0):
             continue
-        lam_t = lam * scale
+        lam_t = lam * scale if sigma is None else np.full(T, 1.0 / max(sigma, 1e-9) ** 2)
         d = n - target
         cost += lam_t * np.einsum("ij,ij->i", d, d)
         for k, dk in enumerate((d1, d2)):
@@ -271,7 +277,11 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         # do not see (rho_s when eta -> 1) is damped, not thrown to its bound
         floor = 1e-6 * (diag.mean(axis=1, keepdims=True) + 1e-30)
         A[:, idx, idx] += mu[:, None] * np.maximum(diag, floor) + floor
-        step = -np.linalg.solve(A, b[..., None])[..., 0]
+        if opts.normals_only:
+            step = np.zeros((T, 6))
+            step[:, 4:] = -np.linalg.solve(A[:, 4:, 4:], b[:, 4:, None])[..., 0]
+        else:
+            step = -np.linalg.solve(A, b[..., None])[..., 0]
         dab = step[:, 4:]
         norm = np.linalg.norm(dab, axis=1)
         dab *= np.minimum(1.0, opts.max_normal_step / np.maximum(norm, 1e-300))[:, None]
@@ -305,6 +315,24 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         if before - after <= opts.tolerance * max(before, 1e-300):
             break
     return state
+
+
+def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-10):
+    """K x = rhs for the symmetric positive definite albedo system: conjugate gradients from the
+    current values, preconditioned by each texel's own 4 x 4 block (plus its smoothness
+    diagonal); a sparse LU when CG does not converge in 500 iterations."""
+    from scipy.sparse.linalg import LinearOperator, cg, spsolve
+
+    T = len(blocks)
+    d = K.diagonal().reshape(T, 4)
+    B = blocks.copy()
+    B[:, np.arange(4), np.arange(4)] = d  # the block with the smoothness added to its diagonal
+    Binv = np.linalg.inv(B)
+    pre = LinearOperator(K.shape, matvec=lambda r: np.matmul(Binv, r.reshape(T, 4, 1)).ravel(), dtype=np.float64)
+    x, info = cg(K.tocsr(), rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=500, M=pre)
+    if info != 0 or not np.all(np.isfinite(x)):
+        x = spsolve(K, rhs)
+    return x
 
 
 def _laplacian_pairs(neighbours):
@@ -346,7 +374,6 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
     lam = np.array([opts.albedo_smoothness] * 3 + [opts.specular_smoothness])
     if neighbours is not None and np.any(lam > 0) and T > 1:
         from scipy import sparse
-        from scipy.sparse.linalg import spsolve
 
         i, j = _laplacian_pairs(neighbours)
         diag = np.einsum("tii->ti", A)
@@ -372,7 +399,7 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         K = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                               shape=(4 * T, 4 * T))
         rhs = (b + ridge * x0).ravel()
-        x = np.clip(spsolve(K, rhs).reshape(T, 4), lo, hi)
+        x = np.clip(_solve_spd(K, rhs, x0.ravel(), A + np.eye(4)[None] * ridge[:, :, None]).reshape(T, 4), lo, hi)
         bad = ~np.all(np.isfinite(x), axis=1)
         if np.any(bad):  # per texel fallback: its own 4 x 4 system
             Ab = A[bad] + np.eye(4)[None] * ridge[bad][:, None]

@@ -110,16 +110,21 @@ def light_set_from_envmap(envmap, lights, frames, bars_of_frame, far: float = 50
 
 
 class FresnelGrid:
-    """Diffuse transmission t and specular gain g per (view, light group) on a coarse lattice of
-    3D positions over the texels, interpolated trilinearly (the plan's "fresnel_grid").
+    """Diffuse transmission t per (view, light group) and specular gain g per (view, light) on a
+    coarse lattice of 3D positions over the texels, interpolated trilinearly (the plan's
+    "fresnel_grid").
 
-    t and g depend on a texel only through the directions to the group's centre (or the distant
-    direction) and to the camera, which turn by a few degrees over a face a metre away: a
-    `cells`^3 lattice reproduces them to second order in the cell size, for a thousandth of the
-    Mueller evaluations a per-texel computation needs.
+    t and g depend on a texel only through the directions to the light (or the distant direction)
+    and to the camera, which turn by a few degrees over a face a metre away: a `cells`^3 lattice
+    reproduces them to second order in the cell size, for a thousandth of the Mueller evaluations
+    a per-texel computation needs. t (1 - s0, within a few % of 1) is taken at the bar's centre;
+    g is per point (`per_light_gain`, default): along a 60 cm bar the plane of incidence turns by
+    tens of degrees against the polarizer, and the specular gain, the analyzed leak above all,
+    with it.
     """
 
-    def __init__(self, positions, views, lightset: LightSet, model: rf.Model, cells: int = 5):
+    def __init__(self, positions, views, lightset: LightSet, model: rf.Model, cells: int = 5,
+                 per_light_gain: bool = True):
         P = np.asarray(positions, dtype=np.float64)
         lo, hi = P.min(axis=0), P.max(axis=0)
         pad = 1e-3 * max(float(np.max(hi - lo)), 1e-6)
@@ -127,41 +132,52 @@ class FresnelGrid:
         self.cells = int(cells)
         ax = [np.linspace(self.lo[k], self.hi[k], self.cells + 1) for k in range(3)]
         nodes = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)  # (Q, 3)
-        G = len(lightset.group_position) if lightset.group_position is not None else lightset.n_lights
+        near = lightset.group_position is not None
+        G = len(lightset.group_position) if near else lightset.n_lights
+        self.per_light_gain = bool(per_light_gain and near)
+        Gg = lightset.n_lights if self.per_light_gain else G
         self.t = np.zeros((len(views), G, len(nodes)))
-        self.g = np.zeros((len(views), G, len(nodes)))
+        self.g = np.zeros((len(views), Gg, len(nodes)))
         self.c_view = np.zeros(len(views))
+        group_axis = lightset.group_axis
         for v, view in enumerate(views):
-            if lightset.group_position is not None:
-                l = _unit(lightset.group_position[:, None, :] - nodes[None, :, :])  # (G, Q, 3)
-            else:
-                l = np.broadcast_to(_unit(np.asarray(lightset.lights.direction, dtype=np.float64))[:, None, :],
-                                    (G, len(nodes), 3))
-            vv = np.broadcast_to(_unit(view.center[None, :] - nodes)[None], l.shape)
-            ax_g = None if lightset.group_axis is None else np.broadcast_to(lightset.group_axis[:, None, :], l.shape)
-            t, g, c = rf.fresnel_terms(model, l, vv, ax_g, view.analyzer)
-            self.t[v] = np.broadcast_to(t, l.shape[:2])
-            self.g[v] = np.broadcast_to(g, l.shape[:2])
+            vv = _unit(view.center[None, :] - nodes)[None]
+            for which, src, axis in (("t", lightset.group_position, group_axis),
+                                     ("g", lightset.lights.position if self.per_light_gain else lightset.group_position,
+                                      None if group_axis is None else
+                                      (group_axis[lightset.group] if self.per_light_gain else group_axis))):
+                if near:
+                    l = _unit(src[:, None, :] - nodes[None, :, :])  # (G or J, Q, 3)
+                else:
+                    l = np.broadcast_to(_unit(np.asarray(lightset.lights.direction, dtype=np.float64))[:, None, :],
+                                        (G, len(nodes), 3))
+                ax_g = None if axis is None else np.broadcast_to(axis[:, None, :], l.shape)
+                t, g, c = rf.fresnel_terms(model, l, np.broadcast_to(vv, l.shape), ax_g, view.analyzer)
+                if which == "t":
+                    self.t[v] = np.broadcast_to(t, l.shape[:2])
+                else:
+                    self.g[v] = np.broadcast_to(g, l.shape[:2])
             self.c_view[v] = c
 
-    def lookup(self, view: int, positions):
-        """(t, g) (n, G) at positions (n, 3) for one view."""
+    def _interp(self, table, positions):
         n1 = self.cells + 1
         x = (np.asarray(positions, dtype=np.float64) - self.lo) / (self.hi - self.lo) * self.cells
         x = np.clip(x, 0.0, self.cells - 1e-9)
         i = np.floor(x).astype(np.int64)
         f = x - i
-        t = np.zeros((len(x), self.t.shape[1]))
-        g = np.zeros_like(t)
+        out = np.zeros((len(x), table.shape[0]))
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
                     w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
                          * (f[:, 2] if dz else 1 - f[:, 2]))
                     q = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz)
-                    t += w[:, None] * self.t[view][:, q].T
-                    g += w[:, None] * self.g[view][:, q].T
-        return t, g
+                    out += w[:, None] * table[:, q].T
+        return out
+
+    def lookup(self, view: int, positions):
+        """(t (n, G), g (n, J) per light, or (n, G) per group) at positions (n, 3) for one view."""
+        return self._interp(self.t[view], positions), self._interp(self.g[view], positions)
 
 
 @dataclass
@@ -175,7 +191,7 @@ class Terms:
     `y` (O, F, 3) float32 photo values; `w` (O, F) float32 weights (0: unobserved or held out).
     `light_l` (T, J, 3) float32: direction to each light; its irradiance at normal incidence is
     `light_e` (T, J) float32 (shadows and the starting horizon applied) times its colour
-    `light_col` (J, 3); `spec_gain` (O, G) specular gains per group.
+    `light_col` (J, 3); `spec_gain` (O, J) specular gains per light (or (O, G) per group).
     """
 
     obs_texel: np.ndarray
@@ -255,7 +271,7 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
         A[sl] = np.add.reduceat(X.reshape(X.shape[0], J, 9), gstarts, axis=1)
     M = np.zeros((O, F, 3, 3), np.float32)
     G = fresnel.t.shape[1]
-    spec_gain = np.zeros((O, G), np.float32)
+    spec_gain = np.zeros((O, fresnel.g.shape[1]), np.float32)
     to_view = np.zeros((O, 3))
     ostep = max(1, chunk_pairs // max(G * 9, 1))
     for v in np.unique(obs_view):
@@ -380,6 +396,9 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         per_t[f"li{k}"], per_t[f"dli1{k}"] = li.astype(f32), (1.0 + dli).astype(f32)
     # irradiance x (light above the current horizon): every lit light of the start normal's set
     e_eff = np.where(lit, terms.light_e, f32(0.0))
+    lit_any = e_eff > 0
+    counted = []
+    per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
     grp = lightset.group
     # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
     K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
@@ -403,14 +422,21 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         for k, (_, lb) in enumerate(parts):
             lo, dlo = lb.smith_lambda(obs_c["co"].astype(np.float64))
             obs_c[f"lo{k}"], obs_c[f"dlo1{k}"] = lo.astype(f32), (1.0 + dlo).astype(f32)
-        c = {key: a[ti] for key, a in per_t.items()}
-        P, d1, d2 = _specular_chunk(parts, c, obs_c, vcols)
-        W = e_eff[ti] * terms.spec_gain[oi][:, grp]
-        W *= front[:, None]
+        # only the lights lit at some texel of the chunk (neighbouring texels share their horizon)
+        cols = np.flatnonzero(lit_any[ti].any(axis=0))
         o = len(ti)
-        S0[oi] = ((P * W) @ K).reshape(o, F, 3)
-        SG[oi, :, :, 0] = ((d1 * W) @ K).reshape(o, F, 3)
-        SG[oi, :, :, 1] = ((d2 * W) @ K).reshape(o, F, 3)
+        if cols.size == 0:
+            return
+        rows = ti[:, None]
+        c = {key: a[rows, cols[None, :]] for key, a in per_t.items()}
+        P, d1, d2 = _specular_chunk(parts, c, obs_c, vcols)
+        W = e_eff[rows, cols[None, :]] * terms.spec_gain[oi][:, cols if per_light else grp[cols]]
+        W *= front[:, None]
+        Kc = K[cols]
+        S0[oi] = ((P * W) @ Kc).reshape(o, F, 3)
+        SG[oi, :, :, 0] = ((d1 * W) @ Kc).reshape(o, F, 3)
+        SG[oi, :, :, 1] = ((d2 * W) @ Kc).reshape(o, F, 3)
+        counted.append(o * cols.size)
 
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
     if n_threads > 1 and len(chunks) > 1:
@@ -419,6 +445,7 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     else:
         for oi in chunks:
             work(oi)
-    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)
+    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(sum(counted))
+    terms.stats["spec_pairs_dense"] = terms.stats.get("spec_pairs_dense", 0) + int(O * J)
     terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
     terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0

@@ -45,7 +45,7 @@ from facelight_addon.raycast import RayCaster
 ROOT = Path(__file__).resolve().parents[1]
 R = 256
 #: the regularizers of FitOptions (those this version has) switched off: exact data, exact answer
-NO_REG = dict(normal_prior=0.0, smoothness=0.0, value_smoothness=0.0, albedo_smoothness=0.0,
+NO_REG = dict(normal_prior=0.0, normal_prior_deg=None, smoothness=0.0, value_smoothness=0.0, albedo_smoothness=0.0,
               specular_smoothness=0.0, robust=0.0)
 
 

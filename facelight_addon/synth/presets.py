@@ -35,9 +35,11 @@ ALL_PAIRS = tuple(range(16))
 PRESETS = {
     # seconds: for tests; one triplet, two pairs (one upper-left, one lower-right), tiny images
     "tiny": Preset("tiny", 120, 160, (0,), (3, 12), 256, (96, 56), 36.0, 8, 8, 40_000, 4),
-    # the embedded default: the full rig at modest resolution; sphere imaged at >= 150 px radius
-    # mirror photos at 64 spp: the outline stage of the light fit reads every edge pixel's coverage
-    "sample": Preset("sample", 384, 512, ALL_TRIPLETS, ALL_PAIRS, 1024, (220, 130), 155.0, 16, 64, 200_000, 4),
+    # the embedded default: the full rig at modest resolution; sphere imaged at >= 150 px radius.
+    # 64 spp for the face too: the light-group route gives each pair ~1/16 of the samples, and
+    # at 16 spp the pair photos were 21-35 % noise per pixel, far above a real camera's;
+    # the mirror photos at 64 spp: the outline stage of the light fit reads every edge pixel's coverage
+    "sample": Preset("sample", 384, 512, ALL_TRIPLETS, ALL_PAIRS, 1024, (220, 130), 155.0, 64, 64, 200_000, 4),
     # full resolution (not rendered in tests)
     "studio": Preset("studio", 1536, 2048, ALL_TRIPLETS, ALL_PAIRS, 2048, (360, 220), 620.0, 128, 32, 400_000, 8),
 }
