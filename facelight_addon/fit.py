@@ -164,6 +164,29 @@ def _neighbours(geom, texels):
     return out
 
 
+def _boundary(geom, texels, have):
+    """(i local (m,), j global (m,)): 4-neighbour pairs from the tile's texels to texels outside
+    it that already have a solution (`have` (N,) bool)."""
+    R = geom.resolution
+    lut = np.full(R * R, -1, np.int64)
+    lut[geom.flat_index] = np.arange(geom.n_texels)
+    inside = np.zeros(geom.n_texels, bool)
+    inside[texels] = True
+    r = geom.rows[texels].astype(np.int64)
+    c = geom.cols[texels].astype(np.int64)
+    ii, jj = [], []
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        rr, cc = r + dr, c + dc
+        ok = np.flatnonzero((rr >= 0) & (rr < R) & (cc >= 0) & (cc < R))
+        j = lut[rr[ok] * R + cc[ok]]
+        keep = j >= 0
+        ok, j = ok[keep], j[keep]
+        keep = ~inside[j] & have[j]
+        ii.append(ok[keep])
+        jj.append(j[keep])
+    return np.concatenate(ii), np.concatenate(jj)
+
+
 def _value_mean(x, neighbours):
     """Mean of the neighbours' values (T, C) (the texel's own where it has none)."""
     ok = neighbours >= 0
@@ -460,6 +483,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             kappa = _sss_ratio(geom, ls, normal0, observed, len(frames))
             stats["seconds"]["sss"] = time.perf_counter() - t
         tiles = [observed[s:s + opts.tile_texels] for s in range(0, observed.size, opts.tile_texels)]
+        level_ref = None  # the first tile's data weights scale every tile's smoothness
         iters = opts.iterations if li == 0 else opts.fine_iterations
         rad = lambda d: None if d is None else float(np.radians(d))  # noqa: E731
         sopt = fs.SolverOptions(iterations=iters, normal_prior=opts.normal_prior, smoothness=opts.smoothness,
@@ -521,6 +545,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             sig = _reduce_any(terms, (np.abs(terms.M).sum(axis=(2, 3)) * (terms.w > 0)).sum(axis=1) > 0)
             state = fs.SolverState(np.zeros((len(tex), 2)), albedo0[tex].copy(), rhos0[tex].copy(), [])
             nb = _neighbours(geom, tex)
+            bi, bj = _boundary(geom, tex, solved)  # earlier tiles of this level: no seam between tiles
+            bnd = (bi, np.concatenate([albedo[bj], rho_s[bj, None]], axis=1))
             prior = normal0[tex].copy()
             outer = opts.outer_iterations if li == 0 else opts.fine_outer_iterations
             re0 = stats["seconds"]["specular_reexpand"]
@@ -539,7 +565,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                     stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
                 Z = fs.data_moments(tf)
                 if opts.alternate:
-                    fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z)
+                    fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
                 smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if opts.smoothness > 0 else None
                 vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
                     if opts.value_smoothness > 0 else None
@@ -547,7 +573,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                         say(a + b * (o + f) / no, f"level {R}: {m}"))
                 fs.solve_texels(tf, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
                                 cancel=check_cancel, progress=prog, label=f"{R}/{oi_}", moments=Z)
-            fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z)
+            fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
+            level_ref = state.reference if level_ref is None else level_ref
             # the solve's own time: the re-expansions inside the loop are their own stage
             stats["seconds"]["solve"] += time.perf_counter() - t - (stats["seconds"]["specular_reexpand"] - re0)
             level_iters.append(state.history)

@@ -72,6 +72,7 @@ class SolverState:
     albedo: np.ndarray
     rho_s: np.ndarray
     history: list = field(default_factory=list)  # per iteration: cost, accepted share, seconds
+    reference: np.ndarray | None = None  # the data weights the albedo solve's smoothness was scaled by
 
 
 def normal_of(terms: Terms, ab):
@@ -344,13 +345,18 @@ def _laplacian_pairs(neighbours):
 
 
 def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbours=None,
-                 moments=None) -> SolverState:
+                 moments=None, reference=None, boundary=None) -> SolverState:
     """Linear least squares for (rho_d RGB, rho_s) with the normals fixed, bounded to
     [0, albedo_max] and [0, specular_max]. Without smoothness each texel is a 4 x 4 problem: the
     unconstrained solve, then the out-of-bounds variables clamped and the others solved again.
     With `albedo_smoothness` / `specular_smoothness` > 0 and `neighbours` the texels are coupled by
     a first-difference penalty (weight x the median data weight of that variable) and the sparse
-    system of the tile is solved at once (scipy.sparse), then clamped."""
+    system of the tile is solved at once (scipy.sparse), then clamped.
+
+    Tiles: `reference` (4,) the data weights the smoothness is scaled by (default: this tile's
+    medians, stored in `state.reference`; pass the level's first tile's so that every tile is
+    smoothed alike); `boundary` (i (m,), values (m, 4)): neighbours outside the tile that are
+    already solved, tied to texel i by the same first-difference penalty (no seam between tiles)."""
     Z = data_moments(terms) if moments is None else moments
     T = len(Z)
     u = np.concatenate([np.ones((T, 1)), state.ab], axis=1)
@@ -380,6 +386,9 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         # a ridge towards the current values at 1e-6 of each variable's median data weight keeps
         # the system regular where a texel has no data for a variable
         med = np.array([np.median(diag[:, p][diag[:, p] > 0]) if np.any(diag[:, p] > 0) else 1.0 for p in range(4)])
+        if reference is not None:
+            med = np.where(np.asarray(reference, np.float64) > 0, np.asarray(reference, np.float64), med)
+        state.reference = med
         ridge = np.maximum(ridge, 1e-6 * med[None, :])
         rows, cols, vals = [], [], []
         base = np.arange(T) * 4
@@ -391,14 +400,24 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         for p in range(4):
             if lam[p] <= 0:
                 continue
-            wp = lam[p] * float(np.median(diag[:, p][diag[:, p] > 0])) if np.any(diag[:, p] > 0) else 0.0
+            wp = lam[p] * float(med[p])
             ip, jp = base[i] + p, base[j] + p
             rows += [ip, jp, ip, jp]
             cols += [ip, jp, jp, ip]
             vals += [np.full(ip.size, wp), np.full(ip.size, wp), np.full(ip.size, -wp), np.full(ip.size, -wp)]
+        pull = np.zeros((T, 4))  # the boundary's first differences: wp on the diagonal, wp v on the right
+        if boundary is not None and len(boundary[0]):
+            bi, bv = np.asarray(boundary[0], np.int64), np.asarray(boundary[1], np.float64)
+            for p in range(4):
+                if lam[p] > 0:
+                    wp = lam[p] * float(med[p])
+                    rows.append(base[bi] + p)
+                    cols.append(base[bi] + p)
+                    vals.append(np.full(bi.size, wp))
+                    np.add.at(pull[:, p], bi, wp * bv[:, p])
         K = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                               shape=(4 * T, 4 * T))
-        rhs = (b + ridge * x0).ravel()
+        rhs = (b + ridge * x0 + pull).ravel()
         x = np.clip(_solve_spd(K, rhs, x0.ravel(), A + np.eye(4)[None] * ridge[:, :, None]).reshape(T, 4), lo, hi)
         bad = ~np.all(np.isfinite(x), axis=1)
         if np.any(bad):  # per texel fallback: its own 4 x 4 system
