@@ -734,7 +734,7 @@ def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *
     `raycaster.epsilon` off its triangle) to the sample points, shortened by epsilon.
 
     Work goes in blocks of texels x all light points: the tests for the whole block at once, then
-    the rays of its active pairs in one Embree call, texel by texel (rays from one texel share most
+    the rays of its active pairs in one Embree call, in texel order (rays from one texel share most
     of their BVH path), on `threads` threads (default: the CPU count, at most 4). The result does
     not depend on the blocks or the threads and is the one of one `RayCaster.occluded` call per light
     point and chunk (the former code): the same float64 operations build each float32 ray, and a
@@ -809,7 +809,7 @@ class _ShadowLights:
 class _ShadowChunk:
     """One chunk of texels of `light_visibility`; `run(block)` does a block of its texels (a slice
     of the chunk) against all light points: horizon / bar tests, the rays of the active pairs (one
-    Embree call, texel-major), lit counts written into `lit` (P, n_chunk); it returns (rays,
+    Embree call, texels in order), lit counts written into `lit` (P, n_chunk); it returns (rays,
     occluded rays, below horizon, behind the bar, skipped pairs per light). Blocks are disjoint, so
     they may run on several threads.
 
@@ -928,51 +928,69 @@ class _ShadowChunk:
         return rays, occluded, below, n_above - flat.size, skipped
 
     def _cast(self, t, li, s):
-        """Lit counts, rays and occluded rays of the pairs (chunk texel t, light li), s samples each."""
+        """Lit counts, rays and occluded rays of the pairs (chunk texel t, light li), s samples each.
+        Arrays are (s, k): sample-major, then the pairs' texel-major order (long inner loops)."""
         lt, k, eps = self.light, len(t), self.eps
         if s == 1:
-            dx, dy, dz = (np.take(lt.L[c], li)[:, None] - np.take(self.oT[c], t)[:, None] for c in range(3))
+            dx, dy, dz = (np.take(lt.L[c], li)[None, :] - np.take(self.oT[c], t)[None, :] for c in range(3))
         else:
-            # (pattern + jitter) * 2 - 1 in [-1, 1], wrapped within the cell; per component (k, S)
-            su = (lt.pattern[None, :, 0] + np.take(self.ju, t)[:, None]) * 2.0 - 1.0
-            su = np.mod(su + 1.0, 2.0) - 1.0
-            sv = (lt.pattern[None, :, 1] + np.take(self.jv, t)[:, None]) * 2.0 - 1.0
-            sv = np.mod(sv + 1.0, 2.0) - 1.0
-            dx, dy, dz = ((np.take(lt.L[c], li)[:, None] + su * np.take(lt.cu[c], li)[:, None]
-                           + sv * np.take(lt.cv[c], li)[:, None]) - np.take(self.oT[c], t)[:, None]
-                          for c in range(3))
-        dist = _norm3(dx, dy, dz)  # (k, s)
+            # (pattern + jitter) * 2 - 1 in [-1, 1], wrapped within the cell; per component (S, k)
+            su = (lt.pattern[:, 0, None] + np.take(self.ju, t)[None, :]) * 2.0 - 1.0
+            su = _mod2(su + 1.0) - 1.0
+            sv = (lt.pattern[:, 1, None] + np.take(self.jv, t)[None, :]) * 2.0 - 1.0
+            sv = _mod2(sv + 1.0) - 1.0
+            comps = []
+            for c in range(3):  # ((L + su cu) + sv cv) - origin
+                x = su * np.take(lt.cu[c], li)
+                x += np.take(lt.L[c], li)
+                x += sv * np.take(lt.cv[c], li)
+                x -= np.take(self.oT[c], t)
+                comps.append(x)
+            dx, dy, dz = comps
+        dist = _norm3(dx, dy, dz)  # (s, k)
         good = dist > 2 * eps  # the others count as occluded, no ray
         all_good = bool(good.all())
-        rows = t if s == 1 else np.repeat(t, s)
+        rows = t if s == 1 else np.tile(t, s)
         if all_good:
             comps, tg = (dx.reshape(-1), dy.reshape(-1), dz.reshape(-1)), dist.reshape(-1)
         else:
             comps, tg = (dx[good], dy[good], dz[good]), dist[good]
             rows = rows[good.reshape(-1)]
-        # RayCaster.occluded's checks, on the same rays
+        # RayCaster.occluded's checks, on the same rays (all good: no NaN distance)
         if not (np.all(self.origin_ok[t]) and (np.all(np.isfinite(tg)) or all(np.all(np.isfinite(c)) for c in comps))):
             raise FaceLightError("occluded: ray origins or directions are NaN/inf")
-        if np.any(np.isnan(dist)):
+        if not all_good and np.any(np.isnan(dist)):
             raise FaceLightError("occluded: tfar has NaN values")
         d = np.empty((len(tg), 3))
         for c in range(3):
             np.divide(comps[c], tg, out=d[:, c])
-        tfar = np.maximum(tg - eps, 0.0)
+        tfar = np.subtract(tg, eps, out=tg)  # (tg is no longer needed)
+        np.maximum(tfar, 0.0, out=tfar)
         np.minimum(tfar, _F32_MAX, out=tfar)
         if self.rel32 is not None:
             start = np.take(self.rel32, rows, axis=0)
         else:
             start = (np.take(self.rel, rows, axis=0) + 0.0 * d).astype(np.float32)
         occ = self.rc.occluded_f32(start, d.astype(np.float32), tfar.astype(np.float32))
-        if all_good:
-            occ = occ.reshape(k, s)
-        else:
-            full = np.ones((k, s), bool)
+        if not all_good:
+            full = np.ones((s, k), bool)
             full[good] = occ
             occ = full
-        n_occ = np.count_nonzero(occ, axis=1)
-        return ((s - n_occ) * (lt.S // s)).astype(np.uint8), k * s, int(n_occ.sum())
+        occ = occ.reshape(s, k).view(np.uint8)
+        n_occ = occ[0].copy()  # occluded rays per pair (s <= 255)
+        for q in range(1, s):
+            n_occ += occ[q]
+        return (s - n_occ) * np.uint8(lt.S // s), k * s, int(np.count_nonzero(occ))
+
+
+def _mod2(x):
+    """np.mod(x, 2.0) for x in [-2, 4) (the sample offsets: one wrap at most), the same values up to
+    the sign of a zero: fmod gives x or the exact x - 2, and numpy adds 2 to a negative remainder
+    (rounded, possibly to 2.0 itself: not wrapped again)."""
+    r = x.copy()
+    np.add(x, 2.0, out=r, where=x < 0.0)
+    np.subtract(x, 2.0, out=r, where=x >= 2.0)
+    return r
 
 
 def _norm3(x, y, z):

@@ -251,3 +251,15 @@ def test_occluded_f32_is_occluded_and_thread_safe(scene):
     for t in threads:
         t.join()
     assert all(np.array_equal(x, want) for x in out)
+
+
+def test_mod2_is_numpys_mod_on_the_sample_offsets():
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.uniform(-2.0, 4.0, 200000), [-2.0, -1e-17, -5e-324, -0.0, 0.0, 1e-17, 2.0 - 1e-16,
+                                                         2.0, 2.0 + 4e-16, 4.0 - 4e-16],
+                        np.nextafter(0.0, -1.0) * np.arange(1, 50), 2.0 - np.arange(1, 50) * 2.0 ** -52])
+    want = np.mod(x, 2.0)
+    got = ts._mod2(x)
+    assert np.array_equal(got, want)  # equal values (a -0.0 where numpy has +0.0 is fine: then - 1.0)
+    assert np.array_equal(got - 1.0, want - 1.0)
+    assert ts._mod2(np.array([-1e-17]))[0] == 2.0  # rounded up to 2.0, as numpy does, not wrapped to 0
