@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alternate", action="store_true",
                    help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
                         "(default: LM on normals and values together, then the smooth linear solve)")
-    p.add_argument("--specular-smoothness", type=float, default=100.0, help="first-difference penalty on rho_s (100)")
+    p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
     p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
     p.set_defaults(func=cmd_fit)
 

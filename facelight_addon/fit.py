@@ -69,7 +69,7 @@ class FitOptions:
     alternate: bool = False  # each outer iteration: smooth linear solve of the values, then LM on the normals
     value_smoothness: float = 0.0  # the same for albedo and rho_s inside the LM
     albedo_smoothness: float = 0.1  # first differences in the final linear solve
-    specular_smoothness: float = 100.0  # (the specular is the weakest signal: ~3 % of the light)
+    specular_smoothness: float = 10.0  # (the specular is the weakest signal: ~3 % of the light)
     noise_weights: bool = True  # weigh frames by 1 / (their photos' noise)^2
     robust: float = 3.0  # Cauchy scale in noise sigmas (0: plain least squares)
     max_view_angle_deg: float = ts.MAX_VIEW_ANGLE_DEG

@@ -358,6 +358,21 @@ def _specular_chunk(lobe_parts, c, obs_c, v_c):
     return P, d1, d2
 
 
+def _membership_blocks(member):
+    """First light of each block when the lights form contiguous equal-size blocks with identical
+    frame membership (member (F, J) bool), else None."""
+    F, J = member.shape
+    change = np.flatnonzero(np.any(member[:, 1:] != member[:, :-1], axis=0)) + 1
+    starts = np.r_[0, change]
+    sizes = np.diff(np.r_[starts, J])
+    if J == 0 or np.any(sizes != sizes[0]):
+        return None
+    cols = member[:, starts].T
+    if len(np.unique(cols, axis=0)) != len(starts):
+        return None  # two blocks with the same membership: fine for K, but keep the general path
+    return starts
+
+
 def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 17,
                     cancel=None, threads: int | None = None) -> None:
     """(Re)compute the specular terms about `normal` (T, 3): S0 and its derivatives SG along the
@@ -396,12 +411,18 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         per_t[f"li{k}"], per_t[f"dli1{k}"] = li.astype(f32), (1.0 + dli).astype(f32)
     # irradiance x (light above the current horizon): every lit light of the start normal's set
     e_eff = np.where(lit, terms.light_e, f32(0.0))
-    lit_any = e_eff > 0
     counted = []
     per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
     grp = lightset.group
     # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
     K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
+    # lights in contiguous, equal blocks of identical frame membership (each pair's bars): the sum
+    # into frames is a (n x 3) product per block, not a (J x 3F) one (94 % of K is zero)
+    blocks = _membership_blocks(lightset.member)
+    if blocks is not None:
+        n_cls = len(blocks)
+        col_blocks = terms.light_col.astype(f32).reshape(n_cls, -1, 3)
+        cls_member = lightset.member[:, blocks].astype(f32)  # (F, C): frame f has class k on
     v_all = terms.to_view
     S0 = np.zeros((O, F, 3), f32)
     SG = np.zeros((O, F, 3, 2), f32)
@@ -422,21 +443,24 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         for k, (_, lb) in enumerate(parts):
             lo, dlo = lb.smith_lambda(obs_c["co"].astype(np.float64))
             obs_c[f"lo{k}"], obs_c[f"dlo1{k}"] = lo.astype(f32), (1.0 + dlo).astype(f32)
-        # only the lights lit at some texel of the chunk (neighbouring texels share their horizon)
-        cols = np.flatnonzero(lit_any[ti].any(axis=0))
         o = len(ti)
-        if cols.size == 0:
-            return
-        rows = ti[:, None]
-        c = {key: a[rows, cols[None, :]] for key, a in per_t.items()}
+        c = {key: a[ti] for key, a in per_t.items()}  # row gathers (a 2D fancy index costs 25x more)
         P, d1, d2 = _specular_chunk(parts, c, obs_c, vcols)
-        W = e_eff[rows, cols[None, :]] * terms.spec_gain[oi][:, cols if per_light else grp[cols]]
+        W = e_eff[ti] * (terms.spec_gain[oi] if per_light else terms.spec_gain[oi][:, grp])
         W *= front[:, None]
-        Kc = K[cols]
-        S0[oi] = ((P * W) @ Kc).reshape(o, F, 3)
-        SG[oi, :, :, 0] = ((d1 * W) @ Kc).reshape(o, F, 3)
-        SG[oi, :, :, 1] = ((d2 * W) @ Kc).reshape(o, F, 3)
-        counted.append(o * cols.size)
+        for q, X in enumerate((P, d1, d2)):
+            X *= W
+            out = S0[oi] if q == 0 else SG[oi, :, :, q - 1]
+            if blocks is not None:  # per frame class: (o, C, n) x (C, n, 3), then classes into frames
+                Xc = np.matmul(X.reshape(o, n_cls, -1).transpose(1, 0, 2), col_blocks)  # (C, o, 3)
+                out = np.matmul(cls_member, Xc.transpose(1, 0, 2))  # (o, F, 3)
+            else:
+                out = (X @ K).reshape(o, F, 3)
+            if q == 0:
+                S0[oi] = out
+            else:
+                SG[oi, :, :, q - 1] = out
+        counted.append(o * J)
 
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
     if n_threads > 1 and len(chunks) > 1:
