@@ -610,6 +610,9 @@ def _fit_view(terms, frames):
     """The terms restricted to the given frame indices (the same object when that is all)."""
     if len(frames) == terms.n_frames:
         return terms
+    frames = np.asarray(frames)
+    if np.array_equal(frames, np.arange(len(frames))):  # fit frames first: views, not copies
+        frames = slice(0, len(frames))
     return replace(terms, M=terms.M[:, frames], y=terms.y[:, frames], w=np.ascontiguousarray(terms.w[:, frames]),
                    S0=terms.S0[:, frames], SG=terms.SG[:, frames])
 

@@ -119,7 +119,7 @@ def _reduce(terms: Terms, per_obs):
 _NZ = 7  # moment vector z = (p (3), q (3), y): see data_moments
 
 
-def data_moments(terms: Terms, *, texel_chunk: int = 2048) -> np.ndarray:
+def data_moments(terms: Terms, *, obs_chunk: int = 1 << 14) -> np.ndarray:
     """Per texel and colour channel, Z = sum over its observations and frames of w z z^T (T, 3, 7, 7),
     float64, with z = (p, q, y): p = (M n_e, M t1, M t2) the diffuse row in the expansion frame
     (zero where M n_e <= 0: the clamp of the diffuse at the expansion normal), q = (S0, SG) the
@@ -128,37 +128,24 @@ def data_moments(terms: Terms, *, texel_chunk: int = 2048) -> np.ndarray:
     Each row's model is rho_c p.u/|u| + rho_s q.u with u = (1, a, b), so the weighted cost of a
     texel is sum_c x_c^T Z_c x_c with x_c = (rho_c u/|u|, rho_s u, -1): the Levenberg-Marquardt
     iterations and the albedo solve then cost a few 7 x 7 products per texel, whatever the number
-    of observations and frames. Rows of a texel are padded to its most-observed count per chunk."""
-    T, F = len(terms.texel_start) - 1, terms.n_frames
+    of observations and frames."""
+    T, O, F = len(terms.texel_start) - 1, terms.n_obs, terms.n_frames
     B = np.stack([terms.n_e, terms.t1, terms.t2], axis=2)  # (T, xyz, basis)
-    Z = np.zeros((T, 3, _NZ, _NZ))
-    counts = np.diff(terms.texel_start)
-    for t0 in range(0, T, texel_chunk):
-        t1_ = min(t0 + texel_chunk, T)
-        o0, o1 = int(terms.texel_start[t0]), int(terms.texel_start[t1_])
-        sl = slice(o0, o1)
+    Zo = np.empty((O, 3, _NZ, _NZ))
+    for o0 in range(0, O, obs_chunk):
+        sl = slice(o0, min(o0 + obs_chunk, O))
+        o = sl.stop - o0
         ti = terms.obs_texel[sl]
-        o = o1 - o0
         p = np.matmul(terms.M[sl].reshape(o, F * 3, 3).astype(np.float64), B[ti]).reshape(o, F, 3, 3)
         p *= (p[..., :1] > 0)
-        z = np.empty((o, F, 3, _NZ))
-        z[..., 0:3] = p
-        z[..., 3] = terms.S0[sl]
-        z[..., 4:6] = terms.SG[sl]
-        z[..., 6] = terms.y[sl]
-        wz = z * terms.w[sl].astype(np.float64)[:, :, None, None]
-        # pad each texel's rows to the chunk's largest observation count: one product per texel
-        k = int(counts[t0:t1_].max())
-        slot = np.arange(o) - (terms.texel_start[ti] - o0)
-        lt = ti - t0
-        zp = np.zeros((t1_ - t0, k, F, 3, _NZ))
-        wzp = np.zeros_like(zp)
-        zp[lt, slot] = z
-        wzp[lt, slot] = wz
-        zp = zp.transpose(0, 3, 1, 2, 4).reshape(t1_ - t0, 3, k * F, _NZ)
-        wzp = wzp.transpose(0, 3, 1, 2, 4).reshape(t1_ - t0, 3, k * F, _NZ)
-        Z[t0:t1_] = np.matmul(wzp.transpose(0, 1, 3, 2), zp)
-    return Z
+        z = np.empty((o, 3, _NZ, F))  # (obs, channel, component, frame): one 7 x F by F x 7 product each
+        z[:, :, 0:3] = p.transpose(0, 2, 3, 1)
+        z[:, :, 3] = terms.S0[sl].transpose(0, 2, 1)
+        z[:, :, 4:6] = terms.SG[sl].transpose(0, 2, 3, 1)
+        z[:, :, 6] = terms.y[sl].transpose(0, 2, 1)
+        wz = z * terms.w[sl].astype(np.float64)[:, None, None, :]
+        Zo[sl] = np.matmul(wz, z.transpose(0, 1, 3, 2))
+    return np.add.reduceat(Zo, terms.texel_start[:-1], axis=0) if O else np.zeros((T, 3, _NZ, _NZ))
 
 
 _E = np.eye(3)
