@@ -300,8 +300,8 @@ class BenchFitRecord:
              f"synthetic capture is rendered without it); bench total {self.time_s:.0f} s.", ""]
         L += ["| model | R | albedo RMSE | albedo bias R,G,B | specular rel. err | specular bias | normal mean ° "
               "| normal median ° | mesh normal ° | re-render fit % | held-out % | held-out photo noise % "
-              "| held-out lower views % | held-out upper views % "
-              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 18]
+              "| held-out lower views % | held-out upper views % | held-out, cells % | held-out lower, cells % "
+              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 20]
         for r in self.rows:
             e, rr = r.get("errors", {}), r.get("rerender", {})
             bias = e.get("albedo_bias_rgb")
@@ -313,9 +313,14 @@ class BenchFitRecord:
                      f"| {_f(_pct(rr.get('fit')), '{:.2f}')} | {_f(_pct(rr.get('holdout')), '{:.2f}')} "
                      f"| {_f(_pct(rr.get('holdout_photo_noise')), '{:.1f}')} "
                      f"| {_f(_pct(rr.get('holdout_lower')), '{:.2f}')} | {_f(_pct(rr.get('holdout_upper')), '{:.2f}')} "
+                     f"| {_f(_pct(rr.get('holdout_cell')), '{:.2f}')} | {_f(_pct(rr.get('holdout_cell_lower')), '{:.2f}')} "
                      f"| {_f(r.get('total_seconds'), '{:.1f}')} | {_f(_gib(r.get('peak_memory_bytes')), '{:.2f}')} "
                      f"| {(r.get('commit') or '?')[:7]}{'*' if r.get('sources_differ') else ''} "
                      f"| {_src_id(r.get('sources'))} |")
+        L += ["", "Mesh normal °: the mesh's own normals (the fit's start and prior) scored over the same texels. "
+              "Cells: the re-render residuals and photo values summed over 1/32 x 1/32 cells of the UV map before "
+              "the RMS, so the photos' per-pixel noise averages out and a light model's low-frequency shading "
+              "error stays."]
         if any(r.get("sources_differ") for r in self.rows + self.plan_checks):
             L += ["", "\\* the fit sources (fit.py, fit_terms.py, fit_solver.py) differed from that commit's "
                   "when the run was made (uncommitted changes)."]
@@ -519,6 +524,9 @@ def _row(key, model, R, info, gt, upper, lower, mesh_normal=None):
                        "fit_lower": group(lower, "fit_rel_rmse"), "fit_upper": group(upper, "fit_rel_rmse"),
                        "holdout_lower": group(lower, "holdout_rel_rmse"),
                        "holdout_upper": group(upper, "holdout_rel_rmse"),
+                       "holdout_cell": rep.get("holdout_cell_rel_rmse"), "fit_cell": rep.get("fit_cell_rel_rmse"),
+                       "holdout_cell_lower": group(lower, "holdout_cell_rel_rmse"),
+                       "holdout_cell_upper": group(upper, "holdout_cell_rel_rmse"),
                        "per_view": {n: {k: v.get(k) for k in ("fit_rel_rmse", "holdout_rel_rmse")}
                                     for n, v in views.items()}}
     # the photos' own noise (fit.json's plan, when the fit measured it): the floor of a re-render error
@@ -597,6 +605,12 @@ def targets(rows) -> list:
         add("positional beats baseline on held-out re-render error by ≥ 25 %", f"{R}²",
             "–" if gain is None else f"baseline {100 * b:.2f} %, positional {100 * p:.2f} %: {100 * gain:.1f} % lower",
             None if gain is None else gain >= 0.25)
+    if R is not None:  # the same at the lighting scale (UV cells: the photo noise averaged out)
+        b, p = (_pick(rows, m, R)["rerender"].get("holdout_cell") for m in ("baseline", "positional"))
+        gain = None if (b is None or p is None or b <= 0) else (b - p) / b
+        add("positional beats baseline on held-out re-render error by ≥ 25 %, at the lighting scale (1/32 UV cells)",
+            f"{R}²", "–" if gain is None else f"baseline {100 * b:.2f} %, positional {100 * p:.2f} %: {100 * gain:.1f} % lower",
+            None if gain is None else gain >= 0.25)
     R = _cmp_res(rows, ["polarized", "positional"])
     if R is None:
         add("polarized beats positional on specular error", "not run", "–", None)
@@ -608,6 +622,10 @@ def targets(rows) -> list:
             f"positional {100 * a:.1f} %, polarized {100 * b:.1f} %", b < a)
         a, b = po["rerender"].get("holdout_lower"), pz["rerender"].get("holdout_lower")
         add("polarized beats positional on the lower views' held-out re-render error", f"{R}²",
+            "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
+            None if a is None or b is None else b < a)
+        a, b = po["rerender"].get("holdout_cell_lower"), pz["rerender"].get("holdout_cell_lower")
+        add("polarized beats positional on the lower views' held-out re-render error, at the lighting scale", f"{R}²",
             "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
             None if a is None or b is None else b < a)
     for R, lim in ((512, 60.0), (1024, 240.0)):

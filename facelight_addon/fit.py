@@ -471,6 +471,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         rho_s = rhos0.copy()
         solved = np.zeros(geom.n_texels, bool)
         sums = {"view_err": np.zeros((len(cams), len(frames))), "view_ref": np.zeros((len(cams), len(frames))),
+                "cell_r": np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2)),
+                "cell_y": np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2)),
                 "view_n": np.zeros((len(cams), len(frames)))}
         stats = {"resolution": R, "texels": geom.n_texels, "observed_texels": int(observed.size),
                  "observations": int(all_obs.sum()), "shadow_rays": 0, "shadow_skipped_pairs": 0, "pairs": 0,
@@ -581,7 +583,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
             enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
             solved[tex] = enough & sig
-            _accumulate_errors(terms, state, valid, sums)
+            _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
         # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
         normal = np.where(solved[:, None], normal, geom.normal)
         albedo = _fill_nearest(geom, albedo, solved)
@@ -621,16 +623,39 @@ def _reduce_any(terms, per_obs_bool):
     return np.add.reduceat(per_obs_bool.astype(np.int64), terms.texel_start[:-1]) > 0
 
 
-def _accumulate_errors(terms, state, valid, sums):
+ERROR_CELLS = 32  # the UV map is cut into 32 x 32 cells for the lighting-scale re-render error
+
+
+def _error_cell(geom, texels):
+    """The UV cell (0 .. ERROR_CELLS^2 - 1) of each texel of the tile."""
+    k = max(geom.resolution // ERROR_CELLS, 1)
+    r = np.minimum(geom.rows[texels].astype(np.int64) // k, ERROR_CELLS - 1)
+    c = np.minimum(geom.cols[texels].astype(np.int64) // k, ERROR_CELLS - 1)
+    return r * ERROR_CELLS + c
+
+
+def _accumulate_errors(terms, state, valid, sums, cell=None):
+    """Per view and frame: the squared re-render residuals and photo values (per observation), and
+    per UV cell the summed residuals and values (`cell`: the tile texels' cells). The cell sums
+    give the lighting-scale error: photo noise, independent per pixel, averages out over the
+    ~64 texels of a cell, a wrong light model's low-frequency shading error does not."""
     D, S, _, _ = fs.evaluate(terms, state.ab, derivatives=False)
     m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
-    err = ((m - terms.y) ** 2).sum(axis=2) * valid
-    ref = (terms.y.astype(np.float64) ** 2).sum(axis=2) * valid
+    res = (m - terms.y) * valid[..., None]
+    err = (res ** 2).sum(axis=2)
+    yv = terms.y.astype(np.float64) * valid[..., None]
+    ref = (yv ** 2).sum(axis=2)
     V = sums["view_err"].shape[0]
+    nc = ERROR_CELLS ** 2
+    key = None if cell is None else terms.obs_view * nc + cell[terms.obs_texel]
     for f in range(terms.n_frames):
         sums["view_err"][:, f] += np.bincount(terms.obs_view, weights=err[:, f], minlength=V)
         sums["view_ref"][:, f] += np.bincount(terms.obs_view, weights=ref[:, f], minlength=V)
         sums["view_n"][:, f] += np.bincount(terms.obs_view, weights=valid[:, f].astype(np.float64), minlength=V)
+        if key is not None:
+            for c in range(3):
+                sums["cell_r"][:, f, c] += np.bincount(key, weights=res[:, f, c], minlength=V * nc).reshape(V, nc)
+                sums["cell_y"][:, f, c] += np.bincount(key, weights=yv[:, f, c], minlength=V * nc).reshape(V, nc)
 
 
 def _merge_history(tile_histories):
@@ -660,13 +685,17 @@ def _rel(err, ref):
 def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask):
     last = level_stats[-1]
     e, r = sums["view_err"], sums["view_ref"]
+    ce = (sums["cell_r"] ** 2).sum(axis=(2, 3))  # (V, F): the cells' summed residuals, squared
+    cr = (sums["cell_y"] ** 2).sum(axis=(2, 3))
     views = {}
     for v, cam in enumerate(cams):
         views[cam.name] = {"fit_rel_rmse": _rel(e[v, fit_mask].sum(), r[v, fit_mask].sum()),
                            "holdout_rel_rmse": _rel(e[v, ~fit_mask].sum(), r[v, ~fit_mask].sum()),
+                           "fit_cell_rel_rmse": _rel(ce[v, fit_mask].sum(), cr[v, fit_mask].sum()),
+                           "holdout_cell_rel_rmse": _rel(ce[v, ~fit_mask].sum(), cr[v, ~fit_mask].sum()),
                            "cross_polarized": cam.polarizer_angle_deg is not None}
-    frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "fit": bool(fit_mask[f])}
-              for f, n in enumerate(frame_names)}
+    frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "cell_rel_rmse": _rel(ce[:, f].sum(), cr[:, f].sum()),
+                  "fit": bool(fit_mask[f])} for f, n in enumerate(frame_names)}
     plan = list(plan)
     plan.append({"decision": "lights below the horizon, behind their bar or shadowed not evaluated",
                  "reason": "zero irradiance", "texel_light_pairs": last["texel_light_pairs"],
@@ -695,6 +724,10 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
         "frames": frames,
         "fit_rel_rmse": _rel(e[:, fit_mask].sum(), r[:, fit_mask].sum()),
         "holdout_rel_rmse": _rel(e[:, ~fit_mask].sum(), r[:, ~fit_mask].sum()),
+        # the same at the lighting scale: residuals summed over 1/32 x 1/32 cells of the UV map
+        "error_cells": ERROR_CELLS,
+        "fit_cell_rel_rmse": _rel(ce[:, fit_mask].sum(), cr[:, fit_mask].sum()),
+        "holdout_cell_rel_rmse": _rel(ce[:, ~fit_mask].sum(), cr[:, ~fit_mask].sum()),
         "solved_texels": last["solved_texels"],
         "regularized_texels": last["regularized_texels"],
         "peak_memory_bytes": _peak_bytes(),

@@ -811,3 +811,34 @@ def test_cli_bad_input_exits_1_with_one_line(bad_inputs, case):
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1] == lines[0]
     assert not (work / "maps").exists()
+
+
+def test_cell_error_averages_independent_noise_and_keeps_a_smooth_bias():
+    """The lighting-scale re-render error: independent per-observation noise shrinks by ~sqrt(64)
+    when residuals are summed over a cell of 8 x 8 texels; a smooth 10 % bias stays 10 %."""
+    R = 256
+    rows, cols = np.divmod(np.arange(R * R), R)
+    geom = type("G", (), {"resolution": R, "rows": rows, "cols": cols})()
+    T = R * R
+    n = np.tile([0.0, 0.0, 1.0], (T, 1))
+    t1, t2 = np.tile([1.0, 0, 0], (T, 1)), np.tile([0, 1.0, 0], (T, 1))
+    truth = np.full((T, 1, 3), 0.5, np.float32)
+    rng = np.random.default_rng(0)
+
+    def errors(y):
+        terms = ft.Terms(np.arange(T), np.zeros(T, np.int64), np.arange(T + 1), np.tile([0, 0, 1.0], (T, 1)),
+                         np.zeros((T, 1, 3, 3), np.float32), y.astype(np.float32), np.ones((T, 1), np.float32),
+                         None, None, None, None, n, t1, t2, truth.copy(), np.zeros((T, 1, 3, 2), np.float32))
+        state = fs.SolverState(np.zeros((T, 2)), np.zeros((T, 3)), np.ones(T))
+        sums = {k: np.zeros((1, 1)) for k in ("view_err", "view_ref", "view_n")}
+        sums["cell_r"] = np.zeros((1, 1, 3, fit.ERROR_CELLS ** 2))
+        sums["cell_y"] = np.zeros((1, 1, 3, fit.ERROR_CELLS ** 2))
+        fit._accumulate_errors(terms, state, np.ones((T, 1), bool), sums, fit._error_cell(geom, np.arange(T)))
+        texel = np.sqrt(sums["view_err"].sum() / sums["view_ref"].sum())
+        cell = np.sqrt((sums["cell_r"] ** 2).sum() / (sums["cell_y"] ** 2).sum())
+        return texel, cell
+
+    texel, cell = errors(truth * (1 + 0.2 * rng.standard_normal(truth.shape)))
+    assert 0.18 < texel < 0.22 and cell < 0.2 / 8 * 1.3
+    texel, cell = errors(truth * 1.1)
+    assert abs(texel - 0.1 / 1.1) < 1e-3 and abs(cell - 0.1 / 1.1) < 1e-3
