@@ -68,7 +68,7 @@ class FitOptions:
     smoothness_deg: float | None = None
     alternate: bool = False  # each outer iteration: smooth linear solve of the values, then LM on the normals
     value_smoothness: float = 0.0  # the same for albedo and rho_s inside the LM
-    albedo_smoothness: float = 0.1  # first differences in the final linear solve
+    albedo_smoothness: float = 0.1  # first differences in the final linear solve (at 256^2; scaled by (R/256)^2)
     specular_smoothness: float = 10.0  # (the specular is the weakest signal: ~3 % of the light)
     noise_weights: bool = True  # weigh frames by 1 / (their photos' noise)^2
     robust: float = 3.0  # Cauchy scale in noise sigmas (0: plain least squares)
@@ -488,11 +488,15 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         level_ref = None  # the first tile's data weights scale every tile's smoothness
         iters = opts.iterations if li == 0 else opts.fine_iterations
         rad = lambda d: None if d is None else float(np.radians(d))  # noqa: E731
+        # the first-difference weights are given at 256^2: a texel's data weight falls with its
+        # area, a pair's difference does not, so the same physical smoothness needs (R / 256)^2
+        smooth_scale = (R / COARSEST) ** 2
         sopt = fs.SolverOptions(iterations=iters, normal_prior=opts.normal_prior, smoothness=opts.smoothness,
                                 normal_sigma=rad(opts.normal_prior_deg), smoothness_sigma=rad(opts.smoothness_deg),
                                 normals_only=opts.alternate,
-                                value_smoothness=opts.value_smoothness, albedo_smoothness=opts.albedo_smoothness,
-                                specular_smoothness=opts.specular_smoothness)
+                                value_smoothness=opts.value_smoothness,
+                                albedo_smoothness=opts.albedo_smoothness * smooth_scale,
+                                specular_smoothness=opts.specular_smoothness * smooth_scale)
         for k, tex in enumerate(tiles):
             check_cancel()
             frac0 = (li + k / len(tiles)) / n_levels

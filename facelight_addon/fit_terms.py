@@ -158,26 +158,30 @@ class FresnelGrid:
                 else:
                     self.g[v] = np.broadcast_to(g, l.shape[:2])
             self.c_view[v] = c
+        # node-major float32 copies for the lookups (a row gather per lattice corner)
+        self._t_nodes = np.ascontiguousarray(self.t.transpose(0, 2, 1), dtype=np.float32)
+        self._g_nodes = np.ascontiguousarray(self.g.transpose(0, 2, 1), dtype=np.float32)
 
     def _interp(self, table, positions):
+        """Trilinear interpolation of `table` (Q, K) (lattice nodes x values) at positions (n, 3)."""
         n1 = self.cells + 1
         x = (np.asarray(positions, dtype=np.float64) - self.lo) / (self.hi - self.lo) * self.cells
         x = np.clip(x, 0.0, self.cells - 1e-9)
         i = np.floor(x).astype(np.int64)
-        f = x - i
-        out = np.zeros((len(x), table.shape[0]))
+        f = (x - i).astype(np.float32)
+        out = np.zeros((len(x), table.shape[1]), np.float32)
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
                     w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
                          * (f[:, 2] if dz else 1 - f[:, 2]))
                     q = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz)
-                    out += w[:, None] * table[:, q].T
+                    out += w[:, None] * table[q]  # row gathers of the node-major table
         return out
 
     def lookup(self, view: int, positions):
         """(t (n, G), g (n, J) per light, or (n, G) per group) at positions (n, 3) for one view."""
-        return self._interp(self.t[view], positions), self._interp(self.g[view], positions)
+        return self._interp(self._t_nodes[view], positions), self._interp(self._g_nodes[view], positions)
 
 
 @dataclass
