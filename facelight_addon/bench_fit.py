@@ -52,7 +52,8 @@ HOLDOUT = ("pair03", "pair07", "pair11", "pair15")
 MODELS = ("baseline", "positional", "polarized")
 TARGET_RES = 512
 GB = 1e9
-FIT_SOURCES = ("fit.py", "fit_terms.py", "fit_solver.py")
+FIT_SOURCES = ("fit.py", "fit_terms.py", "fit_solver.py", "reflectance.py", "polarization.py", "texture_space.py",
+               "raycast.py", "sss.py")
 #: switchable work-saving decisions: key -> (plan decision it switches, FitOptions overrides, label)
 PLAN_CHECKS = {
     "shadow0": ("shadow rays", {"shadow_samples": 0}, "shadow_samples 0 (no shadow rays) vs 1"),
@@ -443,18 +444,39 @@ def fit_argv(capture, lights, model, R, holdout, out, overrides=None) -> list:
     return argv + ["--out", str(out)]
 
 
+def _inputs_hash(argv) -> str | None:
+    """sha1 of the capture.json and lights.json a fit command line reads (a re-rendered capture
+    with the same paths must not reuse old runs)."""
+    h = hashlib.sha1()
+    try:
+        if argv[1] == "facelight_addon.bench_fit":  # fit-options OPTS CAPTURE LIGHTS OUT
+            files = [Path(argv[4]), Path(argv[5])]
+        else:  # fit CAPTURE --lights LIGHTS ...
+            files = [Path(argv[argv.index("fit") + 1])]
+            if "--lights" in argv:
+                files.append(Path(argv[argv.index("--lights") + 1]))
+        files = [f / "capture.json" if f.is_dir() else f for f in files]
+        for f in files:
+            h.update(f.read_bytes())
+    except (ValueError, IndexError, OSError):
+        return None
+    return h.hexdigest()
+
+
 def run_one(key, argv, run_dir: Path, progress, reuse=True, code=None) -> dict:
     """Run (or reuse) one fit in a fresh process; returns run.json's content plus 'report'.
     `code`: (folder holding an exported facelight_addon, its commit) to run the fit from."""
     run_dir = Path(run_dir)
     maps, info_path = run_dir / "maps", run_dir / "run.json"
     sources = _sources_hash(code[0] if code else None)
+    inputs = _inputs_hash(argv)
     if reuse and info_path.exists() and (maps / "fit.json").exists():
         try:
             info = json.loads(info_path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
             info = {}
-        if info.get("argv") == argv and info.get("rc") == 0 and info.get("sources") == sources:
+        if (info.get("argv") == argv and info.get("rc") == 0 and info.get("sources") == sources
+                and info.get("inputs") == inputs):
             info["report"] = json.loads((maps / "fit.json").read_text(encoding="utf-8"))
             info["reused"] = True
             progress(f"{key}: reusing the finished run in {run_dir} (commit {str(info.get('commit'))[:7]})")
@@ -462,7 +484,7 @@ def run_one(key, argv, run_dir: Path, progress, reuse=True, code=None) -> dict:
     if os.environ.get("FACELIGHT_BENCH_NO_RUN", "") not in ("", "0"):
         return {"argv": argv, "error": "not run (FACELIGHT_BENCH_NO_RUN: score finished runs only)"}
     run_dir.mkdir(parents=True, exist_ok=True)
-    info = {"argv": argv, "commit": code[1] if code else _git_commit(), "sources": sources,
+    info = {"argv": argv, "commit": code[1] if code else _git_commit(), "sources": sources, "inputs": inputs,
             "code": str(code[0]) if code else None}
     snap = run_dir / "sources"  # the fit sources as they were at the start (they may be uncommitted)
     snap.mkdir(exist_ok=True)

@@ -305,7 +305,7 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
     return state
 
 
-def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-10):
+def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-7):
     """K x = rhs for the symmetric positive definite albedo system: conjugate gradients from the
     current values, preconditioned by each texel's own 4 x 4 block (plus its smoothness
     diagonal); a sparse LU when CG does not converge in 500 iterations."""

@@ -109,3 +109,20 @@ def test_bench_fit_on_tiny(tiny, tmp_path):
     # a second bench on the same folder reuses the finished run
     again = bf.run_bench_fit(args)
     assert again.rows[0]["reused"] and again.rows[0]["total_seconds"] == row["total_seconds"]
+
+
+def test_inputs_hash_changes_with_the_capture_and_the_lights(tmp_path):
+    """A re-rendered capture under the same path must not reuse the runs of the old one."""
+    from facelight_addon.bench_fit import _inputs_hash, fit_argv
+
+    (tmp_path / "capture.json").write_text('{"a": 1}')
+    (tmp_path / "lights.json").write_text('{"b": 1}')
+    argv = fit_argv(tmp_path, tmp_path / "lights.json", "polarized", 256, ["pair03"], tmp_path / "maps")
+    opt_argv = fit_argv(tmp_path, tmp_path / "lights.json", "polarized", 256, [], tmp_path / "m", {"fresnel_cells": 10})
+    h0, o0 = _inputs_hash(argv), _inputs_hash(opt_argv)
+    assert h0 is not None and h0 == o0
+    (tmp_path / "capture.json").write_text('{"a": 2}')
+    h1 = _inputs_hash(argv)
+    (tmp_path / "lights.json").write_text('{"b": 2}')
+    h2 = _inputs_hash(argv)
+    assert len({h0, h1, h2}) == 3 and _inputs_hash(opt_argv) == h2
