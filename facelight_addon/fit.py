@@ -588,6 +588,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
             solved[tex] = enough & sig
             _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
+            stats["spec_pairs_dense"] = stats.get("spec_pairs_dense", 0) + int(terms.stats.get("spec_pairs_dense", 0))
         # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
         normal = np.where(solved[:, None], normal, geom.normal)
         albedo = _fill_nearest(geom, albedo, solved)
@@ -701,10 +702,23 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
     frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "cell_rel_rmse": _rel(ce[:, f].sum(), cr[:, f].sum()),
                   "fit": bool(fit_mask[f])} for f, n in enumerate(frame_names)}
     plan = list(plan)
-    plan.append({"decision": "lights below the horizon, behind their bar or shadowed not evaluated",
-                 "reason": "zero irradiance", "texel_light_pairs": last["texel_light_pairs"],
+    unlit = 100 * (1 - last["lit_pairs"] / max(last["texel_light_pairs"], 1))
+    plan.append({"decision": "lights below the horizon, behind their bar or shadowed carry zero irradiance",
+                 "reason": "they cannot light the texel", "texel_light_pairs": last["texel_light_pairs"],
                  "lit_pairs": last["lit_pairs"],
-                 "saving": f"{100 * (1 - last['lit_pairs'] / max(last['texel_light_pairs'], 1)):.1f} % of texel-light pairs"})
+                 "saving": f"no shadow ray for them; they are {unlit:.1f} % of the texel-light pairs, but the specular "
+                           f"expansion still passes over them (zero weight): a dense float32 pass is faster than "
+                           f"gathering the lit pairs (a 2D gather costs ~25x a row gather)"})
+    lobe = model.lobe
+    floor = None
+    if isinstance(lobe, rf.GGX):
+        floor = float(lobe.alpha) ** 4
+    plan.append({"decision": "specular lobe evaluated for every lit pair (no lobe culling)",
+                 "reason": (f"GGX's D never falls below alpha^4 = {100 * floor:.2f} % of its peak (alpha "
+                            f"{lobe.alpha:.4f}), so no light is outside the lobe: hundreds of tails sum to a "
+                            f"share of the specular" if floor is not None else
+                            "the lobe's tails over hundreds of lights sum to a share of the specular"),
+                 "spec_pairs_dense": last.get("spec_pairs_dense")})
     plan.append({"decision": "diffuse per texel and light group, not per view",
                  "reason": "E_j l_j is view-independent; only the bar's transmission t depends on the view",
                  "saving": "the per-light sums are made once per texel, not once per observation"})
