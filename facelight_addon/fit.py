@@ -346,9 +346,18 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
     return ls, model
 
 
+def _views_per_texel(vis, chunk: int = 1 << 20):
+    """(N,) how many views observe each texel with a positive weight (in chunks of texels)."""
+    N = vis.flags.shape[1]
+    out = np.zeros(N, np.int64)
+    for s in range(0, N, chunk):
+        out[s:s + chunk] = (vis.weight_at(slice(s, s + chunk)) > 0).sum(axis=0)
+    return out
+
+
 def _observations(vis, texels, fit_views):
     """(obs_texel local, obs_view, weight) of every texel x view pair seen with a positive weight."""
-    w = vis.weight()[:, texels]  # (V, n)
+    w = vis.weight_at(texels)  # (V, n)
     w[~fit_views] = 0.0
     v, t = np.nonzero(w > 0)
     order = np.lexsort((v, t))
@@ -445,8 +454,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         geom = ts.bake(mesh, R)
         vis = ts.visibility(geom, cams, rc, max_view_angle_deg=opts.max_view_angle_deg)
         t_geo = time.perf_counter() - tl
-        all_obs = vis.weight() > 0
-        n_views = all_obs.sum(axis=0)
+        n_views = _views_per_texel(vis)
+        n_obs_level = int(n_views.sum())
         inside = np.ones(geom.n_texels, bool)
         if opts.uv_window is not None:
             u0, v0, u1, v1 = opts.uv_window
@@ -475,7 +484,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 "cell_y": np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2)),
                 "view_n": np.zeros((len(cams), len(frames)))}
         stats = {"resolution": R, "texels": geom.n_texels, "observed_texels": int(observed.size),
-                 "observations": int(all_obs.sum()), "shadow_rays": 0, "shadow_skipped_pairs": 0, "pairs": 0,
+                 "observations": n_obs_level, "shadow_rays": 0, "shadow_skipped_pairs": 0, "pairs": 0,
                  "lit_pairs": 0, "texel_light_pairs": 0, "terms_bytes_max": 0, "seconds": {"bake_visibility": t_geo,
                  "shadows": 0.0, "photos": 0.0, "terms": 0.0, "specular_reexpand": 0.0, "solve": 0.0}}
         level_iters = []

@@ -542,6 +542,13 @@ class Visibility:
         c = (self.cos_view if view is None else self.cos_view[view]).astype(np.float32)
         return np.where(self.visible(view) & (c >= self.cos_min), c, np.float32(0.0))
 
+    def weight_at(self, texels) -> np.ndarray:
+        """float32 observation weights (V, n) of the given texel columns only (what `weight()[:,
+        texels]` gives, without the (V, N) array: 800 MB at 4096^2)."""
+        c = self.cos_view[:, texels].astype(np.float32)
+        seen = (self.flags[:, texels] & VISIBLE) == VISIBLE
+        return np.where(seen & (c >= self.cos_min), c, np.float32(0.0))
+
     def nbytes(self) -> int:
         return int(self.flags.nbytes + self.cos_view.nbytes)
 
