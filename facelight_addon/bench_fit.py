@@ -59,9 +59,13 @@ PLAN_CHECKS = {
     "shadow0": ("shadow rays", {"shadow_samples": 0}, "shadow_samples 0 (no shadow rays) vs 1"),
     "fresnel10": ("Fresnel terms on a coarse lattice", {"fresnel_cells": 10},
                   "fresnel_cells 10 (11^3 lattice nodes) vs 5 (6^3)"),
+    "gain_per_bar": ("near-field point lights", {"fresnel_per_light": False},
+                     "specular gain per bar centre vs per light point"),
 }
 #: the fit.json stage each decision's own work is timed in
-PLAN_CHECK_STAGE = {"shadow0": "shadows", "fresnel10": "fresnel_grid"}
+PLAN_CHECK_STAGE = {"shadow0": "shadows", "fresnel10": "fresnel_grid", "gain_per_bar": "terms"}
+#: checks whose switched run does less work than the reference (the reference is the costly side)
+CHEAPER_SWITCH = {"shadow0": "shadows", "gain_per_bar": "the specular gain per point"}
 
 
 def default_capture_path() -> Path:
@@ -843,7 +847,7 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                 t_ref, t = ref_rep.get("total_seconds"), info["report"].get("total_seconds")
                 ch = map_change(ref_maps, read_maps(Path(info["argv"][-1])))
                 # the saving of the decision: time without it minus time with it
-                off_is_ref = k == "shadow0"  # shadows off is cheaper: the reference (1 sample) is the costly side
+                off_is_ref = k in CHEAPER_SWITCH  # e.g. shadows off is cheaper: the reference is the costly side
                 total_saving = (t - t_ref) if not off_is_ref else (t_ref - t)
                 st_ref = stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0)
                 st = stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0)
@@ -863,8 +867,8 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                     "reference_stage_s": stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0),
                     "stage_seconds": stage_seconds(info["report"]),
                     "reference_stage_seconds": stage_seconds(ref_rep),
-                    "note": ("the saving is what turning shadows off would save (the reference casts them); the maps' "
-                             "change is what shadows contribute"
+                    "note": (f"the saving is what turning {CHEAPER_SWITCH[k]} off would save (the reference has it); "
+                             f"the maps' change is what {CHEAPER_SWITCH[k]} contributes"
                              if off_is_ref else "the saving is what the default lattice saves against the finer one")})
 
     for m in models:

@@ -65,6 +65,7 @@ def cmd_fit(args) -> int:
                       frames=[f for f in args.frames.split(",") if f] if args.frames else None,
                       shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness,
                       normal_prior_deg=args.normal_prior_deg or None, alternate=args.alternate,
+                      fresnel_per_light=not args.fresnel_per_bar,
                       specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness)
     if args.roughness is not None:
         opts.roughness = args.roughness
@@ -177,6 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="standard deviation in degrees of the normals' Gaussian prior about the mesh's (2; 0: "
                         "the relative --normal-prior instead)")
     p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
+    p.add_argument("--fresnel-per-bar", action="store_true",
+                   help="specular Fresnel gain at each bar's centre instead of per light point (faster, less exact)")
     p.add_argument("--alternate", action="store_true",
                    help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
                         "(default: LM on normals and values together, then the smooth linear solve)")
