@@ -209,6 +209,13 @@ def test_visibility_and_shadow_against_an_analytic_occluder():
     vis2 = ts.visibility(g, [side, under], rc)
     assert np.all(vis2.weight(0)[on_plane] == 0.0)  # 84 deg off the normal
     assert not np.any(vis2.flags[1][on_plane] & ts.FRONT)
+    # per-tile weights are the columns of the whole array (index arrays and slices)
+    both = ts.visibility(g, [cam, side, under], rc)
+    full = both.weight()
+    pick = np.random.default_rng(0).choice(g.n_texels, 500, replace=False)
+    assert full[:, on_plane].max() > 0
+    np.testing.assert_array_equal(both.weight_at(pick), full[:, pick])
+    np.testing.assert_array_equal(both.weight_at(slice(100, 900)), full[:, 100:900])
 
 
 def test_soft_shadows_from_a_bar_cell():
