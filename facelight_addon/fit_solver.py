@@ -119,7 +119,7 @@ def _reduce(terms: Terms, per_obs):
 _NZ = 7  # moment vector z = (p (3), q (3), y): see data_moments
 
 
-def data_moments(terms: Terms, *, obs_chunk: int = 1 << 14) -> np.ndarray:
+def data_moments(terms: Terms, *, obs_chunk: int = 1 << 14, threads: int | None = None) -> np.ndarray:
     """Per texel and colour channel, Z = sum over its observations and frames of w z z^T (T, 3, 7, 7),
     float64, with z = (p, q, y): p = (M n_e, M t1, M t2) the diffuse row in the expansion frame
     (zero where M n_e <= 0: the clamp of the diffuse at the expansion normal), q = (S0, SG) the
@@ -129,10 +129,14 @@ def data_moments(terms: Terms, *, obs_chunk: int = 1 << 14) -> np.ndarray:
     texel is sum_c x_c^T Z_c x_c with x_c = (rho_c u/|u|, rho_s u, -1): the Levenberg-Marquardt
     iterations and the albedo solve then cost a few 7 x 7 products per texel, whatever the number
     of observations and frames."""
+    import os
+
     T, O, F = len(terms.texel_start) - 1, terms.n_obs, terms.n_frames
+    threads = min(os.cpu_count() or 1, 4) if threads is None else int(threads)
     B = np.stack([terms.n_e, terms.t1, terms.t2], axis=2)  # (T, xyz, basis)
     Zo = np.empty((O, 3, _NZ, _NZ))
-    for o0 in range(0, O, obs_chunk):
+
+    def chunk(o0):
         sl = slice(o0, min(o0 + obs_chunk, O))
         o = sl.stop - o0
         ti = terms.obs_texel[sl]
@@ -145,6 +149,16 @@ def data_moments(terms: Terms, *, obs_chunk: int = 1 << 14) -> np.ndarray:
         z[:, :, 6] = terms.y[sl].transpose(0, 2, 1)
         wz = z * terms.w[sl].astype(np.float64)[:, None, None, :]
         Zo[sl] = np.matmul(wz, z.transpose(0, 1, 3, 2))
+
+    starts = range(0, O, obs_chunk)
+    if threads > 1 and len(starts) > 1:  # numpy releases the GIL in these passes
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(chunk, starts))
+    else:
+        for o0 in starts:
+            chunk(o0)
     return np.add.reduceat(Zo, terms.texel_start[:-1], axis=0) if O else np.zeros((T, 3, _NZ, _NZ))
 
 
