@@ -2,8 +2,8 @@
 # The main job on the embedded sample capture, as far as the pipeline exists:
 # make the capture if it is not there yet (deterministic), validate it, reconstruct the LED bars
 # as near-field lights from its mirror-sphere photos (lights.json, with reprojection previews),
-# fit the appearance maps under those lights (maps/, fit.json; 256^2 so that the job stays
-# within a quarter of an hour on 2 cores; the synthetic photos have no subsurface scattering),
+# fit the appearance maps under those lights (maps/, fit.json; 256^2, about a minute on 2 cores,
+# 512^2 about three; the synthetic photos have no subsurface scattering),
 # then import it into Blender (bpy module) and render a camera in Cycles with the fitted maps
 # under those lights beside its photo.
 set -euo pipefail
