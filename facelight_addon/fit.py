@@ -597,7 +597,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
             solved[tex] = enough & sig
             _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
-            stats["spec_pairs_dense"] = stats.get("spec_pairs_dense", 0) + int(terms.stats.get("spec_pairs_dense", 0))
+            stats["spec_pairs"] = stats.get("spec_pairs", 0) + int(terms.stats.get("spec_pairs", 0))
         # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
         normal = np.where(solved[:, None], normal, geom.normal)
         albedo = _fill_nearest(geom, albedo, solved)
@@ -727,7 +727,7 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
                             f"{lobe.alpha:.4f}), so no light is outside the lobe: hundreds of tails sum to a "
                             f"share of the specular" if floor is not None else
                             "the lobe's tails over hundreds of lights sum to a share of the specular"),
-                 "spec_pairs_dense": last.get("spec_pairs_dense")})
+                 "spec_pairs": last.get("spec_pairs")})
     plan.append({"decision": "diffuse per texel and light group, not per view",
                  "reason": "E_j l_j is view-independent; only the bar's transmission t depends on the view",
                  "saving": "the per-light sums are made once per texel, not once per observation"})

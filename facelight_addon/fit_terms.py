@@ -268,11 +268,14 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     if len(gstarts) != len(np.unique(grp)):
         raise FaceLightError("build_terms: the lights of a group must be contiguous")
     gmember = lightset.member[:, gstarts].astype(np.float64)  # (F, G)
-    A = np.zeros((T, len(gstarts), 9), np.float32)
+    A = np.zeros((T, len(gstarts), 3, 3), np.float32)
+    col32 = col.astype(np.float32)
     for s in range(0, T, step):
         sl = slice(s, s + step)
-        X = (light_e[sl][..., None, None] * col[None, :, :, None]) * light_l[sl][..., None, :]  # (t, J, 3, 3)
-        A[sl] = np.add.reduceat(X.reshape(X.shape[0], J, 9), gstarts, axis=1)
+        El = light_e[sl][..., None] * light_l[sl]  # (t, J, 3) float32
+        for c in range(3):  # A[:, g, c] = sum over the group's lights of colour_c e l
+            A[sl, :, c] = np.add.reduceat(El * col32[None, :, c, None], gstarts, axis=1)
+    A = A.reshape(T, len(gstarts), 9)
     M = np.zeros((O, F, 3, 3), np.float32)
     G = fresnel.t.shape[1]
     spec_gain = np.zeros((O, fresnel.g.shape[1]), np.float32)
@@ -387,7 +390,8 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     threads (numpy releases the GIL; default: the CPU count, at most 4): the view-independent
     parts (l.n, l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once per texel, the
     per-observation part is a few dozen array passes, and the sums over lights into frames and
-    colours are one matrix product per chunk. Unlit pairs carry zero irradiance and add nothing."""
+    colours are one small product per block of lights with the same frame membership (one
+    J x 3F product when the lights do not form such blocks). Unlit pairs carry zero irradiance."""
     from concurrent.futures import ThreadPoolExecutor
     import os
 
@@ -415,15 +419,14 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         per_t[f"li{k}"], per_t[f"dli1{k}"] = li.astype(f32), (1.0 + dli).astype(f32)
     # irradiance x (light above the current horizon): every lit light of the start normal's set
     e_eff = np.where(lit, terms.light_e, f32(0.0))
-    counted = []
     per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
     grp = lightset.group
-    # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
-    K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
     # lights in contiguous, equal blocks of identical frame membership (each pair's bars): the sum
     # into frames is a (n x 3) product per block, not a (J x 3F) one (94 % of K is zero)
     blocks = _membership_blocks(lightset.member)
-    if blocks is not None:
+    if blocks is None:  # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
+        K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
+    else:
         n_cls = len(blocks)
         col_blocks = terms.light_col.astype(f32).reshape(n_cls, -1, 3)
         cls_member = lightset.member[:, blocks].astype(f32)  # (F, C): frame f has class k on
@@ -464,7 +467,6 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
                 S0[oi] = out
             else:
                 SG[oi, :, :, q - 1] = out
-        counted.append(o * J)
 
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
     if n_threads > 1 and len(chunks) > 1:
@@ -473,7 +475,6 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     else:
         for oi in chunks:
             work(oi)
-    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(sum(counted))
-    terms.stats["spec_pairs_dense"] = terms.stats.get("spec_pairs_dense", 0) + int(O * J)
+    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)  # dense: every (observation, light)
     terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
     terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0

@@ -194,12 +194,12 @@ class PointLights:
     def incident(self, points):
         """(to_light (T, L, 3) unit, irradiance at normal incidence (T, L, 3)) at points (T, 3)."""
         d = self.position[None, :, :] - np.asarray(points, dtype=np.float64)[:, None, :]
-        r2 = np.maximum(_dot(d, d), _TINY)
-        l = d / np.sqrt(r2)[..., None]
+        r2 = np.maximum(np.einsum("tjk,tjk->tj", d, d), _TINY)
+        d /= np.sqrt(r2)[..., None]  # d is l from here on
         fall = 1.0 / r2
         if self.normal is not None:
-            fall = fall * np.maximum(-_dot(l, self.normal[None]), 0.0)
-        return l, fall[..., None] * self.intensity[None]
+            fall *= np.maximum(-np.einsum("tjk,jk->tj", d, self.normal), 0.0)
+        return d, fall[..., None] * self.intensity[None]
 
     @classmethod
     def from_lights(cls, lights, bar_names=None, polarizer_axes: dict | None = None) -> "PointLights":
