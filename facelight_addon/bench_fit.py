@@ -327,7 +327,7 @@ class BenchFitRecord:
               "the RMS, so the photos' per-pixel noise averages out and a light model's low-frequency shading "
               "error stays."]
         if any(r.get("sources_differ") for r in self.rows + self.plan_checks):
-            L += ["", "\\* the fit sources (fit.py, fit_terms.py, fit_solver.py) differed from that commit's "
+            L += ["", f"\\* the fit sources ({', '.join(FIT_SOURCES)}) differed from that commit's "
                   "when the run was made (uncommitted changes)."]
         stage_names = []
         for r in self.rows:
