@@ -3,14 +3,17 @@ then bounded linear least squares for the albedos with the normals fixed.
 
 Every texel is its own small problem (6 unknowns: 3 albedos, the specular intensity and 2 degrees
 of freedom of the normal, n(a, b) = normalize(n + a t1 + b t2)), coupled to its neighbours only
-through the regularizers, which use the previous iterate (Jacobi). So one iteration is a few
-vectorized passes over all observations (`fit_terms.Terms`) and a batched 6 x 6 solve: no Python
-loop over texels. Residuals are weighted by `Terms.w` (view weight / frame scale^2, set by fit.py).
+through the regularizers, which use the previous iterate (Jacobi). The data term enters through
+its per-texel moments (`data_moments`: 3 x 7 x 7 per texel, made once per outer iteration), so an
+LM iteration is a few 7 x 7 products and a batched 6 x 6 solve per texel, whatever the number of
+observations and frames: no Python loop over texels. Residuals are weighted by `Terms.w` (view
+weight / noise^2, set by fit.py).
 
-Regularizers, scaled by each texel's own data term (mean diagonal of its normal block, so a
-weight means the same for bright and dark texels): `normal_prior` pulls the normal towards the
-prior (the mesh normal or the coarser level), `smoothness` towards the mean of its neighbours'
-normals. Texels with no data keep the prior.
+Regularizers on the normal: `normal_prior` pulls it towards the prior (the mesh normal or the
+coarser level), `smoothness` towards the mean of its neighbours' normals; either scaled by the
+texel's own data term (mean diagonal of its normal block) or, with `normal_sigma` /
+`smoothness_sigma`, absolute Gaussian priors of that standard deviation in the units of a chi^2
+data cost. Texels with no data keep the prior.
 """
 
 from __future__ import annotations
