@@ -100,13 +100,18 @@ def _as_rays(origins, dirs, where: str) -> tuple[np.ndarray, np.ndarray, tuple]:
     return o, u, shape
 
 
-def _row_norms(d: np.ndarray) -> np.ndarray:
-    """np.linalg.norm(d, axis=1) of an (n, 3) array, bit for bit (numpy adds a row's three squares
-    left to right), without numpy's slow length-3 reduction."""
-    r = d[:, 0] * d[:, 0]
-    r += d[:, 1] * d[:, 1]
-    r += d[:, 2] * d[:, 2]
+def norm3(x, y, z):
+    """np.linalg.norm over the rows of components (x, y, z), bit for bit (numpy adds a row's three
+    squares left to right), without numpy's slow length-3 reduction."""
+    r = x * x
+    r += y * y
+    r += z * z
     return np.sqrt(r, out=r)
+
+
+def _row_norms(d: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(d, axis=1) of an (n, 3) array (`norm3` of its columns)."""
+    return norm3(d[:, 0], d[:, 1], d[:, 2])
 
 
 def _as_dist(value, shape, where: str, name: str) -> np.ndarray:

@@ -51,6 +51,7 @@ import numpy as np
 from .camera import Camera
 from .errors import FaceLightError
 from .mesh import Mesh
+from .raycast import norm3
 
 MIN_RESOLUTION = 256
 MAX_RESOLUTION = 4096
@@ -954,7 +955,7 @@ class _ShadowChunk:
                 x -= np.take(self.oT[c], t)
                 comps.append(x)
             dx, dy, dz = comps
-        dist = _norm3(dx, dy, dz)  # (s, k)
+        dist = norm3(dx, dy, dz)  # (s, k)
         good = dist > 2 * eps  # the others count as occluded, no ray
         all_good = bool(good.all())
         rows = t if s == 1 else np.tile(t, s)
@@ -998,16 +999,6 @@ def _mod2(x):
     np.add(x, 2.0, out=r, where=x < 0.0)
     np.subtract(x, 2.0, out=r, where=x >= 2.0)
     return r
-
-
-def _norm3(x, y, z):
-    """np.linalg.norm over rows of (x, y, z) components, bit for bit (numpy sums the three squares
-    of a row left to right; tests/test_shadow_speed.py checks it), without numpy's slow length-3
-    reduction."""
-    r = x * x
-    r += y * y
-    r += z * z
-    return np.sqrt(r, out=r)
 
 
 # --- photos into texture space -------------------------------------------------------------------

@@ -212,13 +212,13 @@ def test_nan_light_is_below_every_horizon_and_nan_texels_raise_as_before(scene):
 
 def test_norm3_is_numpys_row_norm():
     """Both fast row norms (shadow rays, RayCaster's direction normalization) are np.linalg.norm."""
-    from facelight_addon.raycast import _row_norms
+    from facelight_addon.raycast import _row_norms, norm3
 
     rng = np.random.default_rng(3)
     for shape in ((100003, 3), (5000, 4, 3), (7, 1, 3)):
         a = rng.normal(size=shape) * np.exp(rng.uniform(-20, 20, size=shape[:-1] + (1,)))
         want = np.linalg.norm(a, axis=-1)
-        assert np.array_equal(ts._norm3(a[..., 0], a[..., 1], a[..., 2]), want)
+        assert np.array_equal(norm3(a[..., 0], a[..., 1], a[..., 2]), want)
         flat = a.reshape(-1, 3)
         assert np.array_equal(_row_norms(flat), want.reshape(-1))
         assert np.array_equal(_row_norms(np.asfortranarray(flat)), want.reshape(-1))
