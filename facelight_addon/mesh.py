@@ -90,15 +90,14 @@ def load_obj(path: str | Path) -> Mesh:
         key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     except OSError:
         key = None
-    if key is not None and key in _LAST_OBJ:
-        m = _LAST_OBJ[key]
-        return Mesh(m.vertices.copy(), m.faces.copy(), m.uvs.copy(), m.face_uvs.copy())
-    mesh = _parse_obj(path)
-    _LAST_OBJ.clear()
-    if key is not None:
+    if key is None:
+        return _parse_obj(path)
+    if key not in _LAST_OBJ:
+        mesh = _parse_obj(path)
+        _LAST_OBJ.clear()
         _LAST_OBJ[key] = mesh
-        return Mesh(mesh.vertices.copy(), mesh.faces.copy(), mesh.uvs.copy(), mesh.face_uvs.copy())
-    return mesh
+    m = _LAST_OBJ[key]
+    return Mesh(m.vertices.copy(), m.faces.copy(), m.uvs.copy(), m.face_uvs.copy())
 
 
 def _parse_obj(path: Path) -> Mesh:
