@@ -114,11 +114,6 @@ def evaluate(terms: Terms, ab, derivatives: bool = True):
     return D, S, dD, dS
 
 
-def _reduce(terms: Terms, per_obs):
-    """Sum per-observation rows into texels (observations are sorted by texel, every texel has one)."""
-    return np.add.reduceat(per_obs, terms.texel_start[:-1], axis=0)
-
-
 _NZ = 7  # moment vector z = (p (3), q (3), y): see data_moments
 
 
@@ -324,8 +319,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
 
 def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-7):
     """K x = rhs for the symmetric positive definite albedo system: conjugate gradients from the
-    current values, preconditioned by each texel's own 4 x 4 block (plus its smoothness
-    diagonal); a sparse LU when CG does not converge in 500 iterations."""
+    current values, preconditioned by each texel's own 4 x 4 data block `blocks` with K's diagonal
+    (ridge and smoothness included); a sparse LU when CG does not converge in 500 iterations."""
     from scipy.sparse.linalg import LinearOperator, cg, spsolve
 
     T = len(blocks)
@@ -376,7 +371,6 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         A[:, 3, 3] += np.einsum("ti,tij,tj->t", u, Zc[:, 3:6, 3:6], u)
         b[:, c] = np.einsum("ti,ti->t", uh, Zc[:, 0:3, 6])
         b[:, 3] += np.einsum("ti,ti->t", u, Zc[:, 3:6, 6])
-    T = len(A)
     lo = np.zeros(4)
     hi = np.array([opts.albedo_max] * 3 + [opts.specular_max])
     x0 = np.concatenate([state.albedo, state.rho_s[:, None]], axis=1)
@@ -422,7 +416,7 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         K = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                               shape=(4 * T, 4 * T))
         rhs = (b + ridge * x0 + pull).ravel()
-        x = np.clip(_solve_spd(K, rhs, x0.ravel(), A + np.eye(4)[None] * ridge[:, :, None]).reshape(T, 4), lo, hi)
+        x = np.clip(_solve_spd(K, rhs, x0.ravel(), A).reshape(T, 4), lo, hi)
         bad = ~np.all(np.isfinite(x), axis=1)
         if np.any(bad):  # per texel fallback: its own 4 x 4 system
             Ab = A[bad] + np.eye(4)[None] * ridge[bad][:, None]
