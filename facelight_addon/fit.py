@@ -581,7 +581,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 Z = fs.data_moments(tf)
                 if opts.alternate:
                     fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
-                smooth = fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb) if opts.smoothness > 0 else None
+                smooth = (fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb)
+                          if opts.smoothness > 0 or opts.smoothness_deg is not None else None)
                 vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
                     if opts.value_smoothness > 0 else None
                 prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
