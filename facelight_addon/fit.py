@@ -649,7 +649,7 @@ def _error_cell(geom, texels):
     return r * ERROR_CELLS + c
 
 
-def _accumulate_errors(terms, state, valid, sums, cell=None):
+def _accumulate_errors(terms, state, valid, sums, cell):
     """Per view and frame: the squared re-render residuals and photo values (per observation), and
     per UV cell the summed residuals and values (`cell`: the tile texels' cells). The cell sums
     give the lighting-scale error: photo noise, independent per pixel, averages out over the
@@ -662,15 +662,14 @@ def _accumulate_errors(terms, state, valid, sums, cell=None):
     ref = (yv ** 2).sum(axis=2)
     V = sums["view_err"].shape[0]
     nc = ERROR_CELLS ** 2
-    key = None if cell is None else terms.obs_view * nc + cell[terms.obs_texel]
+    key = terms.obs_view * nc + cell[terms.obs_texel]
     for f in range(terms.n_frames):
         sums["view_err"][:, f] += np.bincount(terms.obs_view, weights=err[:, f], minlength=V)
         sums["view_ref"][:, f] += np.bincount(terms.obs_view, weights=ref[:, f], minlength=V)
         sums["view_n"][:, f] += np.bincount(terms.obs_view, weights=valid[:, f].astype(np.float64), minlength=V)
-        if key is not None:
-            for c in range(3):
-                sums["cell_r"][:, f, c] += np.bincount(key, weights=res[:, f, c], minlength=V * nc).reshape(V, nc)
-                sums["cell_y"][:, f, c] += np.bincount(key, weights=yv[:, f, c], minlength=V * nc).reshape(V, nc)
+        for c in range(3):
+            sums["cell_r"][:, f, c] += np.bincount(key, weights=res[:, f, c], minlength=V * nc).reshape(V, nc)
+            sums["cell_y"][:, f, c] += np.bincount(key, weights=yv[:, f, c], minlength=V * nc).reshape(V, nc)
 
 
 def _merge_history(tile_histories):
