@@ -12,11 +12,12 @@ What runs (exactly; `plan` in the record says the same for a given run):
   belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the capture has). The
   synthetic captures are rendered without subsurface scattering, so every fit runs with --no-sss.
 - Plan check, at the smallest resolution on the reference model (polarized if run, else the first
-  model): one extra fit per switchable work-saving decision (shadow_samples 0 instead of 1;
-  fresnel_cells 10 instead of the default 5, run through `python -m facelight_addon.bench_fit
-  fit-options` since the fit CLI has no switch for it), reporting the time saved and how much the
-  maps change.
-- Runs already finished in RUNS (same command line and fit sources, exit 0, a fit.json) are
+  model): one extra fit per switchable work-saving decision (PLAN_CHECKS: shadow_samples 0
+  instead of 1; fresnel_cells 10 instead of the default 5; the specular gain per bar centre
+  instead of per point; the last two through `python -m facelight_addon.bench_fit fit-options`),
+  reporting the time saved and how much the maps change.
+- Runs already finished in RUNS (same command line, fit sources, capture.json and lights.json,
+  exit 0, a fit.json) are
   reused, not re-run; each row records the commit and the fit sources' blob hashes it ran with.
   Environment: FACELIGHT_BENCH_COMMIT=<commit> runs the fits from a `git archive` of that commit
   (not the working tree, which may be mid-edit); FACELIGHT_BENCH_FRESH=1 re-runs everything;
