@@ -64,7 +64,7 @@ def cmd_fit(args) -> int:
                       holdout=[h for h in (args.holdout or "").split(",") if h],
                       frames=[f for f in args.frames.split(",") if f] if args.frames else None,
                       shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness,
-                      normal_prior_deg=args.normal_prior_deg or None, alternate=args.alternate,
+                      normal_prior_deg=None if args.normal_prior_deg == 0 else args.normal_prior_deg, alternate=args.alternate,
                       fresnel_per_light=not args.fresnel_per_bar,
                       specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness)
     if args.roughness is not None:

@@ -86,6 +86,10 @@ class FitOptions:
         ts._check_resolution(self.resolution)
         if self.shadow_samples < 0:
             raise FaceLightError(f"shadow_samples must be >= 0 (got {self.shadow_samples})")
+        for name in ("normal_prior_deg", "smoothness_deg"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise FaceLightError(f"{name} must be a positive number of degrees, or unset (got {v})")
 
 
 @dataclass

@@ -781,10 +781,13 @@ def bad_inputs(tiny_master, tmp_path_factory):
                            ["--lights", lights, "--resolution", "100"], "100"),
         "baseline without envmap": (dict(lights_path=str(work / "noenv.json"), options=_fast(model="baseline")),
                                     ["--lights", str(work / "noenv.json"), "--model", "baseline"], "env"),
+        "negative normal prior": (dict(lights_path=lights, options=_fast(normal_prior_deg=-1.0)),
+                                  ["--lights", lights, "--normal-prior-deg", "-1"], "normal_prior_deg"),
     }
 
 
-CASES = ["missing lights.json", "unknown holdout", "model full", "resolution 100", "baseline without envmap"]
+CASES = ["missing lights.json", "unknown holdout", "model full", "resolution 100", "baseline without envmap",
+         "negative normal prior"]
 
 
 @pytest.mark.parametrize("case", CASES)
