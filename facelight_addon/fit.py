@@ -253,16 +253,22 @@ def _sss_ratio(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
     return kappa
 
 
-def photo_noise(img) -> float:
+def photo_noise(img, band: int = 16) -> float:
     """Relative noise of a photo: 1.4826 MAD of (x - median3x3(x)) / median3x3(x) over the pixels
     well above black (Monte Carlo or sensor noise is independent per pixel; edges are a minority).
     The fit weighs each frame's observations by 1 / noise^2 (a 16-spp pair frame is 7x noisier
-    than the all-on frame of the same capture)."""
+    than the all-on frame of the same capture). Taken on every other band of `band` rows (their
+    inner rows): half the pixels give the same estimate to ~1 %, for half the filtering."""
     from scipy import ndimage
 
-    lum = np.nan_to_num(np.asarray(img, dtype=np.float64).mean(axis=-1) if img.ndim == 3 else img,
-                        nan=0.0, posinf=0.0, neginf=0.0)
+    a = np.asarray(img)
+    rows = np.flatnonzero((np.arange(a.shape[0]) // band) % 2 == 0) if a.shape[0] > 4 * band else np.arange(a.shape[0])
+    sub = a[rows].astype(np.float32)
+    lum = np.nan_to_num(sub.mean(axis=-1) if sub.ndim == 3 else sub, nan=0.0, posinf=0.0, neginf=0.0)
     med = ndimage.median_filter(lum, size=3, mode="nearest")
+    if len(rows) < a.shape[0]:  # a band's first and last rows see a neighbouring band's row
+        inner = (rows % band != 0) & (rows % band != band - 1)
+        lum, med = lum[inner], med[inner]
     pos = med[med > 0]
     if pos.size < 100:
         return 1.0
@@ -445,6 +451,10 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                            f"and light group, interpolated trilinearly",
                  "evaluations": int(fresnel.t.size)})
     levels = levels_for(opts.resolution, opts.coarse_to_fine)
+    if len(levels) > 1:
+        plan.append({"decision": "re-render errors scored at the final level only",
+                     "reason": f"the report gives the {levels[-1]}^2 maps' errors; the coarser levels only start it",
+                     "saving": "one model evaluation and residual pass per tile of each coarser level"})
     prev = None
     frame_scale = None
     noise = None
@@ -601,7 +611,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
             enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
             solved[tex] = enough & sig
-            _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
+            if li == n_levels - 1:  # the report scores the final level only
+                _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
             stats["spec_pairs"] = stats.get("spec_pairs", 0) + int(terms.stats.get("spec_pairs", 0))
         # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
         normal = np.where(solved[:, None], normal, geom.normal)
@@ -660,20 +671,20 @@ def _accumulate_errors(terms, state, valid, sums, cell):
     ~64 texels of a cell, a wrong light model's low-frequency shading error does not."""
     D, S, _, _ = fs.evaluate(terms, state.ab, derivatives=False)
     m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
-    res = (m - terms.y) * valid[..., None]
-    err = (res ** 2).sum(axis=2)
+    res = (m - terms.y) * valid[..., None]  # (O, F, 3) float64
     yv = terms.y.astype(np.float64) * valid[..., None]
-    ref = (yv ** 2).sum(axis=2)
-    V = sums["view_err"].shape[0]
+    V, F = sums["view_err"].shape
     nc = ERROR_CELLS ** 2
-    key = terms.obs_view * nc + cell[terms.obs_texel]
-    for f in range(terms.n_frames):
-        sums["view_err"][:, f] += np.bincount(terms.obs_view, weights=err[:, f], minlength=V)
-        sums["view_ref"][:, f] += np.bincount(terms.obs_view, weights=ref[:, f], minlength=V)
-        sums["view_n"][:, f] += np.bincount(terms.obs_view, weights=valid[:, f].astype(np.float64), minlength=V)
-        for c in range(3):
-            sums["cell_r"][:, f, c] += np.bincount(key, weights=res[:, f, c], minlength=V * nc).reshape(V, nc)
-            sums["cell_y"][:, f, c] += np.bincount(key, weights=yv[:, f, c], minlength=V * nc).reshape(V, nc)
+    # one bincount per quantity over (view, frame[, colour]) keys instead of one per frame and colour
+    kv = (terms.obs_view[:, None] * F + np.arange(F)[None, :]).ravel()  # (O F,)
+    for name, x in (("view_err", (res ** 2).sum(axis=2)), ("view_ref", (yv ** 2).sum(axis=2)),
+                    ("view_n", valid.astype(np.float64))):
+        sums[name] += np.bincount(kv, weights=x.ravel(), minlength=V * F).reshape(V, F)
+    key = ((terms.obs_view * nc + cell[terms.obs_texel])[:, None, None] * (F * 3)
+           + (np.arange(F)[:, None] * 3 + np.arange(3)[None, :])[None]).ravel()  # (O F 3,)
+    for name, x in (("cell_r", res), ("cell_y", yv)):
+        acc = np.bincount(key, weights=x.ravel(), minlength=V * nc * F * 3).reshape(V, nc, F, 3)
+        sums[name] += acc.transpose(0, 2, 3, 1)
 
 
 def _merge_history(tile_histories):

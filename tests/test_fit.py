@@ -845,3 +845,21 @@ def test_cell_error_averages_independent_noise_and_keeps_a_smooth_bias():
     assert 0.18 < texel < 0.22 and cell < 0.2 / 8 * 1.3
     texel, cell = errors(truth * 1.1)
     assert abs(texel - 0.1 / 1.1) < 1e-3 and abs(cell - 0.1 / 1.1) < 1e-3
+
+
+@pytest.mark.parametrize("sigma", [0.02, 0.15])
+def test_photo_noise_recovers_the_relative_noise_of_a_smooth_image(sigma):
+    """A smooth image times (1 + sigma N(0, 1)) per pixel: the estimate on every other band of
+    rows is the every-row estimate to 3 %, and near sigma (0.85 sigma: x - median3x3 is
+    not the noise itself; the fit uses the estimate as a relative weight)."""
+    rng = np.random.default_rng(1)
+    H, W = 512, 384
+    y, x = np.mgrid[0:H, 0:W] / 400.0
+    base = 0.2 + np.exp(-((x - 0.5) ** 2 + (y - 0.6) ** 2) / 0.1)
+    img = (base * (1.0 + sigma * rng.standard_normal((H, W))))[..., None].repeat(3, axis=2).astype(np.float32)
+    banded = fit.photo_noise(img)
+    every_row = fit.photo_noise(img, band=H)  # one band: every row
+    assert abs(banded / every_row - 1.0) < 0.03
+    assert 0.8 * sigma < banded < 0.9 * sigma
+    img[::7, ::5] = np.nan  # NaN pixels are ignored, not propagated
+    assert np.isfinite(fit.photo_noise(img))
