@@ -125,17 +125,16 @@ def _peak_bytes() -> int:
 
 
 class _Photos:
-    """The frames' photos, read once and kept while they fit in `limit` bytes."""
+    """The frames' photos per camera, read once and kept (while they fit in `limit` bytes) as one
+    (H W, F, 3) float32 stack per camera: a tile's samples of every frame are then a few row
+    gathers per view. A missing photo is NaN (its samples are not valid)."""
 
-    def __init__(self, capture, limit):
-        self.capture, self.limit, self.cache, self.bytes = capture, limit, {}, 0
+    def __init__(self, capture, frames, limit):
+        self.capture, self.frames, self.limit, self.cache, self.bytes = capture, frames, limit, {}, 0
 
-    def get(self, frame, cam):
+    def _read(self, frame, cam):
         from .exr import read_exr
 
-        key = (frame.name, cam.name)
-        if key in self.cache:
-            return self.cache[key]
         rel = frame.images.get(cam.name)
         if rel is None:
             return None
@@ -146,11 +145,24 @@ class _Photos:
                                  f"{cam.width}x{cam.height}", str(self.capture.path(rel)))
         if img.shape[2] == 1:
             img = np.repeat(img, 3, axis=2)
-        img = img[..., :3]
-        if self.bytes + img.nbytes <= self.limit:
-            self.cache[key] = img
-            self.bytes += img.nbytes
-        return img
+        return img[..., :3]
+
+    def stack(self, cam):
+        """(H W, F, 3) float32: every frame's photo of `cam` (NaN where a frame has none) and
+        (F,) bool: which frames have one."""
+        if cam.name in self.cache:
+            return self.cache[cam.name]
+        out = np.full((cam.height * cam.width, len(self.frames), 3), np.nan, np.float32)
+        have = np.zeros(len(self.frames), bool)
+        for f, fr in enumerate(self.frames):
+            img = self._read(fr, cam)
+            if img is not None:
+                out[:, f] = img.reshape(-1, 3)
+                have[f] = True
+        if self.bytes + out.nbytes <= self.limit:
+            self.cache[cam.name] = (out, have)
+            self.bytes += out.nbytes
+        return out, have
 
 
 def _neighbours(geom, texels):
@@ -374,23 +386,37 @@ def _observations(vis, texels, fit_views):
     return t[order], v[order], w[v[order], t[order]]
 
 
-def _sample_tile(photos, capture, frames, cams, geom_pos, obs_texel, obs_view):
-    """y (O, F, 3) photo samples and `valid` (O, F) (photo present, footprint finite)."""
-    O, F = len(obs_texel), len(frames)
+def _sample_tile(photos, cams, geom_pos, obs_texel, obs_view):
+    """y (O, F, 3) photo samples (bilinear, ts.bilinear's convention) and `valid` (O, F): the
+    frame has a photo and the sample's footprint is finite (non-finite pixels never reach y)."""
+    O, F = len(obs_texel), len(photos.frames)
     y = np.zeros((O, F, 3), np.float32)
     valid = np.zeros((O, F), bool)
     for vi, cam in enumerate(cams):
         sel = np.flatnonzero(obs_view == vi)
         if sel.size == 0:
             continue
+        stack, have = photos.stack(cam)
+        if not have.any():
+            continue
         pix = cam.project(geom_pos[obs_texel[sel]])
-        for f, fr in enumerate(frames):
-            img = photos.get(fr, cam)
-            if img is None:
-                continue
-            val, good = ts.bilinear(img, pix)
-            y[sel, f] = val
-            valid[sel, f] = good
+        H, W = cam.height, cam.width
+        x = np.clip(pix[:, 0], 0.0, W - 1)
+        yy = np.clip(pix[:, 1], 0.0, H - 1)
+        x0 = np.minimum(np.floor(x).astype(np.int64), max(W - 2, 0))
+        y0 = np.minimum(np.floor(yy).astype(np.int64), max(H - 2, 0))
+        fx, fy = (x - x0).astype(np.float32), (yy - y0).astype(np.float32)
+        x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+        acc = np.zeros((sel.size, F, 3), np.float32)
+        good = np.ones((sel.size, F), bool)
+        for r, c, w in ((y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)),
+                        (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)):
+            tap = stack[r * W + c]  # (n, F, 3) row gathers
+            fin = np.isfinite(tap).all(axis=2)
+            good &= fin | (w[:, None] <= 0)
+            acc += w[:, None, None] * np.where(fin[..., None], tap, np.float32(0.0))
+        y[sel] = acc
+        valid[sel] = good & have[None, :]
     return y, valid
 
 
@@ -441,7 +467,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
     else:
         plan.append({"decision": "subsurface scattering off", "reason": "switched off (--no-sss)"})
     clock.add("load", clock.elapsed())
-    photos = _Photos(capture, opts.image_cache_bytes)
+    photos = _Photos(capture, frames, opts.image_cache_bytes)
     t = time.perf_counter()
     fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=opts.fresnel_cells,
                              per_light_gain=opts.fresnel_per_light)
@@ -538,7 +564,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             stats["seconds"]["shadows"] += time.perf_counter() - t
             t = time.perf_counter()
             ot, ov, ow = _observations(vis, tex, np.ones(len(cams), bool))
-            y, valid = _sample_tile(photos, capture, frames, cams, geom.position[tex], ot, ov)
+            y, valid = _sample_tile(photos, cams, geom.position[tex], ot, ov)
             stats["seconds"]["photos"] += time.perf_counter() - t
             t = time.perf_counter()
             terms = ft.build_terms(geom.position[tex], normal0[tex], ot, ov, views, ls, model, fresnel, shadow,
@@ -562,9 +588,9 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 noise = np.ones((len(cams), len(frames)))
                 if opts.noise_weights:
                     for vi, cam in enumerate(cams):
-                        for f, fr in enumerate(frames):
-                            img = photos.get(fr, cam)
-                            noise[vi, f] = photo_noise(img) if img is not None else 1.0
+                        stack, have = photos.stack(cam)
+                        for f in np.flatnonzero(have):
+                            noise[vi, f] = photo_noise(stack[:, f].reshape(cam.height, cam.width, 3))
             noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
             base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
             terms.w[...] = base_w

@@ -863,3 +863,48 @@ def test_photo_noise_recovers_the_relative_noise_of_a_smooth_image(sigma):
     assert 0.8 * sigma < banded < 0.9 * sigma
     img[::7, ::5] = np.nan  # NaN pixels are ignored, not propagated
     assert np.isfinite(fit.photo_noise(img))
+
+
+class _PixelCamera:
+    """A camera whose projection of (x, y, z) is the pixel (x, y) (the sampler's own test)."""
+
+    def __init__(self, name, width, height):
+        self.name, self.width, self.height = name, width, height
+
+    def project(self, p):
+        return np.asarray(p, np.float64)[:, :2]
+
+
+def test_tile_sampler_matches_bilinear_per_frame_with_nan_and_missing_photos():
+    """fit._sample_tile (every frame of a view in one pass over the camera's photo stack) gives
+    ts.bilinear's values and validity frame by frame, NaN pixels and a missing photo included."""
+    rng = np.random.default_rng(3)
+    cams = [_PixelCamera("a", 40, 30), _PixelCamera("b", 33, 21)]
+    F = 4
+    photos = fit._Photos(None, [None] * F, 1 << 30)
+    images = {}
+    for cam in cams:
+        st = rng.random((cam.height, cam.width, F, 3)).astype(np.float32) * 10
+        st[rng.random((cam.height, cam.width)) < 0.05, 1] = np.nan
+        have = np.array([True, True, cam.name == "a", True])
+        st[:, :, ~have] = np.nan
+        images[cam.name] = (st, have)
+        photos.cache[cam.name] = (st.reshape(-1, F, 3), have)
+    n = 500
+    ov = np.sort(rng.integers(0, 2, n))
+    pos = np.zeros((n, 3))
+    for v, cam in enumerate(cams):
+        sel = ov == v
+        pos[sel, 0] = rng.uniform(-2, cam.width + 1, sel.sum())  # outside the frame: clamped
+        pos[sel, 1] = rng.uniform(-2, cam.height + 1, sel.sum())
+    pos[:5, :2] = np.floor(pos[:5, :2])  # on pixel centres: zero-weight taps
+    y, valid = fit._sample_tile(photos, cams, pos, np.arange(n), ov)
+    for v, cam in enumerate(cams):
+        sel = ov == v
+        st, have = images[cam.name]
+        for f in range(F):
+            ref, good = ts.bilinear(st[:, :, f], pos[sel, :2])
+            assert np.array_equal(valid[sel, f], good & have[f])
+            ok = valid[sel, f]
+            np.testing.assert_allclose(y[sel, f][ok], ref[ok], rtol=2e-6, atol=1e-6)
+    assert valid.any() and not valid.all()
