@@ -56,7 +56,8 @@ class FitOptions:
     coarse_to_fine: bool = True
     iterations: int = 5  # LM iterations per outer iteration at the coarsest level
     fine_iterations: int = 3  # ... at each finer level
-    outer_iterations: int = 4  # specular re-expansions at the coarsest level
+    outer_iterations: int = 4  # specular re-expansions at the coarsest level when it is the last
+    start_outer_iterations: int = 2  # ... when finer levels follow (they re-expand: maps change < 0.2 %)
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
     fresnel_per_light: bool = True  # specular gain per light point (False: per bar, at its centre)
@@ -478,6 +479,12 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                  "evaluations": int(fresnel.t.size)})
     levels = levels_for(opts.resolution, opts.coarse_to_fine)
     if len(levels) > 1:
+        plan.append({"decision": f"{opts.start_outer_iterations} specular re-expansions at {levels[0]}^2, not "
+                                 f"{opts.outer_iterations}",
+                     "reason": "finer levels follow and re-expand from its maps: measured on the sample at 512^2, "
+                               "4 instead of 2 change the maps by 0.13 % (albedo), 0.16 % (specular), 0.02 deg",
+                     "saving": f"{opts.outer_iterations - opts.start_outer_iterations} expansions, moment passes and "
+                               f"LM solves per tile of the {levels[0]}^2 level"})
         plan.append({"decision": "re-render errors scored at the final level only",
                      "reason": f"the report gives the {levels[-1]}^2 maps' errors; the coarser levels only start it",
                      "saving": "one model evaluation and residual pass per tile of each coarser level"})
@@ -603,7 +610,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             bi, bj = _boundary(geom, tex, solved)  # earlier tiles of this level: no seam between tiles
             bnd = (bi, np.concatenate([albedo[bj], rho_s[bj, None]], axis=1))
             prior = normal0[tex].copy()
-            outer = opts.outer_iterations if li == 0 else opts.fine_outer_iterations
+            outer = (opts.fine_outer_iterations if li else
+                     opts.start_outer_iterations if n_levels > 1 else opts.outer_iterations)
             re0 = stats["seconds"]["specular_reexpand"]
             fi = np.flatnonzero(fit_mask)
             tf = _fit_view(terms, fi)  # the solver sees the fit frames only (held-out ones are only scored)
