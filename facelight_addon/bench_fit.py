@@ -11,11 +11,13 @@ What runs (exactly; `plan` in the record says the same for a given run):
   --no-sss --out RUNS/M_R/maps`, so that fit.json's peak_memory_bytes (peak RSS of the process)
   belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the capture has). The
   synthetic captures are rendered without subsurface scattering, so every fit runs with --no-sss.
-- Plan check, at the smallest resolution on the reference model (polarized if run, else the first
-  model): one extra fit per switchable work-saving decision (PLAN_CHECKS: shadow_samples 0
+- Plan check, at the smallest resolution (or the smallest one a check applies to) on the
+  reference model (polarized if run, else the first model): one extra fit per switchable work-saving decision (PLAN_CHECKS: shadow_samples 0
   instead of 1; fresnel_cells 10 instead of the default 5; the specular gain per bar centre
-  instead of per point; the last two through `python -m facelight_addon.bench_fit fit-options`),
-  reporting the time saved and how much the maps change.
+  instead of per point; and, at the smallest benchmarked resolution of two or more levels
+  (512), 4 specular re-expansions at the first level instead of 2; all but the first through
+  `python -m facelight_addon.bench_fit fit-options`), reporting the time saved and how much the
+  maps change.
 - Runs already finished in RUNS (same command line, fit sources, capture.json and lights.json,
   exit 0, a fit.json) are
   reused, not re-run; each row records the commit and the fit sources' blob hashes it ran with.
@@ -62,11 +64,25 @@ PLAN_CHECKS = {
                   "fresnel_cells 10 (11^3 lattice nodes) vs 5 (6^3)"),
     "gain_per_bar": ("near-field point lights", {"fresnel_per_light": False},
                      "specular gain per bar centre vs per light point"),
+    "start_outer4": ("fewer specular re-expansions at the first level", {"start_outer_iterations": 4},
+                     "4 specular re-expansions at the first level of a multi-level fit vs 2"),
 }
 #: the fit.json stage each decision's own work is timed in
-PLAN_CHECK_STAGE = {"shadow0": "shadows", "fresnel10": "fresnel_grid", "gain_per_bar": "terms"}
+PLAN_CHECK_STAGE = {"shadow0": "shadows", "fresnel10": "fresnel_grid", "gain_per_bar": "terms",
+                    "start_outer4": "level 256"}
+#: checks that need a resolution of at least this (the smallest benchmarked one that is; none: skipped)
+PLAN_CHECK_MIN_RES = {"start_outer4": 512}
 #: checks whose switched run does less work than the reference (the reference is the costly side)
 CHEAPER_SWITCH = {"shadow0": "shadows", "gain_per_bar": "the specular gain per point"}
+#: what the saving of a check whose switched run does more work means
+COSTLIER_NOTE = {"fresnel10": "the saving is what the default lattice saves against the finer one",
+                 "start_outer4": "the saving is what the 2 re-expansions save against 4 at the first level"}
+
+
+def check_resolution(key, resolutions):
+    """The resolution a plan check runs at: the smallest benchmarked one it applies to (None: none)."""
+    ok = [R for R in sorted(resolutions) if R >= PLAN_CHECK_MIN_RES.get(key, 0)]
+    return ok[0] if ok else None
 
 
 def default_capture_path() -> Path:
@@ -357,9 +373,13 @@ class BenchFitRecord:
                   f"upper {', '.join(self.views.get('upper', []))}. Lower/upper errors: mean over the group of the "
                   "per-view held-out rel. RMSE from fit.json."]
         if self.plan_decisions:
-            L += ["", "Plan decisions (fit.json \"plan\" of the reference run):", ""]
+            L += ["", "Plan decisions (fit.json \"plan\" of the reference run at the smallest resolution, then "
+                  "those only a larger one has):", ""]
+            first = self.plan_decisions[0].get("reference") if self.plan_decisions else None
             for d in self.plan_decisions:
-                L.append(f"- {d['decision']}: {d.get('reason', '')}"
+                L.append(f"- {d['decision']}"
+                         + (f" ({d['reference']})" if d.get("reference") not in (None, first) else "")
+                         + f": {d.get('reason', '')}"
                          + (f" (saving: {d['saving']})" if d.get("saving") else "")
                          + f" — {d['switch']}")
         if self.plan_checks:
@@ -518,11 +538,13 @@ def run_one(key, argv, run_dir: Path, progress, reuse=True, code=None) -> dict:
 
 
 def stage_seconds(report) -> dict:
-    """fit.json stages -> {name: seconds}, the per-level parts summed over the levels."""
+    """fit.json stages -> {name: seconds}, the per-level parts summed over the levels (and each
+    level's total under its own name, "level 256")."""
     out = {}
     for st in report.get("stages", []):
         name = st["name"]
         if name.startswith("level "):
+            out[name] = float(st["seconds"])
             for k, v in st.items():
                 if k in ("name", "seconds", "total"):
                     continue
@@ -784,8 +806,9 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
         f"ground truth: {', '.join(f'{k} {v.shape[1]}x{v.shape[0]}' for k, v in gt.items() if v is not None)}, "
         "area-averaged to each fit resolution",
         f"views: lower {', '.join(lower) or 'none'} / upper {', '.join(upper)} (split at the largest gap of the camera centres' z)",
-        (f"plan check: {ref_model} at {R0} with each switchable decision flipped: "
-         + "; ".join(v[2] for v in PLAN_CHECKS.values())) if do_checks else "plan check: skipped",
+        (f"plan check: {ref_model} with each switchable decision flipped: "
+         + "; ".join(f"{v[2]} (at {check_resolution(k, resolutions) or 'no benchmarked resolution: skipped'})"
+                     for k, v in PLAN_CHECKS.items())) if do_checks else "plan check: skipped",
         f"runs in {runs}; a finished run with the same command line is reused",
     ]
     for p in plan:
@@ -804,9 +827,12 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
 
     # the reference model first at each resolution, the plan checks right after the smallest one
     order = [ref_model] + [m for m in models if m != ref_model]
-    jobs = [(f"{m}_{R}", m, R, None) for R in resolutions for m in order]
-    if do_checks:
-        jobs[len(models):len(models)] = [(f"{ref_model}_{R0}_{k}", ref_model, R0, k) for k in PLAN_CHECKS]
+    jobs = []
+    for R in resolutions:
+        jobs += [(f"{m}_{R}", m, R, None) for m in order]
+        if do_checks:
+            jobs += [(f"{ref_model}_{R}_{k}", ref_model, R, k) for k in PLAN_CHECKS
+                     if check_resolution(k, resolutions) == R]
     infos = {}
     for ji, (key, m, R, check) in enumerate(jobs):
         if ji:  # the record so far, so a stopped bench still leaves every finished run's figures
@@ -830,47 +856,56 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
     """Plan checks, exponents, targets, plot and the files, from the runs finished so far."""
     rec.rows.sort(key=lambda r: (r["resolution"], models.index(r["model"])))
     rec.plan_decisions, rec.plan_checks, rec.exponents = [], [], {}
-    ref_key = f"{ref_model}_{R0}"
-    if "report" in infos.get(ref_key, {}):
-        ref_rep = infos[ref_key]["report"]
-        ref_maps = read_maps(Path(infos[ref_key]["argv"][-1]))
-        for d in ref_rep.get("plan", []):
+    # the plan decisions of the reference run at R0, then those only a check's larger reference has
+    seen = set()
+    resolutions = [R0] + sorted({check_resolution(k, rec.resolutions) for k in PLAN_CHECKS} - {None, R0})
+    for R in resolutions:
+        info = infos.get(f"{ref_model}_{R}", {})
+        for d in info.get("report", {}).get("plan", []):
+            if d.get("decision") in seen:
+                continue
+            seen.add(d.get("decision"))
             sw = [k for k, v in PLAN_CHECKS.items() if d.get("decision", "").lower().startswith(v[0].lower())]
             rec.plan_decisions.append({
                 "decision": d.get("decision"), "reason": d.get("reason"), "saving": d.get("saving"),
+                "reference": f"{ref_model}_{R}",
                 "switch": (f"switchable: checked below ({sw[0]})" if sw and do_checks else
                            "switchable" if sw else _other_switch(d.get("decision", "")))})
-        if do_checks:
-            for k, (dec, over, label) in PLAN_CHECKS.items():
-                info = infos.get(f"{ref_model}_{R0}_{k}", {})
-                if "report" not in info:
-                    continue
-                t_ref, t = ref_rep.get("total_seconds"), info["report"].get("total_seconds")
-                ch = map_change(ref_maps, read_maps(Path(info["argv"][-1])))
-                # the saving of the decision: time without it minus time with it
-                off_is_ref = k in CHEAPER_SWITCH  # e.g. shadows off is cheaper: the reference is the costly side
-                total_saving = (t - t_ref) if not off_is_ref else (t_ref - t)
-                st_ref = stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0)
-                st = stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0)
-                # the saving: the decision's own stage (the totals also move with the machine's load)
-                saving = (st - st_ref) if not off_is_ref else (st_ref - st)
-                base = t if not off_is_ref else t_ref
-                below = all(ch.get(x, 1.0) < 0.01 for x in ("albedo_rel_rms", "specular_rel_mean_abs", "normal_rel_rms"))
-                rec.plan_checks.append({
-                    "key": f"{ref_model}_{R0}_{k}", "decision": dec, "label": label, "options": over,
-                    "seconds": t, "reference_seconds": t_ref, "saving_s": saving, "total_saving_s": total_saving,
-                    "saving_pct": 100.0 * saving / base if base else None, "change": ch,
-                    "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
-                    "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
-                    "same_sources_as_reference": info.get("sources") == infos[ref_key].get("sources"),
-                    "stage": PLAN_CHECK_STAGE.get(k),
-                    "stage_s": stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0),
-                    "reference_stage_s": stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0),
-                    "stage_seconds": stage_seconds(info["report"]),
-                    "reference_stage_seconds": stage_seconds(ref_rep),
-                    "note": (f"the saving is what turning {CHEAPER_SWITCH[k]} off would save (the reference has it); "
-                             f"the maps' change is what {CHEAPER_SWITCH[k]} contributes"
-                             if off_is_ref else "the saving is what the default lattice saves against the finer one")})
+    if do_checks:
+        for k, (dec, over, label) in PLAN_CHECKS.items():
+            Rk = check_resolution(k, rec.resolutions)
+            ref_key = f"{ref_model}_{Rk}"
+            info = infos.get(f"{ref_model}_{Rk}_{k}", {})
+            if Rk is None or "report" not in info or "report" not in infos.get(ref_key, {}):
+                continue
+            ref_rep = infos[ref_key]["report"]
+            ref_maps = read_maps(Path(infos[ref_key]["argv"][-1]))
+            t_ref, t = ref_rep.get("total_seconds"), info["report"].get("total_seconds")
+            ch = map_change(ref_maps, read_maps(Path(info["argv"][-1])))
+            # the saving of the decision: time without it minus time with it
+            off_is_ref = k in CHEAPER_SWITCH  # e.g. shadows off is cheaper: the reference is the costly side
+            total_saving = (t - t_ref) if not off_is_ref else (t_ref - t)
+            st_ref = stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0)
+            st = stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0)
+            # the saving: the decision's own stage (the totals also move with the machine's load)
+            saving = (st - st_ref) if not off_is_ref else (st_ref - st)
+            base = t if not off_is_ref else t_ref
+            below = all(ch.get(x, 1.0) < 0.01 for x in ("albedo_rel_rms", "specular_rel_mean_abs", "normal_rel_rms"))
+            rec.plan_checks.append({
+                "key": f"{ref_model}_{Rk}_{k}", "reference": ref_key, "decision": dec, "label": label, "options": over,
+                "seconds": t, "reference_seconds": t_ref, "saving_s": saving, "total_saving_s": total_saving,
+                "saving_pct": 100.0 * saving / base if base else None, "change": ch,
+                "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
+                "sources_differ": bool(info.get("sources")) and info.get("sources") != _committed_sources(info.get("commit")),
+                "same_sources_as_reference": info.get("sources") == infos[ref_key].get("sources"),
+                "stage": PLAN_CHECK_STAGE.get(k),
+                "stage_s": stage_seconds(info["report"]).get(PLAN_CHECK_STAGE.get(k), 0.0),
+                "reference_stage_s": stage_seconds(ref_rep).get(PLAN_CHECK_STAGE.get(k), 0.0),
+                "stage_seconds": stage_seconds(info["report"]),
+                "reference_stage_seconds": stage_seconds(ref_rep),
+                "note": (f"the saving is what turning {CHEAPER_SWITCH[k]} off would save (the reference has it); "
+                         f"the maps' change is what {CHEAPER_SWITCH[k]} contributes"
+                         if off_is_ref else COSTLIER_NOTE.get(k, "the saving is the reference's against the switched run"))})
 
     for m in models:
         pts = [(r["resolution"], r["total_seconds"]) for r in rec.rows if r["model"] == m]

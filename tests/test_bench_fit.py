@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from facelight_addon import bench_fit as bf
+from facelight_addon import fit
 from facelight_addon.errors import FaceLightError
 
 
@@ -71,6 +72,14 @@ def test_fit_command_lines():
     assert argv[:3] == ["-m", "facelight_addon.bench_fit", "fit-options"]
     assert json.loads(argv[3]) == {"model": "polarized", "resolution": 256, "sss": False, "holdout": ["pair03"],
                                    "fresnel_cells": 10}
+
+
+def test_plan_checks_run_at_the_smallest_resolution_they_apply_to():
+    assert bf.check_resolution("shadow0", [1024, 256, 512]) == 256
+    # fewer re-expansions at the first level: only a fit of two or more levels has one to save
+    assert bf.check_resolution("start_outer4", [256, 512, 1024]) == 512
+    assert bf.check_resolution("start_outer4", [256]) is None
+    assert fit.levels_for(bf.check_resolution("start_outer4", [256, 1024])) == [256, 512, 1024]
 
 
 def test_targets_not_run_without_rows():
