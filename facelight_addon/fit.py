@@ -77,6 +77,7 @@ class FitOptions:
     image_cache_bytes: int = 2 << 30
     distant_tolerance: float = 0.01  # the plan's test of the distant model (relative irradiance)
     uv_window: tuple | None = None  # (u0, v0, u1, v1): fit only the texels inside (quick looks, tests)
+    overlap_tiles: bool = True  # prepare the next tile (shadows, photos, terms) while this one is solved
 
     def check(self) -> None:
         if self.model not in MODELS:
@@ -131,7 +132,10 @@ class _Photos:
     gathers per view. A missing photo is NaN (its samples are not valid)."""
 
     def __init__(self, capture, frames, limit):
+        import threading
+
         self.capture, self.frames, self.limit, self.cache, self.bytes = capture, frames, limit, {}, 0
+        self._lock = threading.Lock()  # the next tile is prepared in a worker thread
 
     def _read(self, frame, cam):
         from .exr import read_exr
@@ -151,6 +155,10 @@ class _Photos:
     def stack(self, cam):
         """(H W, F, 3) float32: every frame's photo of `cam` (NaN where a frame has none) and
         (F,) bool: which frames have one."""
+        with self._lock:
+            return self._stack(cam)
+
+    def _stack(self, cam):
         if cam.name in self.cache:
             return self.cache[cam.name]
         out = np.full((cam.height * cam.width, len(self.frames), 3), np.nan, np.float32)
@@ -478,9 +486,15 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                            f"and light group, interpolated trilinearly",
                  "evaluations": int(fresnel.t.size)})
     levels = levels_for(opts.resolution, opts.coarse_to_fine)
+    plan.append({"decision": "tiles overlapped" if opts.overlap_tiles else "tiles one after the other",
+                 "reason": "the next tile's shadow rays, photo samples and terms are made in a worker thread while "
+                           "this tile is solved (its solve needs the earlier tiles' values at its border, its "
+                           "terms do not): the single-threaded passes of both keep the 2 cores busy; the stage "
+                           "times overlap" if opts.overlap_tiles else "FitOptions.overlap_tiles off",
+                 "memory": "two tiles' terms at a time" if opts.overlap_tiles else "one tile's terms at a time"})
     if len(levels) > 1:
-        plan.append({"decision": f"{opts.start_outer_iterations} specular re-expansions at {levels[0]}^2, not "
-                                 f"{opts.outer_iterations}",
+        plan.append({"decision": f"fewer specular re-expansions at the first level: {opts.start_outer_iterations} at "
+                                 f"{levels[0]}^2, not {opts.outer_iterations}",
                      "reason": "finer levels follow and re-expand from its maps: measured on the sample at 512^2, "
                                "4 instead of 2 change the maps by 0.13 % (albedo), 0.16 % (specular), 0.02 deg",
                      "saving": f"{opts.outer_iterations - opts.start_outer_iterations} expansions, moment passes and "
@@ -553,101 +567,124 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                                 value_smoothness=opts.value_smoothness,
                                 albedo_smoothness=opts.albedo_smoothness * smooth_scale,
                                 specular_smoothness=opts.specular_smoothness * smooth_scale)
-        for k, tex in enumerate(tiles):
-            check_cancel()
-            frac0 = (li + k / len(tiles)) / n_levels
-            say(frac0, f"level {R}: tile {k + 1}/{len(tiles)}")
+        def prepare(tex):
+            """Shadow rays, photo samples, lighting terms and the first specular expansion of a tile
+            (run in a worker thread for the next tile while this one is solved)."""
+            sec = {}
             t = time.perf_counter()
+            shadow, rays = None, (0, 0)
             if opts.shadow_samples > 0:
                 pts = ts.LightPoints.points(ls.shadow_targets)
                 if ls.kind == "points":
                     pts = ts.LightPoints.from_lights(lights)
                 lv = ts.light_visibility(geom, pts, rc, opts.shadow_samples, texels=tex)
                 shadow = lv.fraction()
-                stats["shadow_rays"] += lv.stats["rays"]
-                stats["shadow_skipped_pairs"] += lv.stats["skipped_pairs"]
-            else:
-                shadow = None
-            stats["seconds"]["shadows"] += time.perf_counter() - t
+                rays = (lv.stats["rays"], lv.stats["skipped_pairs"])
+            sec["shadows"] = time.perf_counter() - t
+            check_cancel()
             t = time.perf_counter()
             ot, ov, ow = _observations(vis, tex, np.ones(len(cams), bool))
             y, valid = _sample_tile(photos, cams, geom.position[tex], ot, ov)
-            stats["seconds"]["photos"] += time.perf_counter() - t
+            sec["photos"] = time.perf_counter() - t
             t = time.perf_counter()
             terms = ft.build_terms(geom.position[tex], normal0[tex], ot, ov, views, ls, model, fresnel, shadow,
                                    cancel=check_cancel)
+            del shadow
             if kappa is not None:
                 terms.M *= kappa[tex][terms.obs_texel][..., None].astype(np.float32)
             hint = geom.tangent[tex].astype(np.float64)
             ft.expand_specular(terms, ls, normal0[tex], hint, model.lobe, cancel=check_cancel)
-            stats["pairs"] += terms.stats["pairs"]
-            stats["lit_pairs"] += terms.stats["lit_pairs"]
-            stats["texel_light_pairs"] += terms.stats["texel_light_pairs"]
-            stats["terms_bytes_max"] = max(stats["terms_bytes_max"], terms.nbytes())
-            if frame_scale is None:
-                frame_scale = np.empty(len(frames))
-                for f in range(len(frames)):
-                    vals = y[valid[:, f], f].mean(axis=1)
-                    vals = vals[vals > 0]
-                    frame_scale[f] = float(np.median(vals)) if vals.size else 1.0
-            terms.y[...] = np.where(valid[..., None], y, 0.0)
-            if noise is None:
-                noise = np.ones((len(cams), len(frames)))
-                if opts.noise_weights:
-                    for vi, cam in enumerate(cams):
-                        stack, have = photos.stack(cam)
-                        for f in np.flatnonzero(have):
-                            noise[vi, f] = photo_noise(stack[:, f].reshape(cam.height, cam.width, 3))
-            noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
-            base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
-            terms.w[...] = base_w
-            stats["seconds"]["terms"] += time.perf_counter() - t
-            t = time.perf_counter()
-            # texels whose fit frames carry any light and any observation
-            sig = _reduce_any(terms, (np.abs(terms.M).sum(axis=(2, 3)) * (terms.w > 0)).sum(axis=1) > 0)
-            state = fs.SolverState(np.zeros((len(tex), 2)), albedo0[tex].copy(), rhos0[tex].copy(), [])
-            nb = _neighbours(geom, tex)
-            bi, bj = _boundary(geom, tex, solved)  # earlier tiles of this level: no seam between tiles
-            bnd = (bi, np.concatenate([albedo[bj], rho_s[bj, None]], axis=1))
-            prior = normal0[tex].copy()
-            outer = (opts.fine_outer_iterations if li else
-                     opts.start_outer_iterations if n_levels > 1 else opts.outer_iterations)
-            re0 = stats["seconds"]["specular_reexpand"]
-            fi = np.flatnonzero(fit_mask)
-            tf = _fit_view(terms, fi)  # the solver sees the fit frames only (held-out ones are only scored)
-            Z = None
-            for oi_ in range(outer):
-                if oi_:
-                    ts_ = time.perf_counter()
-                    n_now = fs.normal_of(terms, state.ab)[0]
-                    ft.expand_specular(terms, ls, n_now, hint, model.lobe, cancel=check_cancel)
-                    state.ab = np.zeros((len(tex), 2))
-                    tf = _fit_view(terms, fi)
-                    if opts.robust > 0:
-                        tf.w = _robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
-                    stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
-                Z = fs.data_moments(tf)
-                if opts.alternate:
-                    fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
-                smooth = (fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb)
-                          if opts.smoothness > 0 or opts.smoothness_deg is not None else None)
-                vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
-                    if opts.value_smoothness > 0 else None
-                prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
-                        say(a + b * (o + f) / no, f"level {R}: {m}"))
-                fs.solve_texels(tf, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
-                                cancel=check_cancel, progress=prog, label=f"{R}/{oi_}", moments=Z)
-            fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
-            level_ref = state.reference if level_ref is None else level_ref
-            # the solve's own time: the re-expansions inside the loop are their own stage
-            stats["seconds"]["solve"] += time.perf_counter() - t - (stats["seconds"]["specular_reexpand"] - re0)
-            level_iters.append(state.history)
-            normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
-            enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
-            solved[tex] = enough & sig
-            if li == n_levels - 1:  # the report scores the final level only
-                _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
-            stats["spec_pairs"] = stats.get("spec_pairs", 0) + int(terms.stats.get("spec_pairs", 0))
+            sec["terms"] = time.perf_counter() - t
+            return terms, ot, ov, ow, y, valid, hint, rays, sec
+
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(1) if opts.overlap_tiles and len(tiles) > 1 else None
+        try:
+            nxt = pool.submit(prepare, tiles[0]) if pool else None
+            for k, tex in enumerate(tiles):
+                check_cancel()
+                frac0 = (li + k / len(tiles)) / n_levels
+                say(frac0, f"level {R}: tile {k + 1}/{len(tiles)}")
+                terms, ot, ov, ow, y, valid, hint, rays, sec = nxt.result() if pool else prepare(tex)
+                if pool and k + 1 < len(tiles):
+                    nxt = pool.submit(prepare, tiles[k + 1])
+                for name, v in sec.items():
+                    stats["seconds"][name] += v
+                stats["shadow_rays"] += rays[0]
+                stats["shadow_skipped_pairs"] += rays[1]
+                t = time.perf_counter()
+                stats["pairs"] += terms.stats["pairs"]
+                stats["lit_pairs"] += terms.stats["lit_pairs"]
+                stats["texel_light_pairs"] += terms.stats["texel_light_pairs"]
+                stats["terms_bytes_max"] = max(stats["terms_bytes_max"], terms.nbytes())
+                if frame_scale is None:
+                    frame_scale = np.empty(len(frames))
+                    for f in range(len(frames)):
+                        vals = y[valid[:, f], f].mean(axis=1)
+                        vals = vals[vals > 0]
+                        frame_scale[f] = float(np.median(vals)) if vals.size else 1.0
+                terms.y[...] = np.where(valid[..., None], y, 0.0)
+                if noise is None:
+                    noise = np.ones((len(cams), len(frames)))
+                    if opts.noise_weights:
+                        for vi, cam in enumerate(cams):
+                            stack, have = photos.stack(cam)
+                            for f in np.flatnonzero(have):
+                                noise[vi, f] = photo_noise(stack[:, f].reshape(cam.height, cam.width, 3))
+                noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
+                base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
+                terms.w[...] = base_w
+                stats["seconds"]["terms"] += time.perf_counter() - t
+                t = time.perf_counter()
+                # texels whose fit frames carry any light and any observation
+                sig = _reduce_any(terms, (np.abs(terms.M).sum(axis=(2, 3)) * (terms.w > 0)).sum(axis=1) > 0)
+                state = fs.SolverState(np.zeros((len(tex), 2)), albedo0[tex].copy(), rhos0[tex].copy(), [])
+                nb = _neighbours(geom, tex)
+                bi, bj = _boundary(geom, tex, solved)  # earlier tiles of this level: no seam between tiles
+                bnd = (bi, np.concatenate([albedo[bj], rho_s[bj, None]], axis=1))
+                prior = normal0[tex].copy()
+                outer = (opts.fine_outer_iterations if li else
+                         opts.start_outer_iterations if n_levels > 1 else opts.outer_iterations)
+                re0 = stats["seconds"]["specular_reexpand"]
+                fi = np.flatnonzero(fit_mask)
+                tf = _fit_view(terms, fi)  # the solver sees the fit frames only (held-out ones are only scored)
+                Z = None
+                for oi_ in range(outer):
+                    if oi_:
+                        ts_ = time.perf_counter()
+                        n_now = fs.normal_of(terms, state.ab)[0]
+                        ft.expand_specular(terms, ls, n_now, hint, model.lobe, cancel=check_cancel)
+                        state.ab = np.zeros((len(tex), 2))
+                        tf = _fit_view(terms, fi)
+                        if opts.robust > 0:
+                            tf.w = _robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
+                        stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
+                    Z = fs.data_moments(tf)
+                    if opts.alternate:
+                        fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
+                    smooth = (fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb)
+                              if opts.smoothness > 0 or opts.smoothness_deg is not None else None)
+                    vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
+                        if opts.value_smoothness > 0 else None
+                    prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
+                            say(a + b * (o + f) / no, f"level {R}: {m}"))
+                    fs.solve_texels(tf, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
+                                    cancel=check_cancel, progress=prog, label=f"{R}/{oi_}", moments=Z)
+                fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
+                level_ref = state.reference if level_ref is None else level_ref
+                # the solve's own time: the re-expansions inside the loop are their own stage
+                stats["seconds"]["solve"] += time.perf_counter() - t - (stats["seconds"]["specular_reexpand"] - re0)
+                level_iters.append(state.history)
+                normal[tex], albedo[tex], rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, state.rho_s
+                enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
+                solved[tex] = enough & sig
+                if li == n_levels - 1:  # the report scores the final level only
+                    _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
+                stats["spec_pairs"] = stats.get("spec_pairs", 0) + int(terms.stats.get("spec_pairs", 0))
+        finally:
+            if pool is not None:  # a cancelled or failed tile: the next one's preparation stops too
+                pool.shutdown(wait=True, cancel_futures=True)
         # unobserved or unlit texels: the mesh normal and the nearest solved texel's albedo
         normal = np.where(solved[:, None], normal, geom.normal)
         albedo = _fill_nearest(geom, albedo, solved)

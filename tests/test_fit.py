@@ -908,3 +908,18 @@ def test_tile_sampler_matches_bilinear_per_frame_with_nan_and_missing_photos():
             ok = valid[sel, f]
             np.testing.assert_allclose(y[sel, f][ok], ref[ok], rtol=2e-6, atol=1e-6)
     assert valid.any() and not valid.all()
+
+
+def test_overlapped_tiles_give_the_same_maps_as_one_after_the_other(strip_master, tmp_path):
+    """The next tile's terms are made in a worker thread while a tile is solved: the same numbers
+    as making them in turn (the solve of a tile still sees the earlier tiles' values)."""
+    work = tmp_path / "strip"
+    shutil.copytree(strip_master, work)
+    maps = {}
+    for overlap in (True, False):
+        res = fit.run_fit(work, work / "gt/lights.json", _fast(tile_texels=1000, overlap_tiles=overlap),
+                          tmp_path / f"maps_{overlap}")
+        assert sum(1 for d in res.report["plan"] if d["decision"].startswith("tiles")) == 1
+        maps[overlap] = {n: read_exr(tmp_path / f"maps_{overlap}" / f"{n}.exr") for n in ("diffuse", "specular", "normal")}
+    for n in maps[True]:
+        assert np.array_equal(maps[True][n], maps[False][n]), n
