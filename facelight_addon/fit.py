@@ -153,8 +153,9 @@ class _Photos:
         return img[..., :3]
 
     def stack(self, cam):
-        """(H W, F, 3) float32: every frame's photo of `cam` (NaN where a frame has none) and
-        (F,) bool: which frames have one."""
+        """(H W, F, 3) float32: every frame's photo of `cam` with its non-finite pixels set to 0,
+        (H W, F) bool: which pixels were finite (False where a frame has no photo), and (F,) bool:
+        which frames have a photo."""
         with self._lock:
             return self._stack(cam)
 
@@ -168,10 +169,12 @@ class _Photos:
             if img is not None:
                 out[:, f] = img.reshape(-1, 3)
                 have[f] = True
-        if self.bytes + out.nbytes <= self.limit:
-            self.cache[cam.name] = (out, have)
-            self.bytes += out.nbytes
-        return out, have
+        finite = np.isfinite(out).all(axis=2)
+        out[~finite] = 0.0
+        if self.bytes + out.nbytes + finite.nbytes <= self.limit:
+            self.cache[cam.name] = (out, finite, have)
+            self.bytes += out.nbytes + finite.nbytes
+        return out, finite, have
 
 
 def _neighbours(geom, texels):
@@ -405,7 +408,7 @@ def _sample_tile(photos, cams, geom_pos, obs_texel, obs_view):
         sel = np.flatnonzero(obs_view == vi)
         if sel.size == 0:
             continue
-        stack, have = photos.stack(cam)
+        stack, finite, have = photos.stack(cam)
         if not have.any():
             continue
         pix = cam.project(geom_pos[obs_texel[sel]])
@@ -420,12 +423,11 @@ def _sample_tile(photos, cams, geom_pos, obs_texel, obs_view):
         good = np.ones((sel.size, F), bool)
         for r, c, w in ((y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)),
                         (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)):
-            tap = stack[r * W + c]  # (n, F, 3) row gathers
-            fin = np.isfinite(tap).all(axis=2)
-            good &= fin | (w[:, None] <= 0)
-            acc += w[:, None, None] * np.where(fin[..., None], tap, np.float32(0.0))
+            q = r * W + c
+            good &= finite[q] | (w[:, None] <= 0)
+            acc += w[:, None, None] * stack[q]  # (n, F, 3) row gathers; non-finite pixels are 0 here
         y[sel] = acc
-        valid[sel] = good & have[None, :]
+        valid[sel] = good
     return y, valid
 
 
@@ -629,9 +631,10 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                     noise = np.ones((len(cams), len(frames)))
                     if opts.noise_weights:
                         for vi, cam in enumerate(cams):
-                            stack, have = photos.stack(cam)
+                            stack, finite, have = photos.stack(cam)
                             for f in np.flatnonzero(have):
-                                noise[vi, f] = photo_noise(stack[:, f].reshape(cam.height, cam.width, 3))
+                                img = np.where(finite[:, f, None], stack[:, f], np.float32(np.nan))
+                                noise[vi, f] = photo_noise(img.reshape(cam.height, cam.width, 3))
                 noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
                 base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
                 terms.w[...] = base_w

@@ -889,7 +889,10 @@ def test_tile_sampler_matches_bilinear_per_frame_with_nan_and_missing_photos():
         have = np.array([True, True, cam.name == "a", True])
         st[:, :, ~have] = np.nan
         images[cam.name] = (st, have)
-        photos.cache[cam.name] = (st.reshape(-1, F, 3), have)
+        flat = st.reshape(-1, F, 3).copy()
+        finite = np.isfinite(flat).all(axis=2)
+        flat[~finite] = 0.0
+        photos.cache[cam.name] = (flat, finite, have)
     n = 500
     ov = np.sort(rng.integers(0, 2, n))
     pos = np.zeros((n, 3))
