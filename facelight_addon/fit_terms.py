@@ -162,26 +162,46 @@ class FresnelGrid:
         self._t_nodes = np.ascontiguousarray(self.t.transpose(0, 2, 1), dtype=np.float32)
         self._g_nodes = np.ascontiguousarray(self.g.transpose(0, 2, 1), dtype=np.float32)
 
-    def _interp(self, table, positions):
-        """Trilinear interpolation of `table` (Q, K) (lattice nodes x values) at positions (n, 3)."""
+    def _weights(self, positions, views=None):
+        """The trilinear weights at positions (n, 3) as a sparse (n, Q) float32 matrix, 8 lattice
+        corners per row; with `views` (n,) int, (n, V Q): row i on view views[i]'s nodes."""
+        from scipy import sparse
+
         n1 = self.cells + 1
         x = (np.asarray(positions, dtype=np.float64) - self.lo) / (self.hi - self.lo) * self.cells
         x = np.clip(x, 0.0, self.cells - 1e-9)
         i = np.floor(x).astype(np.int64)
         f = (x - i).astype(np.float32)
-        out = np.zeros((len(x), table.shape[1]), np.float32)
+        g = 1 - f
+        w = np.empty((len(x), 8), np.float32)
+        q = np.empty((len(x), 8), np.int64)
+        base = 0 if views is None else np.asarray(views, dtype=np.int64) * n1 ** 3
+        k = 0
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                         * (f[:, 2] if dz else 1 - f[:, 2]))
-                    q = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz)
-                    out += w[:, None] * table[q]  # row gathers of the node-major table
-        return out
+                    w[:, k] = (f[:, 0] if dx else g[:, 0]) * (f[:, 1] if dy else g[:, 1]) * (f[:, 2] if dz else g[:, 2])
+                    q[:, k] = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz) + base
+                    k += 1
+        Q = n1 ** 3 * (1 if views is None else len(self.c_view))
+        return sparse.csr_matrix((w.ravel(), q.ravel(), np.arange(0, 8 * len(x) + 1, 8)), shape=(len(x), Q))
+
+    def _interp(self, table, positions, weights=None):
+        """Trilinear interpolation of `table` (Q, K) (lattice nodes x values) at positions (n, 3)
+        (or with `weights` from `_weights`): one sparse x dense product."""
+        W = self._weights(positions) if weights is None else weights
+        return np.asarray(W @ table, dtype=np.float32)
 
     def lookup(self, view: int, positions):
         """(t (n, G), g (n, J) per light, or (n, G) per group) at positions (n, 3) for one view."""
-        return self._interp(self._t_nodes[view], positions), self._interp(self._g_nodes[view], positions)
+        W = self._weights(positions)
+        return self._interp(self._t_nodes[view], None, W), self._interp(self._g_nodes[view], None, W)
+
+    def lookup_obs(self, views, positions):
+        """`lookup` for observations on their own views: views (n,) int, positions (n, 3)."""
+        W = self._weights(positions, views)
+        return (self._interp(self._t_nodes.reshape(-1, self._t_nodes.shape[2]), None, W),
+                self._interp(self._g_nodes.reshape(-1, self._g_nodes.shape[2]), None, W))
 
 
 @dataclass
@@ -230,6 +250,40 @@ class Terms:
         return int(sum(a.nbytes for a in arrays if a is not None))
 
 
+def _incident_scalar(lights, P):
+    """((lx, ly, lz) each (t, J) float64, e (t, J) float64) at points P (t, 3): the unit directions
+    to the lights and their irradiance at normal incidence over the light's colour (the scalar of
+    E_j = e_j colour_j); for point lights rf.PointLights.incident's formula without its (t, J, 3)
+    colour product."""
+    if not isinstance(lights, rf.PointLights):
+        l, E = lights.incident(P)
+        col = _light_colours_of(lights)
+        l = np.asarray(l)
+        return ([np.ascontiguousarray(l[..., k], dtype=np.float64) for k in range(3)],
+                np.asarray(E).sum(axis=-1) / np.maximum(col.sum(axis=1), 1e-300)[None, :])
+    pos = np.asarray(lights.position, dtype=np.float64)
+    l = [pos[None, :, k] - P[:, k, None] for k in range(3)]
+    r2 = l[0] * l[0]
+    r2 += l[1] * l[1]
+    r2 += l[2] * l[2]
+    np.maximum(r2, rf._TINY, out=r2)
+    inv = np.sqrt(r2)
+    np.reciprocal(inv, out=inv)
+    for c in l:
+        c *= inv
+    fall = np.reciprocal(r2, out=r2)
+    if lights.normal is not None:
+        nrm = np.asarray(lights.normal, dtype=np.float64)
+        c = np.multiply(l[0], -nrm[None, :, 0], out=inv)
+        for k in (1, 2):
+            c -= l[k] * nrm[None, :, k]
+        np.maximum(c, 0.0, out=c)
+        fall *= c
+    inten = np.asarray(lights.intensity, dtype=np.float64).reshape(-1, 3)
+    fall *= inten.sum(axis=1) / np.maximum(inten.sum(axis=1), 1e-300)  # 1 (0 for a dark light)
+    return l, fall
+
+
 def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
                 fresnel: FresnelGrid, shadow=None, *, chunk_pairs: int = 1 << 21, cancel=None) -> Terms:
     """Terms for observations (obs_texel, obs_view) (sorted by texel) of texels at `positions`
@@ -245,54 +299,66 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     if O and np.any(np.diff(obs_texel) < 0):
         raise FaceLightError("build_terms: observations must be sorted by texel")
     col = _light_colours(lightset)
-    light_l = np.zeros((T, J, 3), np.float32)
-    light_e = np.zeros((T, J), np.float32)
-    lit_pairs = 0
-    step = max(1, chunk_pairs // max(J, 1))
-    for s in range(0, T, step):
-        sl = slice(s, s + step)
-        l, E = lightset.lights.incident(P[sl])
-        l = np.array(l)
-        # E_j = e_j colour_j: the irradiance is the light's colour times a scalar
-        e = np.asarray(E).sum(axis=-1) / np.maximum(col.sum(axis=1), 1e-300)[None, :]
-        if shadow is not None:
-            e = e * shadow[:, sl].T
-        lit = np.einsum("ojk,ok->oj", l, N0[sl]) > 0
-        e = np.where(lit, e, 0.0)
-        lit_pairs += int(np.count_nonzero(e > 0))
-        light_l[sl], light_e[sl] = l, e
-    t_light = time.perf_counter() - t0
-    # per texel and light group: A = sum_j E_j l_j^T (view-independent)
     grp = lightset.group
     gstarts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
     if len(gstarts) != len(np.unique(grp)):
         raise FaceLightError("build_terms: the lights of a group must be contiguous")
-    gmember = lightset.member[:, gstarts].astype(np.float64)  # (F, G)
-    A = np.zeros((T, len(gstarts), 3, 3), np.float32)
+    n_g = len(gstarts)
+    gends = np.r_[gstarts[1:], J]
+    # per group g: A[t, c * 3 + k, g] = sum over the group's lights of colour_c e l_k, one
+    # (t, 3 n) x (3 n, 9) product of the group's (e l) columns (view-independent)
     col32 = col.astype(np.float32)
+    Kg = []
+    for a, b in zip(gstarts, gends):
+        k = np.zeros((b - a, 3, 3, 3), np.float32)  # (light, k, c, k')
+        for kk in range(3):
+            k[:, kk, :, kk] = col32[a:b]
+        Kg.append(k.reshape(3 * (b - a), 9))
+    light_l = np.zeros((T, J, 3), np.float32)
+    light_e = np.zeros((T, J), np.float32)
+    A = np.zeros((T, 9, n_g), np.float32)
+    lit_pairs = 0
+    step = max(1, min(chunk_pairs, 1 << 15) // max(J, 1))  # cache-sized chunks
+    for s in range(0, T, step):
+        sl = slice(s, s + step)
+        l, e = _incident_scalar(lightset.lights, P[sl])
+        if shadow is not None:
+            e *= shadow[:, sl].T
+        cos = l[0] * N0[sl, 0, None]
+        cos += l[1] * N0[sl, 1, None]
+        cos += l[2] * N0[sl, 2, None]
+        e *= cos > 0
+        lit_pairs += int(np.count_nonzero(e > 0))
+        for k in range(3):
+            light_l[sl, :, k] = l[k]
+        light_e[sl] = e
+    t_light = time.perf_counter() - t0
+    step = max(1, min(chunk_pairs, 1 << 18) // max(J, 1))
     for s in range(0, T, step):
         sl = slice(s, s + step)
         El = light_e[sl][..., None] * light_l[sl]  # (t, J, 3) float32
-        for c in range(3):  # A[:, g, c] = sum over the group's lights of colour_c e l
-            A[sl, :, c] = np.add.reduceat(El * col32[None, :, c, None], gstarts, axis=1)
-    A = A.reshape(T, len(gstarts), 9)
+        for g, (a, b) in enumerate(zip(gstarts, gends)):
+            A[sl, :, g] = El[:, a:b].reshape(len(El), -1) @ Kg[g]
+    gmember_t = lightset.member[:, gstarts].T.astype(np.float32)  # (G, F)
     M = np.zeros((O, F, 3, 3), np.float32)
-    G = fresnel.t.shape[1]
     spec_gain = np.zeros((O, fresnel.g.shape[1]), np.float32)
     to_view = np.zeros((O, 3))
-    ostep = max(1, chunk_pairs // max(G * 9, 1))
-    for v in np.unique(obs_view):
-        sel_v = np.flatnonzero(obs_view == v)
-        for s in range(0, len(sel_v), ostep):
-            if cancel is not None:
-                cancel()
-            oi = sel_v[s:s + ostep]
-            ti = obs_texel[oi]
-            to_view[oi] = _unit(views[int(v)].center[None, :] - P[ti])
-            t_g, g_g = fresnel.lookup(int(v), P[ti])
-            spec_gain[oi] = g_g
-            Y = (t_g * (fresnel.c_view[int(v)] * _INV_PI))[..., None] * A[ti]  # (o, G, 9)
-            M[oi] = np.matmul(gmember, Y).reshape(len(oi), F, 3, 3)
+    centers = np.array([vw.center for vw in views], dtype=np.float64).reshape(-1, 3)
+    scale = (fresnel.c_view * _INV_PI).astype(np.float32)
+    ostep = max(1, min(chunk_pairs, 1 << 18) // max(n_g * 9, 1))  # cache-sized chunks
+    for s in range(0, O, ostep):
+        if cancel is not None:
+            cancel()
+        oi = slice(s, s + ostep)
+        ti, vi = obs_texel[oi], obs_view[oi]
+        to_view[oi] = _unit(centers[vi] - P[ti])
+        t_g, spec_gain[oi] = fresnel.lookup_obs(vi, P[ti])
+        t_g *= scale[vi][:, None]
+        Y = A[ti]  # (o, 9, G)
+        Y *= t_g[:, None, :]
+        # into frames (the sum of each frame's groups): one (o 9, G) x (G, F) product
+        Mo = (Y.reshape(-1, n_g) @ gmember_t).reshape(len(ti), 9, F)
+        M[oi] = Mo.transpose(0, 2, 1).reshape(len(ti), F, 3, 3)
     stats = {"pairs": O * J, "texel_light_pairs": T * J, "lit_pairs": lit_pairs,
              "seconds_lights": t_light, "seconds_diffuse": time.perf_counter() - t0 - t_light}
     tstart = np.searchsorted(obs_texel, np.arange(T + 1))
@@ -302,7 +368,10 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
 
 def _light_colours(lightset: LightSet) -> np.ndarray:
     """(J, 3) each light's colour: its intensity (points) or irradiance (directions), float64."""
-    lights = lightset.lights
+    return _light_colours_of(lightset.lights)
+
+
+def _light_colours_of(lights) -> np.ndarray:
     col = lights.intensity if hasattr(lights, "intensity") else lights.irradiance
     return np.asarray(col, dtype=np.float64).reshape(-1, 3)
 
