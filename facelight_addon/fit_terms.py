@@ -383,55 +383,68 @@ def _lobe_parts(lobe):
     return [(1.0, lobe)]
 
 
-def _specular_chunk(lobe_parts, c, obs_c, v_c):
-    """Value and derivatives along t1, t2 (each (o, J), float32) of every light's specular at the
-    chunk's observations, before the light's irradiance and Fresnel gain: P(h.n, l.n, v.n) of the
-    module docstring. `c`: per-texel-and-light arrays of the chunk's observations (o, J): ci, lt1,
-    lt2 and per lobe (li, 1 + dli); `obs_c` (o, 1) arrays: co, vt1, vt2 and per lobe (lo, 1 + dlo);
-    `v_c` (o, 1) x 3: the view direction."""
-    lx, ly, lz = c["lx"], c["ly"], c["lz"]
-    vx, vy, vz = v_c
-    ih = lx * vx
-    ih += ly * vy
-    ih += lz * vz
-    ih *= np.float32(2.0)
-    ih += np.float32(2.0)
-    np.maximum(ih, np.float32(1e-12), out=ih)
+def _specular_chunk(lobe_parts, c, obs_c, W, X, scaled=False):
+    """Every light's specular at the chunk's observations times its weight W (o, J) (irradiance x
+    Fresnel gain; `scaled`: W already has the single lobe's factor weight / 4), float32, into X
+    (4, o, J): the value W P(h.n, l.n, v.n) of the module docstring,
+    and (l.t1) W Bi, (l.t2) W Bi, W Bo where its derivative along t_k is dP/dt_k = (l.t_k) Bi +
+    (v.t_k) Bo. `c`: (o, J) arrays ci, lt1, lt2 and per lobe (li, 1 + dli); `obs_c`: (o, 1) arrays
+    co, vt1, vt2 and per lobe (lo, 1 + dlo). Unlit pairs (ci = 0, W = 0) give 0."""
+    f32 = np.float32
+    ci, lt1, lt2 = c["ci"], c["lt1"], c["lt2"]
+    co, vt1, vt2 = obs_c["co"], obs_c["vt1"], obs_c["vt2"]
+    # l.v from l's components in the orthonormal frame (n, t1, t2): exact where l.n = ci (lit)
+    ih = ci * co
+    tmp = lt1 * vt1
+    ih += tmp
+    np.multiply(lt2, vt2, out=tmp)
+    ih += tmp
+    ih *= f32(2.0)
+    ih += f32(2.0)
+    np.maximum(ih, f32(1e-12), out=ih)
     np.sqrt(ih, out=ih)
     np.reciprocal(ih, out=ih)  # 1 / |l + v|
-    ci, co = c["ci"], obs_c["co"]
-    ch = (ci + co) * ih
-    ht1 = (c["lt1"] + obs_c["vt1"]) * ih
-    ht2 = (c["lt2"] + obs_c["vt2"]) * ih
-    P = dPh = dPi = dPo = None
+    ch = ci + co
+    ch *= ih  # h.n
+    Bi = None
     for k, (wgt, lb) in enumerate(lobe_parts):
         D, dD = lb.distribution(ch)
         li, dli1 = c[f"li{k}"], c[f"dli1{k}"]
         lo, dlo1 = obs_c[f"lo{k}"], obs_c[f"dlo1{k}"]
+        W4 = W if scaled else W * f32(0.25 * wgt)
         iQ = ci * (co + lo)
-        iQ += co * li
-        np.maximum(iQ, np.float32(1e-30), out=iQ)
+        np.multiply(li, co, out=tmp)
+        iQ += tmp
+        np.maximum(iQ, f32(1e-30), out=iQ)
         np.reciprocal(iQ, out=iQ)
-        Dw = (np.float32(0.25 * wgt) * D) * iQ  # D / (4 Q)
-        p = Dw * ci
-        ph = (np.float32(0.25 * wgt) * dD) * iQ
+        Dw = np.multiply(D, iQ, out=D)
+        Dw *= W4  # W D / (4 Q)
+        ph = np.multiply(dD, iQ, out=dD)
         ph *= ci
-        pi_ = Dw - p * (co * dli1 + lo) * iQ
-        po = -p * (ci * dlo1 + li) * iQ
-        if P is None:
-            P, dPh, dPi, dPo = p, ph, pi_, po
+        ph *= W4  # W dP/d(h.n)
+        p = np.multiply(Dw, ci, out=X[0] if k == 0 else W4)  # W P
+        np.multiply(dli1, co, out=tmp)
+        tmp += lo
+        tmp *= p
+        tmp *= iQ
+        pi_ = np.subtract(Dw, tmp, out=Dw)  # W dP/d(l.n)
+        npo = np.multiply(ci, dlo1, out=tmp)
+        npo += li
+        npo *= p
+        npo *= iQ  # -W dP/d(v.n)
+        # d(h.n)/dt_k = (l.t_k + v.t_k) / |l + v|: A = dP/d(h.n) / |l + v| joins both
+        A = np.multiply(ph, ih, out=ph)
+        pi_ += A
+        if k == 0:
+            np.subtract(A, npo, out=X[3])
+            Bi = pi_
         else:
-            P += p
-            dPh += ph
-            dPi += pi_
-            dPo += po
-    d1 = dPi * c["lt1"]
-    d1 += dPh * ht1
-    d1 += dPo * obs_c["vt1"]
-    d2 = dPi * c["lt2"]
-    d2 += dPh * ht2
-    d2 += dPo * obs_c["vt2"]
-    return P, d1, d2
+            X[0] += p
+            X[3] += A
+            X[3] -= npo
+            Bi += pi_
+    np.multiply(lt1, Bi, out=X[1])
+    np.multiply(lt2, Bi, out=X[2])
 
 
 def _membership_blocks(member):
@@ -449,18 +462,43 @@ def _membership_blocks(member):
     return starts
 
 
-def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 17,
+def _gemm(a, b, max_mnk: int = 1 << 17):
+    """a @ b (float32) in row pieces of at most ~`max_mnk` multiply-adds each: small enough that
+    OpenBLAS keeps each on the calling thread (its own threads would contend with the callers'
+    thread pool and, on a loaded machine, wait for busy cores)."""
+    m, k = a.shape
+    rows = max(1, max_mnk // max(k * b.shape[1], 1))
+    if m <= rows:
+        return a @ b
+    out = np.empty((m, b.shape[1]), np.result_type(a, b))
+    for s in range(0, m, rows):
+        np.matmul(a[s:s + rows], b, out=out[s:s + rows])
+    return out
+
+
+def _smith_lambda_f32(lb, c):
+    """(lambda~, 1 + its derivative) of lobe `lb` at c (float32), float32; GGX in float32, other
+    lobes in float64."""
+    x = c if isinstance(lb, rf.GGX) else c.astype(np.float64)
+    li, dli = lb.smith_lambda(x)
+    dli = dli + 1.0
+    return li.astype(np.float32, copy=False), dli.astype(np.float32, copy=False)
+
+
+def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 16,
                     cancel=None, threads: int | None = None) -> None:
     """(Re)compute the specular terms about `normal` (T, 3): S0 and its derivatives SG along the
     frame (t1, t2) built from `tangent_hint`. The specular is exact at the expansion normal and
     linear about it; the fit re-expands at each level (and between outer iterations).
 
-    Dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs, on `threads`
-    threads (numpy releases the GIL; default: the CPU count, at most 4): the view-independent
-    parts (l.n, l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once per texel, the
-    per-observation part is a few dozen array passes, and the sums over lights into frames and
-    colours are one small product per block of lights with the same frame membership (one
-    J x 3F product when the lights do not form such blocks). Unlit pairs carry zero irradiance."""
+    Dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs (contiguous
+    observations, so a contiguous range of texels), on `threads` threads (numpy releases the GIL;
+    default: the CPU count, at most 4). Per chunk, the view-independent parts of its texels (l.n,
+    l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once, the per-observation part is
+    a few dozen array passes, and the sums over lights into frames and colours are, for the four
+    sums (value, the two l.t_k terms and the v.t_k term of the derivatives), one small product per
+    block of lights with the same frame membership then one (F, C) product (one J x 3F product
+    when the lights do not form such blocks). Unlit pairs carry zero irradiance."""
     from concurrent.futures import ThreadPoolExecutor
     import os
 
@@ -473,32 +511,18 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     T, J = terms.light_e.shape
     parts = _lobe_parts(lobe)
     f32 = np.float32
-    # per texel and light (view-independent), float32 (T, J) each
     L = terms.light_l
-    per_t = {"lx": np.ascontiguousarray(L[..., 0]), "ly": np.ascontiguousarray(L[..., 1]),
-             "lz": np.ascontiguousarray(L[..., 2])}
-    dot = lambda a: (per_t["lx"] * a[:, None, 0].astype(f32) + per_t["ly"] * a[:, None, 1].astype(f32)
-                     + per_t["lz"] * a[:, None, 2].astype(f32))
-    ci = dot(n)
-    lit = ci > 0
-    per_t["ci"] = np.maximum(ci, f32(0.0))
-    per_t["lt1"], per_t["lt2"] = dot(t1), dot(t2)
-    for k, (_, lb) in enumerate(parts):
-        li, dli = lb.smith_lambda(per_t["ci"].astype(np.float64))
-        per_t[f"li{k}"], per_t[f"dli1{k}"] = li.astype(f32), (1.0 + dli).astype(f32)
-    # irradiance x (light above the current horizon): every lit light of the start normal's set
-    e_eff = np.where(lit, terms.light_e, f32(0.0))
     per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
     grp = lightset.group
     # lights in contiguous, equal blocks of identical frame membership (each pair's bars): the sum
-    # into frames is a (n x 3) product per block, not a (J x 3F) one (94 % of K is zero)
+    # into frames is a (n x 3) product per block, then (F x C), not a (J x 3F) one (94 % of K is 0)
     blocks = _membership_blocks(lightset.member)
     if blocks is None:  # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
         K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
     else:
         n_cls = len(blocks)
         col_blocks = terms.light_col.astype(f32).reshape(n_cls, -1, 3)
-        cls_member = lightset.member[:, blocks].astype(f32)  # (F, C): frame f has class k on
+        cls_member_t = lightset.member[:, blocks].T.astype(f32)  # (C, F): frame f has class k on
     v_all = terms.to_view
     S0 = np.zeros((O, F, 3), f32)
     SG = np.zeros((O, F, 3, 2), f32)
@@ -509,8 +533,29 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         if cancel is not None:
             cancel()
         ti = terms.obs_texel[oi]
+        o = len(ti)
+        # per texel (view-independent) over the chunk's texel range: (t, J) float32 each
+        ta, tb = int(ti[0]), int(ti[-1]) + 1
+        Lc = [L[ta:tb, :, k] for k in range(3)]
+
+        def dot(a):  # l.a, float32 (t, J)
+            a = a[ta:tb].astype(f32)
+            out = Lc[0] * a[:, None, 0]
+            out += Lc[1] * a[:, None, 1]
+            out += Lc[2] * a[:, None, 2]
+            return out
+
+        ci_raw = dot(n)
+        lit = ci_raw > 0
+        per_t = {"ci": np.maximum(ci_raw, f32(0.0)), "lt1": dot(t1), "lt2": dot(t2)}
+        for k, (_, lb) in enumerate(parts):
+            per_t[f"li{k}"], per_t[f"dli1{k}"] = _smith_lambda_f32(lb, per_t["ci"])
+        # irradiance x (light above the current horizon): every lit light of the start normal's set
+        e_eff = np.where(lit, terms.light_e[ta:tb], f32(0.0))
+        if len(parts) == 1:
+            e_eff *= f32(0.25 * parts[0][0])
+        tr = ti - ta
         v = v_all[oi]
-        vcols = [v[:, k:k + 1].astype(f32) for k in range(3)]
         co = np.einsum("ok,ok->o", v, n[ti])
         front = co > 1e-6
         obs_c = {"co": np.maximum(co, 1e-6)[:, None].astype(f32),
@@ -519,23 +564,21 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         for k, (_, lb) in enumerate(parts):
             lo, dlo = lb.smith_lambda(obs_c["co"].astype(np.float64))
             obs_c[f"lo{k}"], obs_c[f"dlo1{k}"] = lo.astype(f32), (1.0 + dlo).astype(f32)
-        o = len(ti)
-        c = {key: a[ti] for key, a in per_t.items()}  # row gathers (a 2D fancy index costs 25x more)
-        P, d1, d2 = _specular_chunk(parts, c, obs_c, vcols)
-        W = e_eff[ti] * (terms.spec_gain[oi] if per_light else terms.spec_gain[oi][:, grp])
-        W *= front[:, None]
-        for q, X in enumerate((P, d1, d2)):
-            X *= W
-            out = S0[oi] if q == 0 else SG[oi, :, :, q - 1]
-            if blocks is not None:  # per frame class: (o, C, n) x (C, n, 3), then classes into frames
-                Xc = np.matmul(X.reshape(o, n_cls, -1).transpose(1, 0, 2), col_blocks)  # (C, o, 3)
-                out = np.matmul(cls_member, Xc.transpose(1, 0, 2))  # (o, F, 3)
-            else:
-                out = (X @ K).reshape(o, F, 3)
-            if q == 0:
-                S0[oi] = out
-            else:
-                SG[oi, :, :, q - 1] = out
+        c = {key: a[tr] for key, a in per_t.items()}  # row gathers
+        W = e_eff[tr]
+        W *= terms.spec_gain[oi] if per_light else terms.spec_gain[oi][:, grp]
+        X = np.empty((4, o, J), f32)  # value, l.t1 and l.t2 parts, v.t_k part
+        _specular_chunk(parts, c, obs_c, W, X, scaled=len(parts) == 1)
+        if blocks is not None:  # per frame class: (4o, n) x (n, 3) per class, then classes into frames
+            Xc = np.matmul(X.reshape(4 * o, n_cls, -1).transpose(1, 0, 2), col_blocks)  # (C, 4o, 3)
+            R = _gemm(Xc.reshape(n_cls, -1).T, cls_member_t).reshape(4, o, 3, F)
+        else:
+            R = _gemm(X.reshape(4 * o, J), K).reshape(4, o, F, 3).transpose(0, 1, 3, 2)
+        R *= front.astype(f32)[None, :, None, None]
+        R[1] += obs_c["vt1"][:, :, None] * R[3]
+        R[2] += obs_c["vt2"][:, :, None] * R[3]
+        S0[oi] = R[0].transpose(0, 2, 1)
+        SG[oi] = R[1:3].transpose(1, 3, 2, 0)
 
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
     if n_threads > 1 and len(chunks) > 1:

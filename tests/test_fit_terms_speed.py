@@ -1,0 +1,102 @@
+"""The vectorized lighting terms (fit_terms.build_terms, expand_specular) against direct
+per-pair formulas on small random problems."""
+
+import numpy as np
+import pytest
+
+from facelight_addon import fit_terms as ft
+from facelight_addon import reflectance as rf
+
+
+def _unit(a):
+    return a / np.linalg.norm(a, axis=-1, keepdims=True)
+
+
+def _trilinear(grid, table, P):
+    """Reference trilinear interpolation of table (..., Q) at positions P (n, 3), float64."""
+    n1 = grid.cells + 1
+    x = np.clip((P - grid.lo) / (grid.hi - grid.lo) * grid.cells, 0.0, grid.cells - 1e-9)
+    i = np.floor(x).astype(int)
+    f = x - i
+    out = 0.0
+    for d in np.ndindex(2, 2, 2):
+        w = np.prod([f[:, k] if d[k] else 1 - f[:, k] for k in range(3)], axis=0)
+        q = ((i[:, 0] + d[0]) * n1 + (i[:, 1] + d[1])) * n1 + (i[:, 2] + d[2])
+        out = out + w[:, None] * table[:, q].T
+    return out
+
+
+def _problem(seed, blocks):
+    rng = np.random.default_rng(seed)
+    T, V, G, per = 40, 3, 4, 3
+    J = G * per
+    P = rng.uniform(-0.1, 0.1, (T, 3))
+    N0 = _unit(rng.normal(size=(T, 3)) * 0.4 + [0, 0, 1])
+    pos = _unit(rng.normal(size=(J, 3)) * 0.7 + [0, 0, 1]) * 1.2
+    lights = rf.PointLights(pos, rng.uniform(0.2, 1.0, (J, 3)), -_unit(pos + rng.normal(size=(J, 3)) * 0.2), None)
+    group = np.repeat(np.arange(G), per)
+    if blocks:  # frame 0 all lights, then one frame per pair of groups
+        member = np.r_[np.ones((1, J), bool), [np.isin(group, (2 * k, 2 * k + 1)) for k in range(G // 2)]]
+    else:  # per group, groups 0 and 2 alike: not contiguous blocks (expand_specular's J x 3F path)
+        gm = rng.random((5, G)) < 0.5
+        gm[:, 2] = gm[:, 0]
+        gm[0] = True
+        member = gm[:, group]
+    ls = ft.LightSet("points", lights, member, group, np.array([pos[group == g].mean(0) for g in range(G)]),
+                     None, pos.copy(), [f"f{i}" for i in range(len(member))])
+    views = [rf.View(np.array([0.4 * (v - 1), 0.1, 1.5])) for v in range(V)]
+    ot = np.sort(rng.integers(0, T, 150))
+    ov = rng.integers(0, V, 150)
+    model = rf.Model(lobe=rf.make_lobe("ggx", 0.5), ior=1.4, polarization="none")
+    fresnel = ft.FresnelGrid(P, views, ls, model, cells=2)
+    shadow = rng.uniform(0, 1, (J, T)).astype(np.float32) * (rng.random((J, T)) > 0.2)
+    return rng, P, N0, ot, ov, views, ls, model, fresnel, shadow
+
+
+@pytest.mark.parametrize("blocks", [True, False])
+def test_build_terms_matches_per_pair_formulas(blocks):
+    rng, P, N0, ot, ov, views, ls, model, fresnel, shadow = _problem(1, blocks)
+    terms = ft.build_terms(P, N0, ot, ov, views, ls, model, fresnel, shadow, chunk_pairs=64)
+    l, E = ls.lights.incident(P)
+    col = ls.lights.intensity
+    e = E.sum(-1) / col.sum(-1) * shadow.T * (np.einsum("tjk,tk->tj", l, N0) > 0)
+    np.testing.assert_allclose(terms.light_l, l, atol=1e-6)
+    np.testing.assert_allclose(terms.light_e, e, rtol=1e-6, atol=1e-7)
+    M = np.zeros((len(ot), len(ls.member), 3, 3))
+    for o, (t, v) in enumerate(zip(ot, ov)):
+        tg = _trilinear(fresnel, fresnel.t[v], P[t:t + 1])[0][ls.group]
+        gg = _trilinear(fresnel, fresnel.g[v], P[t:t + 1])[0]
+        np.testing.assert_allclose(terms.spec_gain[o], gg, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(terms.to_view[o], _unit(views[v].center - P[t]), atol=1e-12)
+        Ej = fresnel.c_view[v] / np.pi * tg * e[t]
+        M[o] = np.einsum("fj,j,jc,jk->fck", ls.member, Ej, col, l[t])
+    np.testing.assert_allclose(terms.M, M, rtol=1e-5, atol=1e-6 * np.abs(M).max())
+
+
+@pytest.mark.parametrize("lobe", [rf.make_lobe("ggx", 0.5), rf.make_lobe("beckmann", 0.4),
+                                  rf.make_lobe("ggx", 0.5, 0.3, 0.4)])
+@pytest.mark.parametrize("blocks", [True, False])
+def test_expand_specular_matches_lobe_projected(lobe, blocks):
+    rng, P, N0, ot, ov, views, ls, model, fresnel, shadow = _problem(2, blocks)
+    terms = ft.build_terms(P, N0, ot, ov, views, ls, model, fresnel, shadow)
+    n = _unit(N0 + rng.normal(size=N0.shape) * 0.1)
+    hint = rng.normal(size=n.shape)
+    ft.expand_specular(terms, ls, n, hint, lobe, chunk_pairs=100, threads=2)
+    t1, t2 = terms.t1, terms.t2
+    l = terms.light_l[ot].astype(np.float64)  # (O, J, 3)
+    v = terms.to_view[:, None, :]
+    nn = n[ot][:, None, :]
+    ci, co = np.sum(l * nn, -1), np.sum(v * nn, -1)
+    h = _unit(l + v)
+    P_, dh, di, do = lobe.projected(np.sum(h * nn, -1), ci, np.broadcast_to(co, ci.shape))
+    W = terms.light_e[ot] * (ci > 0) * terms.spec_gain * (co > 1e-6)
+    K = ls.member[:, None, :, None] * ls.lights.intensity.T[None, :, :, None]  # (F, 3, J, 1)
+    S0 = np.einsum("fcj,oj->ofc", K[..., 0], W * P_)
+    # float32 terms: ~1e-5 of the largest value (a sharp lobe amplifies the rounding of h.n)
+    np.testing.assert_allclose(terms.S0, S0, rtol=0, atol=1e-4 * np.abs(S0).max())
+    for k, t in enumerate((t1, t2)):
+        tt = t[ot][:, None, :]
+        d = dh * np.sum((l + v) * tt, -1) / np.linalg.norm(l + v, axis=-1) + di * np.sum(l * tt, -1) \
+            + do * np.sum(v * tt, -1)
+        SG = np.einsum("fcj,oj->ofc", K[..., 0], W * d)
+        np.testing.assert_allclose(terms.SG[..., k], SG, rtol=0, atol=1e-4 * np.abs(SG).max())
