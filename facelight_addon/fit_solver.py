@@ -115,81 +115,169 @@ def evaluate(terms: Terms, ab, derivatives: bool = True):
 
 
 _NZ = 7  # moment vector z = (p (3), q (3), y): see data_moments
+_PAIRS = np.triu_indices(_NZ)
 
 
-def data_moments(terms: Terms, *, obs_chunk: int = 1 << 14, threads: int | None = None) -> np.ndarray:
+def _to_frame(A, B):
+    """B^T A on the diffuse rows: A (7, ..., T) with rows 0:3 the raw diffuse rows, B (T, 3, 3)
+    each texel's (n_e, t1, t2) as columns."""
+    out = np.empty_like(A)
+    for k in range(3):
+        np.multiply(A[0], B[:, 0, k], out=out[k])
+        out[k] += A[1] * B[:, 1, k]
+        out[k] += A[2] * B[:, 2, k]
+    out[3:] = A[3:]
+    return out
+
+
+def _texel_last(Z):
+    """Z (T, 3, 7, 7) as a view of a contiguous (7, 7, 3, T) array (the layout the solver reads;
+    copied only when it is not already so)."""
+    Zt = Z.transpose(2, 3, 1, 0)
+    return Z if Zt.flags.c_contiguous else np.ascontiguousarray(Zt).transpose(3, 2, 0, 1)
+
+
+def data_moments(terms: Terms, *, rows: int = 8192, threads: int | None = None) -> np.ndarray:
     """Per texel and colour channel, Z = sum over its observations and frames of w z z^T (T, 3, 7, 7),
     float64, with z = (p, q, y): p = (M n_e, M t1, M t2) the diffuse row in the expansion frame
     (zero where M n_e <= 0: the clamp of the diffuse at the expansion normal), q = (S0, SG) the
-    linear specular, y the photo value.
+    linear specular, y the photo value. Returned as a view of a (7, 7, 3, T) array.
 
     Each row's model is rho_c p.u/|u| + rho_s q.u with u = (1, a, b), so the weighted cost of a
     texel is sum_c x_c^T Z_c x_c with x_c = (rho_c u/|u|, rho_s u, -1): the Levenberg-Marquardt
     iterations and the albedo solve then cost a few 7 x 7 products per texel, whatever the number
-    of observations and frames."""
+    of observations and frames.
+
+    Made in chunks of about `rows` (observation, frame) rows: the 28 distinct products of the raw
+    row (M, S0, SG, y) as long vectors, summed per texel (the rows of a texel are contiguous), then
+    the diffuse block turned to the frame per texel (B^T Z B, B = (n_e, t1, t2))."""
     import os
 
-    T, O, F = len(terms.texel_start) - 1, terms.n_obs, terms.n_frames
+    T, F = len(terms.texel_start) - 1, terms.n_frames
+    if terms.n_obs == 0:
+        return np.zeros((T, 3, _NZ, _NZ))
     threads = min(os.cpu_count() or 1, 4) if threads is None else int(threads)
-    B = np.stack([terms.n_e, terms.t1, terms.t2], axis=2)  # (T, xyz, basis)
-    Zo = np.empty((O, 3, _NZ, _NZ))
+    ts = terms.texel_start
+    I, J = _PAIRS
+    packed = np.empty((len(I), 3, T))
+    cuts = np.unique(np.r_[np.searchsorted(ts, np.arange(0, ts[-1], max(rows // max(F, 1), 1))), T])
 
-    def chunk(o0):
-        sl = slice(o0, min(o0 + obs_chunk, O))
-        o = sl.stop - o0
-        ti = terms.obs_texel[sl]
-        p = np.matmul(terms.M[sl].reshape(o, F * 3, 3).astype(np.float64), B[ti]).reshape(o, F, 3, 3)
-        p *= (p[..., :1] > 0)
-        z = np.empty((o, 3, _NZ, F))  # (obs, channel, component, frame): one 7 x F by F x 7 product each
-        z[:, :, 0:3] = p.transpose(0, 2, 3, 1)
-        z[:, :, 3] = terms.S0[sl].transpose(0, 2, 1)
-        z[:, :, 4:6] = terms.SG[sl].transpose(0, 2, 3, 1)
-        z[:, :, 6] = terms.y[sl].transpose(0, 2, 1)
-        wz = z * terms.w[sl].astype(np.float64)[:, None, None, :]
-        Zo[sl] = np.matmul(wz, z.transpose(0, 1, 3, 2))
+    def chunk(k):
+        t0, t1 = cuts[k], cuts[k + 1]
+        s, e = ts[t0], ts[t1]
+        n = (e - s) * F
+        z = np.empty((_NZ, 3, e - s, F))  # (component, channel, observation, frame)
+        z[0:3] = terms.M[s:e].transpose(3, 2, 0, 1)
+        z[3] = terms.S0[s:e].transpose(2, 0, 1)
+        z[4:6] = terms.SG[s:e].transpose(3, 2, 0, 1)
+        z[6] = terms.y[s:e].transpose(2, 0, 1)
+        z = z.reshape(_NZ, 3, n)
+        ne = np.repeat(terms.n_e[terms.obs_texel[s:e]].T, F, axis=1)  # (3, n)
+        p0 = z[0] * ne[0]
+        p0 += z[1] * ne[1]
+        p0 += z[2] * ne[2]
+        z[0:3] *= p0 > 0
+        wz = z * terms.w[s:e].reshape(n).astype(np.float64)
+        seg = (ts[t0:t1] - s) * F
+        buf = np.empty((_NZ, 3, n))
+        r = 0
+        for i in range(_NZ):  # row i of the upper triangle: w z_i z_j, j >= i, summed per texel
+            m = _NZ - i
+            np.multiply(wz[i], z[i:], out=buf[:m])
+            packed[r:r + m, :, t0:t1] = np.add.reduceat(buf[:m], seg, axis=2)
+            r += m
 
-    starts = range(0, O, obs_chunk)
-    if threads > 1 and len(starts) > 1:  # numpy releases the GIL in these passes
+    if threads > 1 and len(cuts) > 2:  # numpy releases the GIL in these passes
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(threads) as pool:
-            list(pool.map(chunk, starts))
+            list(pool.map(chunk, range(len(cuts) - 1)))
     else:
-        for o0 in starts:
-            chunk(o0)
-    return np.add.reduceat(Zo, terms.texel_start[:-1], axis=0) if O else np.zeros((T, 3, _NZ, _NZ))
+        for k in range(len(cuts) - 1):
+            chunk(k)
+    Zr = np.empty((_NZ, _NZ, 3, T))
+    Zr[I, J] = packed
+    Zr[J, I] = packed
+    B = np.stack([terms.n_e, terms.t1, terms.t2], axis=2)
+    Zt = np.empty_like(Zr)
+    for t0 in range(0, T, 1024):  # B^T Z B (Z symmetric), in cache-sized blocks of texels
+        sl = slice(t0, t0 + 1024)
+        Zt[..., sl] = _to_frame(_to_frame(Zr[..., sl], B[sl]).swapaxes(0, 1), B[sl])
+    return Zt.transpose(3, 2, 0, 1)
 
 
-_E = np.eye(3)
+def _phi_t(A, a, b, s, s2, out=None):
+    """Phi^T A for A (7, ..., T), Phi = blockdiag([uh, duh/da, duh/db], [u, e_a, e_b], 1) with
+    u = (1, a, b), s = |u|, uh = u / s, duh/da = (e_a - uh uh_a) / s."""
+    out = np.empty_like(A) if out is None else out
+    r0 = A[0] + a * A[1] + b * A[2]  # u^T A
+    np.divide(r0, s, out=out[0])
+    out[1] = (A[1] - (a / s2) * r0) / s
+    out[2] = (A[2] - (b / s2) * r0) / s
+    out[3] = A[3] + a * A[4] + b * A[5]
+    out[4:] = A[4:]
+    return out
+
+
+def _frame_moments(Z, ab, block: int = 2048):
+    """Phi^T Z Phi (7, 7, 3, T) (see _phi_t) of the moments Z (T, 3, 7, 7) at the coordinates `ab`:
+    with x_c = Phi (rho_c, 0, 0, rho_s, 0, 0, -1), and the Jacobian's columns as sparse in these
+    coordinates, the data term's cost and normal equations are sums of its entries."""
+    Zt = Z.transpose(2, 3, 1, 0)
+    a, b = ab[:, 0], ab[:, 1]
+    s2 = 1.0 + a * a + b * b
+    s = np.sqrt(s2)
+    W = np.empty(Zt.shape)
+    for t0 in range(0, len(ab), block):  # in cache-sized blocks of texels
+        sl = slice(t0, t0 + block)
+        v = a[sl], b[sl], s[sl], s2[sl]
+        _phi_t(_phi_t(Zt[..., sl], *v).swapaxes(0, 1), *v, out=W[..., sl])  # Z symmetric: (Phi^T Z)^T = Z Phi
+    return W
 
 
 def _moment_system(Z, albedo, rho_s, ab, derivatives: bool = True):
     """Cost (T,), and with derivatives the Gauss-Newton H (T, 6, 6) and g = J^T W r (T, 6) over
     (rho_d RGB, rho_s, a, b), of the data term from its moments (`data_moments`)."""
-    T = len(ab)
-    u = np.concatenate([np.ones((T, 1)), ab], axis=1)
-    s = np.linalg.norm(u, axis=1, keepdims=True)
-    uh = u / s
-    x = np.empty((T, 3, _NZ))
-    x[:, :, 0:3] = albedo[:, :, None] * uh[:, None, :]
-    x[:, :, 3:6] = rho_s[:, None, None] * u[:, None, :]
-    x[:, :, 6] = -1.0
-    Zx = np.matmul(Z, x[..., None])[..., 0]  # (T, 3, 7)
-    cost = np.einsum("tci,tci->t", x, Zx)
+    W = _frame_moments(Z, ab)
+    rho, rs = albedo.T, rho_s
+    r = rho * W[:, 0] + rs * W[:, 3] - W[:, 6]  # (7, 3, T): Phi^T Z x_c
+    cost = (rho * r[0] + rs * r[3] - r[6]).sum(axis=0)
     if not derivatives:
         return cost, None, None
-    X = np.zeros((T, 3, _NZ, 6))
+    T = len(ab)
+    # J's columns in Phi's coordinates: rho_c -> e_0 (channel c only), rho_s -> e_3,
+    # a, b -> rho_c e_1 + rho_s e_4, rho_c e_2 + rho_s e_5
+    g = np.empty((T, 6))
+    g[:, 0:3] = r[0].T
+    g[:, 3] = r[3].sum(axis=0)
+    g[:, 4:6] = (rho * r[1:3] + rs * r[4:6]).sum(axis=1).T
+    H = np.zeros((6, 6, T))
     for c in range(3):
-        X[:, c, 0:3, c] = uh
-    X[:, :, 3:6, 3] = u[:, None, :]
-    for k in (1, 2):  # a, b: d(u/|u|)/da = (e_k - uh uh_k) / |u|; d(rho_s u)/da = rho_s e_k
-        duh = (_E[k][None, :] - uh * uh[:, k:k + 1]) / s
-        X[:, :, 0:3, 3 + k] = albedo[:, :, None] * duh[:, None, :]
-        X[:, :, 3 + k, 3 + k] = rho_s[:, None]
-    g = np.einsum("tcik,tci->tk", X, Zx)
-    ZX = np.matmul(Z, X)
-    H = np.einsum("tcil,tcik->tlk", X, ZX)
-    return cost, H, g
+        H[c, c] = W[0, 0, c]
+    H[0:3, 3] = H[3, 0:3] = W[0, 3]
+    H[3, 3] = W[3, 3].sum(axis=0)
+    h = rho * W[0, 1:3] + rs * W[0, 4:6]  # (k, c, T)
+    H[4:6, 0:3] = h
+    H[0:3, 4:6] = h.transpose(1, 0, 2)
+    H[3, 4:6] = H[4:6, 3] = (rho * W[3, 1:3] + rs * W[3, 4:6]).sum(axis=1)
+    H[4:6, 4:6] = (rho * rho * W[1:3, 1:3] + rho * rs * (W[1:3, 4:6] + W[4:6, 1:3]) + rs * rs * W[4:6, 4:6]).sum(axis=2)
+    return cost, np.ascontiguousarray(H.transpose(2, 0, 1)), g
+
+
+def _solve_spd_batch(A, b):
+    """x = A^-1 b for symmetric positive definite A (T, n, n), b (T, n): Gaussian elimination
+    without pivoting, vectorized over the texels (np.linalg.solve is a LAPACK call per texel)."""
+    n = A.shape[-1]
+    G = np.empty((n, n + 1, len(A)))  # [A | b], texels last
+    G[:, :n] = A.transpose(1, 2, 0)
+    G[:, n] = b.T
+    for k in range(n):
+        G[k, k:] /= G[k, k].copy()
+        G[k + 1:, k + 1:] -= G[k + 1:, k:k + 1] * G[k, k + 1:]
+    x = np.empty((n, len(A)))
+    for k in range(n - 1, -1, -1):
+        x[k] = G[k, n] - (G[k, k + 1:n] * x[k + 1:]).sum(axis=0)
+    return x.T
 
 
 def neighbour_mean(normal, neighbours):
@@ -250,7 +338,7 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
     if len(terms.texel_start) != T + 1 or np.any(np.diff(terms.texel_start) <= 0):
         raise FaceLightError("solve_texels: every texel needs at least one observation, sorted by texel")
     t0 = time.perf_counter()
-    Z = data_moments(terms) if moments is None else moments
+    Z = _texel_last(data_moments(terms) if moments is None else moments)
     cost, H, g = _moment_system(Z, state.albedo, state.rho_s, state.ab)
     scale = _scale(H)
     rc, rH, rg = _reg_terms(terms, state.ab, prior, scale, opts, smooth_target)
@@ -279,9 +367,9 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         A[:, idx, idx] += mu[:, None] * np.maximum(diag, floor) + floor
         if opts.normals_only:
             step = np.zeros((T, 6))
-            step[:, 4:] = -np.linalg.solve(A[:, 4:, 4:], b[:, 4:, None])[..., 0]
+            step[:, 4:] = -_solve_spd_batch(A[:, 4:, 4:], b[:, 4:])
         else:
-            step = -np.linalg.solve(A, b[..., None])[..., 0]
+            step = -_solve_spd_batch(A, b)
         dab = step[:, 4:]
         norm = np.linalg.norm(dab, axis=1)
         dab *= np.minimum(1.0, opts.max_normal_step / np.maximum(norm, 1e-300))[:, None]
@@ -317,21 +405,39 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
     return state
 
 
+def _inv_spd(B):
+    """Inverses of symmetric positive definite matrices B (T, n, n): Gauss-Jordan without pivoting,
+    vectorized over the texels (np.linalg.inv is a LAPACK call per matrix)."""
+    n = B.shape[-1]
+    G = np.empty((n, 2 * n, len(B)))  # [B | I], texels last
+    G[:, :n] = B.transpose(1, 2, 0)
+    G[:, n:] = np.eye(n)[:, :, None]
+    for k in range(n):
+        G[k] /= G[k, k].copy()
+        for i in range(n):
+            if i != k:
+                G[i] -= G[i, k] * G[k]
+    return G[:, n:].transpose(2, 0, 1)
+
+
 def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-7):
     """K x = rhs for the symmetric positive definite albedo system: conjugate gradients from the
     current values, preconditioned by each texel's own 4 x 4 data block `blocks` with K's diagonal
     (ridge and smoothness included); a sparse LU when CG does not converge in 500 iterations."""
-    from scipy.sparse.linalg import LinearOperator, cg, spsolve
+    from scipy import sparse
+    from scipy.sparse.linalg import cg, spsolve
 
     T = len(blocks)
+    K = K.tocsr()
     d = K.diagonal().reshape(T, 4)
     B = blocks.copy()
     B[:, np.arange(4), np.arange(4)] = d  # the block with the smoothness added to its diagonal
-    Binv = np.linalg.inv(B)
-    pre = LinearOperator(K.shape, matvec=lambda r: np.matmul(Binv, r.reshape(T, 4, 1)).ravel(), dtype=np.float64)
-    x, info = cg(K.tocsr(), rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=500, M=pre)
+    # the preconditioner as a block-diagonal CSR matrix: one sparse product per iteration
+    cols = np.broadcast_to(np.arange(4 * T).reshape(T, 1, 4), (T, 4, 4)).ravel()
+    pre = sparse.csr_matrix((_inv_spd(B).ravel(), cols, np.arange(0, 16 * T + 1, 4)), shape=K.shape)
+    x, info = cg(K, rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=500, M=pre)
     if info != 0 or not np.all(np.isfinite(x)):
-        x = spsolve(K, rhs)
+        x = spsolve(K.tocsc(), rhs)
     return x
 
 
@@ -356,21 +462,19 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
     medians, stored in `state.reference`; pass the level's first tile's so that every tile is
     smoothed alike); `boundary` (i (m,), values (m, 4)): neighbours outside the tile that are
     already solved, tied to texel i by the same first-difference penalty (no seam between tiles)."""
-    Z = data_moments(terms) if moments is None else moments
+    Z = _texel_last(data_moments(terms) if moments is None else moments)
     T = len(Z)
-    u = np.concatenate([np.ones((T, 1)), state.ab], axis=1)
-    uh = u / np.linalg.norm(u, axis=1, keepdims=True)
     # with the normal fixed each channel's row is rho_c (p.uh) + rho_s (q.u): the 4 x 4 normal
-    # equations are quadratic forms of the moments
+    # equations are quadratic forms of the moments, entries of Phi^T Z Phi (_frame_moments)
+    W = _frame_moments(Z, state.ab)
     A = np.zeros((T, 4, 4))
-    b = np.zeros((T, 4))
+    b = np.empty((T, 4))
     for c in range(3):
-        Zc = Z[:, c]
-        A[:, c, c] = np.einsum("ti,tij,tj->t", uh, Zc[:, 0:3, 0:3], uh)
-        A[:, c, 3] = A[:, 3, c] = np.einsum("ti,tij,tj->t", uh, Zc[:, 0:3, 3:6], u)
-        A[:, 3, 3] += np.einsum("ti,tij,tj->t", u, Zc[:, 3:6, 3:6], u)
-        b[:, c] = np.einsum("ti,ti->t", uh, Zc[:, 0:3, 6])
-        b[:, 3] += np.einsum("ti,ti->t", u, Zc[:, 3:6, 6])
+        A[:, c, c] = W[0, 0, c]
+    A[:, 0:3, 3] = A[:, 3, 0:3] = W[0, 3].T
+    A[:, 3, 3] = W[3, 3].sum(axis=0)
+    b[:, 0:3] = W[0, 6].T
+    b[:, 3] = W[3, 6].sum(axis=0)
     lo = np.zeros(4)
     hi = np.array([opts.albedo_max] * 3 + [opts.specular_max])
     x0 = np.concatenate([state.albedo, state.rho_s[:, None]], axis=1)
@@ -413,7 +517,7 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
                     cols.append(base[bi] + p)
                     vals.append(np.full(bi.size, wp))
                     np.add.at(pull[:, p], bi, wp * bv[:, p])
-        K = sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        K = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                               shape=(4 * T, 4 * T))
         rhs = (b + ridge * x0 + pull).ravel()
         x = np.clip(_solve_spd(K, rhs, x0.ravel(), A).reshape(T, 4), lo, hi)
