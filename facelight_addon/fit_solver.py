@@ -251,17 +251,19 @@ def _moment_system(Z, albedo, rho_s, ab, derivatives: bool = True):
     g[:, 0:3] = r[0].T
     g[:, 3] = r[3].sum(axis=0)
     g[:, 4:6] = (rho * r[1:3] + rs * r[4:6]).sum(axis=1).T
-    H = np.zeros((6, 6, T))
+    H = np.zeros((T, 6, 6))
+    Ht = H.transpose(1, 2, 0)  # written entry by entry (a transposed copy costs more)
     for c in range(3):
-        H[c, c] = W[0, 0, c]
-    H[0:3, 3] = H[3, 0:3] = W[0, 3]
-    H[3, 3] = W[3, 3].sum(axis=0)
+        Ht[c, c] = W[0, 0, c]
+    Ht[0:3, 3] = Ht[3, 0:3] = W[0, 3]
+    Ht[3, 3] = W[3, 3].sum(axis=0)
     h = rho * W[0, 1:3] + rs * W[0, 4:6]  # (k, c, T)
-    H[4:6, 0:3] = h
-    H[0:3, 4:6] = h.transpose(1, 0, 2)
-    H[3, 4:6] = H[4:6, 3] = (rho * W[3, 1:3] + rs * W[3, 4:6]).sum(axis=1)
-    H[4:6, 4:6] = (rho * rho * W[1:3, 1:3] + rho * rs * (W[1:3, 4:6] + W[4:6, 1:3]) + rs * rs * W[4:6, 4:6]).sum(axis=2)
-    return cost, np.ascontiguousarray(H.transpose(2, 0, 1)), g
+    Ht[4:6, 0:3] = h
+    Ht[0:3, 4:6] = h.transpose(1, 0, 2)
+    Ht[3, 4:6] = Ht[4:6, 3] = (rho * W[3, 1:3] + rs * W[3, 4:6]).sum(axis=1)
+    Ht[4:6, 4:6] = (rho * rho * W[1:3, 1:3] + rho * rs * (W[1:3, 4:6] + W[4:6, 1:3])
+                    + rs * rs * W[4:6, 4:6]).sum(axis=2)
+    return cost, H, g
 
 
 def _solve_spd_batch(A, b):
