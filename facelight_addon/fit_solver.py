@@ -422,21 +422,53 @@ def _inv_spd(B):
     return G[:, n:].transpose(2, 0, 1)
 
 
-def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-7):
+def _coarse(K, neighbours, size: int = 16):
+    """The coarse space of the albedo system's preconditioner: (R, factor of R K R^T) with R
+    summing each variable over runs of up to `size` consecutive texels that are neighbours (the
+    texels come in raster order: runs are row segments); None when the runs are too short to pay."""
+    from scipy import sparse
+    from scipy.sparse.linalg import splu
+
+    T = len(neighbours)
+    i = np.arange(T)
+    start = (i % size == 0) | ~(neighbours == (i - 1)[:, None]).any(axis=1)
+    agg = np.cumsum(start) - 1
+    na = int(agg[-1]) + 1
+    if na > T // 4:
+        return None
+    R = sparse.csr_matrix((np.ones(4 * T), (4 * np.repeat(agg, 4) + np.tile(np.arange(4), T), np.arange(4 * T))),
+                          shape=(4 * na, 4 * T))
+    try:
+        lu = splu((R @ K @ R.T).tocsc())
+    except RuntimeError:  # singular: no coarse correction
+        return None
+    return R, lu
+
+
+def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-7, neighbours=None):
     """K x = rhs for the symmetric positive definite albedo system: conjugate gradients from the
     current values, preconditioned by each texel's own 4 x 4 data block `blocks` with K's diagonal
-    (ridge and smoothness included); a sparse LU when CG does not converge in 500 iterations."""
+    (ridge and smoothness included) plus, given the texels' `neighbours`, an additive coarse
+    correction on runs of neighbouring texels (`_coarse`: the smoothness' slow modes, which the
+    blocks alone take hundreds of iterations over); a sparse LU when CG does not converge in 500
+    iterations."""
     from scipy import sparse
-    from scipy.sparse.linalg import cg, spsolve
+    from scipy.sparse.linalg import LinearOperator, cg, spsolve
 
     T = len(blocks)
     K = K.tocsr()
     d = K.diagonal().reshape(T, 4)
     B = blocks.copy()
     B[:, np.arange(4), np.arange(4)] = d  # the block with the smoothness added to its diagonal
-    # the preconditioner as a block-diagonal CSR matrix: one sparse product per iteration
+    # the block preconditioner as a block-diagonal CSR matrix: one sparse product per iteration
     cols = np.broadcast_to(np.arange(4 * T).reshape(T, 1, 4), (T, 4, 4)).ravel()
     pre = sparse.csr_matrix((_inv_spd(B).ravel(), cols, np.arange(0, 16 * T + 1, 4)), shape=K.shape)
+    coarse = _coarse(K, neighbours) if neighbours is not None and T > 1 else None
+    if coarse is not None:
+        R, lu = coarse
+        Rt = R.T.tocsr()
+        blockpre = pre
+        pre = LinearOperator(K.shape, matvec=lambda r: blockpre @ r + Rt @ lu.solve(R @ r), dtype=np.float64)
     x, info = cg(K, rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=500, M=pre)
     if info != 0 or not np.all(np.isfinite(x)):
         x = spsolve(K.tocsc(), rhs)
@@ -522,7 +554,7 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         K = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                               shape=(4 * T, 4 * T))
         rhs = (b + ridge * x0 + pull).ravel()
-        x = np.clip(_solve_spd(K, rhs, x0.ravel(), A).reshape(T, 4), lo, hi)
+        x = np.clip(_solve_spd(K, rhs, x0.ravel(), A, neighbours=neighbours).reshape(T, 4), lo, hi)
         bad = ~np.all(np.isfinite(x), axis=1)
         if np.any(bad):  # per texel fallback: its own 4 x 4 system
             Ab = A[bad] + np.eye(4)[None] * ridge[bad][:, None]

@@ -82,3 +82,29 @@ def test_solve_spd_batch():
     A = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(6)
     b = rng.standard_normal((50, 6))
     assert np.allclose(fs._solve_spd_batch(A, b), np.linalg.solve(A, b[..., None])[..., 0], rtol=1e-8, atol=1e-8)
+
+
+def test_two_level_cg_matches_direct_solve():
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    rng = np.random.default_rng(5)
+    W, H = 40, 30
+    T = W * H
+    t = np.arange(T)
+    r, c = t // W, t % W
+    nb = np.stack([np.where(r > 0, t - W, -1), np.where(r < H - 1, t + W, -1),
+                   np.where(c > 0, t - 1, -1), np.where(c < W - 1, t + 1, -1)], axis=1)
+    A = rng.standard_normal((T, 4, 4))
+    A = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(4)
+    i, j = fs._laplacian_pairs(nb)
+    L = sparse.coo_matrix((np.ones(i.size), (i, j)), shape=(T, T))
+    L = sparse.diags(np.asarray((L + L.T).sum(axis=1)).ravel()) - (L + L.T)
+    K = (sparse.block_diag(list(A)) + sparse.kron(L, np.diag([1.0, 1.0, 1.0, 50.0]))).tocsr()
+    rhs = rng.standard_normal(4 * T)
+    assert fs._coarse(K, nb) is not None  # raster order: runs of neighbours
+    exact = spsolve(K.tocsc(), rhs)
+    for neighbours in (None, nb):
+        x = fs._solve_spd(K, rhs, np.zeros(4 * T), A, neighbours=neighbours)
+        assert np.linalg.norm(K @ x - rhs) <= 1e-7 * np.linalg.norm(rhs) * 1.0001
+        assert np.abs(x - exact).max() <= 1e-4 * np.abs(exact).max()
