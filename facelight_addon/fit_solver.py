@@ -159,13 +159,15 @@ def data_moments(terms: Terms, *, rows: int = 8192, threads: int | None = None) 
     threads = min(os.cpu_count() or 1, 4) if threads is None else int(threads)
     ts = terms.texel_start
     I, J = _PAIRS
-    packed = np.empty((len(I), 3, T))
+    packed = np.zeros((len(I), 3, T))
     cuts = np.unique(np.r_[np.searchsorted(ts, np.arange(0, ts[-1], max(rows // max(F, 1), 1))), T])
 
     def chunk(k):
         t0, t1 = cuts[k], cuts[k + 1]
         s, e = ts[t0], ts[t1]
         n = (e - s) * F
+        if n == 0:
+            return
         z = np.empty((_NZ, 3, e - s, F))  # (component, channel, observation, frame)
         z[0:3] = terms.M[s:e].transpose(3, 2, 0, 1)
         z[3] = terms.S0[s:e].transpose(2, 0, 1)
@@ -179,12 +181,16 @@ def data_moments(terms: Terms, *, rows: int = 8192, threads: int | None = None) 
         z[0:3] *= p0 > 0
         wz = z * terms.w[s:e].reshape(n).astype(np.float64)
         seg = (ts[t0:t1] - s) * F
+        dest = slice(t0, t1)
+        if np.any(ts[t0 + 1:t1 + 1] == ts[t0:t1]):  # texels without observations stay zero
+            has = ts[t0 + 1:t1 + 1] > ts[t0:t1]
+            seg, dest = seg[has], t0 + np.flatnonzero(has)
         buf = np.empty((_NZ, 3, n))
         r = 0
         for i in range(_NZ):  # row i of the upper triangle: w z_i z_j, j >= i, summed per texel
             m = _NZ - i
             np.multiply(wz[i], z[i:], out=buf[:m])
-            packed[r:r + m, :, t0:t1] = np.add.reduceat(buf[:m], seg, axis=2)
+            packed[r:r + m, :, dest] = np.add.reduceat(buf[:m], seg, axis=2)
             r += m
 
     if threads > 1 and len(cuts) > 2:  # numpy releases the GIL in these passes

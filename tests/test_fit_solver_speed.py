@@ -3,12 +3,15 @@
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from facelight_addon import fit_solver as fs
 
 
-def _random_terms(rng, T=60, F=5):
+def _random_terms(rng, T=60, F=5, empty=False):
     counts = rng.integers(1, 6, T)
+    if empty:  # texels without observations, one of them last
+        counts[[3, 4, 20, T - 1]] = 0
     start = np.concatenate([[0], np.cumsum(counts)])
     O = int(start[-1])
     n_e = fs._unit(rng.standard_normal((T, 3)))
@@ -19,9 +22,10 @@ def _random_terms(rng, T=60, F=5):
                            w=rng.uniform(0.0, 2.0, (O, F)).astype(np.float32), n_e=n_e, t1=t1, t2=t2)
 
 
-def test_moments_match_direct_sum():
+@pytest.mark.parametrize("empty", [False, True])
+def test_moments_match_direct_sum(empty):
     rng = np.random.default_rng(1)
-    tm = _random_terms(rng)
+    tm = _random_terms(rng, empty=empty)
     T = len(tm.n_e)
     ref = np.zeros((T, 3, 7, 7))
     for o in range(tm.n_obs):
