@@ -162,26 +162,46 @@ class FresnelGrid:
         self._t_nodes = np.ascontiguousarray(self.t.transpose(0, 2, 1), dtype=np.float32)
         self._g_nodes = np.ascontiguousarray(self.g.transpose(0, 2, 1), dtype=np.float32)
 
-    def _interp(self, table, positions):
-        """Trilinear interpolation of `table` (Q, K) (lattice nodes x values) at positions (n, 3)."""
+    def _weights(self, positions, views=None):
+        """The trilinear weights at positions (n, 3) as a sparse (n, Q) float32 matrix, 8 lattice
+        corners per row; with `views` (n,) int, (n, V Q): row i on view views[i]'s nodes."""
+        from scipy import sparse
+
         n1 = self.cells + 1
         x = (np.asarray(positions, dtype=np.float64) - self.lo) / (self.hi - self.lo) * self.cells
         x = np.clip(x, 0.0, self.cells - 1e-9)
         i = np.floor(x).astype(np.int64)
         f = (x - i).astype(np.float32)
-        out = np.zeros((len(x), table.shape[1]), np.float32)
+        g = 1 - f
+        w = np.empty((len(x), 8), np.float32)
+        q = np.empty((len(x), 8), np.int64)
+        base = 0 if views is None else np.asarray(views, dtype=np.int64) * n1 ** 3
+        k = 0
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                         * (f[:, 2] if dz else 1 - f[:, 2]))
-                    q = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz)
-                    out += w[:, None] * table[q]  # row gathers of the node-major table
-        return out
+                    w[:, k] = (f[:, 0] if dx else g[:, 0]) * (f[:, 1] if dy else g[:, 1]) * (f[:, 2] if dz else g[:, 2])
+                    q[:, k] = ((i[:, 0] + dx) * n1 + (i[:, 1] + dy)) * n1 + (i[:, 2] + dz) + base
+                    k += 1
+        Q = n1 ** 3 * (1 if views is None else len(self.c_view))
+        return sparse.csr_matrix((w.ravel(), q.ravel(), np.arange(0, 8 * len(x) + 1, 8)), shape=(len(x), Q))
+
+    def _interp(self, table, positions, weights=None):
+        """Trilinear interpolation of `table` (Q, K) (lattice nodes x values) at positions (n, 3)
+        (or with `weights` from `_weights`): one sparse x dense product."""
+        W = self._weights(positions) if weights is None else weights
+        return np.asarray(W @ table, dtype=np.float32)
 
     def lookup(self, view: int, positions):
         """(t (n, G), g (n, J) per light, or (n, G) per group) at positions (n, 3) for one view."""
-        return self._interp(self._t_nodes[view], positions), self._interp(self._g_nodes[view], positions)
+        W = self._weights(positions)
+        return self._interp(self._t_nodes[view], None, W), self._interp(self._g_nodes[view], None, W)
+
+    def lookup_obs(self, views, positions):
+        """`lookup` for observations on their own views: views (n,) int, positions (n, 3)."""
+        W = self._weights(positions, views)
+        return (self._interp(self._t_nodes.reshape(-1, self._t_nodes.shape[2]), None, W),
+                self._interp(self._g_nodes.reshape(-1, self._g_nodes.shape[2]), None, W))
 
 
 @dataclass
@@ -230,6 +250,40 @@ class Terms:
         return int(sum(a.nbytes for a in arrays if a is not None))
 
 
+def _incident_scalar(lights, P):
+    """((lx, ly, lz) each (t, J) float64, e (t, J) float64) at points P (t, 3): the unit directions
+    to the lights and their irradiance at normal incidence over the light's colour (the scalar of
+    E_j = e_j colour_j); for point lights rf.PointLights.incident's formula without its (t, J, 3)
+    colour product."""
+    if not isinstance(lights, rf.PointLights):
+        l, E = lights.incident(P)
+        col = _light_colours_of(lights)
+        l = np.asarray(l)
+        return ([np.ascontiguousarray(l[..., k], dtype=np.float64) for k in range(3)],
+                np.asarray(E).sum(axis=-1) / np.maximum(col.sum(axis=1), 1e-300)[None, :])
+    pos = np.asarray(lights.position, dtype=np.float64)
+    l = [pos[None, :, k] - P[:, k, None] for k in range(3)]
+    r2 = l[0] * l[0]
+    r2 += l[1] * l[1]
+    r2 += l[2] * l[2]
+    np.maximum(r2, rf._TINY, out=r2)
+    inv = np.sqrt(r2)
+    np.reciprocal(inv, out=inv)
+    for c in l:
+        c *= inv
+    fall = np.reciprocal(r2, out=r2)
+    if lights.normal is not None:
+        nrm = np.asarray(lights.normal, dtype=np.float64)
+        c = np.multiply(l[0], -nrm[None, :, 0], out=inv)
+        for k in (1, 2):
+            c -= l[k] * nrm[None, :, k]
+        np.maximum(c, 0.0, out=c)
+        fall *= c
+    inten = np.asarray(lights.intensity, dtype=np.float64).reshape(-1, 3)
+    fall *= inten.sum(axis=1) / np.maximum(inten.sum(axis=1), 1e-300)  # 1 (0 for a dark light)
+    return l, fall
+
+
 def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
                 fresnel: FresnelGrid, shadow=None, *, chunk_pairs: int = 1 << 21, cancel=None) -> Terms:
     """Terms for observations (obs_texel, obs_view) (sorted by texel) of texels at `positions`
@@ -245,54 +299,66 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     if O and np.any(np.diff(obs_texel) < 0):
         raise FaceLightError("build_terms: observations must be sorted by texel")
     col = _light_colours(lightset)
-    light_l = np.zeros((T, J, 3), np.float32)
-    light_e = np.zeros((T, J), np.float32)
-    lit_pairs = 0
-    step = max(1, chunk_pairs // max(J, 1))
-    for s in range(0, T, step):
-        sl = slice(s, s + step)
-        l, E = lightset.lights.incident(P[sl])
-        l = np.array(l)
-        # E_j = e_j colour_j: the irradiance is the light's colour times a scalar
-        e = np.asarray(E).sum(axis=-1) / np.maximum(col.sum(axis=1), 1e-300)[None, :]
-        if shadow is not None:
-            e = e * shadow[:, sl].T
-        lit = np.einsum("ojk,ok->oj", l, N0[sl]) > 0
-        e = np.where(lit, e, 0.0)
-        lit_pairs += int(np.count_nonzero(e > 0))
-        light_l[sl], light_e[sl] = l, e
-    t_light = time.perf_counter() - t0
-    # per texel and light group: A = sum_j E_j l_j^T (view-independent)
     grp = lightset.group
     gstarts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
     if len(gstarts) != len(np.unique(grp)):
         raise FaceLightError("build_terms: the lights of a group must be contiguous")
-    gmember = lightset.member[:, gstarts].astype(np.float64)  # (F, G)
-    A = np.zeros((T, len(gstarts), 3, 3), np.float32)
+    n_g = len(gstarts)
+    gends = np.r_[gstarts[1:], J]
+    # per group g: A[t, c * 3 + k, g] = sum over the group's lights of colour_c e l_k, one
+    # (t, 3 n) x (3 n, 9) product of the group's (e l) columns (view-independent)
     col32 = col.astype(np.float32)
+    Kg = []
+    for a, b in zip(gstarts, gends):
+        k = np.zeros((b - a, 3, 3, 3), np.float32)  # (light, k, c, k')
+        for kk in range(3):
+            k[:, kk, :, kk] = col32[a:b]
+        Kg.append(k.reshape(3 * (b - a), 9))
+    light_l = np.zeros((T, J, 3), np.float32)
+    light_e = np.zeros((T, J), np.float32)
+    A = np.zeros((T, 9, n_g), np.float32)
+    lit_pairs = 0
+    step = max(1, min(chunk_pairs, 1 << 15) // max(J, 1))  # cache-sized chunks
+    for s in range(0, T, step):
+        sl = slice(s, s + step)
+        l, e = _incident_scalar(lightset.lights, P[sl])
+        if shadow is not None:
+            e *= shadow[:, sl].T
+        cos = l[0] * N0[sl, 0, None]
+        cos += l[1] * N0[sl, 1, None]
+        cos += l[2] * N0[sl, 2, None]
+        e *= cos > 0
+        lit_pairs += int(np.count_nonzero(e > 0))
+        for k in range(3):
+            light_l[sl, :, k] = l[k]
+        light_e[sl] = e
+    t_light = time.perf_counter() - t0
+    step = max(1, min(chunk_pairs, 1 << 18) // max(J, 1))
     for s in range(0, T, step):
         sl = slice(s, s + step)
         El = light_e[sl][..., None] * light_l[sl]  # (t, J, 3) float32
-        for c in range(3):  # A[:, g, c] = sum over the group's lights of colour_c e l
-            A[sl, :, c] = np.add.reduceat(El * col32[None, :, c, None], gstarts, axis=1)
-    A = A.reshape(T, len(gstarts), 9)
+        for g, (a, b) in enumerate(zip(gstarts, gends)):
+            A[sl, :, g] = El[:, a:b].reshape(len(El), -1) @ Kg[g]
+    gmember_t = lightset.member[:, gstarts].T.astype(np.float32)  # (G, F)
     M = np.zeros((O, F, 3, 3), np.float32)
-    G = fresnel.t.shape[1]
     spec_gain = np.zeros((O, fresnel.g.shape[1]), np.float32)
     to_view = np.zeros((O, 3))
-    ostep = max(1, chunk_pairs // max(G * 9, 1))
-    for v in np.unique(obs_view):
-        sel_v = np.flatnonzero(obs_view == v)
-        for s in range(0, len(sel_v), ostep):
-            if cancel is not None:
-                cancel()
-            oi = sel_v[s:s + ostep]
-            ti = obs_texel[oi]
-            to_view[oi] = _unit(views[int(v)].center[None, :] - P[ti])
-            t_g, g_g = fresnel.lookup(int(v), P[ti])
-            spec_gain[oi] = g_g
-            Y = (t_g * (fresnel.c_view[int(v)] * _INV_PI))[..., None] * A[ti]  # (o, G, 9)
-            M[oi] = np.matmul(gmember, Y).reshape(len(oi), F, 3, 3)
+    centers = np.array([vw.center for vw in views], dtype=np.float64).reshape(-1, 3)
+    scale = (fresnel.c_view * _INV_PI).astype(np.float32)
+    ostep = max(1, min(chunk_pairs, 1 << 18) // max(n_g * 9, 1))  # cache-sized chunks
+    for s in range(0, O, ostep):
+        if cancel is not None:
+            cancel()
+        oi = slice(s, s + ostep)
+        ti, vi = obs_texel[oi], obs_view[oi]
+        to_view[oi] = _unit(centers[vi] - P[ti])
+        t_g, spec_gain[oi] = fresnel.lookup_obs(vi, P[ti])
+        t_g *= scale[vi][:, None]
+        Y = A[ti]  # (o, 9, G)
+        Y *= t_g[:, None, :]
+        # into frames (the sum of each frame's groups): one (o 9, G) x (G, F) product
+        Mo = (Y.reshape(-1, n_g) @ gmember_t).reshape(len(ti), 9, F)
+        M[oi] = Mo.transpose(0, 2, 1).reshape(len(ti), F, 3, 3)
     stats = {"pairs": O * J, "texel_light_pairs": T * J, "lit_pairs": lit_pairs,
              "seconds_lights": t_light, "seconds_diffuse": time.perf_counter() - t0 - t_light}
     tstart = np.searchsorted(obs_texel, np.arange(T + 1))
@@ -302,7 +368,10 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
 
 def _light_colours(lightset: LightSet) -> np.ndarray:
     """(J, 3) each light's colour: its intensity (points) or irradiance (directions), float64."""
-    lights = lightset.lights
+    return _light_colours_of(lightset.lights)
+
+
+def _light_colours_of(lights) -> np.ndarray:
     col = lights.intensity if hasattr(lights, "intensity") else lights.irradiance
     return np.asarray(col, dtype=np.float64).reshape(-1, 3)
 
@@ -314,55 +383,68 @@ def _lobe_parts(lobe):
     return [(1.0, lobe)]
 
 
-def _specular_chunk(lobe_parts, c, obs_c, v_c):
-    """Value and derivatives along t1, t2 (each (o, J), float32) of every light's specular at the
-    chunk's observations, before the light's irradiance and Fresnel gain: P(h.n, l.n, v.n) of the
-    module docstring. `c`: per-texel-and-light arrays of the chunk's observations (o, J): ci, lt1,
-    lt2 and per lobe (li, 1 + dli); `obs_c` (o, 1) arrays: co, vt1, vt2 and per lobe (lo, 1 + dlo);
-    `v_c` (o, 1) x 3: the view direction."""
-    lx, ly, lz = c["lx"], c["ly"], c["lz"]
-    vx, vy, vz = v_c
-    ih = lx * vx
-    ih += ly * vy
-    ih += lz * vz
-    ih *= np.float32(2.0)
-    ih += np.float32(2.0)
-    np.maximum(ih, np.float32(1e-12), out=ih)
+def _specular_chunk(lobe_parts, c, obs_c, W, X, scaled=False):
+    """Every light's specular at the chunk's observations times its weight W (o, J) (irradiance x
+    Fresnel gain; `scaled`: W already has the single lobe's factor weight / 4), float32, into X
+    (4, o, J): the value W P(h.n, l.n, v.n) of the module docstring,
+    and (l.t1) W Bi, (l.t2) W Bi, W Bo where its derivative along t_k is dP/dt_k = (l.t_k) Bi +
+    (v.t_k) Bo. `c`: (o, J) arrays ci, lt1, lt2 and per lobe (li, 1 + dli); `obs_c`: (o, 1) arrays
+    co, vt1, vt2 and per lobe (lo, 1 + dlo). Unlit pairs (ci = 0, W = 0) give 0."""
+    f32 = np.float32
+    ci, lt1, lt2 = c["ci"], c["lt1"], c["lt2"]
+    co, vt1, vt2 = obs_c["co"], obs_c["vt1"], obs_c["vt2"]
+    # l.v from l's components in the orthonormal frame (n, t1, t2): exact where l.n = ci (lit)
+    ih = ci * co
+    tmp = lt1 * vt1
+    ih += tmp
+    np.multiply(lt2, vt2, out=tmp)
+    ih += tmp
+    ih *= f32(2.0)
+    ih += f32(2.0)
+    np.maximum(ih, f32(1e-12), out=ih)
     np.sqrt(ih, out=ih)
     np.reciprocal(ih, out=ih)  # 1 / |l + v|
-    ci, co = c["ci"], obs_c["co"]
-    ch = (ci + co) * ih
-    ht1 = (c["lt1"] + obs_c["vt1"]) * ih
-    ht2 = (c["lt2"] + obs_c["vt2"]) * ih
-    P = dPh = dPi = dPo = None
+    ch = ci + co
+    ch *= ih  # h.n
+    Bi = None
     for k, (wgt, lb) in enumerate(lobe_parts):
         D, dD = lb.distribution(ch)
         li, dli1 = c[f"li{k}"], c[f"dli1{k}"]
         lo, dlo1 = obs_c[f"lo{k}"], obs_c[f"dlo1{k}"]
+        W4 = W if scaled else W * f32(0.25 * wgt)
         iQ = ci * (co + lo)
-        iQ += co * li
-        np.maximum(iQ, np.float32(1e-30), out=iQ)
+        np.multiply(li, co, out=tmp)
+        iQ += tmp
+        np.maximum(iQ, f32(1e-30), out=iQ)
         np.reciprocal(iQ, out=iQ)
-        Dw = (np.float32(0.25 * wgt) * D) * iQ  # D / (4 Q)
-        p = Dw * ci
-        ph = (np.float32(0.25 * wgt) * dD) * iQ
+        Dw = np.multiply(D, iQ, out=D)
+        Dw *= W4  # W D / (4 Q)
+        ph = np.multiply(dD, iQ, out=dD)
         ph *= ci
-        pi_ = Dw - p * (co * dli1 + lo) * iQ
-        po = -p * (ci * dlo1 + li) * iQ
-        if P is None:
-            P, dPh, dPi, dPo = p, ph, pi_, po
+        ph *= W4  # W dP/d(h.n)
+        p = np.multiply(Dw, ci, out=X[0] if k == 0 else W4)  # W P
+        np.multiply(dli1, co, out=tmp)
+        tmp += lo
+        tmp *= p
+        tmp *= iQ
+        pi_ = np.subtract(Dw, tmp, out=Dw)  # W dP/d(l.n)
+        npo = np.multiply(ci, dlo1, out=tmp)
+        npo += li
+        npo *= p
+        npo *= iQ  # -W dP/d(v.n)
+        # d(h.n)/dt_k = (l.t_k + v.t_k) / |l + v|: A = dP/d(h.n) / |l + v| joins both
+        A = np.multiply(ph, ih, out=ph)
+        pi_ += A
+        if k == 0:
+            np.subtract(A, npo, out=X[3])
+            Bi = pi_
         else:
-            P += p
-            dPh += ph
-            dPi += pi_
-            dPo += po
-    d1 = dPi * c["lt1"]
-    d1 += dPh * ht1
-    d1 += dPo * obs_c["vt1"]
-    d2 = dPi * c["lt2"]
-    d2 += dPh * ht2
-    d2 += dPo * obs_c["vt2"]
-    return P, d1, d2
+            X[0] += p
+            X[3] += A
+            X[3] -= npo
+            Bi += pi_
+    np.multiply(lt1, Bi, out=X[1])
+    np.multiply(lt2, Bi, out=X[2])
 
 
 def _membership_blocks(member):
@@ -380,18 +462,43 @@ def _membership_blocks(member):
     return starts
 
 
-def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 17,
+def _gemm(a, b, max_mnk: int = 1 << 17):
+    """a @ b (float32) in row pieces of at most ~`max_mnk` multiply-adds each: small enough that
+    OpenBLAS keeps each on the calling thread (its own threads would contend with the callers'
+    thread pool and, on a loaded machine, wait for busy cores)."""
+    m, k = a.shape
+    rows = max(1, max_mnk // max(k * b.shape[1], 1))
+    if m <= rows:
+        return a @ b
+    out = np.empty((m, b.shape[1]), np.result_type(a, b))
+    for s in range(0, m, rows):
+        np.matmul(a[s:s + rows], b, out=out[s:s + rows])
+    return out
+
+
+def _smith_lambda_f32(lb, c):
+    """(lambda~, 1 + its derivative) of lobe `lb` at c (float32), float32; GGX in float32, other
+    lobes in float64."""
+    x = c if isinstance(lb, rf.GGX) else c.astype(np.float64)
+    li, dli = lb.smith_lambda(x)
+    dli = dli + 1.0
+    return li.astype(np.float32, copy=False), dli.astype(np.float32, copy=False)
+
+
+def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 16,
                     cancel=None, threads: int | None = None) -> None:
     """(Re)compute the specular terms about `normal` (T, 3): S0 and its derivatives SG along the
     frame (t1, t2) built from `tangent_hint`. The specular is exact at the expansion normal and
     linear about it; the fit re-expands at each level (and between outer iterations).
 
-    Dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs, on `threads`
-    threads (numpy releases the GIL; default: the CPU count, at most 4): the view-independent
-    parts (l.n, l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once per texel, the
-    per-observation part is a few dozen array passes, and the sums over lights into frames and
-    colours are one small product per block of lights with the same frame membership (one
-    J x 3F product when the lights do not form such blocks). Unlit pairs carry zero irradiance."""
+    Dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs (contiguous
+    observations, so a contiguous range of texels), on `threads` threads (numpy releases the GIL;
+    default: the CPU count, at most 4). Per chunk, the view-independent parts of its texels (l.n,
+    l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once, the per-observation part is
+    a few dozen array passes, and the sums over lights into frames and colours are, for the four
+    sums (value, the two l.t_k terms and the v.t_k term of the derivatives), one small product per
+    block of lights with the same frame membership then one (F, C) product (one J x 3F product
+    when the lights do not form such blocks). Unlit pairs carry zero irradiance."""
     from concurrent.futures import ThreadPoolExecutor
     import os
 
@@ -404,32 +511,18 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     T, J = terms.light_e.shape
     parts = _lobe_parts(lobe)
     f32 = np.float32
-    # per texel and light (view-independent), float32 (T, J) each
     L = terms.light_l
-    per_t = {"lx": np.ascontiguousarray(L[..., 0]), "ly": np.ascontiguousarray(L[..., 1]),
-             "lz": np.ascontiguousarray(L[..., 2])}
-    dot = lambda a: (per_t["lx"] * a[:, None, 0].astype(f32) + per_t["ly"] * a[:, None, 1].astype(f32)
-                     + per_t["lz"] * a[:, None, 2].astype(f32))
-    ci = dot(n)
-    lit = ci > 0
-    per_t["ci"] = np.maximum(ci, f32(0.0))
-    per_t["lt1"], per_t["lt2"] = dot(t1), dot(t2)
-    for k, (_, lb) in enumerate(parts):
-        li, dli = lb.smith_lambda(per_t["ci"].astype(np.float64))
-        per_t[f"li{k}"], per_t[f"dli1{k}"] = li.astype(f32), (1.0 + dli).astype(f32)
-    # irradiance x (light above the current horizon): every lit light of the start normal's set
-    e_eff = np.where(lit, terms.light_e, f32(0.0))
     per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
     grp = lightset.group
     # lights in contiguous, equal blocks of identical frame membership (each pair's bars): the sum
-    # into frames is a (n x 3) product per block, not a (J x 3F) one (94 % of K is zero)
+    # into frames is a (n x 3) product per block, then (F x C), not a (J x 3F) one (94 % of K is 0)
     blocks = _membership_blocks(lightset.member)
     if blocks is None:  # frames x colours of each light: K[j, f * 3 + c] = member[f, j] colour[j, c]
         K = (lightset.member.T[:, :, None] * terms.light_col[:, None, :]).reshape(J, F * 3).astype(f32)
     else:
         n_cls = len(blocks)
         col_blocks = terms.light_col.astype(f32).reshape(n_cls, -1, 3)
-        cls_member = lightset.member[:, blocks].astype(f32)  # (F, C): frame f has class k on
+        cls_member_t = lightset.member[:, blocks].T.astype(f32)  # (C, F): frame f has class k on
     v_all = terms.to_view
     S0 = np.zeros((O, F, 3), f32)
     SG = np.zeros((O, F, 3, 2), f32)
@@ -440,8 +533,29 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         if cancel is not None:
             cancel()
         ti = terms.obs_texel[oi]
+        o = len(ti)
+        # per texel (view-independent) over the chunk's texel range: (t, J) float32 each
+        ta, tb = int(ti[0]), int(ti[-1]) + 1
+        Lc = [L[ta:tb, :, k] for k in range(3)]
+
+        def dot(a):  # l.a, float32 (t, J)
+            a = a[ta:tb].astype(f32)
+            out = Lc[0] * a[:, None, 0]
+            out += Lc[1] * a[:, None, 1]
+            out += Lc[2] * a[:, None, 2]
+            return out
+
+        ci_raw = dot(n)
+        lit = ci_raw > 0
+        per_t = {"ci": np.maximum(ci_raw, f32(0.0)), "lt1": dot(t1), "lt2": dot(t2)}
+        for k, (_, lb) in enumerate(parts):
+            per_t[f"li{k}"], per_t[f"dli1{k}"] = _smith_lambda_f32(lb, per_t["ci"])
+        # irradiance x (light above the current horizon): every lit light of the start normal's set
+        e_eff = np.where(lit, terms.light_e[ta:tb], f32(0.0))
+        if len(parts) == 1:
+            e_eff *= f32(0.25 * parts[0][0])
+        tr = ti - ta
         v = v_all[oi]
-        vcols = [v[:, k:k + 1].astype(f32) for k in range(3)]
         co = np.einsum("ok,ok->o", v, n[ti])
         front = co > 1e-6
         obs_c = {"co": np.maximum(co, 1e-6)[:, None].astype(f32),
@@ -450,23 +564,21 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         for k, (_, lb) in enumerate(parts):
             lo, dlo = lb.smith_lambda(obs_c["co"].astype(np.float64))
             obs_c[f"lo{k}"], obs_c[f"dlo1{k}"] = lo.astype(f32), (1.0 + dlo).astype(f32)
-        o = len(ti)
-        c = {key: a[ti] for key, a in per_t.items()}  # row gathers (a 2D fancy index costs 25x more)
-        P, d1, d2 = _specular_chunk(parts, c, obs_c, vcols)
-        W = e_eff[ti] * (terms.spec_gain[oi] if per_light else terms.spec_gain[oi][:, grp])
-        W *= front[:, None]
-        for q, X in enumerate((P, d1, d2)):
-            X *= W
-            out = S0[oi] if q == 0 else SG[oi, :, :, q - 1]
-            if blocks is not None:  # per frame class: (o, C, n) x (C, n, 3), then classes into frames
-                Xc = np.matmul(X.reshape(o, n_cls, -1).transpose(1, 0, 2), col_blocks)  # (C, o, 3)
-                out = np.matmul(cls_member, Xc.transpose(1, 0, 2))  # (o, F, 3)
-            else:
-                out = (X @ K).reshape(o, F, 3)
-            if q == 0:
-                S0[oi] = out
-            else:
-                SG[oi, :, :, q - 1] = out
+        c = {key: a[tr] for key, a in per_t.items()}  # row gathers
+        W = e_eff[tr]
+        W *= terms.spec_gain[oi] if per_light else terms.spec_gain[oi][:, grp]
+        X = np.empty((4, o, J), f32)  # value, l.t1 and l.t2 parts, v.t_k part
+        _specular_chunk(parts, c, obs_c, W, X, scaled=len(parts) == 1)
+        if blocks is not None:  # per frame class: (4o, n) x (n, 3) per class, then classes into frames
+            Xc = np.matmul(X.reshape(4 * o, n_cls, -1).transpose(1, 0, 2), col_blocks)  # (C, 4o, 3)
+            R = _gemm(Xc.reshape(n_cls, -1).T, cls_member_t).reshape(4, o, 3, F)
+        else:
+            R = _gemm(X.reshape(4 * o, J), K).reshape(4, o, F, 3).transpose(0, 1, 3, 2)
+        R *= front.astype(f32)[None, :, None, None]
+        R[1] += obs_c["vt1"][:, :, None] * R[3]
+        R[2] += obs_c["vt2"][:, :, None] * R[3]
+        S0[oi] = R[0].transpose(0, 2, 1)
+        SG[oi] = R[1:3].transpose(1, 3, 2, 0)
 
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
     if n_threads > 1 and len(chunks) > 1:
