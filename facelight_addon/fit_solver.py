@@ -429,9 +429,10 @@ def _inv_spd(B):
 
 
 def _coarse(K, neighbours, size: int = 16):
-    """The coarse space of the albedo system's preconditioner: (R, factor of R K R^T) with R
-    summing each variable over runs of up to `size` consecutive texels that are neighbours (the
-    texels come in raster order: runs are row segments); None when the runs are too short to pay."""
+    """The coarse space of the albedo system's preconditioner: (R, factor of R K R^T without its
+    couplings between variables) with R summing each variable over runs of up to `size`
+    consecutive texels that are neighbours (the texels come in raster order: runs are row
+    segments); None when the runs are too short to pay."""
     from scipy import sparse
     from scipy.sparse.linalg import splu
 
@@ -444,8 +445,10 @@ def _coarse(K, neighbours, size: int = 16):
         return None
     R = sparse.csr_matrix((np.ones(4 * T), (4 * np.repeat(agg, 4) + np.tile(np.arange(4), T), np.arange(4 * T))),
                           shape=(4 * na, 4 * T))
+    Kc = (R @ K @ R.T).tocoo()
+    same = Kc.row % 4 == Kc.col % 4  # each variable on its own (a quarter of the fill, as few iterations)
     try:
-        lu = splu((R @ K @ R.T).tocsc())
+        lu = splu(sparse.csc_matrix((Kc.data[same], (Kc.row[same], Kc.col[same])), shape=Kc.shape))
     except RuntimeError:  # singular: no coarse correction
         return None
     return R, lu
