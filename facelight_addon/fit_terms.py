@@ -285,11 +285,16 @@ def _incident_scalar(lights, P):
 
 
 def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
-                fresnel: FresnelGrid, shadow=None, *, chunk_pairs: int = 1 << 21, cancel=None) -> Terms:
+                fresnel: FresnelGrid, shadow=None, *, chunk_pairs: int = 1 << 21, cancel=None,
+                threads: int | None = None) -> Terms:
     """Terms for observations (obs_texel, obs_view) (sorted by texel) of texels at `positions`
     (T, 3) with starting normals `normals0` (T, 3); `views`: rf.View per view index; `shadow`:
     (J, T) fraction of each light reaching each texel (None: unoccluded). y and w are left zero
-    (fit.py fills them from the photos); the specular expansion is made by `expand_specular`."""
+    (fit.py fills them from the photos); the specular expansion is made by `expand_specular`.
+    Chunks of at most `chunk_pairs` pairs on `threads` threads (default: the CPU count, at most 4)."""
+    from concurrent.futures import ThreadPoolExecutor
+    import os
+
     t0 = time.perf_counter()
     P = np.asarray(positions, dtype=np.float64)
     N0 = _unit(np.asarray(normals0, dtype=np.float64))
@@ -317,10 +322,8 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     light_l = np.zeros((T, J, 3), np.float32)
     light_e = np.zeros((T, J), np.float32)
     A = np.zeros((T, 9, n_g), np.float32)
-    lit_pairs = 0
-    step = max(1, min(chunk_pairs, 1 << 15) // max(J, 1))  # cache-sized chunks
-    for s in range(0, T, step):
-        sl = slice(s, s + step)
+
+    def lights_work(sl):
         l, e = _incident_scalar(lightset.lights, P[sl])
         if shadow is not None:
             e *= shadow[:, sl].T
@@ -328,28 +331,26 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
         cos += l[1] * N0[sl, 1, None]
         cos += l[2] * N0[sl, 2, None]
         e *= cos > 0
-        lit_pairs += int(np.count_nonzero(e > 0))
         for k in range(3):
             light_l[sl, :, k] = l[k]
         light_e[sl] = e
-    t_light = time.perf_counter() - t0
-    step = max(1, min(chunk_pairs, 1 << 18) // max(J, 1))
-    for s in range(0, T, step):
-        sl = slice(s, s + step)
+        return int(np.count_nonzero(e > 0))
+
+    def groups_work(sl):
         El = light_e[sl][..., None] * light_l[sl]  # (t, J, 3) float32
         for g, (a, b) in enumerate(zip(gstarts, gends)):
-            A[sl, :, g] = El[:, a:b].reshape(len(El), -1) @ Kg[g]
+            A[sl, :, g] = _gemm(El[:, a:b].reshape(len(El), -1), Kg[g])
+
     gmember_t = lightset.member[:, gstarts].T.astype(np.float32)  # (G, F)
     M = np.zeros((O, F, 3, 3), np.float32)
     spec_gain = np.zeros((O, fresnel.g.shape[1]), np.float32)
     to_view = np.zeros((O, 3))
     centers = np.array([vw.center for vw in views], dtype=np.float64).reshape(-1, 3)
     scale = (fresnel.c_view * _INV_PI).astype(np.float32)
-    ostep = max(1, min(chunk_pairs, 1 << 18) // max(n_g * 9, 1))  # cache-sized chunks
-    for s in range(0, O, ostep):
+
+    def obs_work(oi):
         if cancel is not None:
             cancel()
-        oi = slice(s, s + ostep)
         ti, vi = obs_texel[oi], obs_view[oi]
         to_view[oi] = _unit(centers[vi] - P[ti])
         t_g, spec_gain[oi] = fresnel.lookup_obs(vi, P[ti])
@@ -357,8 +358,19 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
         Y = A[ti]  # (o, 9, G)
         Y *= t_g[:, None, :]
         # into frames (the sum of each frame's groups): one (o 9, G) x (G, F) product
-        Mo = (Y.reshape(-1, n_g) @ gmember_t).reshape(len(ti), 9, F)
+        Mo = _gemm(Y.reshape(-1, n_g), gmember_t).reshape(len(ti), 9, F)
         M[oi] = Mo.transpose(0, 2, 1).reshape(len(ti), F, 3, 3)
+
+    def slices(n, step):
+        return [slice(s, min(s + step, n)) for s in range(0, n, step)]
+
+    # cache-sized chunks, on `threads` threads (numpy releases the GIL)
+    n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
+    with ThreadPoolExecutor(max(1, n_threads)) as pool:
+        lit_pairs = sum(pool.map(lights_work, slices(T, max(1, min(chunk_pairs, 1 << 15) // max(J, 1)))))
+        t_light = time.perf_counter() - t0
+        list(pool.map(groups_work, slices(T, max(1, min(chunk_pairs, 1 << 18) // max(J, 1)))))
+        list(pool.map(obs_work, slices(O, max(1, min(chunk_pairs, 1 << 18) // max(n_g * 9, 1)))))
     stats = {"pairs": O * J, "texel_light_pairs": T * J, "lit_pairs": lit_pairs,
              "seconds_lights": t_light, "seconds_diffuse": time.perf_counter() - t0 - t_light}
     tstart = np.searchsorted(obs_texel, np.arange(T + 1))
