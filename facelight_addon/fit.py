@@ -301,12 +301,22 @@ def photo_noise(img, band: int = 16) -> float:
     return float(max(1.4826 * np.median(np.abs(rel)), 1e-4))
 
 
+def _rerender(terms, state):
+    """(O, F, 3) float32: the model's value of every observation and frame at the state."""
+    D, S = fs.evaluate(terms, state.ab)
+    ti = terms.obs_texel
+    D *= state.albedo[ti].astype(np.float32)[:, None, :]
+    S *= state.rho_s[ti].astype(np.float32)[:, None, None]
+    D += S
+    return D
+
+
 def _robust_weights(terms, state, base_w, noise_abs, c):
     """Cauchy IRLS weights: base_w / (1 + (r / (c sigma))^2) per observation and frame, sigma the
     expected noise of the observation (relative photo noise x frame scale)."""
-    D, S, _, _ = fs.evaluate(terms, state.ab, derivatives=False)
-    m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
-    r = np.abs(terms.y - m).mean(axis=2)
+    m = _rerender(terms, state)
+    m -= terms.y
+    r = np.abs(m, out=m).mean(axis=2)
     return base_w / (1.0 + (r / (c * noise_abs)) ** 2)
 
 
@@ -743,10 +753,10 @@ def _accumulate_errors(terms, state, valid, sums, cell):
     per UV cell the summed residuals and values (`cell`: the tile texels' cells). The cell sums
     give the lighting-scale error: photo noise, independent per pixel, averages out over the
     ~64 texels of a cell, a wrong light model's low-frequency shading error does not."""
-    D, S, _, _ = fs.evaluate(terms, state.ab, derivatives=False)
-    m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
-    res = (m - terms.y) * valid[..., None]  # (O, F, 3) float64
-    yv = terms.y.astype(np.float64) * valid[..., None]
+    res = _rerender(terms, state)
+    res -= terms.y
+    res *= valid[..., None]  # (O, F, 3) float32; the sums are float64
+    yv = terms.y * valid[..., None]
     V, F = sums["view_err"].shape
     nc = ERROR_CELLS ** 2
     # one bincount per quantity over (view, frame[, colour]) keys instead of one per frame and colour

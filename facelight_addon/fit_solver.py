@@ -93,25 +93,24 @@ def coordinates_of(terms: Terms, normal):
     return np.stack([np.einsum("ij,ij->i", normal, terms.t1) / c, np.einsum("ij,ij->i", normal, terms.t2) / c], 1)
 
 
-def evaluate(terms: Terms, ab, derivatives: bool = True):
-    """Diffuse shading D (O, F, 3), specular S (O, F, 3) at coordinates `ab` (T, 2); with
-    derivatives also dD, dS (O, F, 3, 2) along (a, b)."""
-    O, F = terms.n_obs, terms.n_frames
-    n, d1, d2 = normal_of(terms, ab)
+def evaluate(terms: Terms, ab):
+    """Diffuse shading D (O, F, 3) and specular S (O, F, 3) at coordinates `ab` (T, 2), float32
+    like the terms (the re-render errors and the robust weights; the solver itself works on the
+    moments): D = max(M n, 0), S = max(S0 + SG (a, b), 0), elementwise over the few columns."""
+    n = normal_of(terms, ab)[0]
     ti = terms.obs_texel
-    basis = np.stack([n[ti], d1[ti], d2[ti]], axis=2) if derivatives else n[ti][:, :, None]
-    Q = np.matmul(terms.M.reshape(O, F * 3, 3), basis)  # (O, F3, 1 or 3)
-    pos = Q[..., 0] > 0
-    D = np.where(pos, Q[..., 0], 0.0).reshape(O, F, 3)
-    SG = terms.SG.reshape(O, F * 3, 2)
-    Slin = terms.S0.reshape(O, F * 3) + np.matmul(SG, ab[ti][:, :, None])[..., 0]
-    spos = Slin > 0
-    S = np.where(spos, Slin, 0.0).reshape(O, F, 3)
-    if not derivatives:
-        return D, S, None, None
-    dD = np.where(pos[..., None], Q[..., 1:], 0.0).reshape(O, F, 3, 2)
-    dS = np.where(spos[..., None], SG, 0.0).reshape(O, F, 3, 2)
-    return D, S, dD, dS
+    nf = n[ti].astype(np.float32)
+    M = terms.M
+    D = M[..., 0] * nf[:, None, None, 0]
+    D += M[..., 1] * nf[:, None, None, 1]
+    D += M[..., 2] * nf[:, None, None, 2]
+    np.maximum(D, np.float32(0.0), out=D)
+    a = np.asarray(ab, np.float64)[ti].astype(np.float32)
+    S = terms.SG[..., 0] * a[:, None, None, 0]
+    S += terms.SG[..., 1] * a[:, None, None, 1]
+    S += terms.S0
+    np.maximum(S, np.float32(0.0), out=S)
+    return D, S
 
 
 _NZ = 7  # moment vector z = (p (3), q (3), y): see data_moments

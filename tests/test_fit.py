@@ -176,7 +176,7 @@ def _exact_terms(h, tex):
                            h["fresnel"], shadow)
     hint = geom.tangent[tex].astype(np.float64)
     ft.expand_specular(terms, h["ls"], gt["normal"][tex], hint, h["model"].lobe)
-    D, S, _, _ = fs.evaluate(terms, np.zeros((len(tex), 2)), derivatives=False)
+    D, S = fs.evaluate(terms, np.zeros((len(tex), 2)))
     terms.y[...] = gt["diffuse"][tex][ot][:, None, :] * D + gt["specular"][tex][ot][:, None, None] * S
     terms.w[...] = ow[:, None]
     return terms, shadow, hint
@@ -205,7 +205,7 @@ def _exact_cost(terms, ls, lobe, state, hint):
     saved = (terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG)
     ft.expand_specular(terms, ls, fs.normal_of(terms, state.ab)[0], hint, lobe)
     T = len(state.ab)
-    D, S, _, _ = fs.evaluate(terms, np.zeros((T, 2)), derivatives=False)
+    D, S = fs.evaluate(terms, np.zeros((T, 2)))
     m = state.albedo[terms.obs_texel][:, None, :] * D + state.rho_s[terms.obs_texel][:, None, None] * S
     per_obs = (terms.w[..., None] * (m - terms.y) ** 2).sum(axis=(1, 2))
     terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = saved
@@ -376,7 +376,7 @@ def exact_capture(tiny_master, tmp_path_factory):
           "normal": fs._unit(geom.from_image(read_exr(dst / "gt/normal.exr")).astype(np.float64))}
     terms = ft.build_terms(geom.position[obs], geom.normal[obs], ot, ov, views, ls, model, fresnel, shadow)
     ft.expand_specular(terms, ls, gt["normal"][obs], geom.tangent[obs].astype(np.float64), model.lobe)
-    D, S, _, _ = fs.evaluate(terms, np.zeros((obs.size, 2)), derivatives=False)
+    D, S = fs.evaluate(terms, np.zeros((obs.size, 2)))
     Y = gt["diffuse"][obs][ot][:, None, :] * D + gt["specular"][obs][ot][:, None, None] * S
     worst = 0.0
     for v, cam in enumerate(cams):
@@ -470,7 +470,7 @@ def _plane_problem(light_dirs, view_dirs, ior=1.4, axes=None, T=12, seed=0, dist
     terms = ft.build_terms(P, n0, ot, ov, views, ls, model, fresnel)
     hint = np.tile([1.0, 0.0, 0.0], (T, 1))
     ft.expand_specular(terms, ls, n_gt, hint, model.lobe)
-    D, S, _, _ = fs.evaluate(terms, np.zeros((T, 2)), derivatives=False)
+    D, S = fs.evaluate(terms, np.zeros((T, 2)))
     albedo = rng.uniform(0.2, 0.8, (T, 3))
     rho_s = rng.uniform(0.3, 1.5, T)
     terms.y[...] = albedo[ot][:, None, :] * D + rho_s[ot][:, None, None] * S
