@@ -311,6 +311,20 @@ def _rerender(terms, state):
     return D
 
 
+def _photo_noise(photos, cams, on: bool, check_cancel):
+    """(V, F) relative noise of each camera's photo of each frame (`photo_noise`; 1 when off or
+    missing)."""
+    noise = np.ones((len(cams), len(photos.frames)))
+    if on:
+        for vi, cam in enumerate(cams):
+            check_cancel()
+            stack, finite, have = photos.stack(cam)
+            for f in np.flatnonzero(have):
+                img = np.where(finite[:, f, None], stack[:, f], np.float32(np.nan))
+                noise[vi, f] = photo_noise(img.reshape(cam.height, cam.width, 3))
+    return noise
+
+
 def _robust_weights(terms, state, base_w, noise_abs, c):
     """Cauchy IRLS weights: base_w / (1 + (r / (c sigma))^2) per observation and frame, sigma the
     expected noise of the observation (relative photo noise x frame scale)."""
@@ -614,6 +628,10 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         pool = ThreadPoolExecutor(1) if opts.overlap_tiles and len(tiles) > 1 else None
         try:
             nxt = pool.submit(prepare, tiles[0]) if pool else None
+            if noise is None:  # while the first tile is prepared
+                t = time.perf_counter()
+                noise = _photo_noise(photos, cams, opts.noise_weights, check_cancel)
+                stats["seconds"]["photo_noise"] = time.perf_counter() - t
             for k, tex in enumerate(tiles):
                 check_cancel()
                 frac0 = (li + k / len(tiles)) / n_levels
@@ -637,14 +655,6 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                         vals = vals[vals > 0]
                         frame_scale[f] = float(np.median(vals)) if vals.size else 1.0
                 terms.y[...] = np.where(valid[..., None], y, 0.0)
-                if noise is None:
-                    noise = np.ones((len(cams), len(frames)))
-                    if opts.noise_weights:
-                        for vi, cam in enumerate(cams):
-                            stack, finite, have = photos.stack(cam)
-                            for f in np.flatnonzero(have):
-                                img = np.where(finite[:, f, None], stack[:, f], np.float32(np.nan))
-                                noise[vi, f] = photo_noise(img.reshape(cam.height, cam.width, 3))
                 noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
                 base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
                 terms.w[...] = base_w
