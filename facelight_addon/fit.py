@@ -318,10 +318,9 @@ def _photo_noise(photos, cams, on: bool, check_cancel):
     if on:
         for vi, cam in enumerate(cams):
             check_cancel()
-            stack, finite, have = photos.stack(cam)
-            for f in np.flatnonzero(have):
-                img = np.where(finite[:, f, None], stack[:, f], np.float32(np.nan))
-                noise[vi, f] = photo_noise(img.reshape(cam.height, cam.width, 3))
+            stack, _, have = photos.stack(cam)
+            for f in np.flatnonzero(have):  # the stack's non-finite pixels are 0, as photo_noise makes them
+                noise[vi, f] = photo_noise(stack[:, f].reshape(cam.height, cam.width, 3))
     return noise
 
 
@@ -763,22 +762,27 @@ def _accumulate_errors(terms, state, valid, sums, cell):
     per UV cell the summed residuals and values (`cell`: the tile texels' cells). The cell sums
     give the lighting-scale error: photo noise, independent per pixel, averages out over the
     ~64 texels of a cell, a wrong light model's low-frequency shading error does not."""
+    from scipy import sparse
+
     res = _rerender(terms, state)
     res -= terms.y
-    res *= valid[..., None]  # (O, F, 3) float32; the sums are float64
+    res *= valid[..., None]  # (O, F, 3) float32
     yv = terms.y * valid[..., None]
     V, F = sums["view_err"].shape
     nc = ERROR_CELLS ** 2
-    # one bincount per quantity over (view, frame[, colour]) keys instead of one per frame and colour
-    kv = (terms.obs_view[:, None] * F + np.arange(F)[None, :]).ravel()  # (O F,)
-    for name, x in (("view_err", (res ** 2).sum(axis=2)), ("view_ref", (yv ** 2).sum(axis=2)),
-                    ("view_n", valid.astype(np.float64))):
-        sums[name] += np.bincount(kv, weights=x.ravel(), minlength=V * F).reshape(V, F)
-    key = ((terms.obs_view * nc + cell[terms.obs_texel])[:, None, None] * (F * 3)
-           + (np.arange(F)[:, None] * 3 + np.arange(3)[None, :])[None]).ravel()  # (O F 3,)
+    O = terms.n_obs
+    # sums over observations as products with one-hot (observation -> view, view x cell) matrices
+    # (float64 accumulation)
+    ones = np.ones(O)
+    by_view = sparse.csr_matrix((ones, (terms.obs_view, np.arange(O))), shape=(V, O))
+    by_cell = sparse.csr_matrix((ones, (terms.obs_view * nc + cell[terms.obs_texel], np.arange(O))), shape=(V * nc, O))
+    sq = lambda a: np.einsum("ofc,ofc->of", a, a, dtype=np.float64)  # noqa: E731
+    sums["view_err"] += by_view @ sq(res)
+    sums["view_ref"] += by_view @ sq(yv)
+    sums["view_n"] += by_view @ valid.astype(np.float64)
     for name, x in (("cell_r", res), ("cell_y", yv)):
-        acc = np.bincount(key, weights=x.ravel(), minlength=V * nc * F * 3).reshape(V, nc, F, 3)
-        sums[name] += acc.transpose(0, 2, 3, 1)
+        acc = by_cell @ x.reshape(O, F * 3).astype(np.float64)  # (V nc, F 3)
+        sums[name] += acc.reshape(V, nc, F, 3).transpose(0, 2, 3, 1)
 
 
 def _merge_history(tile_histories):
