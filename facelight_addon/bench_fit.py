@@ -15,7 +15,8 @@ What runs (exactly; `plan` in the record says the same for a given run):
   reference model (polarized if run, else the first model): one extra fit per switchable work-saving decision (PLAN_CHECKS: shadow_samples 0
   instead of 1; fresnel_cells 10 instead of the default 5; the specular gain per bar centre
   instead of per point; and, at the smallest benchmarked resolution of two or more levels
-  (512), 4 specular re-expansions at the first level instead of 2; all but the first through
+  (512), 4 specular re-expansions at the first level instead of 2 and every shadow ray at the finer
+  levels instead of only near the coarser level's shadows; all but the first through
   `python -m facelight_addon.bench_fit fit-options`), reporting the time saved and how much the
   maps change.
 - Runs already finished in RUNS (same command line, fit sources, capture.json and lights.json,
@@ -66,17 +67,20 @@ PLAN_CHECKS = {
                      "specular gain per bar centre vs per light point"),
     "start_outer4": ("fewer specular re-expansions at the first level", {"start_outer_iterations": 4},
                      "4 specular re-expansions at the first level of a multi-level fit vs 2"),
+    "shadow_full": ("finer levels: shadow rays only near", {"shadow_reuse": False},
+                    "every shadow ray at the finer levels vs only near the coarser level's shadows"),
 }
 #: the fit.json stage each decision's own work is timed in
 PLAN_CHECK_STAGE = {"shadow0": "shadows", "fresnel10": "fresnel_grid", "gain_per_bar": "terms",
-                    "start_outer4": "level 256"}
+                    "start_outer4": "level 256", "shadow_full": "shadows"}
 #: checks that need a resolution of at least this (the smallest benchmarked one that is; none: skipped)
-PLAN_CHECK_MIN_RES = {"start_outer4": 512}
+PLAN_CHECK_MIN_RES = {"start_outer4": 512, "shadow_full": 512}
 #: checks whose switched run does less work than the reference (the reference is the costly side)
 CHEAPER_SWITCH = {"shadow0": "shadows", "gain_per_bar": "the specular gain per point"}
 #: what the saving of a check whose switched run does more work means
 COSTLIER_NOTE = {"fresnel10": "the saving is what the default lattice saves against the finer one",
-                 "start_outer4": "the saving is what the 2 re-expansions save against 4 at the first level"}
+                 "start_outer4": "the saving is what the 2 re-expansions save against 4 at the first level",
+                 "shadow_full": "the saving is what the coarser level's shadows save against casting every ray"}
 
 
 def check_resolution(key, resolutions):

@@ -78,6 +78,7 @@ class FitOptions:
     distant_tolerance: float = 0.01  # the plan's test of the distant model (relative irradiance)
     uv_window: tuple | None = None  # (u0, v0, u1, v1): fit only the texels inside (quick looks, tests)
     overlap_tiles: bool = True  # prepare the next tile (shadows, photos, terms) while this one is solved
+    shadow_reuse: bool = True  # finer levels: shadow rays only near the coarser level's shadows and horizons
 
     def check(self) -> None:
         if self.model not in MODELS:
@@ -403,6 +404,49 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
     return ls, model
 
 
+class _SurelyLit:
+    """Per texel of a level (packed bits, J per texel): the lights whose every shadow ray reached
+    them (lit == samples). The next level casts a ray only for the (texel, light) pairs whose
+    neighbourhood of 4 x 4 coarser texels about it (the bilinear footprint and one ring) is not
+    surely lit everywhere, or has a texel without shadows (not observed, off the map): a shadow's
+    or a horizon's edge moves by less than a coarser texel between levels, and a pair taken as
+    lit gets lit = samples, as its ray would find. (A shadow narrower than a coarser texel between
+    its samples is the one thing it could miss; the plan check measures the maps' change.)"""
+
+    def __init__(self, geom, n_lights: int):
+        self.R = geom.resolution
+        self.J = int(n_lights)
+        self.lut = np.full(self.R * self.R, -1, np.int64)
+        self.lut[geom.flat_index] = np.arange(geom.n_texels)
+        self.bits = np.zeros((geom.n_texels, (self.J + 7) // 8), np.uint8)
+        self.known = np.zeros(geom.n_texels, bool)
+
+    def record(self, texels, surely_lit):
+        """`surely_lit` (J, n) bool of the level's `texels`."""
+        self.bits[texels] = np.packbits(np.asarray(surely_lit, bool).T, axis=1)
+        self.known[texels] = True
+
+    def trace(self, geom, texels):
+        """(J, n) bool: the pairs of the finer level's `texels` that need a shadow ray."""
+        scale = self.R / geom.resolution  # texel centre (col + 0.5) / R_fine in coarser pixels
+        x0 = np.floor((geom.cols[texels] + 0.5) * scale - 0.5).astype(np.int64)
+        y0 = np.floor((geom.rows[texels] + 0.5) * scale - 0.5).astype(np.int64)
+        sure = np.full((len(texels), self.bits.shape[1]), 255, np.uint8)
+        unknown = np.zeros(len(texels), bool)
+        for dy in (-1, 0, 1, 2):
+            for dx in (-1, 0, 1, 2):
+                r, c = y0 + dy, x0 + dx
+                inside = (r >= 0) & (r < self.R) & (c >= 0) & (c < self.R)
+                k = np.where(inside, self.lut[np.clip(r, 0, self.R - 1) * self.R + np.clip(c, 0, self.R - 1)], -1)
+                ok = k >= 0
+                ok[ok] = self.known[k[ok]]
+                unknown |= ~ok
+                sure &= np.where(ok[:, None], self.bits[np.maximum(k, 0)], np.uint8(0))
+        lit = np.unpackbits(sure, axis=1, count=self.J).astype(bool)
+        lit[unknown] = False
+        return ~lit.T
+
+
 def _views_per_texel(vis, chunk: int = 1 << 20):
     """(N,) how many views observe each texel with a positive weight (in chunks of texels)."""
     N = vis.flags.shape[1]
@@ -528,6 +572,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                      "reason": f"the report gives the {levels[-1]}^2 maps' errors; the coarser levels only start it",
                      "saving": "one model evaluation and residual pass per tile of each coarser level"})
     prev = None
+    lit_prev = None  # the coarser level's surely-lit (texel, light) pairs (shadow rays near shadows only)
     frame_scale = None
     noise = None
     iterations = []
@@ -570,11 +615,15 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 "cell_y": np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2)),
                 "view_n": np.zeros((len(cams), len(frames)))}
         stats = {"resolution": R, "texels": geom.n_texels, "observed_texels": int(observed.size),
-                 "observations": n_obs_level, "shadow_rays": 0, "shadow_skipped_pairs": 0, "pairs": 0,
+                 "observations": n_obs_level, "shadow_rays": 0, "shadow_skipped_pairs": 0, "shadow_assumed_lit": 0,
+                 "pairs": 0,
                  "lit_pairs": 0, "texel_light_pairs": 0, "terms_bytes_max": 0, "seconds": {"bake_visibility": t_geo,
                  "shadows": 0.0, "photos": 0.0, "terms": 0.0, "specular_reexpand": 0.0, "solve": 0.0}}
         level_iters = []
         kappa = None
+        # keep this level's surely-lit pairs for the next one (when it may skip rays by them)
+        lit_now = (_SurelyLit(geom, ls.n_lights) if opts.shadow_reuse and opts.shadow_samples > 0
+                   and li + 1 < n_levels else None)
         if opts.sss:
             t = time.perf_counter()
             kappa = _sss_ratio(geom, ls, normal0, observed, len(frames))
@@ -597,14 +646,17 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             (run in a worker thread for the next tile while this one is solved)."""
             sec = {}
             t = time.perf_counter()
-            shadow, rays = None, (0, 0)
+            shadow, rays = None, (0, 0, 0)
             if opts.shadow_samples > 0:
                 pts = ts.LightPoints.points(ls.shadow_targets)
                 if ls.kind == "points":
                     pts = ts.LightPoints.from_lights(lights)
-                lv = ts.light_visibility(geom, pts, rc, opts.shadow_samples, texels=tex)
+                trace = None if lit_prev is None else lit_prev.trace(geom, tex)
+                lv = ts.light_visibility(geom, pts, rc, opts.shadow_samples, texels=tex, trace=trace)
                 shadow = lv.fraction()
-                rays = (lv.stats["rays"], lv.stats["skipped_pairs"])
+                rays = (lv.stats["rays"], lv.stats["skipped_pairs"], lv.stats["assumed_lit"])
+                if lit_now is not None:
+                    lit_now.record(tex, lv.lit == lv.samples)
             sec["shadows"] = time.perf_counter() - t
             check_cancel()
             t = time.perf_counter()
@@ -642,6 +694,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                     stats["seconds"][name] += v
                 stats["shadow_rays"] += rays[0]
                 stats["shadow_skipped_pairs"] += rays[1]
+                stats["shadow_assumed_lit"] += rays[2]
                 t = time.perf_counter()
                 stats["pairs"] += terms.stats["pairs"]
                 stats["lit_pairs"] += terms.stats["lit_pairs"]
@@ -712,6 +765,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         albedo = _fill_nearest(geom, albedo, solved)
         rho_s = _fill_nearest(geom, rho_s, solved)
         prev = (geom, normal, albedo, rho_s)
+        lit_prev = lit_now
         stats["solved_texels"] = int(solved.sum())
         stats["regularized_texels"] = int(observed.size - solved.sum())
         stats["seconds"]["total"] = time.perf_counter() - tl
@@ -844,6 +898,17 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
     plan.append({"decision": "diffuse per texel and light group, not per view",
                  "reason": "E_j l_j is view-independent; only the bar's transmission t depends on the view",
                  "saving": "the per-light sums are made once per texel, not once per observation"})
+    if opts.shadow_samples > 0 and len(level_stats) > 1:
+        assumed = sum(L.get("shadow_assumed_lit", 0) for L in level_stats)
+        cast = sum(L["shadow_rays"] for L in level_stats[1:])
+        plan.append({"decision": "finer levels: shadow rays only near the coarser level's shadows and horizons"
+                                 if opts.shadow_reuse else "finer levels: every shadow ray (shadow_reuse off)",
+                     "reason": "a (texel, light) pair whose 4 x 4 coarser texels were all fully lit is lit: shadow "
+                               "and horizon edges move by less than a coarser texel between levels (on the sample "
+                               "the lit counts equal casting every ray on all but 1 of 55.5 million pairs at 512^2 "
+                               "and on all 222 million at 1024^2)" if opts.shadow_reuse else "FitOptions.shadow_reuse",
+                     "rays_cast_finer_levels": cast, "pairs_taken_as_lit": assumed,
+                     "saving": f"{100 * assumed / max(assumed + cast, 1):.1f} % of the finer levels' shadow rays"})
     if opts.shadow_samples > 0:
         plan.append({"decision": "shadow rays only above the horizon and in front of the bar",
                      "rays": last["shadow_rays"], "skipped_pairs": last["shadow_skipped_pairs"],

@@ -733,7 +733,7 @@ _F32_MAX = float(np.finfo(np.float32).max)
 
 
 def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *, texels=None,
-                     chunk: int = TEXEL_CHUNK, threads: int | None = None) -> LightVisibility:
+                     chunk: int = TEXEL_CHUNK, threads: int | None = None, trace=None) -> LightVisibility:
     """Shadow rays from texels to light points (`LightPoints`, or a (P, 3) array of positions).
 
     Per light point and chunk of texels: pairs below the texel's horizon (geometric normal . l <= 0)
@@ -747,7 +747,11 @@ def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *
     not depend on the blocks or the threads and is the one of one `RayCaster.occluded` call per light
     point and chunk (the former code): the same float64 operations build each float32 ray, and a
     test whose dot product is too close to 0 for its sign to be sure is redone by the former
-    numpy call (`_ShadowChunk`)."""
+    numpy call (`_ShadowChunk`).
+
+    `trace` (P, n) bool, optional: the pairs whose rays are cast; the other pairs above the horizon
+    and in front of the bar are taken as lit without a ray (`stats["assumed_lit"]`; the fit passes
+    the pairs near a shadow of the coarser level)."""
     import os
     from concurrent.futures import ThreadPoolExecutor
 
@@ -760,15 +764,20 @@ def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *
     idx = _texel_subset(geom.n_texels, texels)
     n, P = len(idx), len(points)
     lit = np.zeros((P, n), np.uint8)
+    if trace is not None:
+        trace = np.asarray(trace, bool)
+        if trace.shape != (P, n):
+            raise FaceLightError(f"light_visibility: trace is {trace.shape}, expected {(P, n)}")
     stats = {"pairs": P * n, "below_horizon": 0, "behind_light": 0, "rays": 0, "occluded_rays": 0,
-             "samples": S}
+             "samples": S, "assumed_lit": 0}
     skipped_per_light = np.zeros(P, np.int64)
     n_threads = max(int(threads), 1) if threads is not None else min(os.cpu_count() or 1, 4)
     block = max(_SHADOW_BLOCK_RAYS // (max(P, 1) * S), 1)  # texels per work unit
     light = _ShadowLights(points, S)
 
     def add(res):
-        rays, occ, below, behind, skipped = res
+        rays, occ, below, behind, skipped, assumed = res
+        stats["assumed_lit"] += assumed
         stats["rays"] += rays
         stats["occluded_rays"] += occ
         stats["below_horizon"] += below
@@ -779,7 +788,7 @@ def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *
     pending: list = []
     try:
         for sl in _chunks(n, max(chunk // S, 1)):  # the former chunks: the BLAS fallback's arrays
-            ctx = _ShadowChunk(raycaster, light, geom, idx[sl], lit[:, sl])
+            ctx = _ShadowChunk(raycaster, light, geom, idx[sl], lit[:, sl], None if trace is None else trace[:, sl])
             for f in pending:  # the previous chunk's blocks (bounded memory)
                 add(f.result())
             pending = []
@@ -818,7 +827,8 @@ class _ShadowChunk:
     """One chunk of texels of `light_visibility`; `run(block)` does a block of its texels (a slice
     of the chunk) against all light points: horizon / bar tests, the rays of the active pairs (one
     Embree call, texels in order), lit counts written into `lit` (P, n_chunk); it returns (rays,
-    occluded rays, below horizon, behind the bar, skipped pairs per light). Blocks are disjoint, so
+    occluded rays, below horizon, behind the bar, skipped pairs per light, pairs taken as lit
+    without a ray (not in `trace`)). Blocks are disjoint, so
     they may run on several threads.
 
     Exactly the former per-light code's numbers: the tests' differences L - p and each ray's
@@ -828,10 +838,11 @@ class _ShadowChunk:
     recomputed by the former call: einsum on those rows (einsum's rows do not depend on the rest of
     the batch) or the matrix-vector product over the whole chunk (BLAS rows may)."""
 
-    def __init__(self, raycaster, light: _ShadowLights, geom: TexelGeometry, ti: np.ndarray, lit: np.ndarray):
+    def __init__(self, raycaster, light: _ShadowLights, geom: TexelGeometry, ti: np.ndarray, lit: np.ndarray,
+                 trace: np.ndarray | None = None):
         import threading
 
-        self.rc, self.light, self.ti, self.lit = raycaster, light, ti, lit
+        self.rc, self.light, self.ti, self.lit, self.trace = raycaster, light, ti, lit, trace
         self.eps = raycaster.epsilon
         self.p = geom.position[ti]
         self.fn = geom.face_normal[ti].astype(np.float64)
@@ -909,10 +920,17 @@ class _ShadowChunk:
         lt = self.light
         act, below = self._active(blk)
         n_above = act.size - below
+        skipped = (blk.stop - blk.start) - np.count_nonzero(act, axis=0)  # per light
+        assumed = 0
+        if self.trace is not None:  # active pairs not traced: lit without a ray
+            skip = act & ~self.trace[:, blk].T
+            assumed = int(np.count_nonzero(skip))
+            if assumed:
+                act &= ~skip
+                self.lit[:, blk] = np.where(skip.T, np.uint8(lt.S), np.uint8(0))
         flat = np.flatnonzero(act)  # texel-major
         rays = occluded = 0
         tj, li = np.divmod(flat, lt.P)
-        skipped = (blk.stop - blk.start) - np.bincount(li, minlength=lt.P)
         if flat.size:
             tj += blk.start
             if lt.S == 1:
@@ -932,8 +950,10 @@ class _ShadowChunk:
                 occluded += o
             m = np.zeros(act.shape, np.uint8)
             m.reshape(-1)[flat] = vals
+            if assumed:
+                m[skip] = lt.S
             self.lit[:, blk] = m.T
-        return rays, occluded, below, n_above - flat.size, skipped
+        return rays, occluded, below, n_above - flat.size - assumed, skipped, assumed
 
     def _cast(self, t, li, s):
         """Lit counts, rays and occluded rays of the pairs (chunk texel t, light li), s samples each.

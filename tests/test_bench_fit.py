@@ -79,6 +79,7 @@ def test_plan_checks_run_at_the_smallest_resolution_they_apply_to():
     # fewer re-expansions at the first level: only a fit of two or more levels has one to save
     assert bf.check_resolution("start_outer4", [256, 512, 1024]) == 512
     assert bf.check_resolution("start_outer4", [256]) is None
+    assert bf.check_resolution("shadow_full", [256, 512]) == 512
     assert fit.levels_for(bf.check_resolution("start_outer4", [256, 1024])) == [256, 512, 1024]
 
 

@@ -926,3 +926,26 @@ def test_overlapped_tiles_give_the_same_maps_as_one_after_the_other(strip_master
         maps[overlap] = {n: read_exr(tmp_path / f"maps_{overlap}" / f"{n}.exr") for n in ("diffuse", "specular", "normal")}
     for n in maps[True]:
         assert np.array_equal(maps[True][n], maps[False][n]), n
+
+
+def test_finer_level_shadow_rays_only_near_the_coarser_shadows_give_the_same_shadows(tiny_master):
+    """Shadow rays at 512^2 only where the 256^2 level's 4 x 4 neighbourhood was not surely lit:
+    the lit counts equal those of casting every ray, for a fraction of the rays."""
+    cap = load_capture(tiny_master)
+    mesh = load_obj(cap.path(cap.mesh))
+    rc = RayCaster(mesh)
+    pts = ts.LightPoints.from_lights(load_lights(tiny_master / "gt/lights.json"))
+    coarse, fine = ts.bake(mesh, 256), ts.bake(mesh, 512)
+    lv_c = ts.light_visibility(coarse, pts, rc, 1)
+    assert lv_c.stats["occluded_rays"] > 100  # the head shadows itself: there is something to find
+    lit = fit._SurelyLit(coarse, len(pts))
+    lit.record(np.arange(coarse.n_texels), lv_c.lit == 1)
+    full = ts.light_visibility(fine, pts, rc, 1)
+    trace = lit.trace(fine, np.arange(fine.n_texels))
+    quick = ts.light_visibility(fine, pts, rc, 1, trace=trace)
+    assert quick.stats["rays"] < 0.5 * full.stats["rays"]
+    assert quick.stats["rays"] + quick.stats["assumed_lit"] == full.stats["rays"]
+    assert np.array_equal(quick.lit, full.lit)
+    # a texel without a coarser neighbourhood (here: the coarser level knows nothing) traces everything
+    blind = fit._SurelyLit(coarse, len(pts))
+    assert blind.trace(fine, np.arange(100)).all()
