@@ -353,7 +353,7 @@ class BenchFitRecord:
         stage_names = []
         for r in self.rows:
             for k in r.get("stage_seconds", {}):
-                if k not in stage_names:
+                if k not in stage_names and not k.startswith("level "):  # levels: the parts summed
                     stage_names.append(k)
         if stage_names:
             L += ["", "Run time per stage (seconds; the level stages summed over the coarse-to-fine levels):", "",

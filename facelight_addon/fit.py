@@ -163,15 +163,22 @@ class _Photos:
     def _stack(self, cam):
         if cam.name in self.cache:
             return self.cache[cam.name]
-        out = np.full((cam.height * cam.width, len(self.frames), 3), np.nan, np.float32)
-        have = np.zeros(len(self.frames), bool)
+        npx, F = cam.height * cam.width, len(self.frames)
+        out = np.empty((npx, F, 3), np.float32)
+        finite = np.zeros((npx, F), bool)
+        have = np.zeros(F, bool)
         for f, fr in enumerate(self.frames):
             img = self._read(fr, cam)
-            if img is not None:
-                out[:, f] = img.reshape(-1, 3)
-                have[f] = True
-        finite = np.isfinite(out).all(axis=2)
-        out[~finite] = 0.0
+            if img is None:
+                out[:, f] = 0.0
+                continue
+            img = np.asarray(img, np.float32).reshape(-1, 3)
+            ok = np.isfinite(img).all(axis=1)
+            out[:, f] = img
+            if not ok.all():
+                out[~ok, f] = 0.0
+            finite[:, f] = ok
+            have[f] = True
         if self.bytes + out.nbytes + finite.nbytes <= self.limit:
             self.cache[cam.name] = (out, finite, have)
             self.bytes += out.nbytes + finite.nbytes
