@@ -130,7 +130,8 @@ def _peak_bytes() -> int:
 class _Photos:
     """The frames' photos per camera, read once and kept (while they fit in `limit` bytes) as one
     (H W, F, 3) float32 stack per camera: a tile's samples of every frame are then a few row
-    gathers per view. A missing photo is NaN (its samples are not valid)."""
+    gathers per view. A missing photo, or a non-finite pixel, is 0 there and not finite in the
+    stack's mask (its samples are not valid)."""
 
     def __init__(self, capture, frames, limit):
         import threading
@@ -571,8 +572,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
     if len(levels) > 1:
         plan.append({"decision": f"fewer specular re-expansions at the first level: {opts.start_outer_iterations} at "
                                  f"{levels[0]}^2, not {opts.outer_iterations}",
-                     "reason": "finer levels follow and re-expand from its maps: measured on the sample at 512^2, "
-                               "4 instead of 2 change the maps by 0.13 % (albedo), 0.16 % (specular), 0.02 deg",
+                     "reason": "finer levels follow and re-expand from its maps (the benchmark's plan check "
+                               "measures the maps' change against 4: docs/fit.md)",
                      "saving": f"{opts.outer_iterations - opts.start_outer_iterations} expansions, moment passes and "
                                f"LM solves per tile of the {levels[0]}^2 level"})
         plan.append({"decision": "re-render errors scored at the final level only",
@@ -648,6 +649,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                                 value_smoothness=opts.value_smoothness,
                                 albedo_smoothness=opts.albedo_smoothness * smooth_scale,
                                 specular_smoothness=opts.specular_smoothness * smooth_scale)
+
         def prepare(tex):
             """Shadow rays, photo samples, lighting terms and the first specular expansion of a tile
             (run in a worker thread for the next tile while this one is solved)."""
@@ -911,9 +913,9 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
         plan.append({"decision": "finer levels: shadow rays only near the coarser level's shadows and horizons"
                                  if opts.shadow_reuse else "finer levels: every shadow ray (shadow_reuse off)",
                      "reason": "a (texel, light) pair whose 4 x 4 coarser texels were all fully lit is lit: shadow "
-                               "and horizon edges move by less than a coarser texel between levels (on the sample "
-                               "the lit counts equal casting every ray on all but 1 of 55.5 million pairs at 512^2 "
-                               "and on all 222 million at 1024^2)" if opts.shadow_reuse else "FitOptions.shadow_reuse",
+                               "and horizon edges move by less than a coarser texel between levels (the benchmark's "
+                               "plan check measures the maps' change against every ray: docs/fit.md)"
+                               if opts.shadow_reuse else "FitOptions.shadow_reuse",
                      "rays_cast_finer_levels": cast, "pairs_taken_as_lit": assumed,
                      "saving": f"{100 * assumed / max(assumed + cast, 1):.1f} % of the finer levels' shadow rays"})
     if opts.shadow_samples > 0:
