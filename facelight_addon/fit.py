@@ -562,6 +562,15 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                  "reason": f"t and g vary smoothly over the face: {opts.fresnel_cells + 1}^3 lattice nodes per view "
                            f"and light group, interpolated trilinearly",
                  "evaluations": int(fresnel.t.size)})
+    kernel = ft.specular_kernel_for(model.lobe)
+    plan.append({"decision": f"specular expansion: {kernel} kernel",
+                 "reason": "one compiled pass over the (observation, light) pairs with the light above the horizon "
+                           "and not shadowed, summed into each light class's own frames (numba)"
+                 if kernel == "compiled" else
+                 "numba is not installed here (or the lobe has no compiled form): array passes over every "
+                 "(observation, light) pair",
+                 "saving": "the unlit pairs and the (observation x light) temporaries" if kernel == "compiled"
+                 else "none"})
     levels = levels_for(opts.resolution, opts.coarse_to_fine)
     plan.append({"decision": "tiles overlapped" if opts.overlap_tiles else "tiles one after the other",
                  "reason": "the next tile's shadow rays, photo samples and terms are made in a worker thread while "

@@ -30,8 +30,8 @@ import numpy as np
 from . import reflectance as rf
 from .errors import FaceLightError
 
-__all__ = ["LightSet", "FresnelGrid", "Terms", "build_terms", "expand_specular", "light_set_from_bars",
-           "light_set_from_envmap"]
+__all__ = ["LightSet", "FresnelGrid", "Terms", "build_terms", "expand_specular", "specular_kernel_for",
+           "light_set_from_bars", "light_set_from_envmap"]
 
 _INV_PI = 1.0 / np.pi
 
@@ -498,7 +498,7 @@ def _smith_lambda_f32(lb, c):
 
 
 def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe, *, chunk_pairs: int = 1 << 16,
-                    cancel=None, threads: int | None = None) -> None:
+                    cancel=None, threads: int | None = None, kernel: str = "auto") -> None:
     """(Re)compute the specular terms about `normal` (T, 3): S0 and its derivatives SG along the
     frame (t1, t2) built from `tangent_hint`. The specular is exact at the expansion normal and
     linear about it; the fit re-expands at each level (and between outer iterations).
@@ -510,7 +510,11 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     a few dozen array passes, and the sums over lights into frames and colours are, for the four
     sums (value, the two l.t_k terms and the v.t_k term of the derivatives), one small product per
     block of lights with the same frame membership then one (F, C) product (one J x 3F product
-    when the lights do not form such blocks). Unlit pairs carry zero irradiance."""
+    when the lights do not form such blocks). Unlit pairs carry zero irradiance.
+
+    `kernel`: "compiled" runs the same sums in one compiled pass over the lit pairs
+    (specular_kernel, numba), "numpy" the array passes; "auto" the compiled one where numba is
+    installed and the lobe is GGX or Beckmann (or a mix of them)."""
     from concurrent.futures import ThreadPoolExecutor
     import os
 
@@ -522,6 +526,15 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     O, F = terms.n_obs, terms.n_frames
     T, J = terms.light_e.shape
     parts = _lobe_parts(lobe)
+    n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
+    if _use_compiled(kernel, parts):
+        _expand_compiled(terms, lightset, n, t1, t2, parts, cancel, n_threads)
+        terms.stats["specular_kernel"] = "compiled"
+        terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)
+        terms.n_e, terms.t1, terms.t2 = n, t1, t2
+        terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
+        return
+    terms.stats["specular_kernel"] = "numpy"
     f32 = np.float32
     L = terms.light_l
     per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
@@ -592,7 +605,6 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         S0[oi] = R[0].transpose(0, 2, 1)
         SG[oi] = R[1:3].transpose(1, 3, 2, 0)
 
-    n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
     if n_threads > 1 and len(chunks) > 1:
         with ThreadPoolExecutor(n_threads) as pool:
             list(pool.map(work, chunks))
@@ -602,3 +614,61 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)  # dense: every (observation, light)
     terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
     terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
+
+
+def specular_kernel_for(lobe) -> str:
+    """"compiled" or "numpy": what expand_specular's default (kernel="auto") runs for `lobe`."""
+    return "compiled" if _use_compiled("auto", _lobe_parts(lobe)) else "numpy"
+
+
+def _use_compiled(kernel: str, parts) -> bool:
+    from . import specular_kernel as sk
+
+    if kernel not in ("auto", "compiled", "numpy"):
+        raise FaceLightError(f"unknown specular kernel {kernel!r} (expected auto, compiled or numpy)")
+    known = all(type(lb).__name__ in sk.LOBE_KINDS for _, lb in parts)
+    if kernel == "compiled" and not (sk.available() and known):
+        raise FaceLightError("the compiled specular kernel needs numba and a GGX or Beckmann lobe")
+    return kernel != "numpy" and sk.available() and known
+
+
+def _expand_compiled(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel, n_threads) -> None:
+    """expand_specular by specular_kernel over texel ranges of about equal observation counts, on
+    `n_threads` threads; each range writes its own rows of S0 and SG."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from . import specular_kernel as sk
+
+    O, F = terms.n_obs, terms.n_frames
+    T, J = terms.light_e.shape
+    per_light = terms.spec_gain.shape[1] == J
+    cls, cls_start, cls_frames = sk.light_classes(lightset.member)
+    S0 = np.empty((O, F, 3), np.float32)
+    SG = np.empty((O, F, 3, 2), np.float32)
+    c64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    c32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+    arrays = (np.ascontiguousarray(terms.texel_start, dtype=np.int64), c32(terms.light_l), c32(terms.light_e),
+              c32(terms.spec_gain),
+              np.arange(J, dtype=np.int64) if per_light else np.ascontiguousarray(lightset.group, dtype=np.int64),
+              c64(terms.light_col), cls, cls_start, cls_frames, c64(n), c64(t1), c64(t2), c64(terms.to_view),
+              np.array([sk.LOBE_KINDS[type(lb).__name__] for _, lb in parts], np.int64),
+              np.array([lb.alpha for _, lb in parts], np.float64),
+              np.array([w for w, _ in parts], np.float64), S0, SG)
+    # texel ranges of ~equal observation counts, enough of them to balance threads and to cancel
+    n_ranges = int(min(T, max(1, 16 * n_threads, O // 4096)))
+    cuts = np.searchsorted(terms.texel_start, np.linspace(0, O, n_ranges + 1)[1:-1])
+    bounds = np.unique(np.r_[0, cuts, T])
+
+    def work(k):
+        if cancel is not None:
+            cancel()
+        sk.expand_range(int(bounds[k]), int(bounds[k + 1]), arrays)
+
+    ranges = range(len(bounds) - 1)
+    if n_threads > 1 and len(ranges) > 1:
+        with ThreadPoolExecutor(n_threads) as pool:
+            list(pool.map(work, ranges))
+    else:
+        for k in ranges:
+            work(k)
+    terms.S0, terms.SG = S0, SG

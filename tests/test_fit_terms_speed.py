@@ -76,12 +76,14 @@ def test_build_terms_matches_per_pair_formulas(blocks):
 @pytest.mark.parametrize("lobe", [rf.make_lobe("ggx", 0.5), rf.make_lobe("beckmann", 0.4),
                                   rf.make_lobe("ggx", 0.5, 0.3, 0.4)])
 @pytest.mark.parametrize("blocks", [True, False])
-def test_expand_specular_matches_lobe_projected(lobe, blocks):
+@pytest.mark.parametrize("kernel", ["numpy", "compiled"])
+def test_expand_specular_matches_lobe_projected(lobe, blocks, kernel):
     rng, P, N0, ot, ov, views, ls, model, fresnel, shadow = _problem(2, blocks)
     terms = ft.build_terms(P, N0, ot, ov, views, ls, model, fresnel, shadow)
     n = _unit(N0 + rng.normal(size=N0.shape) * 0.1)
     hint = rng.normal(size=n.shape)
-    ft.expand_specular(terms, ls, n, hint, lobe, chunk_pairs=100, threads=2)
+    ft.expand_specular(terms, ls, n, hint, lobe, chunk_pairs=100, threads=2, kernel=kernel)
+    assert terms.stats["specular_kernel"] == kernel
     t1, t2 = terms.t1, terms.t2
     l = terms.light_l[ot].astype(np.float64)  # (O, J, 3)
     v = terms.to_view[:, None, :]
@@ -100,3 +102,40 @@ def test_expand_specular_matches_lobe_projected(lobe, blocks):
             + do * np.sum(v * tt, -1)
         SG = np.einsum("fcj,oj->ofc", K[..., 0], W * d)
         np.testing.assert_allclose(terms.SG[..., k], SG, rtol=0, atol=1e-4 * np.abs(SG).max())
+
+
+@pytest.mark.parametrize("lobe", [rf.make_lobe("ggx", 0.45), rf.make_lobe("beckmann", 0.3),
+                                  rf.make_lobe("beckmann", 0.5, 0.35, 0.3)])
+def test_compiled_specular_equals_numpy_path(lobe):
+    """The compiled kernel (float64 arithmetic) and the numpy passes (float32) agree to the latter's rounding, with gains per group,
+    back-facing views, texels without lit lights and threads."""
+    rng, P, N0, ot, ov, views, ls, model, fresnel, shadow = _problem(3, True)
+    shadow[:, :5] = 0.0  # five texels with no light at all
+    terms = ft.build_terms(P, N0, ot, ov, views, ls, model, fresnel, shadow)
+    first = np.r_[0, np.flatnonzero(np.diff(ls.group)) + 1]
+    out = {}
+    for gains in ("light", "group"):
+        if gains == "group":
+            terms.spec_gain = np.ascontiguousarray(terms.spec_gain[:, first])
+        n = _unit(N0 + rng.normal(size=N0.shape) * 0.6)  # far moves: some views fall behind
+        hint = rng.normal(size=n.shape)
+        for kernel, threads in (("numpy", 1), ("compiled", 1), ("compiled", 3)):
+            ft.expand_specular(terms, ls, n, hint, lobe, threads=threads, kernel=kernel)
+            out[kernel, threads] = terms.S0.copy(), terms.SG.copy()
+        back = np.sum(terms.to_view * n[ot], -1) <= 1e-6
+        assert back.any() and (~back).any()
+        S0, SG = out["numpy", 1]
+        assert np.all(S0[back] == 0) and np.abs(S0).max() > 0
+        for key in (("compiled", 1), ("compiled", 3)):
+            np.testing.assert_allclose(out[key][0], S0, rtol=0, atol=2e-5 * np.abs(S0).max())
+            np.testing.assert_allclose(out[key][1], SG, rtol=0, atol=2e-5 * np.abs(SG).max())
+        np.testing.assert_array_equal(out["compiled", 1][0], out["compiled", 3][0])
+
+
+def test_specular_kernel_choice():
+    rng, P, N0, ot, ov, views, ls, model, fresnel, shadow = _problem(4, True)
+    terms = ft.build_terms(P, N0, ot, ov, views, ls, model, fresnel, shadow)
+    ft.expand_specular(terms, ls, N0, rng.normal(size=N0.shape), rf.make_lobe("ggx", 0.5))
+    assert terms.stats["specular_kernel"] == "compiled"  # numba is a requirement of the fit
+    with pytest.raises(ft.FaceLightError, match="unknown specular kernel"):
+        ft.expand_specular(terms, ls, N0, N0, rf.make_lobe("ggx", 0.5), kernel="fast")
