@@ -23,7 +23,7 @@ try:  # optional: the numpy path stands in where numba is not installed
 except ImportError:  # pragma: no cover - exercised where numba is absent
     numba = None
 
-__all__ = ["available", "LOBE_KINDS", "light_classes", "expand_range"]
+__all__ = ["available", "LOBE_KINDS", "light_classes", "expand_range", "self_check"]
 
 LOBE_KINDS = {"GGX": 0, "Beckmann": 1}
 _INV_PI = 1.0 / math.pi
@@ -196,3 +196,38 @@ else:  # pragma: no cover
 def expand_range(t_lo, t_hi, arrays) -> None:
     """Run the compiled kernel over texels t_lo..t_hi-1; `arrays` as fit_terms prepares them."""
     _expand_range_compiled(t_lo, t_hi, *arrays)
+
+
+def self_check(seed: int = 0) -> float:
+    """Largest relative difference between the compiled kernel and the same function run as plain
+    Python on a small random problem (12 texels, 2 or 3 views each, 9 lights in 3 classes, a
+    GGX + Beckmann mix): proves that numba compiles and runs here (the smoke test in a real
+    Blender). The formulas themselves are checked by the test suite against the lobes."""
+    if not available():
+        raise RuntimeError("numba is not installed: the compiled specular kernel is unavailable")
+    rng = np.random.default_rng(seed)
+    T, J, F = 12, 9, 4
+    per = rng.integers(2, 4, T)
+    start = np.r_[0, np.cumsum(per)].astype(np.int64)
+    O = int(start[-1])
+    unit = lambda a: a / np.linalg.norm(a, axis=-1, keepdims=True)  # noqa: E731
+    n = unit(rng.normal(size=(T, 3)) * 0.3 + [0, 0, 1])
+    t1 = unit(np.cross(n, [0.0, 1.0, 0.0]))
+    t2 = np.cross(n, t1)
+    L = unit(rng.normal(size=(T, J, 3)) * 0.5 + [0, 0, 1]).astype(np.float32)
+    E = (rng.uniform(0.1, 1.0, (T, J)) * (rng.random((T, J)) > 0.2)).astype(np.float32)
+    gain = rng.uniform(0.02, 0.1, (O, J)).astype(np.float32)
+    member = np.array([[1] * 9, [1, 1, 1, 0, 0, 0, 1, 1, 1], [0, 0, 0, 1, 1, 1, 0, 0, 0], [0] * 6 + [1] * 3], bool)
+    cls, cs, cf = light_classes(member)
+    v = unit(rng.normal(size=(O, 3)) * 0.6 + [0, 0, 1])
+    args = [start, L, E, gain, np.arange(J, dtype=np.int64), rng.uniform(0.5, 1.0, (J, 3)), cls, cs, cf, n, t1, t2,
+            v, np.array([0, 1], np.int64), np.array([0.2, 0.35]), np.array([0.7, 0.3])]
+    out = []
+    for fn in (_expand_range_compiled, _expand_range_compiled.py_func):
+        S0, SG = np.zeros((O, F, 3), np.float32), np.zeros((O, F, 3, 2), np.float32)
+        fn(0, T, *args, S0, SG)
+        out.append((S0, SG))
+    scale = float(np.abs(out[1][0]).max())
+    if not scale > 0:
+        raise RuntimeError("the kernel self-check problem has no specular at all")
+    return float(max(np.abs(out[0][0] - out[1][0]).max(), np.abs(out[0][1] - out[1][1]).max()) / scale)

@@ -2,9 +2,10 @@
 
 * Blender's own validator (`blender_ext.py validate`, shipped in the bpy module, with the tag list
   that `blender --command extension` uses) accepts the repository's manifest.
-* The manifest lists exactly the pinned scipy / OpenEXR / embreex wheels for cp311 and cp313.
+* The manifest lists exactly the pinned scipy / OpenEXR / embreex / numba / llvmlite wheels for
+  cp311 and cp313.
 * `tools/build_extension.py` builds the zip (once per session, into a temporary folder; it
-  downloads the wheels into wheels/ the first time, ~100 MB), and the zip holds the add-on code
+  downloads the wheels into wheels/ the first time, ~230 MB), and the zip holds the add-on code
   and the wheels but no tests, docs, tools, venv or caches.
 * The zip installs with `extensions.package_install_files(repo='user_default',
   enable_on_install=True)` in a child bpy-module Python whose BLENDER_USER_RESOURCES (honoured by
@@ -29,7 +30,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "tools"
-BUNDLED = {"scipy", "openexr", "embreex"}
+BUNDLED = {"scipy", "openexr", "embreex", "numba", "llvmlite"}
 PYTHON_TAGS = {"cp311", "cp313"}
 # operators the installed extension must register
 REQUIRED_OPERATORS = {"import_capture"}
@@ -91,7 +92,8 @@ def test_manifest_fields(manifest):
 
 
 def test_manifest_lists_the_pinned_wheels(manifest):
-    """Exactly scipy, OpenEXR, embreex at the requirements.txt pins, cp311 + cp313, sorted, no numpy."""
+    """Exactly scipy, OpenEXR, embreex, numba, llvmlite at the requirements.txt pins, cp311 + cp313,
+    sorted, no numpy."""
     pins = {k.lower(): v for k, v in build_tool.read_pins().items()}
     wheels = manifest["wheels"]
     assert wheels == sorted(wheels)

@@ -139,3 +139,10 @@ def test_specular_kernel_choice():
     assert terms.stats["specular_kernel"] == "compiled"  # numba is a requirement of the fit
     with pytest.raises(ft.FaceLightError, match="unknown specular kernel"):
         ft.expand_specular(terms, ls, N0, N0, rf.make_lobe("ggx", 0.5), kernel="fast")
+
+
+def test_kernel_self_check_runs_compiled():
+    """What the real-Blender smoke test runs: the compiled kernel against its own plain-Python run."""
+    from facelight_addon import specular_kernel as sk
+
+    assert sk.self_check(1) < 1e-6

@@ -12,8 +12,9 @@ The bpy module (what tests/test_extension.py does):
 Steps: install ZIP with `extensions.package_install_files(repo='user_default',
 enable_on_install=True)` under a fresh user resources folder WORKDIR/user (never the user's own
 ~/.config/blender); check that `bl_ext.user_default.facelight` imports, its operators are
-registered, and the bundled scipy, OpenEXR and embreex import from the extension's wheels (their
-versions and locations are printed) and work; then, unless --install-only, import the capture
+registered, and the bundled scipy, OpenEXR, embreex, numba and llvmlite import from the extension's
+wheels (their versions and locations are printed) and work (numba compiles the fit's specular
+kernel and it agrees with the same code run as plain Python); then, unless --install-only, import the capture
 with `facelight.import_capture`, render one camera with Cycles to WORKDIR/render.exr (32-bit
 OpenEXR) and check that the file reads back (with Blender's own reader) as a finite, non-black image.
 Exits non-zero with a one-line reason on any failure.
@@ -112,8 +113,10 @@ def check_install() -> None:
     import scipy
     import OpenEXR
     import embreex
+    import llvmlite
+    import numba
 
-    for m in (numpy, scipy, OpenEXR, embreex):
+    for m in (numpy, scipy, OpenEXR, embreex, numba, llvmlite):
         ver = getattr(m, "__version__", None)
         if ver is None:
             from importlib.metadata import version
@@ -149,6 +152,12 @@ def check_install() -> None:
     if int(hit[0]) != 0:
         fail(f"embreex missed a triangle straight below the ray: {hit}")
     say("scipy and embreex work")
+    kernel = importlib.import_module(mod.__name__ + ".facelight_addon.specular_kernel")
+    t = time.monotonic()
+    diff = kernel.self_check()
+    if not diff < 1e-6:
+        fail(f"numba's compiled specular kernel differs from its plain-Python run by {diff:.3g}")
+    say(f"numba compiles the specular kernel ({time.monotonic() - t:.1f} s) and agrees with plain Python ({diff:.1g})")
     openexr_probe(site_packages(ext_local))
 
 

@@ -5,7 +5,8 @@
     python tools/build_extension.py --check      # is blender_manifest.toml's wheel list current?
 
 Steps:
-  1. download (cached in wheels/) the bundled wheels: scipy, OpenEXR and embreex, at the versions
+  1. download (cached in wheels/) the bundled wheels: scipy, OpenEXR, embreex, numba and llvmlite
+     (the fit's compiled specular kernel), at the versions
      pinned in requirements.txt, for linux-x64 and for Python 3.11 (Blender 4.2-5.0) and 3.13
      (Blender 5.1+, distribution builds of 4.3+), with `pip download --only-binary=:all:`;
   2. write the exact wheel list into blender_manifest.toml (the `wheels = [...]` block only,
@@ -15,7 +16,10 @@ Steps:
   4. print each wheel's size, the zip size and the time taken.
 
 numpy is never bundled: Blender ships it. The wheels need nothing else at run time (scipy,
-OpenEXR and embreex depend only on numpy; embreex's wheel carries libembree4 and libtbb itself).
+OpenEXR, embreex and numba depend only on numpy and llvmlite; embreex's wheel carries libembree4
+and libtbb, llvmlite's its own LLVM). numba 0.68 in Debian's Blender 4.3 (Python 3.13, numpy
+2.2) compiles the kernel, agrees with the numpy path, and Cycles with OSL (Blender's own LLVM)
+renders after it is loaded.
 Runs from a clean clone with the venv's Python (`make extension`); needs the package index.
 """
 from __future__ import annotations
@@ -38,7 +42,7 @@ REQUIREMENTS = ROOT / "requirements.txt"
 WHEELS_DIR = ROOT / "wheels"
 
 # What the extension bundles, as spelled in requirements.txt.
-BUNDLED = ("scipy", "OpenEXR", "embreex")
+BUNDLED = ("scipy", "OpenEXR", "embreex", "numba", "llvmlite")
 # Python versions of the Blender releases we support (Blender 4.2-5.0: 3.11; 5.1+: 3.13).
 PYTHONS = ("3.11", "3.13")
 # Blender platform -> pip platform tags accepted for it (newest first). Blender itself needs
