@@ -188,36 +188,22 @@ class _Photos:
 
 def _neighbours(geom, texels):
     """(n, 4) local indices of each texel's 4-neighbours inside `texels` (-1: none)."""
-    R = geom.resolution
-    lut = np.full(R * R, -1, np.int64)
-    lut[geom.flat_index[texels]] = np.arange(len(texels))
-    r = geom.rows[texels].astype(np.int64)
-    c = geom.cols[texels].astype(np.int64)
-    out = np.full((len(texels), 4), -1, np.int64)
-    for k, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
-        rr, cc = r + dr, c + dc
-        ok = (rr >= 0) & (rr < R) & (cc >= 0) & (cc < R)
-        out[ok, k] = lut[rr[ok] * R + cc[ok]]
-    return out
+    nb = geom.neighbours4(texels)
+    local = np.full(geom.n_texels, -1, np.int64)
+    local[texels] = np.arange(len(texels))
+    return np.where(nb >= 0, local[np.maximum(nb, 0)], -1)
 
 
 def _boundary(geom, texels, have):
     """(i local (m,), j global (m,)): 4-neighbour pairs from the tile's texels to texels outside
     it that already have a solution (`have` (N,) bool)."""
-    R = geom.resolution
-    lut = np.full(R * R, -1, np.int64)
-    lut[geom.flat_index] = np.arange(geom.n_texels)
+    nb = geom.neighbours4(texels)
     inside = np.zeros(geom.n_texels, bool)
     inside[texels] = True
-    r = geom.rows[texels].astype(np.int64)
-    c = geom.cols[texels].astype(np.int64)
     ii, jj = [], []
-    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        rr, cc = r + dr, c + dc
-        ok = np.flatnonzero((rr >= 0) & (rr < R) & (cc >= 0) & (cc < R))
-        j = lut[rr[ok] * R + cc[ok]]
-        keep = j >= 0
-        ok, j = ok[keep], j[keep]
+    for k in range(4):
+        ok = np.flatnonzero(nb[:, k] >= 0)
+        j = nb[ok, k]
         keep = ~inside[j] & have[j]
         ii.append(ok[keep])
         jj.append(j[keep])
@@ -253,9 +239,7 @@ def _fill_nearest(geom, values, have):
     holes = np.ones((R, R), bool)
     holes[geom.rows[have], geom.cols[have]] = False
     _, (ir, ic) = ndimage.distance_transform_edt(holes, return_indices=True)
-    lut = np.full((R, R), -1, np.int64)
-    lut[geom.rows, geom.cols] = np.arange(geom.n_texels)
-    src = lut[ir[geom.rows, geom.cols], ic[geom.rows, geom.cols]]
+    src = geom.texel_at[ir[geom.rows, geom.cols].astype(np.int64) * R + ic[geom.rows, geom.cols]]
     out = values.copy()
     miss = ~have
     out[miss] = values[src[miss]]
@@ -424,8 +408,7 @@ class _SurelyLit:
     def __init__(self, geom, n_lights: int):
         self.R = geom.resolution
         self.J = int(n_lights)
-        self.lut = np.full(self.R * self.R, -1, np.int64)
-        self.lut[geom.flat_index] = np.arange(geom.n_texels)
+        self.lut = geom.texel_at
         self.bits = np.zeros((geom.n_texels, (self.J + 7) // 8), np.uint8)
         self.known = np.zeros(geom.n_texels, bool)
 
@@ -487,18 +470,10 @@ def _sample_tile(photos, cams, geom_pos, obs_texel, obs_view):
         if not have.any():
             continue
         pix = cam.project(geom_pos[obs_texel[sel]])
-        H, W = cam.height, cam.width
-        x = np.clip(pix[:, 0], 0.0, W - 1)
-        yy = np.clip(pix[:, 1], 0.0, H - 1)
-        x0 = np.minimum(np.floor(x).astype(np.int64), max(W - 2, 0))
-        y0 = np.minimum(np.floor(yy).astype(np.int64), max(H - 2, 0))
-        fx, fy = (x - x0).astype(np.float32), (yy - y0).astype(np.float32)
-        x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
         acc = np.zeros((sel.size, F, 3), np.float32)
         good = np.ones((sel.size, F), bool)
-        for r, c, w in ((y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)),
-                        (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)):
-            q = r * W + c
+        for r, c, w in ts.bilinear_taps(pix, cam.height, cam.width, np.float32):
+            q = r * cam.width + c
             good &= finite[q] | (w[:, None] <= 0)
             acc += w[:, None, None] * stack[q]  # (n, F, 3) row gathers; non-finite pixels are 0 here
         y[sel] = acc

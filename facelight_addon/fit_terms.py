@@ -250,40 +250,6 @@ class Terms:
         return int(sum(a.nbytes for a in arrays if a is not None))
 
 
-def _incident_scalar(lights, P):
-    """((lx, ly, lz) each (t, J) float64, e (t, J) float64) at points P (t, 3): the unit directions
-    to the lights and their irradiance at normal incidence over the light's colour (the scalar of
-    E_j = e_j colour_j); for point lights rf.PointLights.incident's formula without its (t, J, 3)
-    colour product."""
-    if not isinstance(lights, rf.PointLights):
-        l, E = lights.incident(P)
-        col = _light_colours_of(lights)
-        l = np.asarray(l)
-        return ([np.ascontiguousarray(l[..., k], dtype=np.float64) for k in range(3)],
-                np.asarray(E).sum(axis=-1) / np.maximum(col.sum(axis=1), 1e-300)[None, :])
-    pos = np.asarray(lights.position, dtype=np.float64)
-    l = [pos[None, :, k] - P[:, k, None] for k in range(3)]
-    r2 = l[0] * l[0]
-    r2 += l[1] * l[1]
-    r2 += l[2] * l[2]
-    np.maximum(r2, rf._TINY, out=r2)
-    inv = np.sqrt(r2)
-    np.reciprocal(inv, out=inv)
-    for c in l:
-        c *= inv
-    fall = np.reciprocal(r2, out=r2)
-    if lights.normal is not None:
-        nrm = np.asarray(lights.normal, dtype=np.float64)
-        c = np.multiply(l[0], -nrm[None, :, 0], out=inv)
-        for k in (1, 2):
-            c -= l[k] * nrm[None, :, k]
-        np.maximum(c, 0.0, out=c)
-        fall *= c
-    inten = np.asarray(lights.intensity, dtype=np.float64).reshape(-1, 3)
-    fall *= inten.sum(axis=1) / np.maximum(inten.sum(axis=1), 1e-300)  # 1 (0 for a dark light)
-    return l, fall
-
-
 def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
                 fresnel: FresnelGrid, shadow=None, *, chunk_pairs: int = 1 << 21, cancel=None,
                 threads: int | None = None) -> Terms:
@@ -304,6 +270,7 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     if O and np.any(np.diff(obs_texel) < 0):
         raise FaceLightError("build_terms: observations must be sorted by texel")
     col = _light_colours(lightset)
+    bright = (col.sum(axis=1) > 0)[None, :]  # E_j = e_j colour_j: e is 0 for a dark light
     grp = lightset.group
     gstarts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
     if len(gstarts) != len(np.unique(grp)):
@@ -324,7 +291,8 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     A = np.zeros((T, 9, n_g), np.float32)
 
     def lights_work(sl):
-        l, e = _incident_scalar(lightset.lights, P[sl])
+        l, e = lightset.lights.falloff(P[sl])
+        e *= bright  # a dark light: unlit
         if shadow is not None:
             e *= shadow[:, sl].T
         cos = l[0] * N0[sl, 0, None]
@@ -515,7 +483,6 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     `kernel`: "compiled" runs the same sums in one compiled pass over the lit pairs
     (specular_kernel, numba), "numpy" the array passes; "auto" the compiled one where numba is
     installed and the lobe is GGX or Beckmann (or a mix of them)."""
-    from concurrent.futures import ThreadPoolExecutor
     import os
 
     from .fit_solver import tangent_basis
@@ -523,18 +490,36 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     t0 = time.perf_counter()
     n = _unit(np.asarray(normal, dtype=np.float64))
     t1, t2 = tangent_basis(n, np.asarray(tangent_hint, dtype=np.float64))
-    O, F = terms.n_obs, terms.n_frames
-    T, J = terms.light_e.shape
     parts = _lobe_parts(lobe)
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
-    if _use_compiled(kernel, parts):
-        _expand_compiled(terms, lightset, n, t1, t2, parts, cancel, n_threads)
-        terms.stats["specular_kernel"] = "compiled"
-        terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)
-        terms.n_e, terms.t1, terms.t2 = n, t1, t2
-        terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
-        return
-    terms.stats["specular_kernel"] = "numpy"
+    compiled = _use_compiled(kernel, parts)
+    expand = _expand_compiled if compiled else _expand_numpy
+    S0, SG = expand(terms, lightset, n, t1, t2, parts, cancel, n_threads, chunk_pairs)
+    terms.stats["specular_kernel"] = "compiled" if compiled else "numpy"
+    # the numpy path runs over every (observation, light); the kernel skips the unlit ones
+    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(terms.n_obs * terms.light_e.shape[1])
+    terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
+    terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
+
+
+def _map_threads(work, items, n_threads: int) -> None:
+    """work(item) for each item, on `n_threads` threads when there is more than one of each
+    (numpy and the compiled kernel release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if n_threads > 1 and len(items) > 1:
+        with ThreadPoolExecutor(n_threads) as pool:
+            list(pool.map(work, items))
+    else:
+        for item in items:
+            work(item)
+
+
+def _expand_numpy(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel, n_threads, chunk_pairs):
+    """(S0, SG) by float32 array passes over every (observation, light) pair, in chunks of
+    ~`chunk_pairs` pairs (expand_specular's docstring)."""
+    O, F = terms.n_obs, terms.n_frames
+    T, J = terms.light_e.shape
     f32 = np.float32
     L = terms.light_l
     per_light = terms.spec_gain.shape[1] == J  # gains per light, else per group
@@ -605,15 +590,8 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
         S0[oi] = R[0].transpose(0, 2, 1)
         SG[oi] = R[1:3].transpose(1, 3, 2, 0)
 
-    if n_threads > 1 and len(chunks) > 1:
-        with ThreadPoolExecutor(n_threads) as pool:
-            list(pool.map(work, chunks))
-    else:
-        for oi in chunks:
-            work(oi)
-    terms.stats["spec_pairs"] = terms.stats.get("spec_pairs", 0) + int(O * J)  # dense: every (observation, light)
-    terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = n, t1, t2, S0, SG
-    terms.stats["seconds_specular"] = terms.stats.get("seconds_specular", 0.0) + time.perf_counter() - t0
+    _map_threads(work, chunks, n_threads)
+    return S0, SG
 
 
 def specular_kernel_for(lobe) -> str:
@@ -632,11 +610,10 @@ def _use_compiled(kernel: str, parts) -> bool:
     return kernel != "numpy" and sk.available() and known
 
 
-def _expand_compiled(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel, n_threads) -> None:
-    """expand_specular by specular_kernel over texel ranges of about equal observation counts, on
-    `n_threads` threads; each range writes its own rows of S0 and SG."""
-    from concurrent.futures import ThreadPoolExecutor
-
+def _expand_compiled(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel, n_threads, chunk_pairs=None):
+    """(S0, SG) by specular_kernel over texel ranges of about equal observation counts, on
+    `n_threads` threads; each range writes its own rows of S0 and SG (`chunk_pairs`, the numpy
+    path's chunk size, does not apply)."""
     from . import specular_kernel as sk
 
     O, F = terms.n_obs, terms.n_frames
@@ -664,11 +641,5 @@ def _expand_compiled(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel,
             cancel()
         sk.expand_range(int(bounds[k]), int(bounds[k + 1]), arrays)
 
-    ranges = range(len(bounds) - 1)
-    if n_threads > 1 and len(ranges) > 1:
-        with ThreadPoolExecutor(n_threads) as pool:
-            list(pool.map(work, ranges))
-    else:
-        for k in ranges:
-            work(k)
-    terms.S0, terms.SG = S0, SG
+    _map_threads(work, range(len(bounds) - 1), n_threads)
+    return S0, SG

@@ -193,13 +193,34 @@ class PointLights:
 
     def incident(self, points):
         """(to_light (T, L, 3) unit, irradiance at normal incidence (T, L, 3)) at points (T, 3)."""
-        d = self.position[None, :, :] - np.asarray(points, dtype=np.float64)[:, None, :]
-        r2 = np.maximum(np.einsum("tjk,tjk->tj", d, d), _TINY)
-        d /= np.sqrt(r2)[..., None]  # d is l from here on
-        fall = 1.0 / r2
+        l, fall = self.falloff(points)
+        return np.stack(l, axis=-1), fall[..., None] * self.intensity[None]
+
+    def falloff(self, points):
+        """((lx, ly, lz) each (T, L), f (T, L)), float64, at points (T, 3): the unit directions to
+        the lights and the irradiance at normal incidence per unit intensity (inverse square x
+        the cosine about the light's normal), E = f intensity. Components apart: the fit's
+        passes read them one at a time."""
+        P = np.asarray(points, dtype=np.float64)
+        pos = np.asarray(self.position, dtype=np.float64)
+        l = [pos[None, :, k] - P[:, k, None] for k in range(3)]
+        r2 = l[0] * l[0]
+        r2 += l[1] * l[1]
+        r2 += l[2] * l[2]
+        np.maximum(r2, _TINY, out=r2)
+        inv = np.sqrt(r2)
+        np.reciprocal(inv, out=inv)
+        for c in l:
+            c *= inv
+        fall = np.reciprocal(r2, out=r2)
         if self.normal is not None:
-            fall *= np.maximum(-np.einsum("tjk,jk->tj", d, self.normal), 0.0)
-        return d, fall[..., None] * self.intensity[None]
+            nrm = np.asarray(self.normal, dtype=np.float64)
+            c = np.multiply(l[0], -nrm[None, :, 0], out=inv)
+            for k in (1, 2):
+                c -= l[k] * nrm[None, :, k]
+            np.maximum(c, 0.0, out=c)
+            fall *= c
+        return l, fall
 
     @classmethod
     def from_lights(cls, lights, bar_names=None, polarizer_axes: dict | None = None) -> "PointLights":
@@ -237,6 +258,12 @@ class DirectionalLights:
         T = len(points)
         l = np.broadcast_to(_unit(np.asarray(self.direction, dtype=np.float64)), (T,) + self.direction.shape)
         return l, np.broadcast_to(self.irradiance, (T,) + self.irradiance.shape)
+
+    def falloff(self, points):
+        """PointLights.falloff for distant lights: the directions, and f = 1 (E = irradiance)."""
+        T = len(points)
+        d = _unit(np.asarray(self.direction, dtype=np.float64))
+        return [np.repeat(d[None, :, k], T, axis=0) for k in range(3)], np.ones((T, len(d)))
 
 
 @dataclass

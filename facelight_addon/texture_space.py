@@ -42,6 +42,7 @@ Conventions (stated once):
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -151,6 +152,27 @@ class TexelGeometry:
     def flat_index(self) -> np.ndarray:
         """row * R + col of every texel (int64)."""
         return self.rows.astype(np.int64) * self.resolution + self.cols
+
+    @functools.cached_property
+    def texel_at(self) -> np.ndarray:
+        """(R * R,) int64: the texel at pixel row * R + col, -1 off the mask (made once per bake:
+        the fit's neighbour, seam and shadow-reuse lookups share it)."""
+        lut = np.full(self.resolution * self.resolution, -1, np.int64)
+        lut[self.flat_index] = np.arange(self.n_texels)
+        return lut
+
+    def neighbours4(self, texels) -> np.ndarray:
+        """(n, 4) texel indices of the neighbours above, below, left and right of `texels` (-1:
+        off the map or off the mask)."""
+        R = self.resolution
+        r = self.rows[texels].astype(np.int64)
+        c = self.cols[texels].astype(np.int64)
+        out = np.full((len(r), 4), -1, np.int64)
+        for k, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+            rr, cc = r + dr, c + dc
+            ok = (rr >= 0) & (rr < R) & (cc >= 0) & (cc < R)
+            out[ok, k] = self.texel_at[rr[ok] * R + cc[ok]]
+        return out
 
     def uv(self) -> np.ndarray:
         """Texel-centre UV coordinates (N, 2), float64."""
@@ -1051,25 +1073,27 @@ def bilinear(image: np.ndarray, pix: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """Bilinear samples (n, C) of an (H, W, C) image at pixel coordinates (n, 2) (OpenCV: centre of
     pixel [i, j] at (j, i)), inside [0, W-1] x [0, H-1], and a mask of samples whose footprint (the
     pixels with a non-zero weight) is all finite. Non-finite pixels never reach the values."""
-    H, W = image.shape[:2]
+    out = np.zeros((len(pix), image.shape[2]), np.float64)
+    good = np.ones(len(pix), bool)
+    for yy, xx, w in bilinear_taps(pix, *image.shape[:2]):
+        tap = image[yy, xx].astype(np.float64)
+        fin = np.all(np.isfinite(tap), axis=1)
+        good &= fin | (w <= 0)
+        out += w[:, None] * np.where(fin[:, None], tap, 0.0)
+    return out, good
+
+
+def bilinear_taps(pix: np.ndarray, H: int, W: int, dtype=np.float64):
+    """The four (row (n,), col (n,), weight (n,) in `dtype`) taps of `bilinear` at pixel
+    coordinates (n, 2) of an H x W image (clamped inside it; weights sum to 1)."""
     x = np.clip(pix[:, 0], 0.0, W - 1)
     y = np.clip(pix[:, 1], 0.0, H - 1)
     x0 = np.minimum(np.floor(x).astype(np.int64), max(W - 2, 0))
     y0 = np.minimum(np.floor(y).astype(np.int64), max(H - 2, 0))
-    fx = (x - x0)[:, None]
-    fy = (y - y0)[:, None]
-    x1 = np.minimum(x0 + 1, W - 1)
-    y1 = np.minimum(y0 + 1, H - 1)
-    out = np.zeros((len(pix), image.shape[2]), np.float64)
-    good = np.ones(len(pix), bool)
-    for yy, xx, w in ((y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)),
-                      (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)):
-        tap = image[yy, xx].astype(np.float64)
-        fin = np.all(np.isfinite(tap), axis=1)
-        used = w[:, 0] > 0
-        good &= fin | ~used
-        out += w * np.where(fin[:, None], tap, 0.0)
-    return out, good
+    fx, fy = (x - x0).astype(dtype, copy=False), (y - y0).astype(dtype, copy=False)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    return ((y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)),
+            (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy))
 
 
 def sample_photos(geom: TexelGeometry, images: Mapping, cameras: Sequence[Camera], vis: Visibility, *,
