@@ -728,7 +728,9 @@ def plot(rows, path: Path, title: str) -> Path | None:
         ax.set_xlabel("fit run time (s)")
         if ts and max(ts) > 8 * min(ts):  # log time axis only when the times span a decade
             ax.set_xscale("log")
+            ax.xaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
             ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # no "3x10^1" labels
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
