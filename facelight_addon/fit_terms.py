@@ -471,18 +471,20 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     frame (t1, t2) built from `tangent_hint`. The specular is exact at the expansion normal and
     linear about it; the fit re-expands at each level (and between outer iterations).
 
-    Dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs (contiguous
-    observations, so a contiguous range of texels), on `threads` threads (numpy releases the GIL;
-    default: the CPU count, at most 4). Per chunk, the view-independent parts of its texels (l.n,
-    l.t1, l.t2, Smith's lambda of l.n, the irradiance) are made once, the per-observation part is
-    a few dozen array passes, and the sums over lights into frames and colours are, for the four
-    sums (value, the two l.t_k terms and the v.t_k term of the derivatives), one small product per
-    block of lights with the same frame membership then one (F, C) product (one J x 3F product
-    when the lights do not form such blocks). Unlit pairs carry zero irradiance.
+    `kernel`: "compiled" (specular_kernel, numba) packs each texel's lit lights and makes every
+    (observation, lit light) pair's parts in one compiled pass, over texel ranges on `threads`
+    threads (default: the CPU count, at most 4); "numpy" runs the same sums as array passes;
+    "auto" (the default) the compiled one where numba is installed and the lobe is GGX or
+    Beckmann (or a mix of them).
 
-    `kernel`: "compiled" runs the same sums in one compiled pass over the lit pairs
-    (specular_kernel, numba), "numpy" the array passes; "auto" the compiled one where numba is
-    installed and the lobe is GGX or Beckmann (or a mix of them)."""
+    The numpy path: dense over (observation, light) in float32 chunks of ~`chunk_pairs` pairs
+    (contiguous observations, so a contiguous range of texels), on threads (numpy releases the
+    GIL). Per chunk, the view-independent parts of its texels (l.n, l.t1, l.t2, Smith's lambda of
+    l.n, the irradiance) are made once, the per-observation part is a few dozen array passes, and
+    the sums over lights into frames and colours are, for the four sums (value, the two l.t_k
+    terms and the v.t_k term of the derivatives), one small product per block of lights with the
+    same frame membership then one (F, C) product (one J x 3F product when the lights do not form
+    such blocks). Unlit pairs carry zero irradiance (the compiled kernel skips them)."""
     import os
 
     from .fit_solver import tangent_basis
@@ -604,7 +606,7 @@ def _use_compiled(kernel: str, parts) -> bool:
 
     if kernel not in ("auto", "compiled", "numpy"):
         raise FaceLightError(f"unknown specular kernel {kernel!r} (expected auto, compiled or numpy)")
-    known = all(type(lb).__name__ in sk.LOBE_KINDS for _, lb in parts)
+    known = all(sk.lobe_kind(lb) is not None for _, lb in parts)
     if kernel == "compiled" and not (sk.available() and known):
         raise FaceLightError("the compiled specular kernel needs numba and a GGX or Beckmann lobe")
     return kernel != "numpy" and sk.available() and known
@@ -628,7 +630,7 @@ def _expand_compiled(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel,
               c32(terms.spec_gain),
               np.arange(J, dtype=np.int64) if per_light else np.ascontiguousarray(lightset.group, dtype=np.int64),
               c64(terms.light_col), cls, cls_start, cls_frames, c64(n), c64(t1), c64(t2), c64(terms.to_view),
-              np.array([sk.LOBE_KINDS[type(lb).__name__] for _, lb in parts], np.int64),
+              np.array([sk.lobe_kind(lb) for _, lb in parts], np.int64),
               np.array([lb.alpha for _, lb in parts], np.float64),
               np.array([w for w, _ in parts], np.float64), S0, SG)
     # texel ranges of ~equal observation counts, enough of them to balance threads and to cancel

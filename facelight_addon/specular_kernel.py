@@ -7,9 +7,11 @@ the sums into frames run over each light class's own frames only. The result is 
 (`fit_terms._specular_chunk` and its frame sums) in float64 arithmetic, stored as float32; the
 test suite checks the two agree. Without numba (`available()` False) the fit uses the numpy path.
 
-Compiled once per machine and cached on disk beside the module (numba's `cache=True`; a read-only
-install falls back to numba's user cache directory). No numba threads: the callers' thread pool
-runs texel ranges concurrently (`nogil`), as it does the numpy path's chunks.
+Compiled on first use (~4-5 s) and cached on disk (numba's `cache=True`: in `__pycache__` beside
+the module, or numba's user cache directory where that is read-only), so later processes load it
+(~0.5 s). No numba threads: the callers' thread pool runs texel ranges concurrently (`nogil`), as
+it does the numpy path's chunks, and numba's own thread pool could not be entered from two
+threads at once (the fit prepares the next tile while it solves this one).
 """
 
 from __future__ import annotations
@@ -23,9 +25,8 @@ try:  # optional: the numpy path stands in where numba is not installed
 except ImportError:  # pragma: no cover - exercised where numba is absent
     numba = None
 
-__all__ = ["available", "LOBE_KINDS", "light_classes", "expand_range", "self_check"]
+__all__ = ["available", "lobe_kind", "light_classes", "expand_range", "self_check"]
 
-LOBE_KINDS = {"GGX": 0, "Beckmann": 1}
 _INV_PI = 1.0 / math.pi
 _INV_SQRT_PI = 1.0 / math.sqrt(math.pi)
 FASTMATH = {"contract", "arcp", "nsz", "reassoc"}  # no "nnan"/"ninf": the guards must hold
@@ -34,6 +35,13 @@ FASTMATH = {"contract", "arcp", "nsz", "reassoc"}  # no "nnan"/"ninf": the guard
 def available() -> bool:
     """True when the compiled kernel can run (numba imported)."""
     return numba is not None
+
+
+def lobe_kind(lobe) -> int | None:
+    """The kernel's code of a component lobe: 0 GGX, 1 Beckmann, None (no compiled form)."""
+    from . import reflectance as rf
+
+    return 0 if isinstance(lobe, rf.GGX) else 1 if isinstance(lobe, rf.Beckmann) else None
 
 
 def light_classes(member):
@@ -96,8 +104,9 @@ def _expand_range(t_lo, t_hi, texel_start, L, E, gain, gain_idx, col, cls, cls_s
                   n, t1, t2, v, kinds, alphas, weights, S0, SG):
     """S0 (O, F, 3) and SG (O, F, 3, 2) rows of the observations of texels t_lo..t_hi-1 (module
     docstring; the formulas are fit_terms._specular_chunk's). Per texel its lit lights are packed
-    into contiguous arrays; per observation one loop over them makes each pair's value and
-    derivative parts (no gathers but the gain: it vectorizes), a second adds them into classes."""
+    into contiguous arrays; per observation one loop per lobe over them makes each pair's value
+    and derivative parts, a second adds them into classes (scalar code: LLVM does not vectorize
+    these loops; 1.2 s per 512^2 tile on one thread against the numpy path's 3.4 s)."""
     J = L.shape[1]
     C = cls_start.shape[0] - 1
     n_parts = kinds.shape[0]
