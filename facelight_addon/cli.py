@@ -65,7 +65,7 @@ def cmd_fit(args) -> int:
                       frames=[f for f in args.frames.split(",") if f] if args.frames else None,
                       shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness,
                       normal_prior_deg=None if args.normal_prior_deg == 0 else args.normal_prior_deg, alternate=args.alternate,
-                      fresnel_per_light=not args.fresnel_per_bar,
+                      fresnel_per_light=not args.fresnel_per_bar, separation_fresnel=args.separation_fresnel,
                       specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness)
     if args.roughness is not None:
         opts.roughness = args.roughness
@@ -180,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
     p.add_argument("--fresnel-per-bar", action="store_true",
                    help="specular Fresnel gain at each bar's centre instead of per light point (faster, less exact)")
+    p.add_argument("--separation-fresnel", choices=("unpolarized", "p"), default="unpolarized",
+                   help="baseline and positional: the Fresnel curve of the views without an analyzer (default "
+                        "unpolarized; p: the p-polarized curve, as the paper describes the Riviere et al. baseline)")
     p.add_argument("--alternate", action="store_true",
                    help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
                         "(default: LM on normals and values together, then the smooth linear solve)")

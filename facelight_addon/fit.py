@@ -61,6 +61,9 @@ class FitOptions:
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
     fresnel_per_light: bool = True  # specular gain per light point (False: per bar, at its centre)
+    # baseline / positional: the unfiltered views' Fresnel curve, "unpolarized" (physics.md) or "p"
+    # (the p-polarized curve: the paper's description of the Riviere et al. baseline)
+    separation_fresnel: str = "unpolarized"
     normal_prior: float = 0.03  # pull towards the starting normal (mesh, or the coarser level)
     smoothness: float = 0.1  # pull towards the neighbours' mean normal (Jacobi, per outer iteration)
     # absolute priors (degrees; with noise weights the cost is a chi^2, so these are standard
@@ -87,6 +90,8 @@ class FitOptions:
             raise FaceLightError("model 'full' needs texture-space indirect illumination, which this version "
                                  "does not have yet; use baseline, positional or polarized")
         ts._check_resolution(self.resolution)
+        if self.separation_fresnel not in ("unpolarized", "p"):
+            raise FaceLightError(f"separation_fresnel must be 'unpolarized' or 'p' (got {self.separation_fresnel!r})")
         if self.shadow_samples < 0:
             raise FaceLightError(f"shadow_samples must be >= 0 (got {self.shadow_samples})")
         for name in ("normal_prior_deg", "smoothness_deg"):
@@ -370,7 +375,13 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
         plan.append({"decision": "Mueller model", "reason": f"{len(polarized_views)} cross-polarized views, "
                      f"{len(polarized_bars)} polarized bars"})
     lobe = rf.make_lobe(opts.lobe, opts.roughness)
-    model = rf.Model(lobe=lobe, ior=opts.ior, polarization=mode)
+    model = rf.Model(lobe=lobe, ior=opts.ior, polarization=mode, separation_fresnel=opts.separation_fresnel)
+    if mode == "separation":
+        plan.append({"decision": f"perfect separation, {opts.separation_fresnel} Fresnel in the unfiltered views",
+                     "reason": "the baseline's polarization model: cross-polarized views purely diffuse, the others "
+                               + ("ordinary unpolarized Fresnel (physics.md)" if opts.separation_fresnel == "unpolarized"
+                                  else "the p-polarized Fresnel curve (the paper's description of Riviere et al. "
+                                       "2020; --separation-fresnel p)")})
     bars_of = _frame_bars(capture)
     if kind == "envmap":
         if lights.envmap is None:

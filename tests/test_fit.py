@@ -949,3 +949,19 @@ def test_finer_level_shadow_rays_only_near_the_coarser_shadows_give_the_same_sha
     # a texel without a coarser neighbourhood (here: the coarser level knows nothing) traces everything
     blind = fit._SurelyLit(coarse, len(pts))
     assert blind.trace(fine, np.arange(100)).all()
+
+
+def test_separation_fresnel_p_is_the_p_curve_in_the_unfiltered_views(strip_master, tmp_path):
+    """--separation-fresnel p (the paper's reading of the baseline): the positional model's
+    unfiltered views take the p-polarized curve, which is below the unpolarized one at every
+    angle short of normal incidence, so the fitted rho_s rises; the plan says which curve ran."""
+    runs = {}
+    for curve in ("unpolarized", "p"):
+        work, res = _fit_copy(strip_master, tmp_path / curve, model="positional", separation_fresnel=curve)
+        entry = [p for p in res.report["plan"] if p["decision"].startswith("perfect separation")]
+        assert len(entry) == 1 and f"{curve} Fresnel" in entry[0]["decision"]
+        mask = read_exr(work / "maps/mask.exr") > 0
+        runs[curve] = float(np.mean(read_exr(work / "maps/specular.exr")[mask]))
+    assert runs["p"] > 1.05 * runs["unpolarized"]
+    with pytest.raises(FaceLightError, match="separation_fresnel"):
+        fit.FitOptions(model="positional", separation_fresnel="s").check()
