@@ -484,7 +484,7 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
             progress(f"{label}: intensities ((a) mirror{' and (b) faces' if with_faces else ''})")
             if final is not fit1:  # (a) on the stage-1 geometry as well: cheap, shows what stage 2 buys
                 intensities(row1, fit1, False)
-            lights = intensities(final_row, final, with_faces)
+            intensities(final_row, final, with_faces)
             rec.rows.extend(rows)
             if with_faces:
                 t = time.perf_counter()
