@@ -107,8 +107,9 @@ def test_expand_specular_matches_lobe_projected(lobe, blocks, kernel):
 @pytest.mark.parametrize("lobe", [rf.make_lobe("ggx", 0.45), rf.make_lobe("beckmann", 0.3),
                                   rf.make_lobe("beckmann", 0.5, 0.35, 0.3)])
 def test_compiled_specular_equals_numpy_path(lobe):
-    """The compiled kernel (float64 arithmetic) and the numpy passes (float32) agree to the latter's rounding, with gains per group,
-    back-facing views, texels without lit lights and threads."""
+    """The compiled kernel (float64 arithmetic) and the numpy passes (float32) agree to the
+    latter's rounding, with gains per group, back-facing views, texels without lit lights and
+    threads."""
     rng, P, N0, ot, ov, views, ls, model, fresnel, shadow = _problem(3, True)
     shadow[:, :5] = 0.0  # five texels with no light at all
     terms = ft.build_terms(P, N0, ot, ov, views, ls, model, fresnel, shadow)
