@@ -29,6 +29,10 @@ MODELS = (
     ("polarized", "Polarized", "Near-field point lights, Mueller-calculus polarization"),
     ("full", "Full", "Polarized plus indirect light (refused with the core's reason where it is not available)"),
 )
+SEPARATION_FRESNEL = (
+    ("unpolarized", "Unpolarized", "Ordinary unpolarized Fresnel in the unfiltered views (physics.md)"),
+    ("p", "p-polarized", "The p-polarized Fresnel curve, as the paper describes the Riviere et al. baseline"),
+)
 RESOLUTIONS = tuple((str(r), str(r), f"{r} x {r} texels per map") for r in (256, 512, 1024, 2048, 4096))
 LIGHTS_DEFAULT = "lights.json"
 MAPS_DEFAULT = "maps"
@@ -54,6 +58,9 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
                                         "Replaced whole when the fit completes")
     sss: BoolProperty(name="Subsurface Scattering", default=True,
                       description="Model subsurface scattering in the fit")
+    separation_fresnel: EnumProperty(
+        name="Fresnel", items=SEPARATION_FRESNEL, default="unpolarized",
+        description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
     apply_material: BoolProperty(name="Load Result", default=True,
                                  description="Build the material from the fitted maps on the face mesh")
     maps_dir: StringProperty(name="Maps", subtype="DIR_PATH",
@@ -200,13 +207,14 @@ class _Job(worker.Job):
             raise worker.Cancelled() from None
 
 
-def make_options(model: str, resolution: int, sss: bool):
+def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "unpolarized"):
     """The core's FitOptions, checked; raises FaceLightError (or ImportError when the core has
     no fit)."""
     from ..facelight_addon.fit import FitOptions
 
     try:
-        opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss))
+        opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),
+                          separation_fresnel=str(separation_fresnel))
     except (TypeError, ValueError) as err:
         raise FaceLightError(str(err).splitlines()[0] if str(err) else type(err).__name__) from None
     check = getattr(opts, "check", None)
@@ -269,7 +277,7 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
             return None
         out = output_folder(state, capture)
         try:
-            opts = make_options(state.model, int(state.resolution), state.sss)
+            opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel)
         except ImportError as err:
             self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
             return None

@@ -53,6 +53,8 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
                 sub.label(text=chunk, icon="BLANK1")
         col = box.column(align=True)
         col.prop(state, "resolution", text="Texels")
+        if state.model in ("baseline", "positional"):  # the separation model's Fresnel curve
+            col.prop(state, "separation_fresnel")
         col.prop(state, "sss")
         col.prop(state, "apply_material")
         col = box.column(align=True)

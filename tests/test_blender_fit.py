@@ -357,3 +357,18 @@ def test_full_model_refused_with_reason(ext, tiny):
         assert fit_ops.model_refusal(model) is None
     bpy.context.scene.facelight_fit.model = "polarized"
     assert bpy.ops.facelight.fit_appearance.poll()
+
+
+@needs_fit
+def test_separation_fresnel_reaches_the_core(ext, tiny):
+    """The panel's Fresnel choice (baseline and positional) becomes FitOptions.separation_fresnel;
+    an unknown value is refused in one line by the core's check."""
+    fit_ops = _sub("operators.fit")
+    state = _fit_state(tiny)
+    assert state.separation_fresnel == "unpolarized"
+    state.separation_fresnel = "p"
+    assert fit_ops.make_options(state.model, 256, False, state.separation_fresnel).separation_fresnel == "p"
+    assert fit_ops.make_options("baseline", 256, False).separation_fresnel == "unpolarized"
+    with pytest.raises(Exception, match="separation_fresnel") as excinfo:  # the extension's own class
+        fit_ops.make_options("positional", 256, False, "s")
+    assert type(excinfo.value).__name__ == "FaceLightError"
