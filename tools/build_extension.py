@@ -18,8 +18,8 @@ Steps:
 numpy is never bundled: Blender ships it. The wheels need nothing else at run time (scipy,
 OpenEXR, embreex and numba depend only on numpy and llvmlite; embreex's wheel carries libembree4
 and libtbb, llvmlite's its own LLVM). numba 0.68 in Debian's Blender 4.3 (Python 3.13, numpy
-2.2) compiles the kernel, agrees with the numpy path, and Cycles with OSL (Blender's own LLVM)
-renders after it is loaded.
+2.2) compiles the kernel, agrees with its plain-Python run, and Cycles with the OSL shading system
+switched on renders after it is loaded (checked once by hand).
 Runs from a clean clone with the venv's Python (`make extension`); needs the package index.
 """
 from __future__ import annotations
