@@ -886,11 +886,12 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
     plan.append({"decision": "lights below the horizon, behind their bar or shadowed carry zero irradiance",
                  "reason": "they cannot light the texel", "texel_light_pairs": last["texel_light_pairs"],
                  "lit_pairs": last["lit_pairs"],
-                 "saving": f"no shadow ray for them; they are {unlit:.1f} % of the texel-light pairs, and the compiled "
-                           f"specular kernel skips them" if ft.specular_kernel_for(model.lobe) == "compiled" else
-                           f"no shadow ray for them; they are {unlit:.1f} % of the texel-light pairs, but the numpy "
-                           f"specular expansion still passes over them (zero weight): a dense float32 pass is faster "
-                           f"than gathering the lit pairs (a 2D gather costs ~25x a row gather)"})
+                 "saving": f"no shadow ray for them; they are {unlit:.1f} % of the texel-light pairs, "
+                           + ("and the compiled specular kernel skips them"
+                              if ft.specular_kernel_for(model.lobe) == "compiled" else
+                              "but the numpy specular expansion still passes over them (zero weight): a dense "
+                              "float32 pass is faster than gathering the lit pairs (a 2D gather costs ~25x a row "
+                              "gather)")})
     lobe = model.lobe
     floor = None
     if isinstance(lobe, rf.GGX):

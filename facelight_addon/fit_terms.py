@@ -348,10 +348,7 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
 
 def _light_colours(lightset: LightSet) -> np.ndarray:
     """(J, 3) each light's colour: its intensity (points) or irradiance (directions), float64."""
-    return _light_colours_of(lightset.lights)
-
-
-def _light_colours_of(lights) -> np.ndarray:
+    lights = lightset.lights
     col = lights.intensity if hasattr(lights, "intensity") else lights.irradiance
     return np.asarray(col, dtype=np.float64).reshape(-1, 3)
 

@@ -170,10 +170,7 @@ def _expand_range(t_lo, t_hi, texel_start, L, E, gain, gain_idx, col, cls, cls_s
                 for a in range(na):
                     W4 = ee[a] * gain[o, gj[a]] * wk
                     xa[a] = W4
-                if kind == 0:
-                    _pairs(0, na, a2, co, vt1, vt2, lok, dlok, ci, lt1, lt2, li[k], dli1[k], xa, x0, xb, x3)
-                else:
-                    _pairs(1, na, a2, co, vt1, vt2, lok, dlok, ci, lt1, lt2, li[k], dli1[k], xa, x0, xb, x3)
+                _pairs(kind, na, a2, co, vt1, vt2, lok, dlok, ci, lt1, lt2, li[k], dli1[k], xa, x0, xb, x3)
             acc[:, :, :] = 0.0
             for a in range(na):
                 m = cj[a]
@@ -208,8 +205,8 @@ def expand_range(t_lo, t_hi, arrays) -> None:
 
 
 def self_check(seed: int = 0) -> float:
-    """Largest relative difference between the compiled kernel and the same function run as plain
-    Python on a small random problem (12 texels, 2 or 3 views each, 9 lights in 3 classes, a
+    """Largest relative difference between the compiled kernel and the same function's loops run as
+    plain Python (its per-pair helpers compiled) on a small random problem (12 texels, 2 or 3 views each, 9 lights in 3 classes, a
     GGX + Beckmann mix): proves that numba compiles and runs here (the smoke test in a real
     Blender). The formulas themselves are checked by the test suite against the lobes."""
     if not available():

@@ -949,7 +949,6 @@ class _ShadowChunk:
             assumed = int(np.count_nonzero(skip))
             if assumed:
                 act &= ~skip
-                self.lit[:, blk] = np.where(skip.T, np.uint8(lt.S), np.uint8(0))
         flat = np.flatnonzero(act)  # texel-major
         rays = occluded = 0
         tj, li = np.divmod(flat, lt.P)
@@ -970,8 +969,10 @@ class _ShadowChunk:
                     continue
                 rays += r
                 occluded += o
+        if flat.size or assumed:  # (lit starts at 0: a block with neither keeps it)
             m = np.zeros(act.shape, np.uint8)
-            m.reshape(-1)[flat] = vals
+            if flat.size:
+                m.reshape(-1)[flat] = vals
             if assumed:
                 m[skip] = lt.S
             self.lit[:, blk] = m.T
