@@ -180,9 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
     p.add_argument("--fresnel-per-bar", action="store_true",
                    help="specular Fresnel gain at each bar's centre instead of per light point (faster, less exact)")
-    p.add_argument("--separation-fresnel", choices=("unpolarized", "p"), default="unpolarized",
-                   help="baseline and positional: the Fresnel curve of the views without an analyzer (default "
-                        "unpolarized; p: the p-polarized curve, as the paper describes the Riviere et al. baseline)")
+    p.add_argument("--separation-fresnel", choices=("p", "unpolarized"), default="p",
+                   help="baseline and positional: the Fresnel curve of the views without an analyzer (default p: "
+                        "the p-polarized curve, as the paper describes the Riviere et al. baseline; unpolarized: "
+                        "ordinary unpolarized Fresnel)")
     p.add_argument("--alternate", action="store_true",
                    help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
                         "(default: LM on normals and values together, then the smooth linear solve)")

@@ -61,9 +61,9 @@ class FitOptions:
     fine_outer_iterations: int = 2  # ... at each finer level
     fresnel_cells: int = 5
     fresnel_per_light: bool = True  # specular gain per light point (False: per bar, at its centre)
-    # baseline / positional: the unfiltered views' Fresnel curve, "unpolarized" (physics.md) or "p"
-    # (the p-polarized curve: the paper's description of the Riviere et al. baseline)
-    separation_fresnel: str = "unpolarized"
+    # baseline / positional: the unfiltered views' Fresnel curve, "p" (the p-polarized curve: the
+    # paper's description of the Riviere et al. baseline) or "unpolarized" (physics.md's wording)
+    separation_fresnel: str = "p"
     normal_prior: float = 0.03  # pull towards the starting normal (mesh, or the coarser level)
     smoothness: float = 0.1  # pull towards the neighbours' mean normal (Jacobi, per outer iteration)
     # absolute priors (degrees; with noise weights the cost is a chi^2, so these are standard
@@ -379,9 +379,10 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
     if mode == "separation":
         plan.append({"decision": f"perfect separation, {opts.separation_fresnel} Fresnel in the unfiltered views",
                      "reason": "the baseline's polarization model: cross-polarized views purely diffuse, the others "
-                               + ("ordinary unpolarized Fresnel (physics.md)" if opts.separation_fresnel == "unpolarized"
+                               + ("ordinary unpolarized Fresnel (physics.md's wording; --separation-fresnel "
+                                  "unpolarized)" if opts.separation_fresnel == "unpolarized"
                                   else "the p-polarized Fresnel curve (the paper's description of Riviere et al. "
-                                       "2020; --separation-fresnel p)")})
+                                       "2020: with the bars' light polarized along their width, the closer curve)")})
     bars_of = _frame_bars(capture)
     if kind == "envmap":
         if lights.envmap is None:

@@ -22,8 +22,11 @@ Conventions (stated once):
                   axis (s = (1, 1, 0, 0)), g = s0 and t = 1 - s0; cross-polarized views:
                   g = s0 of M2 M1 s through the camera's analyzer, t = 1 - s0(M1 s), c = 1/2.
     "separation"  the baseline [Riviere et al. 2020]: cross-polarized views purely diffuse
-                  (g = 0, c = 1/2); other views ordinary unpolarized Fresnel g = F(h.l) (or the
-                  p-polarized curve, `separation_fresnel="p"`); t = 1 - g_unfiltered everywhere.
+                  (g = 0, c = 1/2); other views the p-polarized Fresnel curve g = R_p(h.l), as the
+                  paper describes the baseline (`separation_fresnel="p"`, the default: with bars
+                  polarized along their width and cameras near their plane it is the closer
+                  curve, tests/test_reflectance.py), or the ordinary unpolarized F(h.l)
+                  (`"unpolarized"`, physics.md's wording); t = 1 - g_unfiltered everywhere.
     "none"        polarizers ignored: every view unfiltered, g = F(h.l), t = 1 - F, c = 1.
   Unpolarized lights (axis None) are s = (1, 0, 0, 0) in "mueller".
 - Lobes (`GGX`, `Beckmann`, `LobeMix`) share one interface, `lobe.projected(cos_h, cos_i, cos_o)`
@@ -288,7 +291,7 @@ class Model:
     lobe: Lobe = field(default_factory=lambda: make_lobe("ggx", 0.45))
     ior: float = 1.4
     polarization: str = "mueller"
-    separation_fresnel: str = "unpolarized"  # or "p" (the p-polarized Fresnel curve)
+    separation_fresnel: str = "p"  # the p-polarized Fresnel curve, or "unpolarized"
 
     def __post_init__(self):
         if self.polarization not in POLARIZATION_MODES:

@@ -30,8 +30,8 @@ MODELS = (
     ("full", "Full", "Polarized plus indirect light (refused with the core's reason where it is not available)"),
 )
 SEPARATION_FRESNEL = (
-    ("unpolarized", "Unpolarized", "Ordinary unpolarized Fresnel in the unfiltered views (physics.md)"),
     ("p", "p-polarized", "The p-polarized Fresnel curve, as the paper describes the Riviere et al. baseline"),
+    ("unpolarized", "Unpolarized", "Ordinary unpolarized Fresnel in the unfiltered views"),
 )
 RESOLUTIONS = tuple((str(r), str(r), f"{r} x {r} texels per map") for r in (256, 512, 1024, 2048, 4096))
 LIGHTS_DEFAULT = "lights.json"
@@ -59,7 +59,7 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
     sss: BoolProperty(name="Subsurface Scattering", default=True,
                       description="Model subsurface scattering in the fit")
     separation_fresnel: EnumProperty(
-        name="Fresnel", items=SEPARATION_FRESNEL, default="unpolarized",
+        name="Fresnel", items=SEPARATION_FRESNEL, default="p",  # the core's FitOptions default
         description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
     apply_material: BoolProperty(name="Load Result", default=True,
                                  description="Build the material from the fitted maps on the face mesh")
@@ -207,7 +207,7 @@ class _Job(worker.Job):
             raise worker.Cancelled() from None
 
 
-def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "unpolarized"):
+def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p"):
     """The core's FitOptions, checked; raises FaceLightError (or ImportError when the core has
     no fit)."""
     from ..facelight_addon.fit import FitOptions

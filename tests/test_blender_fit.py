@@ -365,10 +365,13 @@ def test_separation_fresnel_reaches_the_core(ext, tiny):
     an unknown value is refused in one line by the core's check."""
     fit_ops = _sub("operators.fit")
     state = _fit_state(tiny)
-    assert state.separation_fresnel == "unpolarized"
-    state.separation_fresnel = "p"
-    assert fit_ops.make_options(state.model, 256, False, state.separation_fresnel).separation_fresnel == "p"
-    assert fit_ops.make_options("baseline", 256, False).separation_fresnel == "unpolarized"
+    from facelight_addon.fit import FitOptions
+
+    assert state.separation_fresnel == FitOptions().separation_fresnel == "p"  # the panel shows the core's default
+    assert fit_ops.make_options("baseline", 256, False).separation_fresnel == "p"
+    state.separation_fresnel = "unpolarized"
+    assert (fit_ops.make_options(state.model, 256, False, state.separation_fresnel).separation_fresnel
+            == "unpolarized")
     with pytest.raises(Exception, match="separation_fresnel") as excinfo:  # the extension's own class
         fit_ops.make_options("positional", 256, False, "s")
     assert type(excinfo.value).__name__ == "FaceLightError"

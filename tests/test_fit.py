@@ -952,9 +952,11 @@ def test_finer_level_shadow_rays_only_near_the_coarser_shadows_give_the_same_sha
 
 
 def test_separation_fresnel_p_is_the_p_curve_in_the_unfiltered_views(strip_master, tmp_path):
-    """--separation-fresnel p (the paper's reading of the baseline): the positional model's
-    unfiltered views take the p-polarized curve, which is below the unpolarized one at every
-    angle short of normal incidence, so the fitted rho_s rises; the plan says which curve ran."""
+    """--separation-fresnel p (the paper's reading of the baseline, the default): the positional
+    model's unfiltered views take the p-polarized curve, which is below the unpolarized one at
+    every angle short of normal incidence, so the fitted rho_s rises; the plan says which curve
+    ran."""
+    assert fit.FitOptions().separation_fresnel == "p"
     runs = {}
     for curve in ("unpolarized", "p"):
         work, res = _fit_copy(strip_master, tmp_path / curve, model="positional", separation_fresnel=curve)

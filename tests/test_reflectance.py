@@ -252,7 +252,7 @@ def test_separation_gives_no_specular_in_cross_polarized_views():
     P, n, lights, albedo, rho_s = _random_scene(rng)
     cross = rf.View(np.array([0.1, -0.8, 0.1]), np.array([0.0, 0.0, 1.0]))
     plain = rf.View(np.array([0.1, -0.8, 0.1]))
-    sep = rf.Model(polarization="separation")
+    sep = rf.Model(polarization="separation", separation_fresnel="unpolarized")
     mue = rf.Model(polarization="mueller")
     s_sep = rf.render(P, n, albedo, rho_s, lights, [cross, plain], sep)
     assert np.all(s_sep[0].d_rho_s == 0)
@@ -472,3 +472,58 @@ def test_forward_model_reproduces_the_synthetic_photos(sample_scene):
     mue = report["cam01", "mueller"]
     assert mue[4] > 0.01  # the leak is a visible share of the cross-polarized photo
     assert sep[0] - 1 > mue[0] - 1 + 0.5 * mue[4]
+
+
+def test_p_curve_is_the_closer_separation_fresnel_on_the_rig():
+    """Why the separation model's unfiltered views take the p-polarized curve by default (the
+    paper's Riviere et al. baseline, against physics.md's "ordinary (unpolarized) Fresnel"): with
+    the bars' light polarized along their horizontal width and the cameras near the bars' plane,
+    the plane of incidence is near horizontal, the light mostly p-polarized, and the true Mueller
+    gain s0 lies far closer to R_p than to (R_s + R_p) / 2. Weighted by where specular light
+    reaches the cameras (GGX lobe x irradiance) over a face-sized cap, on the synthetic rig."""
+    from facelight_addon.synth import IOR, ROUGHNESS
+    from facelight_addon.synth.presets import get_preset
+    from facelight_addon.synth.rig import make_rig
+
+    rig = make_rig(get_preset("sample"), 0)
+    rng = np.random.default_rng(11)
+    # face-sized cap (radius 9 cm) looking at -Y, normals outward
+    d = rng.normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 1] < -0.3]
+    P, n = 0.09 * d, d
+    pts = np.concatenate([b.points() for b in rig.bars])
+    axis = np.concatenate([np.repeat(b.width_axis[None], len(b.points()), 0) for b in rig.bars])
+    bar_n = np.concatenate([np.repeat(b.normal[None], len(b.points()), 0) for b in rig.bars])
+    lobe = rf.make_lobe("ggx", ROUGHNESS)
+    err = {"p": 0.0, "unpolarized": 0.0}
+    bias = dict(err)
+    ref = total = 0.0
+    plain = [c for c in rig.cameras if not c.cross_polarized]
+    assert len(plain) == 8
+    for cam in plain:
+        to_l = pts[None] - P[:, None]
+        dist = np.linalg.norm(to_l, axis=-1)
+        l = to_l / dist[..., None]
+        v = cam.center[None] - P
+        v = np.broadcast_to((v / np.linalg.norm(v, axis=1, keepdims=True))[:, None], l.shape)
+        h = l + v
+        h /= np.linalg.norm(h, axis=-1, keepdims=True)
+        ci, co, ch = (np.einsum("tli,ti->tl", a, n) for a in (l, v, h))
+        E = np.maximum(-np.einsum("tli,li->tl", l, bar_n), 0.0) / dist ** 2
+        w = E * lobe.projected(np.clip(ch, 0, 1), np.clip(ci, 0, 1), np.clip(co, 0, 1))[0] * ((ci > 0) & (co > 0))
+        g = pol.specular_gains_closed(l, v, np.broadcast_to(axis[None], l.shape), None, eta=IOR).free
+        cos_d = np.clip(np.einsum("tli,tli->tl", h, l), 0.0, 1.0)
+        curves = {"unpolarized": pol.fresnel_unpolarized(cos_d, IOR), "p": pol.fresnel_amplitudes(cos_d, IOR)[1] ** 2}
+        for k, F in curves.items():
+            err[k] += float((w * (F - g) ** 2).sum())
+            bias[k] += float((w * (F - g)).sum())
+        ref += float((w * g * g).sum())
+        total += float((w * g).sum())
+    rel = {k: np.sqrt(e / ref) for k, e in err.items()}
+    rel_bias = {k: b / total for k, b in bias.items()}
+    print(f"weighted relative error: p {100 * rel['p']:.1f} % (bias {100 * rel_bias['p']:+.1f} %), "
+          f"unpolarized {100 * rel['unpolarized']:.1f} % (bias {100 * rel_bias['unpolarized']:+.1f} %)")
+    assert rel["p"] < 0.6 * rel["unpolarized"]
+    assert rel_bias["unpolarized"] > 0.3  # (R_s + R_p) / 2 far above the mostly p-polarized gain
+    assert abs(rel_bias["p"]) < rel_bias["unpolarized"]
