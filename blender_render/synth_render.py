@@ -5,7 +5,9 @@ multilayer EXR, each with one light group per LED-bar pair (`view_layer.lightgro
 `object.lightgroup`): a diffuse-only render (Principled with Specular IOR Level 0) and a
 specular-only render (black Base Color; Normal and Position passes too). `render(write_still=True)`
 with media_type 'MULTI_LAYER_IMAGE' writes every enabled pass as its own part
-('ViewLayer.Combined_pair03', ...). Plus one mirror-sphere render per camera (all bars on).
+('ViewLayer.Combined_pair03', ...). With settings.twin_seed, the same two renders again with that
+seed (independent noise: the all-on photo and the noise twin, facelight_addon.synth). Plus one
+mirror-sphere render per camera (all bars on).
 
 Deterministic: fixed seed, no adaptive sampling, no denoising, box pixel filter 1 px, no
 clamping, view transform 'Standard', 32-bit float EXR.
@@ -309,7 +311,8 @@ def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> 
     """Every raw render of a synthetic capture into spec.out_dir (see module docstring).
 
     `on_camera(camera, {"diffuse": path, "specular": path, "mirror": path})`, when given, runs
-    after each camera's renders (the core composes that camera's photos and may delete the files).
+    after each camera's renders (the core composes that camera's photos and may delete the files);
+    with settings.twin_seed the dict also has "diffuse_twin" and "specular_twin".
     """
     st = spec.settings
     if not bpy.app.background:
@@ -345,14 +348,22 @@ def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> 
         apply_render_settings(scene, to_blender(cam))
         head.hide_render, sphere.hide_render = False, True
         scene.cycles.samples = st.samples
-        for kind, mat in (("diffuse", mat_d), ("specular", mat_s)):
-            head.data.materials[0] = mat
-            _set_passes(view_layer, geometry=(kind == "specular"))
-            progress(f"render {cam.name} {kind} ({cam.width}x{cam.height}, {st.samples} spp)")
-            t0 = time.perf_counter()
-            path = render_to(scene, spec.out_dir / f"{cam.name}_{kind}.exr", st.quiet)
-            t_face += time.perf_counter() - t0
-            getattr(out, kind)[cam.name] = path
+        twin = {}
+        for seed, suffix in ((st.seed, ""),) + (((st.twin_seed, "_twin"),) if st.twin_seed is not None else ()):
+            scene.cycles.seed = int(seed)
+            for kind, mat in (("diffuse", mat_d), ("specular", mat_s)):
+                head.data.materials[0] = mat
+                _set_passes(view_layer, geometry=(kind == "specular"))
+                progress(f"render {cam.name} {kind}{suffix.replace('_', ' ')} ({cam.width}x{cam.height}, "
+                         f"{st.samples} spp, seed {seed})")
+                t0 = time.perf_counter()
+                path = render_to(scene, spec.out_dir / f"{cam.name}_{kind}{suffix}.exr", st.quiet)
+                t_face += time.perf_counter() - t0
+                if suffix:
+                    twin[f"{kind}{suffix}"] = path
+                else:
+                    getattr(out, kind)[cam.name] = path
+        scene.cycles.seed = int(st.seed)
         head.hide_render, sphere.hide_render = True, False
         scene.cycles.samples = st.mirror_samples
         _set_passes(view_layer, geometry=False)
@@ -364,6 +375,6 @@ def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> 
         t_mirror += time.perf_counter() - t0
         if on_camera is not None:
             on_camera(cam, {"diffuse": out.diffuse[cam.name], "specular": out.specular[cam.name],
-                            "mirror": out.mirror[cam.name]})
+                            "mirror": out.mirror[cam.name], **twin})
     out.seconds = {"face_renders": t_face, "mirror_renders": t_mirror}
     return out

@@ -364,6 +364,20 @@ class BenchFitRecord:
                 L.append(f"| {r['model']} | {r['resolution']} | {','.join(map(str, r.get('levels', [])))} | "
                          + " | ".join(_f(st.get(k), "{:.1f}") for k in stage_names)
                          + f" | {_f(r.get('total_seconds'), '{:.1f}')} | {_f(r.get('wall_s'), '{:.1f}')} |")
+        if any(r.get("rerender", {}).get("holdout_denoised") is not None for r in self.rows):
+            L += ["", "Held-out re-render errors with the photos' noise taken out (the capture's noise twin: the pair "
+                  "frames rendered again with another seed; |R − P|² − |P − Q|²/2 estimates |R − T|² against the "
+                  "noise-free image T without bias, facelight_addon.synth):", "",
+                  "| model | R | photo noise % (per texel) | held-out % | noise removed % | lower views, noise "
+                  "removed % | held-out, cells % | cells, noise removed % | lower, cells, noise removed % |",
+                  "|" + "---|" * 9]
+            for r in self.rows:
+                rr = r.get("rerender", {})
+                L.append(f"| {r['model']} | {r['resolution']} | {_f(_pct(rr.get('holdout_twin_noise')), '{:.2f}')} "
+                         f"| {_f(_pct(rr.get('holdout')), '{:.2f}')} | {_f(_pct(rr.get('holdout_denoised')), '{:.2f}')} "
+                         f"| {_f(_pct(rr.get('holdout_lower_denoised')), '{:.2f}')} "
+                         f"| {_f(_pct(rr.get('holdout_cell')), '{:.2f}')} | {_f(_pct(rr.get('holdout_cell_denoised')), '{:.2f}')} "
+                         f"| {_f(_pct(rr.get('holdout_cell_lower_denoised')), '{:.2f}')} |")
         if self.exponents:
             L += ["", "Time exponent (log time ratio / log texel ratio, smallest to largest resolution): "
                   + ", ".join(f"{m} {_f(v.get('exponent'), '{:.2f}')} ({v.get('from')}→{v.get('to')})"
@@ -457,17 +471,19 @@ def _gib(x):
 
 
 # --- running one fit --------------------------------------------------------------------------
-def fit_argv(capture, lights, model, R, holdout, out, overrides=None) -> list:
-    """The command line (after the interpreter) of one benchmark fit."""
+def fit_argv(capture, lights, model, R, holdout, out, overrides=None, noise_twin=False) -> list:
+    """The command line (after the interpreter) of one benchmark fit (`noise_twin`: also score the
+    held-out frames against the capture's noise twin)."""
     overrides = dict(overrides or {})
     if set(overrides) - {"shadow_samples"}:
-        opts = {"model": model, "resolution": R, "sss": False, "holdout": list(holdout), **overrides}
+        opts = {"model": model, "resolution": R, "sss": False, "holdout": list(holdout), **overrides,
+                **({"noise_twin": True} if noise_twin else {})}
         return ["-m", "facelight_addon.bench_fit", "fit-options", json.dumps(opts), str(capture), str(lights), str(out)]
     argv = ["-m", "facelight_addon", "fit", str(capture), "--lights", str(lights), "--model", model,
             "--resolution", str(R)]
     if holdout:
         argv += ["--holdout", ",".join(holdout)]
-    argv += ["--no-sss"]
+    argv += ["--no-sss"] + (["--noise-twin"] if noise_twin else [])
     if "shadow_samples" in overrides:
         argv += ["--shadow-samples", str(overrides["shadow_samples"])]
     return argv + ["--out", str(out)]
@@ -580,7 +596,14 @@ def _row(key, model, R, info, gt, upper, lower, mesh_normal=None):
                        "holdout_cell": rep.get("holdout_cell_rel_rmse"), "fit_cell": rep.get("fit_cell_rel_rmse"),
                        "holdout_cell_lower": group(lower, "holdout_cell_rel_rmse"),
                        "holdout_cell_upper": group(upper, "holdout_cell_rel_rmse"),
-                       "per_view": {n: {k: v.get(k) for k in ("fit_rel_rmse", "holdout_rel_rmse")}
+                       # with the photos' noise taken out (the noise twin; None without one)
+                       "holdout_twin_noise": rep.get("holdout_twin_noise"),
+                       "holdout_denoised": rep.get("holdout_rel_rmse_denoised"),
+                       "holdout_cell_denoised": rep.get("holdout_cell_rel_rmse_denoised"),
+                       "holdout_lower_denoised": group(lower, "holdout_rel_rmse_denoised"),
+                       "holdout_cell_lower_denoised": group(lower, "holdout_cell_rel_rmse_denoised"),
+                       "per_view": {n: {k: v.get(k) for k in ("fit_rel_rmse", "holdout_rel_rmse",
+                                                              "holdout_rel_rmse_denoised")}
                                     for n, v in views.items()}}
     # the photos' own noise (fit.json's plan, when the fit measured it): the floor of a re-render error
     noise = next((d.get("relative_noise") for d in rep.get("plan", []) if isinstance(d.get("relative_noise"), dict)), None)
@@ -658,10 +681,18 @@ def targets(rows) -> list:
         add("positional beats baseline on held-out re-render error by ≥ 25 %", f"{R}²",
             "–" if gain is None else f"baseline {100 * b:.2f} %, positional {100 * p:.2f} %: {100 * gain:.1f} % lower",
             None if gain is None else gain >= 0.25)
-    if R is not None:  # the same at the lighting scale (UV cells: the photo noise averaged out)
-        b, p = (_pick(rows, m, R)["rerender"].get("holdout_cell") for m in ("baseline", "positional"))
+    # the same at the lighting scale (UV cells: the photo noise averaged out), and both with the
+    # photos' noise taken out (the noise twin)
+    for what, label in (("holdout_cell", ", at the lighting scale (1/32 UV cells)"),
+                        ("holdout_denoised", ", photo noise removed"),
+                        ("holdout_cell_denoised", ", cells, photo noise removed")):
+        if R is None:
+            break
+        b, p = (_pick(rows, m, R)["rerender"].get(what) for m in ("baseline", "positional"))
+        if b is None and p is None and what.endswith("denoised"):
+            continue  # no noise twin
         gain = None if (b is None or p is None or b <= 0) else (b - p) / b
-        add("positional beats baseline on held-out re-render error by ≥ 25 %, at the lighting scale (1/32 UV cells)",
+        add(f"positional beats baseline on held-out re-render error by ≥ 25 %{label}",
             f"{R}²", "–" if gain is None else f"baseline {100 * b:.2f} %, positional {100 * p:.2f} %: {100 * gain:.1f} % lower",
             None if gain is None else gain >= 0.25)
     R = _cmp_res(rows, ["polarized", "positional"])
@@ -677,10 +708,15 @@ def targets(rows) -> list:
         add("polarized beats positional on the lower views' held-out re-render error", f"{R}²",
             "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
             None if a is None or b is None else b < a)
-        a, b = po["rerender"].get("holdout_cell_lower"), pz["rerender"].get("holdout_cell_lower")
-        add("polarized beats positional on the lower views' held-out re-render error, at the lighting scale", f"{R}²",
-            "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
-            None if a is None or b is None else b < a)
+        for what, label in (("holdout_cell_lower", ", at the lighting scale"),
+                            ("holdout_lower_denoised", ", photo noise removed"),
+                            ("holdout_cell_lower_denoised", ", cells, photo noise removed")):
+            a, b = po["rerender"].get(what), pz["rerender"].get(what)
+            if a is None and b is None and what.endswith("denoised"):
+                continue
+            add(f"polarized beats positional on the lower views' held-out re-render error{label}", f"{R}²",
+                "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
+                None if a is None or b is None else b < a)
     for R, lim in ((512, 60.0), (1024, 240.0)):
         r = _pick(rows, "polarized", R)
         t = None if r is None else r.get("total_seconds")
@@ -704,13 +740,17 @@ def plot(rows, path: Path, title: str) -> Path | None:
     import matplotlib.pyplot as plt
     import matplotlib.ticker  # noqa: F401
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    denoised = any(r["rerender"].get("holdout_denoised") is not None for r in rows)
+    fig, axes = plt.subplots(1, 3 if denoised else 2, figsize=(16 if denoised else 11, 4.2))
+    panels = [(axes[0], lambda r: _pct(r["rerender"].get("holdout"))),
+              (axes[1], lambda r: r["errors"].get("albedo_rmse"))]
+    if denoised:
+        panels.append((axes[2], lambda r: _pct(r["rerender"].get("holdout_denoised"))))
     marks = {"baseline": ("o", "tab:gray"), "positional": ("s", "tab:blue"), "polarized": ("^", "tab:red")}
     for model in dict.fromkeys(r["model"] for r in rows):
         rs = sorted((r for r in rows if r["model"] == model and r.get("total_seconds")), key=lambda r: r["resolution"])
         mk, col = marks.get(model, ("d", None))
-        for ax, get in ((axes[0], lambda r: _pct(r["rerender"].get("holdout"))),
-                        (axes[1], lambda r: r["errors"].get("albedo_rmse"))):
+        for ax, get in panels:
             pts = [(r["total_seconds"], get(r), r["resolution"]) for r in rs if get(r) is not None]
             if not pts:
                 continue
@@ -724,6 +764,8 @@ def plot(rows, path: Path, title: str) -> Path | None:
     axes[0].set_ylabel("held-out re-render rel. RMSE (%)")
     ts = [r["total_seconds"] for r in rows if r.get("total_seconds")]
     axes[1].set_ylabel("diffuse albedo RMSE")
+    if denoised:
+        axes[2].set_ylabel("held-out re-render rel. RMSE, photo noise removed (%)")
     for ax in axes:
         ax.set_xlabel("fit run time (s)")
         if ts and max(ts) > 8 * min(ts):  # log time axis only when the times span a decade
@@ -797,6 +839,9 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
     if len(holdout) == len(names):
         holdout = holdout[:-1]
     upper, lower = split_views(capture.cameras)
+    # score against the noise twin when the capture has one for every held-out frame
+    twin_images = ((capture.ground_truth or {}).get("noise_twin") or {}).get("images") or {}
+    twin = bool(holdout) and all(h in twin_images for h in holdout)
     do_checks = bool(getattr(args, "plan_checks", True))
     ref_model = "polarized" if "polarized" in models else models[0]
     R0 = resolutions[0]
@@ -809,6 +854,9 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
         "subsurface scattering off for every fit (--no-sss): the synthetic capture is rendered without it",
         f"held out: {', '.join(holdout) or 'none'} (only re-rendered and scored); fitted: the other "
         f"{len(names) - len(holdout)} frames",
+        "held-out frames also scored against the capture's noise twin (--noise-twin): the errors with the photos' "
+        "noise removed" if twin else "no noise twin in the capture (or not of every held-out frame): raw held-out "
+        "errors only",
         f"ground truth: {', '.join(f'{k} {v.shape[1]}x{v.shape[0]}' for k, v in gt.items() if v is not None)}, "
         "area-averaged to each fit resolution",
         f"views: lower {', '.join(lower) or 'none'} / upper {', '.join(upper)} (split at the largest gap of the camera centres' z)",
@@ -844,7 +892,7 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
         if ji:  # the record so far, so a stopped bench still leaves every finished run's figures
             _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=False)
         argv = fit_argv(path, lights, m, R, holdout, runs / key / "maps",
-                        PLAN_CHECKS[check][1] if check else None)
+                        PLAN_CHECKS[check][1] if check else None, noise_twin=twin)
         info = run_one(key, argv, runs / key, progress, reuse=reuse, code=code)
         infos[key] = info
         if "report" not in info:

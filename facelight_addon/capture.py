@@ -497,7 +497,7 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
                 _check_image_map(ck, f"{p}.images", f["images"], cameras, all_cams, files)
 
     gt = doc.get("ground_truth")
-    if gt is not None and ck.obj("ground_truth", gt, ("lights", "maps"), ("params",)):
+    if gt is not None and ck.obj("ground_truth", gt, ("lights", "maps"), ("params", "noise_twin")):
         if ck.relpath("ground_truth.lights", gt.get("lights")):
             other_files.append(("ground_truth.lights", gt["lights"]))
         maps = gt.get("maps")
@@ -509,6 +509,20 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
             ck.error("ground_truth.maps", f"is {_describe(maps)}", "an object of map paths")
         if gt.get("params") is not None and not isinstance(gt.get("params"), dict):
             ck.error("ground_truth.params", f"is {_describe(gt.get('params'))}", "an object")
+        twin = gt.get("noise_twin")  # the pair photos rendered again with another seed (facelight_addon.synth)
+        if twin is not None and ck.obj("ground_truth.noise_twin", twin, ("images",), ("seed", "samples")):
+            if isinstance(twin.get("images"), dict):
+                fl = doc.get("frames")
+                frame_names = {f.get("name") for f in (fl if isinstance(fl, list) else []) if isinstance(f, dict)}
+                for name, imgs in twin["images"].items():
+                    p = f"ground_truth.noise_twin.images.{name}"
+                    if name not in frame_names:
+                        ck.error(p, f"names no frame ({name!r})", "a frame of the capture")
+                        continue
+                    _check_image_map(ck, p, imgs, cameras, all_cams, files)
+            elif "images" in twin:
+                ck.error("ground_truth.noise_twin.images", f"is {_describe(twin['images'])}",
+                         "an object mapping frame names to camera image maps")
 
     problems = ck.problems
     if not check_files:

@@ -40,7 +40,8 @@ def cmd_validate(args) -> int:
 def cmd_synth(args) -> int:
     from .synth import run_synth
 
-    record = run_synth(Path(args.out), preset=args.preset, seed=args.seed, progress=progress)
+    record = run_synth(Path(args.out), preset=args.preset, seed=args.seed, progress=progress,
+                       noise_twin=not args.no_noise_twin)
     summary = getattr(record, "summary", None)
     progress(summary() if callable(summary) else f"wrote {args.out}")
     return 0
@@ -66,7 +67,8 @@ def cmd_fit(args) -> int:
                       shadow_samples=args.shadow_samples, normal_prior=args.normal_prior, smoothness=args.smoothness,
                       normal_prior_deg=None if args.normal_prior_deg == 0 else args.normal_prior_deg, alternate=args.alternate,
                       fresnel_per_light=not args.fresnel_per_bar, separation_fresnel=args.separation_fresnel,
-                      specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness)
+                      specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness,
+                      noise_twin=args.noise_twin)
     if args.roughness is not None:
         opts.roughness = args.roughness
     state = {"last": -1.0}
@@ -81,6 +83,8 @@ def cmd_fit(args) -> int:
     progress(f"{r['model']} at {r['resolution']}^2: {r['solved_texels']} texels fitted, re-render error "
              f"{100 * (r['fit_rel_rmse'] or 0):.1f} % (fit frames), "
              + (f"{100 * r['holdout_rel_rmse']:.1f} % (held out), " if r["holdout_rel_rmse"] is not None else "")
+             + (f"{100 * r['holdout_rel_rmse_denoised']:.1f} % (held out, photo noise removed), "
+                if r.get("holdout_rel_rmse_denoised") is not None else "")
              + f"{r['total_seconds']:.1f} s, peak {r['peak_memory_bytes'] / 2**30:.2f} GiB; wrote {result.out_dir}")
     return 0
 
@@ -141,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="output capture folder (replaced atomically)")
     p.add_argument("--preset", default="tiny", choices=("tiny", "sample", "studio"))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-noise-twin", action="store_true",
+                   help="one face render per camera (half the render time): no noise twin (gt/twin, for fit "
+                        "--noise-twin) and the all-on photo the sum of the pair photos, sharing their noise")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("calibrate", help="reconstruct the LED bars as near-field lights (lights.json)",
@@ -184,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="baseline and positional: the Fresnel curve of the views without an analyzer (default p: "
                         "the p-polarized curve, as the paper describes the Riviere et al. baseline; unpolarized: "
                         "ordinary unpolarized Fresnel)")
+    p.add_argument("--noise-twin", action="store_true",
+                   help="also score the held-out frames against the capture's noise twin (a synthetic capture's "
+                        "ground_truth.noise_twin): fit.json's holdout_*_denoised errors, the photos' noise removed")
     p.add_argument("--alternate", action="store_true",
                    help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
                         "(default: LM on normals and values together, then the smooth linear solve)")

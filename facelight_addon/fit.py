@@ -82,6 +82,9 @@ class FitOptions:
     uv_window: tuple | None = None  # (u0, v0, u1, v1): fit only the texels inside (quick looks, tests)
     overlap_tiles: bool = True  # prepare the next tile (shadows, photos, terms) while this one is solved
     shadow_reuse: bool = True  # finer levels: shadow rays only near the coarser level's shadows and horizons
+    # score the held-out frames against the synthetic capture's noise twin too: their re-render
+    # errors with the photos' Monte Carlo noise removed (facelight_addon.synth's docstring)
+    noise_twin: bool = False
 
     def check(self) -> None:
         if self.model not in MODELS:
@@ -493,6 +496,26 @@ def _sample_tile(photos, cams, geom_pos, obs_texel, obs_view):
     return y, valid
 
 
+def _twin_photos(capture, frames, fit_mask, limit):
+    """The noise twin's photos of the held-out frames (ground_truth.noise_twin, facelight_addon.synth)
+    and those frames' indices."""
+    from .capture import Frame
+
+    where = str(capture.root / "capture.json")
+    twin = ((capture.ground_truth or {}).get("noise_twin") or {}).get("images")
+    if not twin:
+        raise FaceLightError("ground_truth.noise_twin is missing (a synthetic capture made with --no-noise-twin, "
+                             "or not a synthetic capture): no twin to score against", where)
+    cols = np.flatnonzero(~fit_mask)
+    if cols.size == 0:
+        raise FaceLightError("--noise-twin scores the held-out frames: hold some out (--holdout)")
+    missing = [frames[f].name for f in cols if frames[f].name not in twin]
+    if missing:
+        raise FaceLightError(f"ground_truth.noise_twin has no images of frame {missing[0]}", where)
+    return _Photos(capture, [Frame(frames[f].name, frames[f].lights_on, dict(twin[frames[f].name])) for f in cols],
+                   limit), cols
+
+
 def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, out_dir=None,
             progress=None, cancel=None) -> FitResult:
     """Fit the maps and write them with fit.json to `out_dir` (default CAPTURE/maps), atomically.
@@ -541,6 +564,14 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         plan.append({"decision": "subsurface scattering off", "reason": "switched off (--no-sss)"})
     clock.add("load", clock.elapsed())
     photos = _Photos(capture, frames, opts.image_cache_bytes)
+    twin_photos, twin_cols = _twin_photos(capture, frames, fit_mask, opts.image_cache_bytes) if opts.noise_twin \
+        else (None, None)
+    if twin_photos is not None:
+        plan.append({"decision": "held-out frames scored against the noise twin too",
+                     "reason": "the capture's photos rendered again with another seed (ground_truth.noise_twin): "
+                               "|photo - twin|^2 / 2 is the photos' own noise power, taken out of the re-render "
+                               "errors (holdout_*_denoised); sampled at the final level only",
+                     "frames": [frames[f].name for f in twin_cols]})
     t = time.perf_counter()
     fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=opts.fresnel_cells,
                              per_light_gain=opts.fresnel_per_light)
@@ -618,6 +649,9 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 "cell_r": np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2)),
                 "cell_y": np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2)),
                 "view_n": np.zeros((len(cams), len(frames)))}
+        if twin_photos is not None:
+            sums["view_twin"] = np.zeros((len(cams), len(frames)))
+            sums["cell_twin"] = np.zeros((len(cams), len(frames), 3, ERROR_CELLS ** 2))
         stats = {"resolution": R, "texels": geom.n_texels, "observed_texels": int(observed.size),
                  "observations": n_obs_level, "shadow_rays": 0, "shadow_skipped_pairs": 0, "shadow_assumed_lit": 0,
                  "pairs": 0,
@@ -667,6 +701,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             t = time.perf_counter()
             ot, ov, ow = _observations(vis, tex, np.ones(len(cams), bool))
             y, valid = _sample_tile(photos, cams, geom.position[tex], ot, ov)
+            twin = (_sample_tile(twin_photos, cams, geom.position[tex], ot, ov)
+                    if twin_photos is not None and li == n_levels - 1 else None)
             sec["photos"] = time.perf_counter() - t
             t = time.perf_counter()
             terms = ft.build_terms(geom.position[tex], normal0[tex], ot, ov, views, ls, model, fresnel, shadow,
@@ -677,7 +713,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             hint = geom.tangent[tex].astype(np.float64)
             ft.expand_specular(terms, ls, normal0[tex], hint, model.lobe, cancel=check_cancel)
             sec["terms"] = time.perf_counter() - t
-            return terms, ot, ov, ow, y, valid, hint, rays, sec
+            return terms, ot, ov, ow, y, valid, twin, hint, rays, sec
 
         from concurrent.futures import ThreadPoolExecutor
 
@@ -692,7 +728,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 check_cancel()
                 frac0 = (li + k / len(tiles)) / n_levels
                 say(frac0, f"level {R}: tile {k + 1}/{len(tiles)}")
-                terms, ot, ov, ow, y, valid, hint, rays, sec = nxt.result() if pool else prepare(tex)
+                terms, ot, ov, ow, y, valid, twin, hint, rays, sec = nxt.result() if pool else prepare(tex)
                 if pool and k + 1 < len(tiles):
                     nxt = pool.submit(prepare, tiles[k + 1])
                 for name, v in sec.items():
@@ -760,7 +796,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
                 solved[tex] = enough & sig
                 if li == n_levels - 1:  # the report scores the final level only
-                    _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex))
+                    _accumulate_errors(terms, state, valid, sums, _error_cell(geom, tex), twin, twin_cols)
                 stats["spec_pairs"] = stats.get("spec_pairs", 0) + int(terms.stats.get("spec_pairs", 0))
         finally:
             if pool is not None:  # a cancelled or failed tile: the next one's preparation stops too
@@ -816,11 +852,13 @@ def _error_cell(geom, texels):
     return r * ERROR_CELLS + c
 
 
-def _accumulate_errors(terms, state, valid, sums, cell):
+def _accumulate_errors(terms, state, valid, sums, cell, twin=None, twin_cols=None):
     """Per view and frame: the squared re-render residuals and photo values (per observation), and
     per UV cell the summed residuals and values (`cell`: the tile texels' cells). The cell sums
     give the lighting-scale error: photo noise, independent per pixel, averages out over the
-    ~64 texels of a cell, a wrong light model's low-frequency shading error does not."""
+    ~64 texels of a cell, a wrong light model's low-frequency shading error does not.
+    `twin` (y, valid) of the frames `twin_cols`: the same sums of photo - twin, whose halved
+    squares are the photos' own noise (facelight_addon.synth's docstring)."""
     from scipy import sparse
 
     res = _rerender(terms, state)
@@ -842,6 +880,13 @@ def _accumulate_errors(terms, state, valid, sums, cell):
     for name, x in (("cell_r", res), ("cell_y", yv)):
         acc = by_cell @ x.reshape(O, F * 3).astype(np.float64)  # (V nc, F 3)
         sums[name] += acc.reshape(V, nc, F, 3).transpose(0, 2, 3, 1)
+    if twin is not None:
+        y2, valid2 = twin
+        Ft = len(twin_cols)
+        d = (terms.y[:, twin_cols] - y2) * (valid[:, twin_cols] & valid2)[..., None]
+        sums["view_twin"][:, twin_cols] += by_view @ sq(d)
+        acc = by_cell @ d.reshape(O, Ft * 3).astype(np.float64)
+        sums["cell_twin"][:, twin_cols] += acc.reshape(V, nc, Ft, 3).transpose(0, 2, 3, 1)
 
 
 def _merge_history(tile_histories):
@@ -868,6 +913,30 @@ def _rel(err, ref):
     return float(np.sqrt(err / ref)) if ref > 0 else None
 
 
+def _denoised(err, noise, ref):
+    """The relative RMS error with the photos' noise power taken out (0 where the estimate of that
+    power exceeds the error: the model is within the noise's own sampling error of exact)."""
+    return float(np.sqrt(max(err - noise, 0.0) / ref)) if ref > 0 else None
+
+
+def _twin_report(sums, fit_mask, per_view):
+    """fit.json's noise-twin figures (held-out frames): the photos' relative noise and the re-render
+    errors without it, per texel and per UV cell, overall and per view."""
+    if "view_twin" not in sums:
+        return {}
+    e, r, h = sums["view_err"], sums["view_ref"], ~fit_mask
+    n = sums["view_twin"] / 2  # E|P - Q|^2 / 2 = the photos' noise power
+    ce, cr = (sums["cell_r"] ** 2).sum(axis=(2, 3)), (sums["cell_y"] ** 2).sum(axis=(2, 3))
+    cn = (sums["cell_twin"] ** 2).sum(axis=(2, 3)) / 2
+    rows = [slice(None)] if not per_view else range(e.shape[0])
+    out = [{"holdout_twin_noise": _rel(n[v, h].sum(), r[v, h].sum()),
+            "holdout_rel_rmse_denoised": _denoised(e[v, h].sum(), n[v, h].sum(), r[v, h].sum()),
+            "holdout_cell_twin_noise": _rel(cn[v, h].sum(), cr[v, h].sum()),
+            "holdout_cell_rel_rmse_denoised": _denoised(ce[v, h].sum(), cn[v, h].sum(), cr[v, h].sum())}
+           for v in rows]
+    return out if per_view else out[0]
+
+
 def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask):
     last = level_stats[-1]
     e, r = sums["view_err"], sums["view_ref"]
@@ -880,6 +949,8 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
                            "fit_cell_rel_rmse": _rel(ce[v, fit_mask].sum(), cr[v, fit_mask].sum()),
                            "holdout_cell_rel_rmse": _rel(ce[v, ~fit_mask].sum(), cr[v, ~fit_mask].sum()),
                            "cross_polarized": cam.polarizer_angle_deg is not None}
+    for v, extra in enumerate(_twin_report(sums, fit_mask, per_view=True) or []):
+        views[cams[v].name].update(extra)
     frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "cell_rel_rmse": _rel(ce[:, f].sum(), cr[:, f].sum()),
                   "fit": bool(fit_mask[f])} for f, n in enumerate(frame_names)}
     plan = list(plan)
@@ -941,6 +1012,7 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
         "error_cells": ERROR_CELLS,
         "fit_cell_rel_rmse": _rel(ce[:, fit_mask].sum(), cr[:, fit_mask].sum()),
         "holdout_cell_rel_rmse": _rel(ce[:, ~fit_mask].sum(), cr[:, ~fit_mask].sum()),
+        **_twin_report(sums, fit_mask, per_view=False),
         "solved_texels": last["solved_texels"],
         "regularized_texels": last["regularized_texels"],
         "peak_memory_bytes": _peak_bytes(),

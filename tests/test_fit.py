@@ -967,3 +967,60 @@ def test_separation_fresnel_p_is_the_p_curve_in_the_unfiltered_views(strip_maste
     assert runs["p"] > 1.05 * runs["unpolarized"]
     with pytest.raises(FaceLightError, match="separation_fresnel"):
         fit.FitOptions(model="positional", separation_fresnel="s").check()
+
+
+def test_noise_twin_takes_the_photo_noise_out_of_the_held_out_error(strip_master, tmp_path):
+    """FitOptions.noise_twin: with the held-out photo C + N1 and its twin C + N2 (N1, N2 independent,
+    30 % per pixel), the held-out error with the noise taken out is the error against C itself,
+    per texel and per UV cell (the estimator of facelight_addon.synth's docstring, through the
+    fit's bilinear sampling); with the twin equal to the photo it measures no noise at all. The
+    held-out frame does not enter the fit, so all three runs re-render the same maps."""
+    from facelight_addon.exr import write_exr
+
+    rng = np.random.default_rng(3)
+
+    def run(name, sigma):
+        work = tmp_path / name
+        shutil.copytree(strip_master, work)
+        cap = load_capture(work)
+        twin = cap.ground_truth["noise_twin"]["images"]["pair03"]
+        for cam, rel in cap.frame("pair03").images.items():
+            clean = read_exr(work / rel).astype(np.float64)
+            for target in (work / rel, work / twin[cam]):
+                noisy = clean * (1.0 + sigma * rng.normal(size=clean.shape))
+                write_exr(target, noisy.astype(np.float32))
+        return fit.run_fit(work, work / "gt/lights.json", _fast(holdout=["pair03"], noise_twin=True),
+                           work / "maps").report
+
+    clean = run("clean", 0.0)
+    assert clean["holdout_twin_noise"] == 0.0 and clean["holdout_cell_twin_noise"] == 0.0
+    assert clean["holdout_rel_rmse_denoised"] == pytest.approx(clean["holdout_rel_rmse"], rel=1e-9)
+    assert any(p["decision"].startswith("held-out frames scored against the noise twin") for p in clean["plan"])
+    noisy = run("noisy", 0.3)
+    print(f"held out: clean {100 * clean['holdout_rel_rmse']:.2f} %, noisy {100 * noisy['holdout_rel_rmse']:.2f} % "
+          f"(twin noise {100 * noisy['holdout_twin_noise']:.2f} %), denoised {100 * noisy['holdout_rel_rmse_denoised']:.2f} %; "
+          f"cells: clean {100 * clean['holdout_cell_rel_rmse']:.2f} %, noisy {100 * noisy['holdout_cell_rel_rmse']:.2f} %, "
+          f"denoised {100 * noisy['holdout_cell_rel_rmse_denoised']:.2f} %")
+    # (measured: 16.74 % clean, 25.57 % noisy, 16.48 % denoised; cells 10.30 / 11.11 / 9.52 %: a
+    # cell's residual x noise cross term has no mean but, over ~50 cells of the strip, a spread
+    # of ~5 % of the error; the sample capture has ~40 times more cells)
+    assert noisy["holdout_rel_rmse"] > 1.4 * clean["holdout_rel_rmse"]
+    assert noisy["holdout_rel_rmse_denoised"] == pytest.approx(clean["holdout_rel_rmse"], rel=0.05)
+    assert noisy["holdout_cell_rel_rmse"] > clean["holdout_cell_rel_rmse"]
+    assert noisy["holdout_cell_rel_rmse_denoised"] == pytest.approx(clean["holdout_cell_rel_rmse"], rel=0.2)
+    for v in noisy["views"].values():
+        assert v["holdout_rel_rmse_denoised"] is None or v["holdout_rel_rmse_denoised"] <= v["holdout_rel_rmse"]
+
+
+def test_noise_twin_needs_a_twin_and_held_out_frames(strip_master, tmp_path):
+    work = tmp_path / "cap"
+    shutil.copytree(strip_master, work)
+    with pytest.raises(FaceLightError, match="holdout") as err:
+        fit.run_fit(work, work / "gt/lights.json", _fast(noise_twin=True), work / "maps")
+    assert "\n" not in str(err.value)
+    doc = json.loads((work / "capture.json").read_text())
+    del doc["ground_truth"]["noise_twin"]
+    (work / "capture.json").write_text(json.dumps(doc))
+    with pytest.raises(FaceLightError, match="noise_twin") as err:
+        fit.run_fit(work, work / "gt/lights.json", _fast(holdout=["pair03"], noise_twin=True), work / "maps")
+    assert "\n" not in str(err.value) and not (work / "maps").exists()

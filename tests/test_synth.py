@@ -268,3 +268,47 @@ def test_pair_factors_match_the_mueller_chain():
     np.testing.assert_allclose(fac.diffuse[lit], 1 - g.free[lit], rtol=1e-9)
     np.testing.assert_allclose(fac.specular_free[lit], g.free[lit] / g.unpolarized[lit], rtol=1e-8)
     np.testing.assert_allclose(fac.specular_analyzed[lit], g.analyzed[lit] / g.unpolarized[lit], rtol=1e-7, atol=1e-12)
+
+
+def test_all_on_is_its_own_exposure_and_the_pairs_have_a_noise_twin(tiny_runs):
+    """The all-on photo comes from the second face render (seed + TWIN_SEED_OFFSET), so it is not
+    the sum of the pair photos but agrees with it up to noise; that render's pair frames are the
+    noise twin, listed in ground_truth.noise_twin, equal to the photos in the mean and not
+    pixel for pixel."""
+    from facelight_addon.exr import read_exr
+    from facelight_addon.synth import TWIN_SEED_OFFSET
+
+    a, b, *_ = tiny_runs
+    doc = json.loads((b / "capture.json").read_text())
+    twin = doc["ground_truth"]["noise_twin"]
+    assert twin["seed"] == 5 + TWIN_SEED_OFFSET and twin["samples"] == 8
+    pairs = [f["name"] for f in doc["frames"] if f["name"] != "all_on"]
+    assert set(twin["images"]) == set(pairs)
+    for cam in ("cam00", "cam01", "cam02"):
+        total = sum(read_exr(b / f"frames/{p}/{cam}.exr").astype(np.float64) for p in pairs)
+        all_on = read_exr(b / f"frames/all_on/{cam}.exr").astype(np.float64)
+        face = total.mean(-1) > 1e-3
+        assert not np.allclose(all_on[face], total[face], rtol=1e-3)
+        assert all_on[face].mean() == pytest.approx(total[face].mean(), rel=0.02)
+        for p in pairs:
+            photo = read_exr(b / f"frames/{p}/{cam}.exr")[face]
+            other = read_exr(b / twin["images"][p][cam])[face]
+            assert other.mean() == pytest.approx(photo.mean(), rel=0.03)
+            assert np.mean(np.abs(other - photo)) > 0.05 * photo.mean()
+    assert (a / "raw_renders/cam00_diffuse_twin.exr").exists()
+
+
+def test_a_bad_noise_twin_entry_is_named(tiny_runs):
+    from facelight_addon.capture import validate_document
+
+    _, b, *_ = tiny_runs
+    doc = json.loads((b / "capture.json").read_text())
+    doc["ground_truth"]["noise_twin"]["images"]["pair99"] = {"cam00": "gt/twin/pair99/cam00.exr"}
+    doc["ground_truth"]["noise_twin"]["images"]["pair03"]["cam00"] = "gt/twin/missing.exr"
+    errors = [p for p in validate_document(doc, b, "capture.json") if p.severity == "error"]
+    paths = {p.json_path for p in errors}
+    assert "ground_truth.noise_twin.images.pair99" in paths
+    assert "ground_truth.noise_twin.images.pair03.cam00" in paths
+    doc["ground_truth"]["noise_twin"] = {"images": 3}
+    errors = [p for p in validate_document(doc, b, "capture.json", check_files=False) if p.severity == "error"]
+    assert [p.json_path for p in errors] == ["ground_truth.noise_twin.images"]

@@ -9,7 +9,22 @@ Layout written:
   capture.json, geometry/face.obj,
   mirror/camNN.exr (all bars on), mirror/annotations.json (ground-truth outline and corners),
   frames/all_on/camNN.exr, frames/pairPP/camNN.exr,
-  gt/lights.json, gt/diffuse.exr, gt/specular.exr, gt/normal.exr, gt/normal_tangent.exr, gt/mask.exr
+  gt/lights.json, gt/diffuse.exr, gt/specular.exr, gt/normal.exr, gt/normal_tangent.exr, gt/mask.exr,
+  gt/twin/pairPP/camNN.exr (the noise twin, below)
+
+Two face renders per camera (`noise_twin`, default on), seeds `seed` and `seed + TWIN_SEED_OFFSET`.
+The pair photos come from the first, the all-on photo from the second: an exposure of its own,
+as in a studio, not the sum of the pair photos (that sum would share each held-out pair's
+noise with the frame that carries most of a fit's information). The second render's pair frames
+are the noise twin (ground_truth.noise_twin): the same images with independent Monte Carlo
+noise. With photo P = T + n and twin Q = T + n' of a frame the fit did not use (T noise-free),
+
+    E |R - P|^2 = |R - T|^2 + E|n|^2      and      E |P - Q|^2 / 2 = E|n|^2,
+
+so |R - P|^2 - |P - Q|^2 / 2 estimates a re-render's own error |R - T|^2 without bias, for any
+sampling of the images and for sums over UV cells alike (fit.py, FitOptions.noise_twin). A pair
+frame gets ~1/16 of a render's samples through its light group (~13 % noise per pixel on the
+sample capture), so without this every light model's held-out error sits near the photos' noise.
 """
 
 from __future__ import annotations
@@ -35,6 +50,9 @@ ROUGHNESS = 0.45
 IOR = 1.4
 #: the specular render's closure holds rho_s / SPECULAR_SCALE (rho_s <= 2 in the maps)
 SPECULAR_SCALE = 2.0
+#: the second face render's Cycles seed is seed + this (any other seed gives independent noise)
+TWIN_SEED_OFFSET = 7919
+TWIN_DIR = "gt/twin"
 
 
 @dataclass
@@ -81,8 +99,10 @@ def _write_maps(folder: Path, maps) -> dict[str, str]:
 
 
 def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
-              progress: Callable[[str], None] | None = None, keep_raw: bool = False) -> SynthRecord:
-    """Render a synthetic capture into `out` (replaced whole). See the module docstring."""
+              progress: Callable[[str], None] | None = None, keep_raw: bool = False,
+              noise_twin: bool = True) -> SynthRecord:
+    """Render a synthetic capture into `out` (replaced whole). See the module docstring; without
+    `noise_twin` one face render per camera, the all-on photo the sum of the pair photos."""
     from ..exr import write_exr
     from ..mesh import write_obj
     from . import head, maps as maps_mod, rig as rig_mod
@@ -127,10 +147,12 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
                          specular_scale=SPECULAR_SCALE,
                          settings=RenderSettings(samples=p.samples, mirror_samples=p.mirror_samples, seed=seed,
                                                  max_bounces=p.max_bounces, diffuse_bounces=p.diffuse_bounces,
-                                                 glossy_bounces=p.glossy_bounces),
+                                                 glossy_bounces=p.glossy_bounces,
+                                                 twin_seed=seed + TWIN_SEED_OFFSET if noise_twin else None),
                          out_dir=raw_dir, pair_names=pair_names)
         pair_bars = {name: rig.bars_of_pair(name) for name in pair_names}
         frame_images: dict[str, dict[str, str]] = {"all_on": {}, **{n: {} for n in pair_names}}
+        twin_images: dict[str, dict[str, str]] = {n: {} for n in pair_names}
         mirror_images: dict[str, str] = {}
         t_compose = [0.0]
 
@@ -140,6 +162,14 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
             progress(f"synth {preset}: polarization composition {cam.name}"
                      f"{' (cross-polarized)' if cam.cross_polarized else ''}")
             frames, mirror = _compose_one(cam, paths, pair_names, pair_bars, p.bar_points_for_ratio)
+            if "diffuse_twin" in paths:
+                second, _ = _compose_one(cam, {"diffuse": paths["diffuse_twin"], "specular": paths["specular_twin"]},
+                                         pair_names, pair_bars, p.bar_points_for_ratio)
+                frames["all_on"] = second.pop("all_on")
+                for name, img in second.items():
+                    rel = f"{TWIN_DIR}/{name}/{cam.name}.exr"
+                    write_exr(tmp / rel, np.maximum(img, 0.0), half=True)
+                    twin_images[name][cam.name] = rel
             for name, img in frames.items():
                 rel = f"frames/{name}/{cam.name}.exr"
                 write_exr(tmp / rel, np.maximum(img, 0.0), half=True)
@@ -177,7 +207,9 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
             "ground_truth": {
                 "lights": "gt/lights.json",
                 "maps": map_rel,
-                "params": _params(p, seed),
+                "params": _params(p, seed, noise_twin),
+                **({"noise_twin": {"seed": seed + TWIN_SEED_OFFSET, "samples": p.samples, "images": twin_images}}
+                   if noise_twin else {}),
             },
         }
         from ..capture import save_capture
@@ -239,11 +271,11 @@ def _compose_one(cam, paths, pair_names, pair_bars, points_per_bar):
     specular = {n: s[f"{combined}_{n}"] for n in pair_names}
     frames = compose.compose_camera(cam, diffuse, specular, geo["ViewLayer.Position"], geo["ViewLayer.Normal"],
                                     alpha, pair_bars, ROUGHNESS, IOR, SPECULAR_SCALE, points_per_bar)
-    mirror = _read_layers(paths["mirror"], [combined])[combined]
+    mirror = None if paths.get("mirror") is None else _read_layers(paths["mirror"], [combined])[combined]
     return frames, mirror
 
 
-def _params(p: Preset, seed: int) -> dict:
+def _params(p: Preset, seed: int, noise_twin: bool = True) -> dict:
     return {
         "preset": p.name,
         "seed": seed,
@@ -261,6 +293,8 @@ def _params(p: Preset, seed: int) -> dict:
         "cross_polarizer_deg": 90.0,
         "diffuse_through_analyzer": 0.5,
         "mirror_photos": "unpolarized (analyzers removed for the light-probe shot), all bars on",
+        "all_on_photos": (f"their own face renders (Cycles seed {seed + TWIN_SEED_OFFSET}), whose pair frames are "
+                          "the noise twin" if noise_twin else "the sum of the pair photos (one face render)"),
         "distortion": "zero (ideal pinhole renders)",
         "render": {"engine": "CYCLES", "samples": p.samples, "mirror_samples": p.mirror_samples,
                    "max_bounces": p.max_bounces, "diffuse_bounces": p.diffuse_bounces,

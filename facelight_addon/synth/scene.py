@@ -20,6 +20,7 @@ class RenderSettings:
     glossy_bounces: int = 2
     threads: int = 0  # 0: Cycles picks (all cores)
     quiet: bool = True  # keep Cycles's per-render log lines off stdout
+    twin_seed: int | None = None  # render the face again with this seed (all-on photo, noise twin)
 
 
 @dataclass
