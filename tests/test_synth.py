@@ -312,3 +312,21 @@ def test_a_bad_noise_twin_entry_is_named(tiny_runs):
     doc["ground_truth"]["noise_twin"] = {"images": 3}
     errors = [p for p in validate_document(doc, b, "capture.json", check_files=False) if p.severity == "error"]
     assert [p.json_path for p in errors] == ["ground_truth.noise_twin.images"]
+
+
+def test_without_the_noise_twin_all_on_is_the_sum_of_the_pairs(tmp_path):
+    """synth --no-noise-twin: one face render per camera, no gt/twin, and the all-on photo the sum
+    of the pair photos (to half-float rounding)."""
+    from facelight_addon.exr import read_exr
+    from facelight_addon.synth import run_synth
+
+    out = tmp_path / "one"
+    rec = run_synth(out, "tiny", seed=5, noise_twin=False)
+    doc = json.loads((out / "capture.json").read_text())
+    assert "noise_twin" not in doc["ground_truth"] and not (out / "gt/twin").exists()
+    assert "sum of the pair photos" in doc["ground_truth"]["params"]["all_on_photos"]
+    pairs = [f["name"] for f in doc["frames"] if f["name"] != "all_on"]
+    for cam in ("cam00", "cam01"):
+        total = sum(read_exr(out / f"frames/{p}/{cam}.exr").astype(np.float64) for p in pairs)
+        np.testing.assert_allclose(read_exr(out / f"frames/all_on/{cam}.exr"), total, rtol=2e-3, atol=1e-4)
+    assert rec.frames == 3
