@@ -365,19 +365,18 @@ class BenchFitRecord:
                          + " | ".join(_f(st.get(k), "{:.1f}") for k in stage_names)
                          + f" | {_f(r.get('total_seconds'), '{:.1f}')} | {_f(r.get('wall_s'), '{:.1f}')} |")
         if any(r.get("rerender", {}).get("holdout_denoised") is not None for r in self.rows):
+            cols = (("photo noise % (per texel)", "holdout_twin_noise"), ("held-out %", "holdout"),
+                    ("noise removed %", "holdout_denoised"), ("lower views, noise removed %", "holdout_lower_denoised"),
+                    ("held-out, cells %", "holdout_cell"), ("cells, noise removed %", "holdout_cell_denoised"),
+                    ("lower, cells, noise removed %", "holdout_cell_lower_denoised"))
             L += ["", "Held-out re-render errors with the photos' noise taken out (the capture's noise twin: the pair "
                   "frames rendered again with another seed; |R − P|² − |P − Q|²/2 estimates |R − T|² against the "
                   "noise-free image T without bias, facelight_addon.synth):", "",
-                  "| model | R | photo noise % (per texel) | held-out % | noise removed % | lower views, noise "
-                  "removed % | held-out, cells % | cells, noise removed % | lower, cells, noise removed % |",
-                  "|" + "---|" * 9]
+                  "| model | R | " + " | ".join(c[0] for c in cols) + " |", "|" + "---|" * (len(cols) + 2)]
             for r in self.rows:
                 rr = r.get("rerender", {})
-                L.append(f"| {r['model']} | {r['resolution']} | {_f(_pct(rr.get('holdout_twin_noise')), '{:.2f}')} "
-                         f"| {_f(_pct(rr.get('holdout')), '{:.2f}')} | {_f(_pct(rr.get('holdout_denoised')), '{:.2f}')} "
-                         f"| {_f(_pct(rr.get('holdout_lower_denoised')), '{:.2f}')} "
-                         f"| {_f(_pct(rr.get('holdout_cell')), '{:.2f}')} | {_f(_pct(rr.get('holdout_cell_denoised')), '{:.2f}')} "
-                         f"| {_f(_pct(rr.get('holdout_cell_lower_denoised')), '{:.2f}')} |")
+                L.append(f"| {r['model']} | {r['resolution']} | "
+                         + " | ".join(_f(_pct(rr.get(k)), "{:.2f}") for _, k in cols) + " |")
         if self.exponents:
             L += ["", "Time exponent (log time ratio / log texel ratio, smallest to largest resolution): "
                   + ", ".join(f"{m} {_f(v.get('exponent'), '{:.2f}')} ({v.get('from')}→{v.get('to')})"
