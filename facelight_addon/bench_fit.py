@@ -442,6 +442,8 @@ class BenchFitRecord:
 OTHER_SWITCHES = {"subsurface": "a model choice (--no-sss), not a work saving: not checked",
                   "frames weighted": "an accuracy choice (FitOptions.noise_weights, robust), not a work saving: not checked",
                   "frames": "the input (--holdout, --frames): not checked",
+                  "held-out frames scored": "scoring only (--noise-twin): the maps do not depend on it: not checked",
+                  "perfect separation": "a model choice (--separation-fresnel), not a work saving: not checked",
                   "mueller": "follows from the capture and --model: not checked",
                   "no mueller": "follows from the capture: not checked",
                   "distant lights": "follows from --model: not checked",
