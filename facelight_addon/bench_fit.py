@@ -758,10 +758,13 @@ def plot(rows, path: Path, title: str) -> Path | None:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=mk, color=col, label=model)
             for x, y, R in pts:
                 ax.annotate(f"{R}²", (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
-    noise = [r["rerender"].get("holdout_photo_noise") for r in rows if r["rerender"].get("holdout_photo_noise")]
+    # the floor of the raw error: the photos' noise per texel sample (the noise twin's), else the
+    # fit's per-pixel estimate (above the per-texel one: a sample averages ~4 pixels)
+    twin = [r["rerender"].get("holdout_twin_noise") for r in rows if r["rerender"].get("holdout_twin_noise")]
+    noise = twin or [r["rerender"].get("holdout_photo_noise") for r in rows if r["rerender"].get("holdout_photo_noise")]
     if noise:
         axes[0].axhline(100 * float(np.mean(noise)), color="k", ls="--", lw=0.8,
-                        label="held-out photos' own noise")
+                        label="held-out photos' own noise" + (" (per texel, noise twin)" if twin else " (per pixel)"))
     axes[0].set_ylabel("held-out re-render rel. RMSE (%)")
     ts = [r["total_seconds"] for r in rows if r.get("total_seconds")]
     axes[1].set_ylabel("diffuse albedo RMSE")
