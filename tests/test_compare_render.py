@@ -1,7 +1,8 @@
 """The `compare` step (blender_render/compare_render.py) on the tiny synthetic capture, real bpy.
 
 The capture's photos are Cycles renders of the very scene compare builds from the ground truth
-(lights, maps, params), at 8 spp with seed 0. So:
+(lights, maps, params), at 8 spp; the all-on photos with seed ground_truth.params.all_on_seed
+(the capture's second face render). So:
 - with the photos' own seed and sample count compare must give the photos back up to their
   half-float rounding (relative rounding <= 2^-11 = 0.05 %, RMS ~0.03 %): any difference in
   lights, units, material mapping, cameras or polarization composition would show far above that;
@@ -47,7 +48,8 @@ def tiny(tmp_path_factory):
 @pytest.fixture(scope="session")
 def runs(tiny, tmp_path_factory):
     root = tmp_path_factory.mktemp("compare_runs")
-    plan = {"same": (CAMS, 8, 0), "a8": (CAMS[:2], 8, SEED_A), "b8": (CAMS[:2], 8, SEED_B),
+    same = json.loads((tiny / "capture.json").read_text())["ground_truth"]["params"]["all_on_seed"]
+    plan = {"same": (CAMS, 8, same), "a8": (CAMS[:2], 8, SEED_A), "b8": (CAMS[:2], 8, SEED_B),
             "a32": (CAMS[:1], 32, SEED_A), "b32": (CAMS[:1], 32, SEED_B)}
     out = {}
     for key, (cams, spp, seed) in plan.items():
@@ -115,7 +117,8 @@ def test_outputs_and_record(runs, tiny):
     assert rec.lights_source == "ground_truth" and rec.lights_path == "gt/lights.json"
     assert rec.maps_source == "ground_truth"
     assert rec.params["roughness"] == 0.45 and rec.params["ior"] == 1.4 and rec.params["source"] == "ground_truth.params"
-    assert rec.frame == "all_on" and rec.samples == 8 and rec.seed == 0
+    params = json.loads((tiny / "capture.json").read_text())["ground_truth"]["params"]
+    assert rec.frame == "all_on" and rec.samples == 8 and rec.seed == params["all_on_seed"] != params["seed"]
     s = rec.summary()
     assert "cam00" in s and "cam01" in s and "RMSE" in s and str(out) in s
     json.dumps(rec.to_dict())

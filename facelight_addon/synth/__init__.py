@@ -295,6 +295,7 @@ def _params(p: Preset, seed: int, noise_twin: bool = True) -> dict:
         "mirror_photos": "unpolarized (analyzers removed for the light-probe shot), all bars on",
         "all_on_photos": (f"their own face renders (Cycles seed {seed + TWIN_SEED_OFFSET}), whose pair frames are "
                           "the noise twin" if noise_twin else "the sum of the pair photos (one face render)"),
+        "all_on_seed": seed + TWIN_SEED_OFFSET if noise_twin else seed,  # the Cycles seed of the all-on photos
         "distortion": "zero (ideal pinhole renders)",
         "render": {"engine": "CYCLES", "samples": p.samples, "mirror_samples": p.mirror_samples,
                    "max_bounces": p.max_bounces, "diffuse_bounces": p.diffuse_bounces,
