@@ -8,9 +8,10 @@ What runs (exactly; `plan` in the record says the same for a given run):
   lights (`ground_truth.lights`, said so in the plan).
 - One fit per model (`--models`) x resolution (`--resolutions`), each in a fresh subprocess
   `python -m facelight_addon fit CAPTURE --lights L --model M --resolution R --holdout H
-  --no-sss --out RUNS/M_R/maps`, so that fit.json's peak_memory_bytes (peak RSS of the process)
-  belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the capture has). The
-  synthetic captures are rendered without subsurface scattering, so every fit runs with --no-sss.
+  --no-sss [--noise-twin] --out RUNS/M_R/maps`, so that fit.json's peak_memory_bytes (peak RSS of
+  the process) belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the capture has).
+  The synthetic captures are rendered without subsurface scattering, so every fit runs with
+  --no-sss; --noise-twin when the capture's ground_truth.noise_twin has every held-out frame.
 - Plan check, at the smallest resolution (or the smallest one a check applies to) on the
   reference model (polarized if run, else the first model): one extra fit per switchable work-saving decision (PLAN_CHECKS: shadow_samples 0
   instead of 1; fresnel_cells 10 instead of the default 5; the specular gain per bar centre
@@ -31,7 +32,8 @@ the ground-truth maps area-averaged down to the fit resolution (block means weig
 ground-truth mask; normals renormalized): albedo RMSE over texels and RGB; specular relative error
 mean |fit - gt| / mean gt (and the signed bias mean fit / mean gt - 1); normal angular error mean
 and median in degrees. Re-render errors: fit.json fit_rel_rmse (fit frames) and holdout_rel_rmse
-(held-out frames); lower / upper views: the cameras split at the largest gap in their centres' z,
+(held-out frames), their sums over UV cells, and with the noise twin the held-out errors with the
+photos' noise taken out (holdout_rel_rmse_denoised, per cell too); lower / upper views: the cameras split at the largest gap in their centres' z,
 the mean over a group of the per-view rel. RMSE. Time: fit.json total_seconds and its stages; the
 time exponent per model: log(t_max / t_min) / log(texels_max / texels_min), texels = R^2.
 """
