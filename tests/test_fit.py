@@ -974,7 +974,7 @@ def test_noise_twin_takes_the_photo_noise_out_of_the_held_out_error(strip_master
     30 % per pixel), the held-out error with the noise taken out is the error against C itself,
     per texel and per UV cell (the estimator of facelight_addon.synth's docstring, through the
     fit's bilinear sampling); with the twin equal to the photo it measures no noise at all. The
-    held-out frame does not enter the fit, so all three runs re-render the same maps."""
+    held-out frame does not enter the fit, so both runs re-render the same maps."""
     from facelight_addon.exr import write_exr
 
     rng = np.random.default_rng(3)
