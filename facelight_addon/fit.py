@@ -919,22 +919,23 @@ def _denoised(err, noise, ref):
     return float(np.sqrt(max(err - noise, 0.0) / ref)) if ref > 0 else None
 
 
-def _twin_report(sums, fit_mask, per_view):
-    """fit.json's noise-twin figures (held-out frames): the photos' relative noise and the re-render
-    errors without it, per texel and per UV cell, overall and per view."""
+def _twin_report(sums, fit_mask, ce, cr):
+    """fit.json's noise-twin figures of the held-out frames, overall and per view ({} and [] without
+    a twin): the photos' relative noise and the re-render errors without it, per texel and per UV
+    cell (`ce`, `cr`: _report's squared cell sums of residuals and photo values, (V, F))."""
     if "view_twin" not in sums:
-        return {}
+        return {}, []
     e, r, h = sums["view_err"], sums["view_ref"], ~fit_mask
     n = sums["view_twin"] / 2  # E|P - Q|^2 / 2 = the photos' noise power
-    ce, cr = (sums["cell_r"] ** 2).sum(axis=(2, 3)), (sums["cell_y"] ** 2).sum(axis=(2, 3))
     cn = (sums["cell_twin"] ** 2).sum(axis=(2, 3)) / 2
-    rows = [slice(None)] if not per_view else range(e.shape[0])
-    out = [{"holdout_twin_noise": _rel(n[v, h].sum(), r[v, h].sum()),
-            "holdout_rel_rmse_denoised": _denoised(e[v, h].sum(), n[v, h].sum(), r[v, h].sum()),
-            "holdout_cell_twin_noise": _rel(cn[v, h].sum(), cr[v, h].sum()),
-            "holdout_cell_rel_rmse_denoised": _denoised(ce[v, h].sum(), cn[v, h].sum(), cr[v, h].sum())}
-           for v in rows]
-    return out if per_view else out[0]
+
+    def figures(v):
+        return {"holdout_twin_noise": _rel(n[v, h].sum(), r[v, h].sum()),
+                "holdout_rel_rmse_denoised": _denoised(e[v, h].sum(), n[v, h].sum(), r[v, h].sum()),
+                "holdout_cell_twin_noise": _rel(cn[v, h].sum(), cr[v, h].sum()),
+                "holdout_cell_rel_rmse_denoised": _denoised(ce[v, h].sum(), cn[v, h].sum(), cr[v, h].sum())}
+
+    return figures(slice(None)), [figures(v) for v in range(e.shape[0])]
 
 
 def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask):
@@ -949,7 +950,8 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
                            "fit_cell_rel_rmse": _rel(ce[v, fit_mask].sum(), cr[v, fit_mask].sum()),
                            "holdout_cell_rel_rmse": _rel(ce[v, ~fit_mask].sum(), cr[v, ~fit_mask].sum()),
                            "cross_polarized": cam.polarizer_angle_deg is not None}
-    for v, extra in enumerate(_twin_report(sums, fit_mask, per_view=True) or []):
+    twin, twin_views = _twin_report(sums, fit_mask, ce, cr)
+    for v, extra in enumerate(twin_views):
         views[cams[v].name].update(extra)
     frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "cell_rel_rmse": _rel(ce[:, f].sum(), cr[:, f].sum()),
                   "fit": bool(fit_mask[f])} for f, n in enumerate(frame_names)}
@@ -1012,7 +1014,7 @@ def _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame
         "error_cells": ERROR_CELLS,
         "fit_cell_rel_rmse": _rel(ce[:, fit_mask].sum(), cr[:, fit_mask].sum()),
         "holdout_cell_rel_rmse": _rel(ce[:, ~fit_mask].sum(), cr[:, ~fit_mask].sum()),
-        **_twin_report(sums, fit_mask, per_view=False),
+        **twin,
         "solved_texels": last["solved_texels"],
         "regularized_texels": last["regularized_texels"],
         "peak_memory_bytes": _peak_bytes(),
