@@ -93,7 +93,7 @@ class FitOptions:
             raise FaceLightError("model 'full' needs texture-space indirect illumination, which this version "
                                  "does not have yet; use baseline, positional or polarized")
         ts._check_resolution(self.resolution)
-        if self.separation_fresnel not in ("unpolarized", "p"):
+        if self.separation_fresnel not in rf.SEPARATION_FRESNELS:
             raise FaceLightError(f"separation_fresnel must be 'unpolarized' or 'p' (got {self.separation_fresnel!r})")
         if self.shadow_samples < 0:
             raise FaceLightError(f"shadow_samples must be >= 0 (got {self.shadow_samples})")

@@ -53,12 +53,13 @@ from . import polarization as pol
 from .errors import FaceLightError
 
 __all__ = [
-    "POLARIZATION_MODES", "Lobe", "GGX", "Beckmann", "LobeMix", "make_lobe", "PointLights",
+    "POLARIZATION_MODES", "SEPARATION_FRESNELS", "Lobe", "GGX", "Beckmann", "LobeMix", "make_lobe", "PointLights",
     "DirectionalLights", "View", "Model", "Prepared", "Shading", "fresnel_terms", "prepare", "shade",
     "render", "tangent_frame",
 ]
 
 POLARIZATION_MODES = ("mueller", "separation", "none")
+SEPARATION_FRESNELS = ("p", "unpolarized")  # the separation model's curve in the unfiltered views
 _TINY = 1e-300
 _INV_PI = 1.0 / np.pi
 _INV_SQRT_PI = 1.0 / np.sqrt(np.pi)
@@ -297,7 +298,7 @@ class Model:
         if self.polarization not in POLARIZATION_MODES:
             raise FaceLightError(f"unknown polarization mode {self.polarization!r} "
                                  f"(expected one of {', '.join(POLARIZATION_MODES)})")
-        if self.separation_fresnel not in ("unpolarized", "p"):
+        if self.separation_fresnel not in SEPARATION_FRESNELS:
             raise FaceLightError(f"separation_fresnel is {self.separation_fresnel!r}, expected 'unpolarized' or 'p'")
         if not self.ior >= 1.0:
             raise FaceLightError(f"ior must be >= 1 (got {self.ior})")
