@@ -675,18 +675,12 @@ def targets(rows) -> list:
         v = e.get(k)
         txt = "–" if v is None else (f"{100 * v:.1f} %" if fmt is None else fmt.format(v))
         add(label, on, txt, None if v is None else v <= lim)
+    # against the photos, at the lighting scale (UV cells: the photo noise averaged out), and both
+    # with the photos' noise taken out (the noise twin)
     R = _cmp_res(rows, ["positional", "baseline"])
     if R is None:
         add("positional beats baseline on held-out re-render error by ≥ 25 %", "not run", "–", None)
-    else:
-        b, p = _pick(rows, "baseline", R)["rerender"]["holdout"], _pick(rows, "positional", R)["rerender"]["holdout"]
-        gain = None if (b is None or p is None or b <= 0) else (b - p) / b
-        add("positional beats baseline on held-out re-render error by ≥ 25 %", f"{R}²",
-            "–" if gain is None else f"baseline {100 * b:.2f} %, positional {100 * p:.2f} %: {100 * gain:.1f} % lower",
-            None if gain is None else gain >= 0.25)
-    # the same at the lighting scale (UV cells: the photo noise averaged out), and both with the
-    # photos' noise taken out (the noise twin)
-    for what, label in (("holdout_cell", ", at the lighting scale (1/32 UV cells)"),
+    for what, label in (("holdout", ""), ("holdout_cell", ", at the lighting scale (1/32 UV cells)"),
                         ("holdout_denoised", ", photo noise removed"),
                         ("holdout_cell_denoised", ", cells, photo noise removed")):
         if R is None:
@@ -707,11 +701,7 @@ def targets(rows) -> list:
         a, b = po["errors"].get("specular_rel_error"), pz["errors"].get("specular_rel_error")
         add("polarized beats positional on specular error", f"{R}²",
             f"positional {100 * a:.1f} %, polarized {100 * b:.1f} %", b < a)
-        a, b = po["rerender"].get("holdout_lower"), pz["rerender"].get("holdout_lower")
-        add("polarized beats positional on the lower views' held-out re-render error", f"{R}²",
-            "–" if a is None or b is None else f"positional {100 * a:.2f} %, polarized {100 * b:.2f} %",
-            None if a is None or b is None else b < a)
-        for what, label in (("holdout_cell_lower", ", at the lighting scale"),
+        for what, label in (("holdout_lower", ""), ("holdout_cell_lower", ", at the lighting scale"),
                             ("holdout_lower_denoised", ", photo noise removed"),
                             ("holdout_cell_lower_denoised", ", cells, photo noise removed")):
             a, b = po["rerender"].get(what), pz["rerender"].get(what)
