@@ -65,14 +65,22 @@ def subsample_offsets(s: int, pattern: str = "rooks") -> np.ndarray:
     "grid": cell centres. "rooks" (default): cell (i, j) holds x = (j s + i + 1/2) / s^2 and
     y = (i s + j + 1/2) / s^2 (minus 1/2), so all s^2 abscissae and all s^2 ordinates differ:
     an axis-aligned edge's coverage then resolves 1/s^2 of a pixel instead of 1/s (a regular grid
-    would quantize near-vertical bar edges to 1/s px)."""
+    would quantize near-vertical bar edges to 1/s px); along a diagonal, though, its samples fall
+    on only ~2s distinct lines. "r2": the first s^2 points of the R2 low-discrepancy sequence
+    (x_n = frac(1/2 + n / g), y_n = frac(1/2 + n / g^2), g the plastic number 1.3247...),
+    centred: an edge of any direction resolves ~1/s^2 (the edge pass of `render_mirror_sphere`)."""
     i, j = np.mgrid[0:s, 0:s]
     if pattern == "grid":
         x, y = (j + 0.5) / s, (i + 0.5) / s
     elif pattern == "rooks":
         x, y = (j * s + i + 0.5) / (s * s), (i * s + j + 0.5) / (s * s)
+    elif pattern == "r2":
+        g = 1.32471795724474602596  # the plastic number: x^3 = x + 1
+        n = np.arange(s * s)
+        x, y = np.modf(0.5 + n / g)[0], np.modf(0.5 + n / (g * g))[0]
+        x, y = x - x.mean() + 0.5, y - y.mean() + 0.5
     else:
-        raise FaceLightError(f"mirror render: unknown sub-sample pattern {pattern!r} (grid or rooks)")
+        raise FaceLightError(f"mirror render: unknown sub-sample pattern {pattern!r} (grid, rooks or r2)")
     return np.stack([x.ravel() - 0.5, y.ravel() - 0.5], axis=1)
 
 
@@ -92,15 +100,17 @@ def sphere_bbox(cam: Camera, center, radius: float, margin: int = 3) -> tuple[in
 
 
 def _trace(cam, uv, center, radius, rect_arrays, L, environment, background, reflectance, channels):
-    """Radiance (N, C) of sub-sample pixels uv (N, 2)."""
+    """Radiance (N, C) of sub-sample pixels uv (N, 2), and what each sample sees (N,): the index
+    of the bar, -1 the environment, -2 the background (a ray that misses the sphere)."""
     o, d = cam.rays(uv)
     out = np.empty((uv.shape[0], channels))
     t, hit = ray_sphere(o, d, center, radius)
     miss = ~hit
+    seen = np.full(uv.shape[0], -2)
     if miss.any():
         out[miss] = _shade(background, d[miss], channels)
     if not hit.any():
-        return out
+        return out, seen
     idx = np.flatnonzero(hit)
     p = o[idx] + t[idx, None] * d[idx]
     n = (p - center) / radius
@@ -129,21 +139,47 @@ def _trace(cam, uv, center, radius, rect_arrays, L, environment, background, ref
     if (~lit).any():
         shade[~lit] = _shade(environment, r[~lit], channels)
     out[idx] = reflectance * shade
-    return out
+    seen[idx] = best_b
+    return out, seen
+
+
+def _supersampled(cam, px: np.ndarray, sub: np.ndarray, trace) -> tuple[np.ndarray, np.ndarray]:
+    """Box-filtered radiance (P, C) of pixels px (P, 2) from the sub-sample offsets `sub`, and
+    whether a pixel's samples saw different things (P,)."""
+    channels = trace[-1]
+    acc = np.zeros((px.shape[0], channels))
+    mixed = np.zeros(px.shape[0], bool)
+    per = max(1, _CHUNK // sub.shape[0])
+    for a in range(0, px.shape[0], per):
+        block = px[a : a + per]
+        uv = (block[:, None, :] + sub[None, :, :]).reshape(-1, 2)
+        val, seen = _trace(cam, uv, *trace)
+        acc[a : a + per] = val.reshape(block.shape[0], sub.shape[0], channels).mean(axis=1)
+        seen = seen.reshape(block.shape[0], sub.shape[0])
+        mixed[a : a + per] = np.any(seen != seen[:, :1], axis=1)
+    return acc, mixed
 
 
 def render_mirror_sphere(cam: Camera, sphere_center, sphere_radius: float, rects: Sequence[Rectangle],
                          radiance=1.0, *, supersample: int = 4, environment: Shade = 0.0, background: Shade = 0.0,
-                         reflectance: float = 1.0, pattern: str = "rooks", dtype=np.float32) -> np.ndarray:
+                         reflectance: float = 1.0, pattern: str = "rooks", dtype=np.float32,
+                         edge_supersample: int | None = None) -> np.ndarray:
     """Render `cam`'s photo of the mirror sphere under emitting rectangles.
 
     radiance: a scalar, an RGB triple, or one value (or RGB) per rectangle. The image is (H, W)
     for single-channel radiance and environment, (H, W, C) otherwise; row 0 is the top row.
     environment, background: constants or callables of unit directions (N, 3) -> (N,) or (N, C).
     pattern: sub-sample layout, see `subsample_offsets`.
+    edge_supersample: pixels whose `supersample`^2 samples do not all see the same thing (a bar's
+    edge, the sphere's rim), and their 8 neighbours (a feature thinner than the samples' spacing
+    in one pixel shows in the next), are traced again with this many samples per side: the edges'
+    coverage to ~1/edge_supersample^2 of a pixel (the "r2" pattern: any edge direction) at the cost
+    of the edge pixels only.
     """
     if supersample < 1 or int(supersample) != supersample:
         raise FaceLightError(f"mirror render: supersample must be a positive integer (got {supersample})")
+    if edge_supersample is not None and (edge_supersample < 1 or int(edge_supersample) != edge_supersample):
+        raise FaceLightError(f"mirror render: edge_supersample must be a positive integer (got {edge_supersample})")
     if not sphere_radius > 0:
         raise FaceLightError(f"mirror render: sphere radius must be positive (got {sphere_radius})")
     center = np.asarray(sphere_center, dtype=np.float64).reshape(3)
@@ -173,17 +209,15 @@ def render_mirror_sphere(cam: Camera, sphere_center, sphere_radius: float, rects
     box = sphere_bbox(cam, center, sphere_radius)
     if box is not None:
         x0, y0, x1, y1 = box
-        sub = subsample_offsets(int(supersample), pattern)
         vv, uu = np.mgrid[y0:y1, x0:x1]
         px = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)  # (P, 2)
-        acc = np.zeros((px.shape[0], channels))
-        per = max(1, _CHUNK // sub.shape[0])
-        for a in range(0, px.shape[0], per):
-            block = px[a : a + per]
-            uv = (block[:, None, :] + sub[None, :, :]).reshape(-1, 2)
-            val = _trace(cam, uv, center, sphere_radius, rect_arrays, L, environment, background,
-                         reflectance, channels)
-            acc[a : a + per] = val.reshape(block.shape[0], sub.shape[0], channels).mean(axis=1)
+        trace = (center, sphere_radius, rect_arrays, L, environment, background, reflectance, channels)
+        acc, mixed = _supersampled(cam, px, subsample_offsets(int(supersample), pattern), trace)
+        if edge_supersample is not None:
+            from scipy.ndimage import binary_dilation
+
+            mixed = binary_dilation(mixed.reshape(y1 - y0, x1 - x0), np.ones((3, 3), bool)).ravel()
+            acc[mixed], _ = _supersampled(cam, px[mixed], subsample_offsets(int(edge_supersample), "r2"), trace)
         img[y0:y1, x0:x1] = acc.reshape(y1 - y0, x1 - x0, channels)
     img = img.astype(dtype, copy=False)
     return img[..., 0] if channels == 1 else img
