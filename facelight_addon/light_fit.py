@@ -2,17 +2,23 @@
 to the corners annotated (or detected) in the mirror-sphere photos.
 
 Unknowns: the sphere centre c and, per bar, its centre t_b and a rotation (width and height are
-measured). Residuals, all in pixels so that they weigh like the annotation noise they model:
+measured). The cost is a chi^2: every residual is divided by the standard deviation of what it
+measures, so the families weigh by their noise, not by their units:
 - for each annotated corner, the image-space distance between the annotation and where the
-  rectangle's corner reflects in that camera's sphere photo (`mirror_sphere.project_reflection`).
+  rectangle's corner reflects in that camera's sphere photo (`mirror_sphere.project_reflection`),
+  over the corners' noise sigma (`corner_sigma_px`; estimated from the residuals by default).
   The metric ray-to-corner distance would bias rectangles towards the sphere (physics.md);
-- a weak prior turning each bar's normal towards the sphere centre (`normal_weight`, relative to
-  reflected-ray angles; converted to pixels with the sphere's image radius): a 6 cm wide bar barely
-  constrains its own yaw;
-- the sphere's image circle in each view against the annotated circle (centre and radius).
-A soft-L1 loss guards against mis-clicks. The Jacobian is finite-difference with the problem's
-sparsity (each corner depends on c and its own bar only), so a 32-bar, 12-view fit costs about ten
-residual evaluations per iteration.
+- a Gaussian prior on each bar's normal: the angle between the normal and the direction from
+  the bar to the aim point (where the studio points its bars: the subject; by default the point
+  the cameras' optical axes meet), over `normal_prior_deg` (5°). A 5 cm wide bar barely shows
+  its own yaw, so something must hold it; a wide prior about the subject is what a studio's
+  rig promises. (Towards the sphere, as physics.md once suggested, it is a bias: studios aim at
+  the face, with tilts of a few degrees.)
+- the sphere's image circle in each view against the annotated circle (centre and radius), in
+  the corners' sigma (a dark studio has none: the centre then comes from the corners alone);
+- with the outline stage (light_outline.py), every pixel around every bar's reflection.
+A soft-L1 loss (3 sigma) guards against mis-clicks. The Jacobian is finite-difference with the
+problem's sparsity (each corner depends on c and its own bar only).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from scipy.spatial.transform import Rotation
 from .camera import Camera, CameraStack
 from .errors import FaceLightError
 from .lights import CORNER_SIGNS, Rectangle
-from .mirror_sphere import mirror_points, ray_sphere, reflect, reflected_rays, sphere_image_circle
+from .mirror_sphere import mirror_points, ray_sphere, reflected_rays, sphere_image_circle
 
 
 #: outline points per view for the predicted image circle (a circle fit to the exact outline)
@@ -68,11 +74,20 @@ class CornerObservations:
 
 @dataclass
 class LightFitOptions:
-    normal_weight: float = 0.3  # prior on each bar's normal, relative to reflected-ray angles
+    # the normal prior: a Gaussian of this standard deviation (degrees) on the angle between each
+    # bar's normal and the direction from the bar to the aim point; None or 0 switches it off
+    normal_prior_deg: float | None = 5.0
+    aim_point: tuple | None = None  # world point the bars face; None: where the cameras' optical axes meet
+    # the corners' noise (pixels); None: estimated from the corner residuals (robust, corrected
+    # for the fitted degrees of freedom), starting from `corner_sigma_start_px`, floored at
+    # `corner_sigma_floor_px` (no photo places a corner better than ~1/50 px)
+    corner_sigma_px: float | None = None
+    corner_sigma_start_px: float = 0.5
+    corner_sigma_floor_px: float = 1e-4
     loss: str = "soft_l1"
-    f_scale_px: float = 1.0  # residual size where the robust loss starts to flatten
+    f_scale: float = 3.0  # noise sigmas: where the robust loss starts to flatten
     fit_sphere: bool = True  # refine the sphere centre jointly (else keep the initial one)
-    circle_weight: float = 1.0  # weight of the outline circle residuals (pixels)
+    circle_weight: float = 1.0  # the outline circles' residuals against the corners' (both in pixels)
     max_nfev: int = 100  # per block solve
     outer_iterations: int = 8  # block sweeps (bars, then sphere)
     xtol: float = 1e-6  # per block solve: relative step (1e-6 of 1 m is a micrometre)
@@ -84,6 +99,20 @@ class LightFitOptions:
     joint: bool = True  # after the block sweeps, one joint solve over the sphere and every bar
     joint_max_nfev: int = 50  # iterations of the joint solve
     joint_tol: float = 1e-7  # ... stops when the relative cost drop of a step is below this
+
+    def check(self) -> None:
+        if self.normal_prior_deg is not None and not (np.isfinite(self.normal_prior_deg) and self.normal_prior_deg >= 0):
+            raise FaceLightError(f"normal_prior_deg must be a non-negative number of degrees (got {self.normal_prior_deg})")
+        if self.corner_sigma_px is not None and not self.corner_sigma_px > 0:
+            raise FaceLightError(f"corner_sigma_px must be positive (got {self.corner_sigma_px})")
+        if self.aim_point is not None:
+            a = np.asarray(self.aim_point, dtype=np.float64)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise FaceLightError(f"aim_point must be three finite coordinates (got {self.aim_point!r})")
+
+    @property
+    def prior_sigma_rad(self) -> float | None:
+        return float(np.radians(self.normal_prior_deg)) if self.normal_prior_deg else None
 
 
 @dataclass
@@ -108,10 +137,16 @@ class LightFitResult:
     sphere_residual_px: dict[str, float] = field(default_factory=dict)
     image_radius_px: float = 0.0
     bar_names: list[str] = field(default_factory=list)  # the capture's bars (observations index them)
-    edge_rms_px: dict[str, float] = field(default_factory=dict)  # outline stage: edge residual per bar
-    edge_points: dict = field(default_factory=dict)  # outline stage: (camera, bar) -> edge points used
+    edge_rms_px: dict[str, float] = field(default_factory=dict)  # outline stage: coverage residual RMS per bar
+    edge_points: dict = field(default_factory=dict)  # outline stage: (camera, bar) -> pixels used
     stages: list[str] = field(default_factory=list)
-    converged: bool = True  # False when the block sweeps stopped at their cap while still moving
+    converged: bool = True  # False when the last solver stopped at its cap while still moving
+    corner_sigma_px: float = 0.0  # the corners' noise the cost was weighted with
+    corner_sigma_source: str = ""  # "given" or "estimated from the corner residuals"
+    aim_point: np.ndarray | None = None  # the normal prior's aim point (None: no prior)
+    aim_source: str = ""
+    prior: dict = field(default_factory=dict)  # bar -> what the normal prior did to it (prior_effects)
+    outline: dict = field(default_factory=dict)  # the outline stage's record (light_outline)
 
     def summary(self) -> str:
         rms = float(np.sqrt(np.mean(self.residuals_px ** 2))) if len(self.residuals_px) else 0.0
@@ -139,6 +174,57 @@ def initial_sphere_center(cameras: list[Camera], circles: dict, radius: float) -
         raise FaceLightError("no view annotates the mirror sphere's outline (annotations 'sphere'): "
                              "cannot place the sphere")
     return np.average(np.array(pts), axis=0, weights=weights)
+
+
+def nearest_point_to_rays(origins: np.ndarray, dirs: np.ndarray, what: str, cond_limit: float = 1e6) -> np.ndarray:
+    """The point closest to rays (o_i, d_i) in least squares (physics.md); refuses rays too
+    nearly parallel to meet (condition number above `cond_limit`)."""
+    d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = P.sum(axis=0)
+    cond = float(np.linalg.cond(A))
+    if not np.isfinite(cond) or cond > cond_limit:
+        raise FaceLightError(f"{what}: the rays are too nearly parallel to meet (condition number {cond:.3g})")
+    return np.linalg.solve(A, np.einsum("nij,nj->i", P, origins))
+
+
+#: relative ridge of the aim-point solve towards a fallback point (the sphere centre): decides
+#: only what the cameras' axes leave open (all views from one spot), ~1e-3 of a typical rig's
+#: pull elsewhere
+AIM_RIDGE = 1e-3
+
+
+def cameras_aim_point(cameras: list[Camera], fallback) -> tuple[np.ndarray, str]:
+    """Where the cameras' optical axes meet (least squares): the subject they frame. Where the
+    axes leave a direction open (views from one spot, or one camera) a weak ridge towards
+    `fallback` decides it; the returned text says when it did."""
+    o = np.array([c.center for c in cameras])
+    d = np.array([c.R[2] for c in cameras])  # OpenCV: the optical axis is the camera's +z
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    Pm = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = Pm.sum(axis=0)
+    eps = AIM_RIDGE * np.trace(A) / 3.0
+    f = np.asarray(fallback, dtype=np.float64)
+    x = np.linalg.solve(A + eps * np.eye(3), np.einsum("nij,nj->i", Pm, o) + eps * f)
+    lam = np.linalg.eigvalsh(A)
+    if lam[0] < 100.0 * eps:
+        return x, "where the cameras' optical axes meet (they leave a direction open: the sphere's position decides it)"
+    return x, "where the cameras' optical axes meet"
+
+
+def sphere_from_corners(cameras: list[Camera], obs: "CornerObservations") -> np.ndarray:
+    """A first sphere centre without outline circles (a dark studio): the rays through each
+    view's mean annotated corner meet near the centre (the reflections spread over the sphere's
+    image); the joint fit refines it from the corners."""
+    o, d = [], []
+    for i in np.unique(obs.cam):
+        ray_o, ray_d = cameras[i].rays(obs.uv[obs.cam == i].mean(axis=0, keepdims=True))
+        o.append(ray_o[0])
+        d.append(ray_d[0])
+    if len(o) < 2:
+        raise FaceLightError("the sphere's outline is annotated in no view and fewer than two views have corners: "
+                             "cannot place the sphere (annotate its outline, or give an initial centre)")
+    return nearest_point_to_rays(np.array(o), np.array(d), "the sphere from the corners' views")
 
 
 def _circle_residuals(center, cameras, circles, radius) -> np.ndarray:
@@ -223,7 +309,7 @@ def initial_rectangle(cameras, obs: CornerObservations, b: int, width: float, he
 
 @dataclass
 class BarData:
-    """What one bar's residuals need once the sphere centre is given."""
+    """What one bar's corner residuals need once the sphere centre is given."""
 
     name: str
     width: float
@@ -233,96 +319,33 @@ class BarData:
     corner_cam: np.ndarray  # (m,) camera index of each annotated corner
     corner_idx: np.ndarray  # (m,) corner index 0..3
     corner_uv: np.ndarray  # (m, 2)
-    corner_weight: float = 1.0
-    # outline stage: pixels in a band around the reflection's outline and the fraction of the
-    # bar's plateau radiance each shows (light_outline.py)
-    edge_cam: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-    edge_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    edge_value: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-
-def pixel_coverage(d: np.ndarray, nx: np.ndarray, ny: np.ndarray) -> np.ndarray:
-    """Fraction of a unit pixel inside a half-plane whose border passes at signed distance `d`
-    from the pixel centre (d > 0: the centre is inside) with unit normal (nx, ny): what a box
-    filter of one pixel shows at a straight edge."""
-    a = np.maximum(np.abs(nx), np.abs(ny))
-    b = np.maximum(np.minimum(np.abs(nx), np.abs(ny)), 1e-12)
-    half = 0.5 * (a + b)
-    mid = 0.5 * (a - b)
-    ad = np.abs(d)
-    corner = np.maximum(half - ad, 0.0) ** 2 / (2.0 * a * b)  # the triangle cut off near a corner
-    lin = 0.5 + d / a
-    out = np.where(ad <= mid, lin, np.where(d > 0, 1.0 - corner, corner))
-    return np.clip(out, 0.0, 1.0)
-
-
-#: offset (pixels) of the extra rays that give each edge pixel its outline gradient
-EDGE_GRADIENT_PX = 0.5
-
-
-def signed_boundary_distance(a: np.ndarray, b: np.ndarray, w, h) -> np.ndarray:
-    """Signed distance (outside > 0) from local points (a, b) to a w x h rectangle's border."""
-    dx = np.abs(a) - 0.5 * w
-    dy = np.abs(b) - 0.5 * h
-    outside = np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))
-    return np.where((dx > 0) | (dy > 0), outside, np.maximum(dx, dy))
 
 
 class LightModel:
-    """Residuals of the light fit, in pixels, split by bar (see the module docstring).
+    """Residuals of the light fit in noise sigmas, split by bar (see the module docstring).
 
-    A bar's parameters p = (centre (3), rotation vector (3) applied to its initial axes)."""
+    A bar's parameters p = (centre (3), rotation vector (3) applied to its initial axes).
+    `edges`: the outline stage's pixel model (light_outline.OutlineEdges), or None; it gives each
+    bar's pixel residuals, already in its own sigmas."""
 
     def __init__(self, cameras: list[Camera], radius: float, bars: list[BarData], circles: dict,
-                 prior_px: float, circle_weight: float):
+                 aim_point: np.ndarray | None, prior_sigma_rad: float | None, corner_sigma_px: float,
+                 circle_weight: float = 1.0, edges=None):
         self.cameras = cameras
         self.radius = radius
         self.bars = bars
         self.circles = circles
-        self.prior_px = prior_px
+        self.aim_point = None if aim_point is None else np.asarray(aim_point, dtype=np.float64)
+        self.prior_sigma = prior_sigma_rad if (prior_sigma_rad and self.aim_point is not None) else None
+        self.corner_sigma = float(corner_sigma_px)
         self.circle_weight = circle_weight
+        self.edges = edges
         self.stack = CameraStack(cameras)
         self.eyes = self.stack.centers
-        self._cam_rays: list | None = None  # per bar: camera rays of its edge pixels (independent of c)
-        self._rays_cache: dict = {}  # sphere centre (bytes) -> reflected edge rays, a few recent centres
 
     @staticmethod
     def rect(bar: BarData, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return p[:3], bar.R0 @ Rotation.from_rotvec(p[3:]).as_matrix()
-
-    def _camera_rays(self) -> list:
-        if self._cam_rays is None:
-            offsets = np.array([[0.0, 0.0], [EDGE_GRADIENT_PX, 0.0], [0.0, EDGE_GRADIENT_PX]])
-            out = []
-            for bar in self.bars:
-                k = bar.edge_uv.shape[0]
-                o, d = np.empty((3, k, 3)), np.empty((3, k, 3))
-                for ci in np.unique(bar.edge_cam):
-                    rows = bar.edge_cam == ci
-                    for m, off in enumerate(offsets):
-                        o[m, rows], d[m, rows] = self.cameras[ci].rays(bar.edge_uv[rows] + off)
-                out.append((o, d))
-            self._cam_rays = out
-        return self._cam_rays
-
-    def edge_rays(self, c: np.ndarray) -> list:
-        """Reflected rays of every bar's edge pixels at the centre and EDGE_GRADIENT_PX to the
-        right and below; they depend on the sphere centre only (the camera rays are computed once,
-        the reflections for the few most recent centres are kept)."""
-        c = np.asarray(c, dtype=np.float64)
-        key = c.tobytes()
-        hit = self._rays_cache.get(key)
-        if hit is not None:
-            return hit
-        rays = []
-        for o, d in self._camera_rays():
-            t, _ = ray_sphere(o, d, c, self.radius)
-            p = o + t[..., None] * d
-            rays.append((p, reflect(d, (p - c) / self.radius)))
-        if len(self._rays_cache) >= 4:
-            self._rays_cache.pop(next(iter(self._rays_cache)))
-        self._rays_cache[key] = rays
-        return rays
 
     def corner_pixels(self, bar: BarData, p: np.ndarray, c: np.ndarray) -> np.ndarray:
         t, R = self.rect(bar, p)
@@ -331,42 +354,40 @@ class LightModel:
         P, _ = mirror_points(self.eyes[bar.corner_cam], c, self.radius, X)
         return self.stack.project(bar.corner_cam, P)
 
-    def edge_residuals(self, j: int, p: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """Observed minus predicted coverage of each edge pixel (a coverage error of 0.01 is an
-        edge displaced by about 0.01 px)."""
+    def corner_residuals(self, j: int, p: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Predicted minus annotated corner pixels (px), flattened."""
         bar = self.bars[j]
-        if bar.edge_uv.shape[0] == 0:
+        if not bar.corner_uv.shape[0]:
             return np.zeros(0)
-        o, r = self.edge_rays(c)[j]
-        t, R = self.rect(bar, p)
-        n = R[:, 2]
-        denom = r @ n
-        denom = np.where(np.abs(denom) > 1e-12, denom, np.copysign(1e-12, denom))
-        dist = ((t - o) @ n) / denom
-        q = o + dist[..., None] * r - t
-        sd = signed_boundary_distance(q @ R[:, 0], q @ R[:, 1], bar.width, bar.height)  # (3, k) metres
-        gu = (sd[1] - sd[0]) / EDGE_GRADIENT_PX
-        gv = (sd[2] - sd[0]) / EDGE_GRADIENT_PX
-        g = np.maximum(np.hypot(gu, gv), 1e-15)
-        cover = pixel_coverage(-sd[0] / g, gu / g, gv / g)  # inside is sd < 0
-        return bar.edge_value - cover
+        return (self.corner_pixels(bar, p, c) - bar.corner_uv).ravel()
+
+    def prior_residuals(self, j: int, p: np.ndarray) -> np.ndarray:
+        """n x (unit direction to the aim point) over the prior's sigma: its length is the sine
+        of the angle between the normal and the aim, in prior sigmas."""
+        if self.prior_sigma is None:
+            return np.zeros(0)
+        t, R = self.rect(self.bars[j], p)
+        to_aim = self.aim_point - t
+        to_aim = to_aim / np.linalg.norm(to_aim)
+        return np.cross(R[:, 2], to_aim) / self.prior_sigma
+
+    def data_residuals(self, j: int, p: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Everything but the prior, in sigmas: the outline pixels, then the corners."""
+        parts = [] if self.edges is None else [self.edges.residuals(j, self.rect(self.bars[j], p), c)]
+        parts.append(self.corner_residuals(j, p, c) / self.corner_sigma)
+        return np.concatenate(parts)
 
     def bar_residuals(self, j: int, p: np.ndarray, c: np.ndarray) -> np.ndarray:
-        bar = self.bars[j]
-        t, R = self.rect(bar, p)
-        to_c = c - t
-        to_c = to_c / np.linalg.norm(to_c)
-        parts = [self.edge_residuals(j, p, c)]
-        if bar.corner_uv.shape[0]:
-            parts.append(bar.corner_weight * (self.corner_pixels(bar, p, c) - bar.corner_uv).ravel())
-        parts.append(np.cross(R[:, 2], to_c) * self.prior_px)
-        out = np.concatenate(parts)
+        out = np.concatenate([self.data_residuals(j, p, c), self.prior_residuals(j, p)])
         return np.where(np.isfinite(out), out, 1e4)  # a lost reflection must not poison the solver
 
+    def circle_residuals(self, c: np.ndarray) -> np.ndarray:
+        if not self.circles:
+            return np.zeros(0)
+        return self.circle_weight * _circle_residuals(c, self.cameras, self.circles, self.radius) / self.corner_sigma
+
     def all_residuals(self, P: np.ndarray, c: np.ndarray) -> np.ndarray:
-        parts = [self.bar_residuals(j, P[j], c) for j in range(len(self.bars))]
-        if self.circles:
-            parts.append(self.circle_weight * _circle_residuals(c, self.cameras, self.circles, self.radius))
+        parts = [self.bar_residuals(j, P[j], c) for j in range(len(self.bars))] + [self.circle_residuals(c)]
         out = np.concatenate(parts)
         return np.where(np.isfinite(out), out, 1e4)
 
@@ -430,7 +451,7 @@ def solve_blocks(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: 
         P_before, c_before = P.copy(), c.copy()
         for j in range(len(model.bars)):
             f = _Counted(lambda p, j=j: model.bar_residuals(j, p, c), FD_STEP_BAR)
-            sol = least_squares(f.residuals, P[j], jac=f.jac, method="trf", loss=opts.loss, f_scale=opts.f_scale_px,
+            sol = least_squares(f.residuals, P[j], jac=f.jac, method="trf", loss=opts.loss, f_scale=opts.f_scale,
                                 x_scale=BAR_SCALE, max_nfev=opts.max_nfev, xtol=opts.xtol, ftol=opts.ftol)
             P[j] = sol.x
             evaluations += f.evaluations
@@ -438,7 +459,7 @@ def solve_blocks(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: 
                 messages.append(f"{model.bars[j].name}: {sol.message}")
         if fit_sphere:
             f = _Counted(lambda cc: model.all_residuals(P, cc), np.full(3, FD_STEP_SPHERE))
-            sol = least_squares(f.residuals, c, jac=f.jac, method="trf", loss=opts.loss, f_scale=opts.f_scale_px,
+            sol = least_squares(f.residuals, c, jac=f.jac, method="trf", loss=opts.loss, f_scale=opts.f_scale,
                                 x_scale=model.radius * 0.01, max_nfev=opts.max_nfev, xtol=opts.xtol, ftol=opts.ftol)
             c = sol.x
             evaluations += f.evaluations
@@ -489,12 +510,11 @@ def solve_joint(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: b
 
     def evaluate(P, c):
         blocks = [np.where(np.isfinite(r), r, 1e4) for r in (model.bar_residuals(j, P[j], c) for j in range(nb))]
-        tail = (model.circle_weight * _circle_residuals(c, model.cameras, model.circles, model.radius)
-                if (fit_sphere and model.circles) else np.zeros(0))
+        tail = model.circle_residuals(c) if fit_sphere else np.zeros(0)
         return blocks, tail
 
     def cost_of(blocks, tail):
-        return _robust(np.concatenate(blocks + [tail]), opts.loss, opts.f_scale_px)
+        return _robust(np.concatenate(blocks + [tail]), opts.loss, opts.f_scale)
 
     blocks, tail = evaluate(P, c)
     evaluations += 1
@@ -589,11 +609,79 @@ def _scaled_condition(J: np.ndarray) -> float:
     return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
 
+def estimate_corner_sigma(model: LightModel, P: np.ndarray, c: np.ndarray, floor: float) -> float | None:
+    """The corners' noise (px) from the fit's corner residuals: 1.4826 x their median absolute
+    component (robust to mis-clicks), corrected for the degrees of freedom the fit spent
+    (sqrt(n / (n - dof)), 6 per bar and 3 for the sphere), floored. None when there are too
+    few residuals to tell."""
+    r = np.concatenate([model.corner_residuals(j, P[j], c) for j in range(len(model.bars))])
+    r = r[np.isfinite(r)]
+    dof = 6 * len(model.bars) + 3
+    if r.size <= dof + 4:
+        return None
+    sigma = 1.4826 * float(np.median(np.abs(r))) * np.sqrt(r.size / (r.size - dof))
+    return max(sigma, floor)
+
+
+def adapt_corner_sigma(model: LightModel, c, P, fit_sphere: bool, opts: LightFitOptions, evaluations: int,
+                       outer: int, messages: list[str], converged: bool):
+    """With `corner_sigma_px` unset, re-weigh the fit by the corners' noise its own residuals
+    show (estimate_corner_sigma) and solve again (joint, warm), until the estimate settles
+    within a factor 1.5: the prior's pull on a bar is its weight against the corners', so a
+    prior sized for half-pixel clicks would bias exact corners. Returns the solver's tuple plus
+    the final sigma and its source."""
+    if opts.corner_sigma_px is not None:
+        return c, P, evaluations, outer, messages, converged, model.corner_sigma, "given"
+    for _ in range(5):
+        est = estimate_corner_sigma(model, P, c, opts.corner_sigma_floor_px)
+        if est is None:
+            return c, P, evaluations, outer, messages, converged, model.corner_sigma, \
+                "assumed (too few corners to estimate it)"
+        if abs(np.log(est / model.corner_sigma)) < np.log(1.5):
+            break
+        model.corner_sigma = est
+        c, P, e2, it2, m2, converged = solve_joint(model, c, P, fit_sphere, opts)
+        evaluations, outer = evaluations + e2, outer + it2
+        messages = [m for m in messages if not m.startswith("joint solve")] + m2
+    return c, P, evaluations, outer, messages, converged, model.corner_sigma, "estimated from the corner residuals"
+
+
+def prior_effects(model: LightModel, P: np.ndarray, c: np.ndarray) -> dict:
+    """What the normal prior does to each bar (lights.json `prior`): the angle between the fitted
+    normal and the aim (`aim_offset_deg`), the prior's share of the bar's cost, and how far the
+    bar would move with the prior off: the Gauss-Newton step of the data alone from the fit,
+    dp = (J_d^T J_d)^+ J_p^T r_p (the data gradient balances the prior's there), as the largest
+    corner move (mm) and the normal's turn (deg). A bar the data alone cannot hold (the step
+    exceeds 10 cm or 10°) is flagged `held_by_prior`."""
+    out = {}
+    if model.prior_sigma is None:
+        return out
+    for j, bar in enumerate(model.bars):
+        p = P[j]
+        Jd, _ = _dense_fd(lambda q: model.data_residuals(j, q, c), p, FD_STEP_BAR)
+        Jp, _ = _dense_fd(lambda q: model.prior_residuals(j, q), p, FD_STEP_BAR)
+        rd, rp = model.data_residuals(j, p, c), model.prior_residuals(j, p)
+        dp = np.linalg.lstsq(Jd.T @ Jd, Jp.T @ rp, rcond=1e-12)[0] if Jd.size else np.zeros(6)
+        t, R = model.rect(bar, p)
+        t2, R2 = model.rect(bar, p + dp)
+        local = CORNER_SIGNS * [bar.width, bar.height]
+        move = np.linalg.norm((t2 + local @ R2[:, :2].T) - (t + local @ R[:, :2].T), axis=1).max()
+        turn = np.degrees(np.arccos(np.clip(R[:, 2] @ R2[:, 2], -1.0, 1.0)))
+        aim = model.aim_point - t
+        offset = np.degrees(np.arccos(np.clip(R[:, 2] @ aim / np.linalg.norm(aim), -1.0, 1.0)))
+        total = float(rd @ rd + rp @ rp)
+        out[bar.name] = {"aim_offset_deg": float(offset), "prior_cost_share": float(rp @ rp) / total if total > 0 else 0.0,
+                         "shift_without_prior_mm": 1e3 * float(move), "turn_without_prior_deg": float(turn),
+                         "held_by_prior": bool(move > 0.1 or turn > 10.0)}
+    return out
+
+
 def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool, opts: LightFitOptions,
                first_stage: "LightFitResult | None", obs: CornerObservations, bar_names: list[str],
                slot_of_bar: dict[int, int], evaluations: int, outer: int, messages: list[str], t0: float,
-               stage: str, rho: float, skipped: list[str], converged: bool = True) -> LightFitResult:
-    """Residual statistics, condition numbers, outliers and the result record."""
+               stage: str, rho: float, skipped: list[str], converged: bool = True,
+               sigma_source: str = "", aim_source: str = "") -> LightFitResult:
+    """Residual statistics, condition numbers, outliers, the prior's effects and the record."""
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(c))):
         raise FaceLightError("the light fit diverged (non-finite parameters); check the annotations")
     # condition: the whole problem's Jacobian, scaled by column (block structure, one bar at a time)
@@ -602,9 +690,10 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
         Jb, _ = _dense_fd(lambda p: model.bar_residuals(j, p, c), P[j], FD_STEP_BAR)
         bar_cond[bar.name] = _scaled_condition(Jb)
         blocks.append(Jb)
-        e = model.edge_residuals(j, P[j], c)
-        if e.size:
-            edge_rms[bar.name] = float(np.sqrt(np.mean(e ** 2)))
+        if model.edges is not None:
+            rms = model.edges.coverage_rms(j, model.rect(bar, P[j]), c)
+            if rms is not None:
+                edge_rms[bar.name] = rms
     rows = sum(b.shape[0] for b in blocks)
     J = np.zeros((rows, 6 * len(blocks) + (3 if fit_sphere else 0)))
     r0 = 0
@@ -647,7 +736,7 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
         sel = obs.bar == b
         keep = sel & ~flag
         vals = per_corner[keep] if keep.any() else per_corner[sel]
-        bar_rms[bar.name] = float(np.sqrt(np.mean(vals ** 2))) if vals.size else edge_rms.get(bar.name, 0.0)
+        bar_rms[bar.name] = float(np.sqrt(np.mean(vals ** 2))) if vals.size else 0.0
     sphere_res = {}
     if model.circles:
         rr = _circle_residuals(c, model.cameras, model.circles, model.radius).reshape(-1, 3)
@@ -663,15 +752,37 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
         success=all(("block sweeps" in m or "joint solve" in m) for m in messages), converged=converged, outliers=outliers, skipped_bars=skipped,
         time_s=time.perf_counter() - t0 + (first_stage.time_s if first_stage else 0.0),
         sphere_residual_px=sphere_res, image_radius_px=rho, bar_names=list(bar_names), edge_rms_px=edge_rms,
-        stages=stages,
+        stages=stages, corner_sigma_px=float(model.corner_sigma), corner_sigma_source=sigma_source,
+        aim_point=None if model.prior_sigma is None else model.aim_point.copy(), aim_source=aim_source,
+        prior=prior_effects(model, P, c),
     )
+
+
+def resolve_aim_point(cameras: list[Camera], opts: LightFitOptions, aim_point=None,
+                      fallback=None) -> tuple[np.ndarray | None, str]:
+    """The normal prior's aim point and where it came from: `opts.aim_point`, then the caller's
+    `aim_point` (e.g. the subject mesh's centre), then where the cameras' optical axes meet
+    (`fallback`, the first sphere centre, decides what the axes leave open)."""
+    if not opts.prior_sigma_rad:
+        return None, "no normal prior"
+    if opts.aim_point is not None:
+        return np.asarray(opts.aim_point, dtype=np.float64), "given (aim_point)"
+    if aim_point is not None:
+        a = np.asarray(aim_point, dtype=np.float64)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise FaceLightError(f"the aim point must be three finite coordinates (got {aim_point!r})")
+        return a, "given by the caller"
+    return cameras_aim_point(cameras, np.zeros(3) if fallback is None else fallback)
 
 
 def fit_lights(cameras: list[Camera], bar_names: list[str], bar_sizes: list[tuple[float, float]], radius: float,
                obs: CornerObservations, circles: dict, options: LightFitOptions | None = None,
-               sphere_init=None) -> LightFitResult:
-    """Stage 1: the sphere centre and every annotated bar from corners (see the module docstring)."""
+               sphere_init=None, aim_point=None) -> LightFitResult:
+    """Stage 1: the sphere centre and every annotated bar from corners (see the module docstring).
+    `aim_point`: where the bars are aimed (the subject), unless `options.aim_point` says; by
+    default where the cameras' optical axes meet."""
     opts = options or LightFitOptions()
+    opts.check()
     t0 = time.perf_counter()
     if len(obs) == 0:
         raise FaceLightError("no bar corners are annotated: annotate or detect them first (calibrate --detect)")
@@ -679,8 +790,11 @@ def fit_lights(cameras: list[Camera], bar_names: list[str], bar_sizes: list[tupl
         c0 = np.asarray(sphere_init, dtype=np.float64)
     elif circles:
         c0, _ = fit_sphere_center(cameras, circles, radius)
+    elif opts.fit_sphere:
+        c0 = sphere_from_corners(cameras, obs)  # a dark studio: no silhouette to click
     else:
         raise FaceLightError("the sphere's outline is annotated in no view and no initial centre was given")
+    aim, aim_source = resolve_aim_point(cameras, opts, aim_point, c0)
     rho_by_cam = image_radius_px(cameras, c0, radius)
     rho = float(np.mean([rho_by_cam[cameras[i].name] for i in np.unique(obs.cam)]))
     bar_ids = sorted(set(obs.bar.tolist()))
@@ -691,10 +805,13 @@ def fit_lights(cameras: list[Camera], bar_names: list[str], bar_sizes: list[tupl
         sel = obs.bar == b
         bars.append(BarData(bar_names[b], *bar_sizes[b], rect.rotation, rect.center, obs.cam[sel],
                             obs.corner[sel], obs.uv[sel]))
-    model = LightModel(cameras, radius, bars, circles if opts.fit_sphere else {},
-                       opts.normal_weight * 0.5 * rho, opts.circle_weight)
+    sigma0 = opts.corner_sigma_px or opts.corner_sigma_start_px
+    model = LightModel(cameras, radius, bars, circles if opts.fit_sphere else {}, aim, opts.prior_sigma_rad,
+                       sigma0, opts.circle_weight)
     P0 = np.array([np.concatenate([b.t0, np.zeros(3)]) for b in bars])
     c, P, evals, outer, messages, converged = solve_fit(model, c0, P0, opts.fit_sphere, opts)
+    c, P, evals, outer, messages, converged, _, source = adapt_corner_sigma(model, c, P, opts.fit_sphere, opts, evals,
+                                                                           outer, messages, converged)
     slot_of_bar = {b: j for j, b in enumerate(bar_ids)}
     return finish_fit(model, c, P, opts.fit_sphere, opts, None, obs, bar_names, slot_of_bar, evals, outer,
-                      messages, t0, "corners", rho, skipped, converged)
+                      messages, t0, "corners", rho, skipped, converged, source, aim_source)

@@ -3,10 +3,12 @@ extreme cases. Every stiff case either converges (finite result, bounded error) 
 FaceLightError naming the condition number; none may return NaN.
 
 Measured here (4 bars of 2 pairs, views of 2 or 4 rig triplets, sphere imaged at ~163 px):
-- noiseless, normal_weight = 0: corners to ~1e-7 mm;
-- σ = 0.5 px, 12 views, default prior (0.3), 8 seeds: corner RMS 3.9-5.9 mm (mean 4.8), normal
-  2.25-2.38° (mean over bars). The rig's bars are tilted up to 3° away from the sphere and the
-  prior pulls them towards it: noiseless, the default prior alone leaves ~2.5° and 2-6 mm;
+- noiseless, with or without the prior: corners to ~1e-7 mm (the corners' noise is estimated
+  from their residuals, so exact corners outweigh the prior);
+- σ = 0.5 px, 12 views, default prior (5° about the cameras' aim point), 8 seeds: corner RMS
+  6.5-15.1 mm (mean 10.0), normal 2.1-4.7° (mean over bars). The old prior (weight 0.3 towards
+  the sphere, here also the bars' aim) gave 3.9-5.9 mm: it was ~4x stronger than a 5° one, and a
+  bias wherever bars are not aimed at the sphere; stage 2 (outlines) carries the yaw now;
 - σ = 0.5 px without the prior: corner RMS 12-42 mm, normal 2.5-11° (the yaw is weakly seen).
 """
 
@@ -74,7 +76,7 @@ def bars4():
 def test_noiseless_corners_recover_rectangles_without_prior():
     cams, rects = rig_cameras(4), rig_bars(2)
     corners, circles = annotate(cams, rects, sigma=0.0)
-    state, fit, err = fit_or_stop(cams, rects, corners, circles, LightFitOptions(normal_weight=0.0))
+    state, fit, err = fit_or_stop(cams, rects, corners, circles, LightFitOptions(normal_prior_deg=None))
     assert state == "converged" and fit.success
     assert max(e["corner_max_m"] for e in err.values()) < 1e-4  # < 0.1 mm
     assert max(e["normal_deg"] for e in err.values()) < 1e-3
@@ -84,29 +86,51 @@ def test_noiseless_corners_recover_rectangles_without_prior():
 
 
 def test_half_pixel_noise_within_measured_bound():
-    """σ = 0.5 px, 12 views, default prior: measured corner RMS <= 5.9 mm and normal <= 2.4° over
-    8 seeds (module docstring); bounds with ~35 % margin."""
+    """σ = 0.5 px, 12 views, default prior: measured corner RMS <= 15.1 mm and normal <= 4.7° over
+    8 seeds (module docstring; this seed 9.6 mm, 3.0°); bounds with ~35 % margin. The corners'
+    noise is estimated from their residuals."""
     cams, rects = rig_cameras(4), rig_bars(2)
     corners, circles = annotate(cams, rects, sigma=0.5, seed=3)
     state, fit, err = fit_or_stop(cams, rects, corners, circles)
     assert state == "converged" and fit.success
     g = summarize_geometry(err)
-    assert g["corner_rms_mm"] < 8.0
-    assert g["normal_mean_deg"] < 3.2
+    assert g["corner_rms_mm"] < 20.0
+    assert g["normal_mean_deg"] < 6.3
     assert np.linalg.norm(fit.sphere_center) < 1e-4  # exact circles pin the sphere
     rms_px = float(np.sqrt(np.mean(fit.residuals_px ** 2)))
     assert 0.3 < rms_px < 1.0  # the residual looks like the noise (sqrt(2) * 0.5 px, minus the fit)
+    assert 0.4 < fit.corner_sigma_px < 0.6 and fit.corner_sigma_source.startswith("estimated")
 
 
-def test_default_prior_bias_on_tilted_bars(cams6, bars4):
-    """Noiseless, the default normal prior (0.3) pulls the rig's bars (tilted <= 3° away from the
-    sphere) towards the sphere: measured 1.7-2.8° and 1.7-6.2 mm. A property, not noise."""
+def test_default_prior_does_not_bias_exact_corners(cams6, bars4):
+    """The rig's bars are tilted up to 3° off the cameras' aim: from exact corners the default
+    prior leaves them where the corners put them (issue 12: <= 0.5 mm and 0.2°), since the fit
+    weighs the corners by the noise they show."""
     corners, circles = annotate(cams6, bars4, sigma=0.0)
     state, fit, err = fit_or_stop(cams6, bars4, corners, circles)
     assert state == "converged"
-    nd = [e["normal_deg"] for e in err.values()]
-    assert 1.0 < np.mean(nd) < 3.0
-    assert max(e["corner_rms_m"] for e in err.values()) < 0.01
+    assert max(e["corner_max_m"] for e in err.values()) < 5e-4
+    assert max(e["normal_deg"] for e in err.values()) < 0.2
+    np.testing.assert_allclose(fit.aim_point, np.zeros(3), atol=1e-9)  # the cameras look at the origin
+    assert fit.aim_source.startswith("where the cameras' optical axes meet")
+
+
+def test_prior_record_says_how_far_it_moved_each_bar(cams6, bars4):
+    """With the corners' noise fixed at 0.5 px the prior does pull exact corners' bars (towards the
+    aim, off their 1-3° tilts). The record's shift without the prior (a Gauss-Newton step of the
+    data alone) matches the true displacement, since the fit without the prior is exact here."""
+    corners, circles = annotate(cams6, bars4, sigma=0.0)
+    state, fit, err = fit_or_stop(cams6, bars4, corners, circles, LightFitOptions(corner_sigma_px=0.5))
+    assert state == "converged" and fit.corner_sigma_source == "given"
+    for name, rect in zip(names_of(bars4), bars4):
+        rec = fit.prior[name]
+        true_shift = 1e3 * err[name]["corner_max_m"]
+        assert true_shift > 0.05  # the prior moved it measurably
+        assert rec["shift_without_prior_mm"] == pytest.approx(true_shift, rel=0.25)
+        assert rec["turn_without_prior_deg"] == pytest.approx(err[name]["normal_deg"], rel=0.25)
+        tilt = np.degrees(np.arccos(np.clip(-rect.center @ rect.normal / np.linalg.norm(rect.center), -1, 1)))
+        assert rec["aim_offset_deg"] < tilt + 0.1  # pulled towards the aim, not past it
+        assert 0.0 < rec["prior_cost_share"] < 1.0 and not rec["held_by_prior"]
 
 
 def test_lights_json_round_trip(tmp_path, cams6, bars4):
@@ -161,7 +185,7 @@ def test_bar_seen_by_one_view_only(cams6, bars4):
     obs = fit.observations
     assert set(obs.cam[obs.bar == 0].tolist()) == {0}
     state, fit, err = fit_or_stop(cams6, bars4, only_cam00(annotate(cams6, bars4, sigma=0.0)[0]), circles,
-                                  LightFitOptions(normal_weight=0.0))
+                                  LightFitOptions(normal_prior_deg=None))
     assert state == "converged" and err["bar00"]["corner_max_m"] < 1e-4
     # with noise one view still places it, only less well (measured 8.7 mm at σ = 0.5 with the prior)
     corners, _ = annotate(cams6, bars4, sigma=0.5)
@@ -182,14 +206,15 @@ def _cluster(spread):
 def test_narrow_baseline_nearly_parallel_rays(bars4, spread):
     """All views within 1 cm (and all at one spot): the reflected rays of a corner are nearly
     parallel. Converges: the known size fixes the depth and the prior the yaw (measured at
-    σ = 0.5: 4-7.6 mm with the prior, 60-140 mm without). The sphere's circles keep the whole
-    problem conditioned (measured condition 200 at 1 cm, 7900 at one spot)."""
+    σ = 0.5: 11.9 mm with the 5° prior, 139 mm without, at 1 cm and at one spot). The sphere's
+    circles keep the whole problem conditioned (measured condition ~210 at 1 cm, 3000-7800 at one
+    spot). At one spot the cameras' axes do not meet: the aim point takes the sphere's depth."""
     cams = _cluster(spread)
     corners, circles = annotate(cams, bars4, sigma=0.5)
     state, fit, err = fit_or_stop(cams, bars4, corners, circles)
     assert state == "converged"
     assert max(e["corner_rms_m"] for e in err.values()) < 0.015
-    state, fit, err = fit_or_stop(cams, bars4, corners, circles, LightFitOptions(normal_weight=0.0))
+    state, fit, err = fit_or_stop(cams, bars4, corners, circles, LightFitOptions(normal_prior_deg=None))
     assert state == "converged"
     assert max(e["corner_rms_m"] for e in err.values()) < 0.3  # poorly determined, but finite and near
 
@@ -227,7 +252,7 @@ def test_sphere_initialised_2cm_off_never_nan(cams6, bars4):
 
 def test_grazing_reflections_near_the_silhouette(cams6):
     """Bars behind the sphere's sides: their reflections lie at 0.93-0.99 of the sphere's image
-    radius in three of the six views. Converges (measured 1.3-4 mm, 0.1-0.35° at σ = 0.5)."""
+    radius in three of the six views. Converges: exact from exact corners, bounded at σ = 0.5."""
     rects = [bar_at(-125, 5, 1.0), bar_at(125, 5, 1.0), bar_at(-115, 30, 1.0), bar_at(135, -10, 1.0)]
     rim = []
     for cam in cams6:
@@ -243,8 +268,10 @@ def test_grazing_reflections_near_the_silhouette(cams6):
     corners, circles = annotate(cams6, rects, sigma=0.5)
     state, fit, err = fit_or_stop(cams6, rects, corners, circles)
     assert state == "converged"
-    assert max(e["corner_rms_m"] for e in err.values()) < 0.01
-    assert max(e["normal_deg"] for e in err.values()) < 1.0
+    # measured over 6 noise seeds: 9-24 mm and 1.8-6.2° (the 5° prior holds the yaw these grazing
+    # views hardly see); this seed 9.4 mm and 1.8°
+    assert max(e["corner_rms_m"] for e in err.values()) < 0.03
+    assert max(e["normal_deg"] for e in err.values()) < 8.0
 
 
 @pytest.mark.parametrize("distance, bound_m", [(0.3, 0.008), (5.0, 0.15)])
@@ -296,9 +323,20 @@ def test_annotation_errors_are_one_line(cams6, bars4):
     empty = CornerObservations.from_annotations({}, cams6, names)
     with pytest.raises(FaceLightError, match="no bar corners"):
         fit_lights(cams6, names, [(0.06, 0.6)] * 4, RADIUS, empty, circles)
-    obs = CornerObservations.from_annotations(corners, cams6, names)
-    with pytest.raises(FaceLightError, match="outline"):
-        fit_lights(cams6, names, [(0.06, 0.6)] * 4, RADIUS, obs, {})
+    one_view = CornerObservations.from_annotations({"cam00": corners["cam00"]}, cams6, names)
+    with pytest.raises(FaceLightError, match="outline"):  # no circles, and one view cannot place the sphere
+        fit_lights(cams6, names, [(0.06, 0.6)] * 4, RADIUS, one_view, {})
+
+
+def test_dark_studio_sphere_from_the_corners_alone(cams6, bars4):
+    """No outline circles (a dark studio shows no silhouette): the sphere starts where the rays
+    through the views' mean corners meet (a few cm off) and the corners place it exactly."""
+    corners, _ = annotate(cams6, bars4, sigma=0.0)
+    state, fit, err = fit_or_stop(cams6, bars4, corners, {})
+    assert state == "converged" and fit.converged, fit.message
+    assert np.linalg.norm(fit.sphere_center) < 1e-6
+    assert max(e["corner_max_m"] for e in err.values()) < 1e-4
+    assert fit.sphere_residual_px == {}
 
 
 # --- the benchmark's measures (facelight_addon/bench_lights.py) --------------------------------
