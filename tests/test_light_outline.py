@@ -1,82 +1,199 @@
-"""The outline stage of the light fit: the pixel-coverage model and the refinement it drives."""
+"""The outline stage of the light fit (light_outline.py): the footprint-coverage model, the
+radiance eliminated per view, the blur estimate, and when the stage is dropped for a bar.
+
+The worlds are facelight_addon.testing.rigs: bars 4 cm wide about 1 m away on a 5 cm sphere
+imaged at ~85 px, so each reflection is ~1.6 px wide and no pixel of it sees the bar's full
+radiance (the independent capture of issue 12)."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from matplotlib.path import Path
 
-from facelight_addon.light_fit import CornerObservations, LightFitOptions, fit_lights, pixel_coverage
-from facelight_addon.light_outline import OutlineOptions, gather_edges, refine_with_outlines
-from facelight_addon.mirror_render import render_mirror_sphere
-from light_rig import RADIUS, annotate, rig_bars, rig_cameras
+from facelight_addon.bench_lights import rectangle_errors, summarize_geometry
+from facelight_addon.light_fit import CornerObservations, LightFitOptions, fit_lights
+from facelight_addon.light_outline import OutlineEdges, gather_pixels, quad_rectangle_overlap, refine_with_outlines
+from facelight_addon.light_outline import OutlineOptions
+from facelight_addon.mirror_sphere import project_reflection, ray_sphere, reflect
+from facelight_addon.testing.rigs import RigSpec, annotations, make_rig, mirror_photos
 
-
-def test_pixel_coverage_matches_supersampling():
-    rng = np.random.default_rng(0)
-    n = 300
-    ang = rng.uniform(0, 2 * np.pi, n)
-    d = rng.uniform(-1.0, 1.0, n)
-    nx, ny = np.cos(ang), np.sin(ang)
-    g = (np.arange(300) + 0.5) / 300 - 0.5
-    X, Y = np.meshgrid(g, g)
-    brute = np.array([np.mean(X * nx[k] + Y * ny[k] < d[k]) for k in range(n)])
-    assert np.abs(brute - pixel_coverage(d, nx, ny)).max() < 2e-3
-    # limits: far inside 1, far outside 0, on the border one half
-    assert pixel_coverage(np.array([2.0]), np.array([0.6]), np.array([0.8]))[0] == 1.0
-    assert pixel_coverage(np.array([-2.0]), np.array([0.6]), np.array([0.8]))[0] == 0.0
-    assert pixel_coverage(np.array([0.0]), np.array([0.6]), np.array([0.8]))[0] == pytest.approx(0.5)
+CAMS = [0, 2, 4, 6, 8, 10]  # two views of each triplet
+BARS = [2, 3, 9, 12, 20, 27]
 
 
 @pytest.fixture(scope="module")
-def small_rig():
-    cams = [c for i, c in enumerate(rig_cameras()) if i in (0, 4, 7, 10)]
-    rects = [r for i, r in enumerate(rig_bars()) if i in (2, 3, 9, 12, 20, 27)]
-    images = {c.name: render_mirror_sphere(c, np.zeros(3), RADIUS, rects, supersample=6) for c in cams}
-    return cams, rects, images
+def thin_rig():
+    rig = make_rig(RigSpec(bar_width=0.04)).subset(CAMS, BARS)
+    return rig, mirror_photos(rig, edge_supersample=32)
 
 
-def _errors(fit, rects, names):
-    corner, normal = [], []
-    for name, r in zip(names, rects):
-        f = fit.rectangles[name]
-        corner.append(np.linalg.norm(f.corners() - r.corners(), axis=1))
-        normal.append(np.degrees(np.arccos(np.clip(f.normal @ r.normal, -1, 1))))
-    return 1000 * float(np.sqrt(np.mean(np.concatenate(corner) ** 2))), float(np.mean(normal))
+def _fit(rig, ann, images=None, fopts=None, oopts=None):
+    obs = CornerObservations.from_annotations(ann["corners"], rig.cameras, rig.names)
+    first = fit_lights(rig.cameras, rig.names, rig.sizes, rig.sphere_radius, obs, ann.get("sphere", {}),
+                       fopts or LightFitOptions())
+    if images is None:
+        return first, None
+    return first, refine_with_outlines(first, rig.cameras, images, rig.sphere_radius, ann.get("sphere", {}),
+                                       oopts or OutlineOptions(), fopts)
 
 
-def test_edges_exclude_corners_and_thin_reflections(small_rig):
-    cams, rects, images = small_rig
-    names = [f"bar{k:02d}" for k in range(len(rects))]
-    opts = OutlineOptions()
-    edges = gather_edges(cams, images, np.zeros(3), RADIUS, rects, names, opts)
-    assert len(edges.uv) > 2000
-    assert np.all((edges.value > -0.05) & (edges.value < 1.05))  # fractions of the plateau
-    # every kept pixel is near exactly one edge of its bar and not near a corner
-    from facelight_addon.mirror_sphere import project_reflection
-
-    for j, rect in enumerate(rects):
-        for ci, cam in enumerate(cams):
-            rows = (edges.slot == j) & (edges.cam == ci)
-            if not rows.any():
-                continue
-            cuv, _ = project_reflection(cam, np.zeros(3), RADIUS, rect.corners())
-            dmin = np.min(np.linalg.norm(edges.uv[rows][:, None] - cuv[None], axis=2), axis=1)
-            assert dmin.min() > opts.corner_exclusion_px
+def _pixel_centres(px, view):
+    """(k, 2) pixel centres of a bar's measured pixels in one view."""
+    out = []
+    for g in px.groups:
+        if g.view == view:
+            r, c = np.divmod(g.index, g.shape[1])
+            out.append(np.stack([g.origin[0] + c, g.origin[1] + r], axis=1).astype(float))
+    return np.concatenate(out)
 
 
-def test_outline_stage_beats_corners(small_rig):
-    cams, rects, images = small_rig
-    names = [f"bar{k:02d}" for k in range(len(rects))]
-    corners, circles = annotate(cams, rects, sigma=0.5, seed=3)
-    obs = CornerObservations.from_annotations(corners, cams, names)
-    first = fit_lights(cams, names, [(r.width, r.height) for r in rects], RADIUS, obs, circles, LightFitOptions())
-    second = refine_with_outlines(first, cams, images, RADIUS, circles)
-    c1, n1 = _errors(first, rects, names)
-    c2, n2 = _errors(second, rects, names)
-    print(f"\noutline stage on the small rig: corners {c1:.2f} -> {c2:.2f} mm, normal {n1:.2f} -> {n2:.2f}°; "
-          f"{second.message}")
-    assert second.stages == ["corners", "outlines"]
-    assert second.converged and second.success, second.message  # the joint solve ends it (block sweeps alone hit their cap)
-    assert np.isfinite(second.condition) and second.condition < 1e6
-    assert c2 < 0.5 * c1, (c1, c2)
-    assert c2 < 4.0 and n2 < 2.0, (c2, n2)
-    assert max(second.edge_rms_px.values()) < 0.05  # coverage residual of the analytic renders
-    assert np.linalg.norm(second.sphere_center) < 1e-4
+def _errors(fit, rig):
+    return summarize_geometry(rectangle_errors(fit.rectangles, dict(zip(rig.names, rig.rects))))
+
+
+def test_quad_clipping_matches_supersampling():
+    """Area of random convex quadrilaterals (both orientations) inside a rectangle, against 400^2
+    samples of each quad's bounding box."""
+    rng = np.random.default_rng(0)
+    K = 200
+    ang = np.sort(rng.uniform(0, 2 * np.pi, (K, 4)), axis=1)
+    circle = np.stack([np.cos(ang), np.sin(ang)], axis=2)  # convex, counter-clockwise
+    M = rng.normal(0.0, 0.6, (K, 2, 2))
+    quad = rng.uniform(-1.2, 1.2, (K, 1, 2)) + np.einsum("kij,knj->kni", M, circle)
+    area = quad_rectangle_overlap(quad[..., 0], quad[..., 1], 1.0, 0.5)
+    g = (np.arange(400) + 0.5) / 400
+    for k in range(0, K, 10):
+        P = quad[k]
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        X, Y = np.meshgrid(lo[0] + (hi[0] - lo[0]) * g, lo[1] + (hi[1] - lo[1]) * g)
+        orient = np.sign(np.linalg.det(M[k]))
+        inside = np.ones(X.shape, bool)
+        for i in range(4):
+            a, b = P[i], P[(i + 1) % 4]
+            inside &= orient * ((b[0] - a[0]) * (Y - a[1]) - (b[1] - a[1]) * (X - a[0])) >= 0
+        brute = np.mean(inside & (np.abs(X) <= 1.0) & (np.abs(Y) <= 0.5)) * np.prod(hi - lo)
+        assert area[k] == pytest.approx(brute, abs=5e-3 * np.prod(hi - lo) + 1e-4)
+    assert np.all(area >= 0) and np.all(area <= 2.0 + 1e-12)
+
+
+def test_thin_reflections_are_explained_without_a_plateau(thin_rig):
+    """At the true geometry the footprint model explains the ~1.6 px wide reflections (their
+    brightest pixel is well below the bar's radiance) to the renders' own accuracy, and agrees
+    with tracing 64^2 rays per pixel."""
+    rig, images = thin_rig
+    cam = rig.cameras[0]
+    widths = []
+    for rect in rig.rects:
+        mid = rect.center + np.outer([-0.5, 0.5], rect.width * rect.width_axis)
+        uv, ok = project_reflection(cam, rig.sphere_center, rig.sphere_radius, mid)
+        if ok.all():
+            widths.append(np.linalg.norm(uv[1] - uv[0]))
+    assert 1.2 < np.median(widths) < 1.8
+    blur = np.zeros(len(rig.cameras))
+    pix, _ = gather_pixels(rig.cameras, images, rig.sphere_center, rig.sphere_radius, rig.rects, rig.names,
+                           OutlineOptions(), blur)
+    edges = OutlineEdges(rig.cameras, rig.sphere_radius, pix, blur)
+    res, depth = [], []
+    for j, rect in enumerate(rig.rects):
+        px = pix[j]
+        cov = edges.coverage(j, (rect.center, rect.rotation), rig.sphere_center, rect.width, rect.height)
+        for k in range(len(px.groups)):  # y = B + L c per group, residual over L
+            sel = px.group == k
+            L, B = np.polyfit(cov[sel], px.y[sel], 1)
+            res.append((px.y[sel] - B - L * cov[sel]) / L)
+        c = rect.corners()
+        t = np.linspace(0.0, 1.0, 40, endpoint=False)[:, None]
+        outline = np.concatenate([c[k] + t * (c[(k + 1) % 4] - c[k]) for k in range(4)])
+        for v, cv in enumerate(rig.cameras):
+            poly, ok = project_reflection(cv, rig.sphere_center, rig.sphere_radius, outline)
+            if ok.all() and np.any(px.cam == v):
+                uv = _pixel_centres(px, v)
+                inside = Path(poly).contains_points(uv)
+                dist = np.min(np.linalg.norm(uv[:, None] - poly[None], axis=2), axis=1)
+                depth.append(float(np.max(np.where(inside, dist, 0.0))))
+        if j == 0:  # against brute-force ray tracing in one view
+            sel = np.flatnonzero(px.cam == 0)[::3]
+            g = (np.arange(64) + 0.5) / 64 - 0.5
+            off = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+            brute = []
+            for uv in _pixel_centres(px, 0)[::3]:
+                o, d = cam.rays(uv[None] + off)
+                t, hit = ray_sphere(o, d, rig.sphere_center, rig.sphere_radius)
+                p = o + t[:, None] * d
+                rr = reflect(d, (p - rig.sphere_center) / rig.sphere_radius)
+                den = rr @ rect.normal
+                q = p + (((rect.center - p) @ rect.normal) / den)[:, None] * rr - rect.center
+                brute.append(np.mean(hit & (den < 0) & (np.abs(q @ rect.width_axis) <= rect.width / 2)
+                                     & (np.abs(q @ rect.height_axis) <= rect.height / 2)))
+            assert np.abs(cov[sel] - np.array(brute)).max() < 3e-3
+    assert max(depth) < 1.0  # no pixel lies a pixel inside a reflection: nothing to take a plateau from
+    assert np.sqrt(np.mean(np.concatenate(res) ** 2)) < 4e-3  # measured 2.4e-3: the renders' 32^2 edge samples
+
+
+def test_exact_data_the_outline_stage_moves_nothing(thin_rig):
+    """Exact corners and exact photos of 1.6 px reflections: the stage moves no bar (issue 12:
+    <= 0.5 mm); corners and pixels agree."""
+    rig, images = thin_rig
+    first, second = _fit(rig, annotations(rig), images)
+    assert _errors(first, rig)["corner_max_mm"] < 0.01
+    g = _errors(second, rig)
+    assert g["corner_max_mm"] < 0.5 and g["normal_max_deg"] < 0.2, g
+    assert second.stages == ["corners", "outlines"] and not second.outline["dropped"]
+    assert max(second.edge_rms_px.values()) < 5e-3
+
+
+def test_outline_pixels_carry_the_bars_from_noisy_corners(thin_rig):
+    """Corners with σ = 0.5 px and photos with 1 % noise: the pixels of the thin reflections,
+    not a plateau, move the bars towards the truth (the old plateau model moved bars of this
+    capture from 0.26 to 4.6 mm)."""
+    rig, _ = thin_rig
+    noisy = mirror_photos(rig, photo_noise=0.01, edge_supersample=32)
+    first, second = _fit(rig, annotations(rig, sigma_px=0.5, seed=4), noisy)
+    g1, g2 = _errors(first, rig), _errors(second, rig)
+    print(f"\nthin reflections: corners {g1['corner_rms_mm']:.2f} -> {g2['corner_rms_mm']:.2f} mm, normal "
+          f"{g1['normal_mean_deg']:.2f} -> {g2['normal_mean_deg']:.2f}°; {second.message}")
+    assert second.converged, second.message
+    assert g2["corner_rms_mm"] < 0.5 * g1["corner_rms_mm"]
+    assert g2["corner_rms_mm"] < 5.0 and g2["normal_mean_deg"] < 2.0
+    assert np.linalg.norm(second.sphere_center - rig.sphere_center) < 2e-4
+    assert 0.005 < second.outline["edge_sigma"] < 0.03  # the 1 % photo noise over the ~0.6 mean coverage
+
+
+def test_blur_is_estimated_and_modelled(thin_rig):
+    """Photos blurred by a 1 px Gaussian: every view's blur is measured (after a solve, then used),
+    the stage moves nothing from exact corners, and from noisy corners it still carries the bars
+    (a box-filter model of these photos threw them 130 mm off)."""
+    rig, _ = thin_rig
+    rig_b = make_rig(replace(rig.spec, blur_px=1.0)).subset(CAMS, BARS)
+    images = mirror_photos(rig_b, edge_supersample=32)
+    _, second = _fit(rig_b, annotations(rig_b), images)
+    blur = np.array(list(second.outline["blur_px"].values()))
+    assert np.all(np.abs(blur - 1.0) < 0.1), blur
+    assert len(second.outline["blur_rounds"]) >= 2
+    assert _errors(second, rig_b)["corner_max_mm"] < 0.5
+    noisy = mirror_photos(rig_b, photo_noise=0.01, edge_supersample=32)
+    first, second = _fit(rig_b, annotations(rig_b, sigma_px=0.5, seed=4), noisy)
+    g1, g2 = _errors(first, rig_b), _errors(second, rig_b)
+    print(f"\nblur 1 px: corners {g1['corner_rms_mm']:.2f} -> {g2['corner_rms_mm']:.2f} mm, normal "
+          f"{g1['normal_mean_deg']:.2f} -> {g2['normal_mean_deg']:.2f}°; blur {second.outline['blur_px']}")
+    assert g2["corner_rms_mm"] < 0.6 * g1["corner_rms_mm"] and g2["normal_mean_deg"] < 3.0
+
+
+def test_a_contradicted_bar_keeps_its_corners(thin_rig):
+    """One bar's reflections in the photos are where a bar 3 cm away would be (the corners say
+    otherwise): the stage is dropped for that bar alone, recorded with the reason, and it keeps
+    its corners-only geometry."""
+    rig, _ = thin_rig
+    moved = list(rig.rects)
+    r = moved[1]
+    moved[1] = replace(r, center=r.center + 0.03 * r.height_axis)
+    fake = replace(rig, rects=moved)
+    images = mirror_photos(fake, edge_supersample=16)
+    first, second = _fit(rig, annotations(rig, sigma_px=0.1, seed=5), images)
+    dropped = second.outline["dropped"]
+    assert list(dropped) == [rig.names[1]], dropped
+    assert "chi^2" in dropped[rig.names[1]]["reason"]
+    e1 = rectangle_errors(first.rectangles, dict(zip(rig.names, rig.rects)))[rig.names[1]]
+    e2 = rectangle_errors(second.rectangles, dict(zip(rig.names, rig.rects)))[rig.names[1]]
+    assert e2["corner_rms_m"] < e1["corner_rms_m"] + 0.002  # not pulled 3 cm by the fake pixels
