@@ -7,8 +7,9 @@ Steps, each timed in the record:
 3. geometry stage 2: the sphere and bars refined against the reflections' outlines in every HDR
    mirror photo (light_outline);
 4. point lights (L per bar) and their intensities, by both calibrations (light_intensity):
-   (a) the mirror photo, (b) inverse rendering of the cross-polarized face frames; (b) is used
-   when the capture has such frames, and the per-bar disagreement is reported;
+   (a) the mirror photo, (b) inverse rendering of the cross-polarized face frames, for the bars
+   the frames can tell apart; each bar takes (a), or both weighted by their uncertainties, and a
+   bar whose two disagree by more than 15 % takes (a) with a warning (combine_calibrations);
 5. the distant baseline: 450 directions from one camera's mirror photo (envmap).
 The result is written atomically; a failure leaves an earlier lights.json as it was.
 """
@@ -53,6 +54,7 @@ class CalibrationRecord:
     timings: dict = field(default_factory=dict)
     decisions: list[str] = field(default_factory=list)
     outputs: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # what a user must look at (CLI and Blender show them)
 
     def summary(self) -> str:
         g = self.geometry
@@ -101,6 +103,26 @@ def geometry_from_annotations(capture: Capture, annotations: dict, images: dict 
         timings["geometry_outlines_s"] = time.perf_counter() - t
         progress(f"  {fit.summary()}")
     return fit, timings
+
+
+def geometry_decisions(fit: LightFitResult, opts: CalibrateOptions) -> list[str]:
+    """What the geometry fit decided, in words for lights.json's `decisions`."""
+    out = [f"corner noise {fit.corner_sigma_px:.3g} px ({fit.corner_sigma_source}): the corners weigh by it"]
+    if fit.aim_point is None:
+        out.append("no normal prior: every bar's orientation from its corners (and outlines) alone")
+    else:
+        p = ", ".join(f"{v:.3f}" for v in fit.aim_point)
+        out.append(f"normal prior: {opts.fit.normal_prior_deg:g}° (standard deviation) about the direction to "
+                   f"({p}) m, {fit.aim_source}")
+        held = [n for n, e in fit.prior.items() if e["held_by_prior"]]
+        if held:
+            out.append(f"the prior holds {len(held)} bar(s) the data alone leave free (they would move more than "
+                       f"10 cm or 10° without it): {', '.join(held)}")
+    dropped = (fit.outline or {}).get("dropped") or {}
+    if dropped:
+        out.append(f"outline stage dropped for {len(dropped)} bar(s) whose corners it contradicted, corners-only "
+                   f"geometry there: {', '.join(dropped)}")
+    return out
 
 
 def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) -> Lights:
@@ -179,30 +201,44 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
 
     fit, t_geo = geometry_from_annotations(capture, annotations, images, opts, progress)
     timings.update(t_geo)
+    decisions += geometry_decisions(fit, opts)
     if fit.skipped_bars:
         decisions.append(f"bars never annotated or detected, left out: {', '.join(fit.skipped_bars)}")
     if not opts.outline:
         decisions.append("outline refinement switched off: geometry from corners only")
     lights = lights_from_fit(fit, capture, opts.points_per_bar)
 
-    from .light_intensity import calibrate_capture
+    from .light_intensity import DISAGREEMENT_LIMIT, calibrate_capture
 
     t = time.perf_counter()
     progress("calibrating point-light intensities")
+    warnings: list[str] = []
     try:
-        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces)
+        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
+                                   mirror_images=images)
     except (FaceLightError, np.linalg.LinAlgError) as err:
         if not opts.faces:
             raise
         # the face calibration needs enough lit, unshadowed samples per point: fall back to the
         # mirror calibration rather than fail the whole run, and say so
         decisions.append(f"face calibration failed ({str(err)[:120]}); intensities from the mirror photo")
-        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False)
+        warnings.append(f"the face calibration failed ({str(err)[:120]}): every bar keeps the mirror's intensities")
+        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
+                                   mirror_images=images)
     timings["intensity_s"] = time.perf_counter() - t
     lights = report.lights
+    decisions += report.decisions
+    warnings += report.warnings
+    dropped = (fit.outline or {}).get("dropped") or {}
+    if dropped:
+        warnings.insert(0, f"the outline stage contradicted the corners of {', '.join(dropped)}: those bars keep "
+                           "their corners-only geometry (check their annotations and mirror photos)")
     if report.faces is None:
-        decisions.append("no cross-polarized face frames (or switched off): intensities from the mirror photo")
+        decisions.append("no face calibration (no cross-polarized frame that separates bars, or switched off): "
+                         "intensities from the mirror photo")
     intensity = report.to_dict()
+    for w in warnings:
+        progress(f"warning: {w}")
 
     from .envmap import default_camera, envmap_from_mirror, frontal_axis
 
@@ -217,22 +253,39 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     timings["envmap_s"] = time.perf_counter() - t
     decisions.append(f"distant baseline: {opts.envmap_directions} directions from {cam.name}'s mirror photo")
 
+    dropped = (fit.outline or {}).get("dropped") or {}
     for b in lights.bars:
         b.extra["name_source"] = naming.get(b.name, "annotation" if source == "annotations" else "position-order")
+        choice = report.choices.get(b.name) or {}
+        b.extra["intensity_source"] = choice.get("source", "mirror")
+        b.extra["intensity_choice"] = choice.get("reason", "")
+        if b.name in fit.prior:
+            b.extra["prior"] = fit.prior[b.name]
+        if "outlines" in fit.stages:
+            b.extra["outline_stage"] = "dropped: " + dropped[b.name]["reason"] if b.name in dropped else "used"
     lights.extra["calibration"] = {
         "corners": source,
         "stages": fit.stages,
         "condition": fit.condition,
         "sphere_residual_px": fit.sphere_residual_px,
+        "corner_sigma_px": fit.corner_sigma_px,
+        "corner_sigma_source": fit.corner_sigma_source,
+        "normal_prior": {"sigma_deg": opts.fit.normal_prior_deg,
+                         "aim_point": None if fit.aim_point is None else fit.aim_point.tolist(),
+                         "aim_source": fit.aim_source},
+        "outline": fit.outline or None,
         "outliers": [{"camera": c, "bar": b, "corner": k, "residual_px": r} for c, b, k, r in fit.outliers],
         "skipped_bars": fit.skipped_bars,
-        "intensity": {"chosen": intensity["chosen"], "disagreement_percent": intensity["disagreement_percent"]},
+        "intensity": {"chosen": intensity["chosen"], "disagreement_percent": intensity["disagreement_percent"],
+                      "disagreement_limit_percent": 100.0 * DISAGREEMENT_LIMIT, "per_bar": intensity["per_bar"]},
         "frame_naming": frame_naming,
         "timings_s": timings,
         "decisions": decisions,
+        "warnings": warnings,
     }
     save_lights(lights, out)
-    record = CalibrationRecord(lights, fit, source, naming, intensity, timings, decisions, {"lights": str(out)})
+    record = CalibrationRecord(lights, fit, source, naming, intensity, timings, decisions, {"lights": str(out)},
+                               warnings)
     if preview:
         from .calibrate_preview import write_previews
 

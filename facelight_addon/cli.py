@@ -20,6 +20,17 @@ def progress(message: str) -> None:
     print(f"facelight: {message}", file=sys.stderr, flush=True)
 
 
+def parse_floats(text: str, count: int, what: str) -> list[float]:
+    """`count` comma-separated finite numbers, or a one-line error naming the option."""
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != count or not all(v == v and abs(v) != float("inf") for v in vals):
+        raise FaceLightError(f"{what} must be {count} comma-separated finite numbers (got {text!r})")
+    return vals
+
+
 # --- commands --------------------------------------------------------------------------------
 def cmd_validate(args) -> int:
     from .capture import validate_capture
@@ -52,7 +63,9 @@ def cmd_calibrate(args) -> int:
 
     opts = CalibrateOptions(detect=args.detect, points_per_bar=args.points, outline=not args.no_outline,
                             faces=not args.no_faces)
-    opts.fit.normal_weight = args.normal_weight
+    opts.fit.normal_prior_deg = args.normal_prior_deg or None
+    if args.aim_point:
+        opts.fit.aim_point = tuple(parse_floats(args.aim_point, 3, "--aim-point"))
     record = run_calibrate(args.capture, out=args.out, options=opts, preview=args.preview, progress=progress)
     progress(record.summary())
     return 0
@@ -160,8 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preview", action="store_true", help="write one PNG per camera with the reprojection overlay")
     p.add_argument("--out", help="lights.json to write (default CAPTURE/lights.json)")
     p.add_argument("--points", type=int, default=10, help="point lights per bar (default 10)")
-    p.add_argument("--normal-weight", type=float, default=0.3,
-                   help="weight of the prior turning bar normals towards the sphere (stage 1; default 0.3)")
+    p.add_argument("--normal-prior-deg", type=float, default=5.0,
+                   help="standard deviation (degrees) of the prior on each bar's normal about the direction to "
+                        "the aim point (default 5; 0 switches it off)")
+    p.add_argument("--aim-point", metavar="X,Y,Z",
+                   help="world point (metres) the bars are aimed at (default: where the cameras' optical axes meet)")
     p.add_argument("--no-outline", action="store_true", help="corners only: skip the outline refinement")
     p.add_argument("--no-faces", action="store_true", help="intensities from the mirror photo only")
     p.set_defaults(func=cmd_calibrate)

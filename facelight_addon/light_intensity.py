@@ -874,7 +874,35 @@ def _solve_channel(A, S, y, W, active, Q, B, L, opt: FaceFitOptions, prior=None)
     ok = (W > 0) & (pred > 0)
     rel = np.where(ok, (y - pred) / np.where(ok, pred, 1.0), 0.0)
     return I, {"polish_iterations": its, "trimmed": trimmed,
-               "rms_relative_residual": float(np.sqrt(np.mean(rel[ok] ** 2))) if ok.any() else 0.0}
+               "rms_relative_residual": float(np.sqrt(np.mean(rel[ok] ** 2))) if ok.any() else 0.0,
+               "covariance": _intensity_covariance(A, S, y, Wp, I, active, Q, B, L, opt.smoothness, prior)}
+
+
+def _intensity_covariance(A, S, y, W, I, active, Q, B, L, smoothness, prior=None) -> np.ndarray:
+    """Covariance (P, P) of the intensities from the photos' noise: s^2 (H_s + R + k u u^T)^-1 over
+    the active points, H_s the Gauss-Newton matrix with the albedos eliminated (as in _gn_step), R
+    the regularization, k u u^T the ridge that pins the common scale (which only the reference
+    sets) and s^2 the weighted residuals' variance per degree of freedom. It is what the photos'
+    noise leaves of each intensity, not the model's own errors."""
+    rho, G = _albedo(A, S, I, y, W)
+    r = y - rho[:, None] * G
+    P = A.shape[1]
+    H, _ = _frame_normal_matrix(A, S, W, rho)
+    D = np.sum(W * G * G, axis=1)
+    use = D > 0
+    C = rho[use, None] * A[use] * ((W[use] * G[use]) @ S.astype(float))
+    Hs = H - C.T @ (C / D[use, None])
+    M = 0.5 * (Hs + Hs.T) + (_regularized(H, Q, B, L, smoothness, prior) - H)
+    u = I / max(np.linalg.norm(I), 1e-300)
+    M = M + max(np.trace(Hs) / P, 1e-300) * np.outer(u, u)
+    a = np.flatnonzero(active)
+    rows = int(np.count_nonzero(W > 0))
+    dof = max(rows - int(np.count_nonzero(use)) - a.size, 1)
+    s2 = float(np.sum(W * r * r)) / dof
+    cov = np.zeros((P, P))
+    if a.size:
+        cov[np.ix_(a, a)] = s2 * np.linalg.pinv(M[np.ix_(a, a)], rcond=1e-12, hermitian=True)
+    return cov
 
 
 def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence[tuple[str, object]],
@@ -1043,6 +1071,8 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
     groups = tied_groups(S_bar)
     I = np.zeros((P, 3))
     info = {"polish_iterations": [], "trimmed": [], "rms_relative_residual": []}
+    bar_var = np.zeros((B, 3))
+    C_bar = np.repeat(np.eye(B), L, axis=0)  # (P, B): sums a bar's points
     for ch in range(3):
         prior = None
         if reference is not None and opt.reference_prior > 0 and groups:
@@ -1051,6 +1081,7 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
                 prior = (_prior_matrix(ref_tot, groups, B, L), opt.reference_prior)
         Ic, stats = _solve_channel(A, S, Y[:, :, ch], W0, active, Q, B, L, opt, prior)
         I[:, ch] = Ic
+        bar_var[:, ch] = np.einsum("pb,pq,qb->b", C_bar, stats.pop("covariance"), C_bar)
         for k in info:
             info[k].append(stats[k])
 
@@ -1068,7 +1099,10 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
         # points the faces cannot see keep the reference's value
         inten = np.where(seen[..., None], inten, reference.intensities)
     n_unseen = int(np.sum(~seen))
+    raw_tot = I.reshape(B, L, 3).sum(axis=1)
+    rel_sigma = np.where(raw_tot > 0, np.sqrt(np.maximum(bar_var, 0.0)) / np.where(raw_tot > 0, raw_tot, 1.0), np.inf)
     diag = {"views": per_view, "frames": fnames, "samples": int(N), "rows": int(M.sum()),
+            "bar_sigma_relative": rel_sigma.mean(axis=1),
             "tied_bars": [[names[b] for b in g] for g in groups],
             "tied_split": ("from the photos' shading, pulled towards the reference's ratios "
                            f"(reference_prior={opt.reference_prior})" if groups and reference is not None
@@ -1118,21 +1152,82 @@ def apply_to_lights(lights: Lights, calib: IntensityCalibration, rects: Sequence
 
 
 # --- a whole capture -------------------------------------------------------------------------
+#: a bar whose two calibrations disagree by more than this (relative, after the common scale)
+#: takes the mirror's: one of them is wrong there, and (a) measures each bar directly
+DISAGREEMENT_LIMIT = 0.15
+#: (a)'s relative uncertainty per bar: the spread of the unpolarized cameras' own estimates, not
+#: below MIRROR_SIGMA_FLOOR (its measured error on exact renders is 0.3-0.4 %, docs/lights.md;
+#: the floor leaves room for what renders lack), and MIRROR_SIGMA_ONE_VIEW when one camera alone
+#: sees the bar (no spread to measure; the order of (a)'s errors on real photos, paper Sec. 4)
+MIRROR_SIGMA_FLOOR = 0.01
+MIRROR_SIGMA_ONE_VIEW = 0.05
+
+
+def _lit(bars_on, names) -> set:
+    return set(names) if bars_on == "all" else set(bars_on)
+
+
+def identifiable_bars(frames: Sequence[tuple[str, object]], names: Sequence[str]):
+    """Which bars the face frames can calibrate, and with which frames.
+
+    A frame that lights a strict subset of the bars separates them from the rest; a bar lit only
+    where every bar is lit (the all-on frame) is tied to all the others: the face photos see only
+    their sum, and calibration (b) would have to split it by shading alone (on a capture with 4 of
+    12 pairs in frames that split was -93 % ... +400 % off). Returns (identifiable bar names, the
+    frames whose bars are all identifiable: those (b) uses, the frames it leaves out)."""
+    every = set(names)
+    ident = set()
+    for _, on in frames:
+        lit = _lit(on, names)
+        if lit != every:
+            ident |= lit
+    used = [(f, on) for f, on in frames if _lit(on, names) <= ident]
+    left = [f for f, on in frames if not _lit(on, names) <= ident]
+    return ident, used, left
+
+
+def mirror_uncertainty(cameras: Sequence[Camera], images: Sequence, names: Sequence[str], rects, center, radius,
+                       points_per_bar: int, reflectance=1.0) -> tuple[np.ndarray, dict]:
+    """(a)'s relative uncertainty per bar (B,): the spread (standard deviation over views) of the
+    per-bar totals that each unpolarized camera's mirror photo gives alone, over the views that
+    see all of the bar's cells, floored (MIRROR_SIGMA_FLOOR; MIRROR_SIGMA_ONE_VIEW for a bar one
+    view sees). Returns it with each view's totals."""
+    per_view, totals, seen = {}, [], []
+    for cam, img in zip(cameras, images):
+        c = calibrate_from_mirror([cam], [img], names, rects, center, radius, points_per_bar, reflectance)
+        t = c.totals().mean(axis=1)
+        totals.append(t)
+        seen.append(c.seen.all(axis=1))
+        per_view[cam.name] = t.tolist()
+    T, V = np.array(totals).reshape(-1, len(names)), np.array(seen).reshape(-1, len(names))
+    sigma = np.full(len(names), MIRROR_SIGMA_ONE_VIEW)
+    for b in range(len(names)):
+        t = T[V[:, b], b]
+        if t.size >= 2 and t.mean() > 0:
+            sigma[b] = max(float(np.std(t, ddof=1) / t.mean()), MIRROR_SIGMA_FLOOR)
+    return sigma, per_view
+
+
 @dataclass
 class IntensityReport:
-    """Both calibrations of a capture, their per-bar disagreement (%), and the lights carrying
-    the chosen one (`chosen`: "faces" when available, else "mirror")."""
+    """Both calibrations of a capture, their per-bar disagreement (%), what each bar took and why
+    (`choices`), the warnings a user must see, and the lights carrying the result. `chosen`:
+    "mirror" when no bar took the faces' calibration, else "per bar" (see `choices`)."""
 
     mirror: IntensityCalibration
     faces: IntensityCalibration | None
     disagreement: dict
     lights: Lights
     chosen: str
+    choices: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    decisions: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {"chosen": self.chosen, "mirror": self.mirror.to_dict(),
                 "faces": self.faces.to_dict() if self.faces is not None else None,
-                "disagreement_percent": {k: v["percent"] for k, v in self.disagreement.items()}}
+                "disagreement_percent": {k: v["percent"] for k, v in self.disagreement.items()},
+                "per_bar": self.choices, "warnings": list(self.warnings), "decisions": list(self.decisions)}
 
 
 def _polarizer_axes(capture, lights: Lights, names):
@@ -1147,15 +1242,93 @@ def _polarizer_axes(capture, lights: Lights, names):
     return axes
 
 
+def _subset(calib: IntensityCalibration, keep: Sequence[str]) -> IntensityCalibration:
+    idx = [calib.index(n) for n in keep]
+    return IntensityCalibration(calib.method, list(keep), calib.positions[idx], calib.intensities[idx],
+                                calib.seen[idx], dict(calib.diagnostics), calib.success, calib.message)
+
+
+def combine_calibrations(mirror: IntensityCalibration, mirror_sigma: np.ndarray, faces: IntensityCalibration | None,
+                         identifiable: set, limit: float = DISAGREEMENT_LIMIT):
+    """Each bar's intensities from the two calibrations (the decision is recorded per bar):
+    - not identifiable from the face frames (identifiable_bars), or unseen by them: (a);
+    - (a) and (b) disagree by more than `limit` after (b)'s common scale: (a), with a warning.
+      The common scale (one per channel: the faces see intensities only up to the albedo's
+      scale) is refitted without such bars, twice, so a wild one cannot move the others;
+    - otherwise both, weighted by their uncertainties: the log totals' inverse-variance mean
+      with (a)'s spread over views (`mirror_sigma`) and (b)'s from the photos' noise
+      (diagnostics["bar_sigma_relative"]); the points keep (b)'s profile along the bar.
+    Returns (the combined calibration, per-bar records, warnings)."""
+    names = list(mirror.names)
+    inten = mirror.intensities.copy()
+    choices, warnings = {}, []
+    Ta = mirror.totals()
+    use = {}
+    if faces is not None:
+        fi = {n: faces.index(n) for n in faces.names}
+        Tb = {n: faces.totals()[fi[n]] for n in fi}
+        sig_b = np.asarray(faces.diagnostics.get("bar_sigma_relative", np.full(len(faces.names), np.inf)))
+        cand = [n for n in names if n in fi and n in identifiable and faces.seen[fi[n]].all()
+                and mirror.seen[mirror.index(n)].all() and np.all(Ta[mirror.index(n)] > 0)]
+        scale = np.ones(3)
+        keep = list(cand)
+        for _ in range(3):  # the common scale from the bars that agree
+            if not keep:
+                break
+            scale = (np.sum([Ta[mirror.index(n)] for n in keep], axis=0)
+                     / np.maximum(np.sum([Tb[n] for n in keep], axis=0), 1e-300))
+            d = {n: float(np.mean(Tb[n] * scale) / np.mean(Ta[mirror.index(n)]) - 1.0) for n in cand}
+            keep = [n for n in cand if abs(d[n]) <= limit]
+        for n in cand:
+            use[n] = (d[n], scale)
+    for b, n in enumerate(names):
+        rec = {"mirror_total": float(Ta[b].mean()), "mirror_sigma_relative": float(mirror_sigma[b])}
+        if n not in use:
+            why = ("not identifiable from the face frames (lit only where every bar is lit)" if faces is not None
+                   and n not in identifiable else "no face calibration" if faces is None
+                   else "the face frames see too little of it")
+            rec.update({"source": "mirror", "reason": why})
+            choices[n] = rec
+            continue
+        dis, scale = use[n]
+        j = faces.index(n)
+        tb = Tb[n] * scale
+        rec.update({"faces_total": float(tb.mean()), "faces_sigma_relative": float(sig_b[j]),
+                    "disagreement_percent": 100.0 * dis})
+        if abs(dis) > limit:
+            rec.update({"source": "mirror", "reason": f"the mirror and face calibrations disagree by {100 * dis:+.1f} % "
+                                                      f"(limit {100 * limit:g} %)"})
+            warnings.append(f"{n}: the mirror and face calibrations disagree by {100 * dis:+.1f} % (limit "
+                            f"{100 * limit:g} %): it keeps the mirror's intensities; check its face frames and geometry")
+            choices[n] = rec
+            continue
+        wa = 1.0 / max(float(mirror_sigma[b]), 1e-6) ** 2
+        wb = 1.0 / max(float(sig_b[j]), 1e-6) ** 2 if np.isfinite(sig_b[j]) else 0.0
+        fb = wb / (wa + wb)
+        total = np.exp((1.0 - fb) * np.log(Ta[b]) + fb * np.log(np.maximum(tb, 1e-300)))
+        inten[b] = faces.intensities[j] * scale * (total / np.maximum(tb, 1e-300))
+        rec.update({"source": "faces" if fb >= 0.99 else "mirror" if fb <= 0.01 else "combined",
+                    "faces_weight": fb, "total": float(total.mean()),
+                    "reason": f"both, by their uncertainties (faces weight {fb:.2f})"})
+        choices[n] = rec
+    out = IntensityCalibration("combined", names, mirror.positions.copy(), inten, mirror.seen.copy(),
+                               {"per_bar": choices}, True, "")
+    return out, choices, warnings
+
+
 def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POINTS,
                       mirror_cameras="frontal", faces: bool = True, options: FaceFitOptions | None = None,
-                      reflectance=1.0) -> IntensityReport:
-    """Both calibrations for a loaded capture (capture.load_capture) and reconstructed bars.
+                      reflectance=1.0, disagreement_limit: float = DISAGREEMENT_LIMIT,
+                      mirror_images: Mapping | None = None) -> IntensityReport:
+    """Both calibrations for a loaded capture (capture.load_capture) and reconstructed bars, and
+    each bar's choice between them (combine_calibrations).
 
     mirror_cameras: "frontal" (the paper: the most frontal unpolarized camera), "all" (every
-    unpolarized camera with a mirror photo, averaged) or a list of camera names. The face
-    calibration uses the cross-polarized cameras and every frame (the all-on frame ties the
-    bars' scales); it is skipped when there are no cross-polarized photos of any frame.
+    unpolarized camera with a mirror photo, averaged) or a list of camera names; every
+    unpolarized camera's photo measures (a)'s uncertainty. The face calibration uses the
+    cross-polarized cameras and the frames that light only identifiable bars
+    (identifiable_bars), for those bars only; it is skipped when there are none.
+    `mirror_images`: camera name -> mirror photo already read (else read from the capture).
     """
     from .envmap import default_camera
     from .exr import read_exr
@@ -1178,19 +1351,46 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
         for c in cams:
             if c.name not in ms.images:
                 raise FaceLightError(f"camera {c.name!r} has no mirror photo", "capture.json: mirror_sphere.images")
-    imgs = [read_exr(capture.path(ms.images[c.name])) for c in cams]
-    mirror = calibrate_from_mirror(cams, imgs, names, rects, lights.sphere_center, lights.sphere_radius,
-                                   points_per_bar, reflectance)
-    face = None
+    cache = dict(mirror_images or {})
+
+    def photo(cam):
+        if cam.name not in cache:
+            cache[cam.name] = read_exr(capture.path(ms.images[cam.name]))
+        return cache[cam.name]
+
+    mirror = calibrate_from_mirror(cams, [photo(c) for c in cams], names, rects, lights.sphere_center,
+                                   lights.sphere_radius, points_per_bar, reflectance)
+    sigma_a, per_view = mirror_uncertainty(with_photo, [photo(c) for c in with_photo], names, rects,
+                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
+    mirror.diagnostics["bar_sigma_relative"] = sigma_a
+    mirror.diagnostics["per_view_totals"] = per_view
+    face, decisions = None, []
     cross = [c for c in capture.cameras if c.cross_polarized]
     frames = [f for f in capture.frames if all(c.name in f.images for c in cross)] if cross else []
-    if faces and cross and frames:
+    frame_list = [(f.name, f.bars_on(capture.bars)) for f in frames]
+    ident, used, left = identifiable_bars(frame_list, names)
+    if faces and cross and used:
+        keep = [n for n in names if n in ident]
+        if left:
+            decisions.append(f"face calibration (b) without frame(s) {', '.join(left)}: they light bars no other frame "
+                             f"separates ({len(names) - len(keep)} bars keep the mirror's intensities)")
         mesh = load_obj(capture.path(capture.mesh))
-        views = [FaceView(c, {f.name: read_exr(capture.path(f.images[c.name])) for f in frames}) for c in cross]
+        views = [FaceView(c, {f: read_exr(capture.path(capture.frame(f).images[c.name])) for f, _ in used})
+                 for c in cross]
         opt = options or FaceFitOptions(points_per_bar=points_per_bar)
-        frame_list = [(f.name, f.bars_on(capture.bars)) for f in frames]
-        face = calibrate_from_faces(mesh, views, frame_list, names, rects, reference=mirror, options=opt,
-                                    polarizer_axes=_polarizer_axes(capture, lights, names))
-    chosen = face if face is not None else mirror
-    return IntensityReport(mirror, face, compare(mirror, face) if face is not None else {},
-                           apply_to_lights(lights, chosen), chosen.method)
+        sub = [lights.bar(n).rect for n in keep]
+        face = calibrate_from_faces(mesh, views, used, keep, sub, reference=_subset(mirror, keep), options=opt,
+                                    polarizer_axes=_polarizer_axes(capture, lights, keep))
+    elif faces and cross:
+        decisions.append("face calibration (b) skipped: no face frame lights a subset of the bars")
+    final, choices, warnings = combine_calibrations(mirror, sigma_a, face, ident, disagreement_limit)
+    if face is not None:
+        unident = [n for n in names if choices[n]["reason"].startswith("not identifiable")]
+        if unident:
+            warnings.append(f"{len(unident)} bar(s) are lit only where every bar is lit, so the face frames cannot "
+                            f"calibrate them: they keep the mirror's intensities ({', '.join(unident[:8])}"
+                            + (", ..." if len(unident) > 8 else "") + ")")
+    disagreement = compare(_subset(mirror, face.names), face) if face is not None else {}
+    chosen = "per bar" if any(c["source"] != "mirror" for c in choices.values()) else "mirror"
+    return IntensityReport(mirror, face, disagreement, apply_to_lights(lights, final), chosen, choices, warnings,
+                           decisions)

@@ -481,6 +481,8 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
         state.progress, state.progress_text = 1.0, f"done in {job.elapsed:.1f} s"
         for d in record.decisions:
             self.report({"INFO"}, d)
+        for w in record.warnings:  # acted on (a fallback taken), but the artist must know
+            self.report({"WARNING"}, w)
         flagged = [b.name for b in state.bars if b.outlier]
         self.report({"WARNING"} if flagged else {"INFO"},
                     f"{len(built['area'])} area lights in '{built['collection'].name}'"
