@@ -9,6 +9,11 @@ with media_type 'MULTI_LAYER_IMAGE' writes every enabled pass as its own part
 seed (independent noise: the all-on photo and the noise twin, facelight_addon.synth). Plus one
 mirror-sphere render per camera (all bars on).
 
+skin "principled-sss" (facelight_addon.synth.principled): one Principled material with random-walk
+subsurface scattering, and one render per camera and frame (only that frame's bars on): the
+unpolarized views keep the Combined pass, the cross-polarized ones also write the Diffuse and
+Glossy passes and Position/Normal (the core composes their photos).
+
 Deterministic: fixed seed, no adaptive sampling, no denoising, box pixel filter 1 px, no
 clamping, view transform 'Standard', 32-bit float EXR.
 """
@@ -29,12 +34,14 @@ try:  # inside the extension
     from ..facelight_addon.camera import to_blender
     from ..facelight_addon.errors import FaceLightError
     from ..facelight_addon.mirror_sphere import outline_pixels
+    from ..facelight_addon.synth.principled import render_seeds
     from ..facelight_addon.synth.scene import RawRenders, SceneSpec
     from .cameras import apply_render_settings, camera_object
 except ImportError:  # from the repository (CLI, tests)
     from facelight_addon.camera import to_blender
     from facelight_addon.errors import FaceLightError
     from facelight_addon.mirror_sphere import outline_pixels
+    from facelight_addon.synth.principled import render_seeds
     from facelight_addon.synth.scene import RawRenders, SceneSpec
     from blender_render.cameras import apply_render_settings, camera_object
 
@@ -186,11 +193,7 @@ def maps_materials(diffuse, specular, normal_tangent, roughness: float, ior: flo
         nodes.clear()
         uvmap = nodes.new("ShaderNodeUVMap")
         uvmap.uv_map = "UVMap"
-        nmap = nodes.new("ShaderNodeNormalMap")
-        nmap.space = "TANGENT"
-        nmap.uv_map = "UVMap"
-        nmap.inputs["Strength"].default_value = 1.0
-        links.new(_texture(nodes, links, img_n, uvmap).outputs["Color"], nmap.inputs["Color"])
+        nmap = _normal_map(nodes, links, img_n, uvmap)
         p = _principled(nodes, roughness, ior)
         links.new(nmap.outputs["Normal"], p.inputs["Normal"])
         output = nodes.new("ShaderNodeOutputMaterial")
@@ -208,6 +211,46 @@ def maps_materials(diffuse, specular, normal_tangent, roughness: float, ior: flo
             links.new(mix.outputs["Shader"], output.inputs["Surface"])
         out.append(mat)
     return out
+
+
+def principled_sss_material(diffuse, level, normal_tangent, roughness: float, ior: float, subsurface,
+                            prefix: str = "gt", name: str = "head_principled_sss"):
+    """One Principled material from map arrays (row 0 = top): Base Color = diffuse, Specular IOR
+    Level = `level` (the core's synth.principled.specular_level), the normal map, and
+    random-walk subsurface scattering (`subsurface`: synth.scene.Subsurface)."""
+    img_d = image_from_array(f"{prefix}_diffuse", diffuse, "Linear Rec.709")
+    img_l = image_from_array(f"{prefix}_specular_level", level, "Non-Color")
+    img_n = image_from_array(f"{prefix}_normal_tangent", normal_tangent, "Non-Color")
+    mat = bpy.data.materials.new(name)
+    tree = ensure_nodes(mat)
+    nodes, links = tree.nodes, tree.links
+    nodes.clear()
+    uvmap = nodes.new("ShaderNodeUVMap")
+    uvmap.uv_map = "UVMap"
+    p = _principled(nodes, roughness, ior)
+    links.new(_normal_map(nodes, links, img_n, uvmap).outputs["Normal"], p.inputs["Normal"])
+    links.new(_texture(nodes, links, img_d, uvmap).outputs["Color"], p.inputs["Base Color"])
+    links.new(_texture(nodes, links, img_l, uvmap).outputs["Color"], p.inputs["Specular IOR Level"])
+    p.subsurface_method = subsurface.method
+    p.inputs["Subsurface Weight"].default_value = subsurface.weight
+    p.inputs["Subsurface Radius"].default_value = tuple(subsurface.radius_m)
+    p.inputs["Subsurface Scale"].default_value = subsurface.scale
+    p.inputs["Subsurface IOR"].default_value = subsurface.ior
+    p.inputs["Subsurface Anisotropy"].default_value = subsurface.anisotropy
+    output = nodes.new("ShaderNodeOutputMaterial")
+    output.target = "CYCLES"
+    links.new(p.outputs["BSDF"], output.inputs["Surface"])
+    return mat
+
+
+def _normal_map(nodes, links, image, uvmap):
+    """Tangent-space Normal Map node on "UVMap" (Blender's MikkTSpace tangents) fed by `image`."""
+    nmap = nodes.new("ShaderNodeNormalMap")
+    nmap.space = "TANGENT"
+    nmap.uv_map = "UVMap"
+    nmap.inputs["Strength"].default_value = 1.0
+    links.new(_texture(nodes, links, image, uvmap).outputs["Color"], nmap.inputs["Color"])
+    return nmap
 
 
 def mirror_material():
@@ -310,9 +353,10 @@ def render_to(scene, path: Path, quiet: bool = False) -> Path:
 def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> RawRenders:
     """Every raw render of a synthetic capture into spec.out_dir (see module docstring).
 
-    `on_camera(camera, {"diffuse": path, "specular": path, "mirror": path})`, when given, runs
-    after each camera's renders (the core composes that camera's photos and may delete the files);
-    with settings.twin_seed the dict also has "diffuse_twin" and "specular_twin".
+    `on_camera(camera, paths)`, when given, runs after each camera's renders (the core composes
+    that camera's photos and may delete the files). Skin "facelight": paths {"diffuse", "specular",
+    "mirror"} (with settings.twin_seed also "diffuse_twin" and "specular_twin"); "principled-sss":
+    {"pairs": {pair: path}, "twin": {pair: path}, "all_on": path, "mirror": path}.
     """
     st = spec.settings
     if not bpy.app.background:
@@ -320,11 +364,51 @@ def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> 
                            "(python -m facelight_addon synth, or blender --background)")
     scene = reset_scene()
     deterministic_cycles(scene, st.samples, st.seed, st.max_bounces, st.diffuse_bounces, st.glossy_bounces, st.threads)
+    principled = spec.skin == "principled-sss"
+    head, sphere, bars = _build_scene(scene, spec, principled)
+    face_renders = _principled_face_renders if principled else _component_face_renders
+    out = RawRenders({}, {}, {}, {})
+    t_face = t_mirror = 0.0
+    for cam in spec.rig.cameras:
+        cam_obj = camera_object(cam, scene.collection)
+        scene.camera = cam_obj
+        apply_render_settings(scene, to_blender(cam))
+        head.hide_render, sphere.hide_render = False, True
+        t0 = time.perf_counter()
+        paths = face_renders(scene, spec, cam, head, bars, progress, out)
+        t_face += time.perf_counter() - t0
+        scene.cycles.seed = int(st.seed)
+        head.hide_render, sphere.hide_render = True, False
+        scene.cycles.samples = st.mirror_samples
+        _set_passes(scene.view_layers[VIEW_LAYER], geometry=False)
+        progress(f"render {cam.name} mirror sphere ({st.mirror_samples} spp)")
+        t0 = time.perf_counter()
+        _border_to_sphere(scene, cam, spec.rig)  # only the sphere's pixels are not black: skip the rest
+        out.mirror[cam.name] = render_to(scene, spec.out_dir / f"{cam.name}_mirror.exr", st.quiet)
+        scene.render.use_border = False
+        t_mirror += time.perf_counter() - t0
+        if on_camera is not None:
+            on_camera(cam, {**paths, "mirror": out.mirror[cam.name]})
+    out.seconds = {"face_renders": t_face, "mirror_renders": t_mirror}
+    return out
+
+
+def _build_scene(scene, spec: SceneSpec, principled: bool):
+    """The head (its material), the hidden mirror sphere and the bars as area lights: (head,
+    sphere, {bar name: light object}). The component route adds one light group per pair."""
     col = scene.collection
     m = spec.mesh
     head = mesh_object("head", m.vertices, m.faces, m.uvs, m.face_uvs, col)
-    mat_d, mat_s = head_materials(spec)
-    head.data.materials.append(mat_d)
+    if principled:
+        maps = spec.maps
+        head.data.materials.append(principled_sss_material(maps.diffuse, maps.specular / spec.specular_scale,
+                                                           maps.normal_tangent, spec.roughness, spec.ior,
+                                                           spec.subsurface))
+        scene.render.use_persistent_data = True  # many renders of one scene: keep Cycles's data between them
+    else:
+        mat_d, mat_s = head_materials(spec)
+        head.data.materials.append(mat_d)
+        head["facelight_materials"] = [mat_d.name, mat_s.name]
     rig = spec.rig
     bpy.ops.mesh.primitive_uv_sphere_add(segments=256, ring_count=128, radius=rig.sphere_radius,
                                          location=tuple(rig.sphere_center.tolist()))
@@ -334,47 +418,74 @@ def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> 
     sphere.data.update()
     sphere.data.materials.append(mirror_material())
     sphere.hide_render = True
+    pair_of = {}
+    if not principled:
+        view_layer = scene.view_layers[VIEW_LAYER]
+        for name in spec.pair_names:
+            view_layer.lightgroups.add(name=name)
+        pair_of = {b: name for name, bars in rig.pairs for b in bars}
+    bars = {b.name: area_light(b.name, b.width, b.height, b.radiance, b.matrix_world(), col, pair_of.get(b.name))
+            for b in rig.bars}
+    return head, sphere, bars
+
+
+def _component_face_renders(scene, spec: SceneSpec, cam, head, bars, progress, out: RawRenders) -> dict:
+    """The facelight route: the diffuse-only and specular-only renders of one camera (light groups
+    per pair), and with settings.twin_seed both again with that seed."""
+    st = spec.settings
     view_layer = scene.view_layers[VIEW_LAYER]
-    for name in spec.pair_names:
-        view_layer.lightgroups.add(name=name)
-    pair_of = {b: name for name, bars in rig.pairs for b in bars}
-    for b in rig.bars:
-        area_light(b.name, b.width, b.height, b.radiance, b.matrix_world(), col, pair_of.get(b.name))
-    out = RawRenders({}, {}, {}, {})
-    t_face = t_mirror = 0.0
-    for cam in rig.cameras:
-        cam_obj = camera_object(cam, col)
-        scene.camera = cam_obj
-        apply_render_settings(scene, to_blender(cam))
-        head.hide_render, sphere.hide_render = False, True
-        scene.cycles.samples = st.samples
-        twin = {}
-        for seed, suffix in ((st.seed, ""),) + (((st.twin_seed, "_twin"),) if st.twin_seed is not None else ()):
-            scene.cycles.seed = int(seed)
-            for kind, mat in (("diffuse", mat_d), ("specular", mat_s)):
-                head.data.materials[0] = mat
-                _set_passes(view_layer, geometry=(kind == "specular"))
-                progress(f"render {cam.name} {kind}{suffix.replace('_', ' ')} ({cam.width}x{cam.height}, "
-                         f"{st.samples} spp, seed {seed})")
-                t0 = time.perf_counter()
-                path = render_to(scene, spec.out_dir / f"{cam.name}_{kind}{suffix}.exr", st.quiet)
-                t_face += time.perf_counter() - t0
-                if suffix:
-                    twin[f"{kind}{suffix}"] = path
-                else:
-                    getattr(out, kind)[cam.name] = path
-        scene.cycles.seed = int(st.seed)
-        head.hide_render, sphere.hide_render = True, False
-        scene.cycles.samples = st.mirror_samples
-        _set_passes(view_layer, geometry=False)
-        progress(f"render {cam.name} mirror sphere ({st.mirror_samples} spp)")
-        t0 = time.perf_counter()
-        _border_to_sphere(scene, cam, rig)  # only the sphere's pixels are not black: skip the rest
-        out.mirror[cam.name] = render_to(scene, spec.out_dir / f"{cam.name}_mirror.exr", st.quiet)
-        scene.render.use_border = False
-        t_mirror += time.perf_counter() - t0
-        if on_camera is not None:
-            on_camera(cam, {"diffuse": out.diffuse[cam.name], "specular": out.specular[cam.name],
-                            "mirror": out.mirror[cam.name], **twin})
-    out.seconds = {"face_renders": t_face, "mirror_renders": t_mirror}
-    return out
+    mat_d, mat_s = (bpy.data.materials[n] for n in head["facelight_materials"])
+    scene.cycles.samples = st.samples
+    twin = {}
+    for seed, suffix in ((st.seed, ""),) + (((st.twin_seed, "_twin"),) if st.twin_seed is not None else ()):
+        scene.cycles.seed = int(seed)
+        for kind, mat in (("diffuse", mat_d), ("specular", mat_s)):
+            head.data.materials[0] = mat
+            _set_passes(view_layer, geometry=(kind == "specular"))
+            progress(f"render {cam.name} {kind}{suffix.replace('_', ' ')} ({cam.width}x{cam.height}, "
+                     f"{st.samples} spp, seed {seed})")
+            path = render_to(scene, spec.out_dir / f"{cam.name}_{kind}{suffix}.exr", st.quiet)
+            if suffix:
+                twin[f"{kind}{suffix}"] = path
+            else:
+                getattr(out, kind)[cam.name] = path
+    return {"diffuse": out.diffuse[cam.name], "specular": out.specular[cam.name], **twin}
+
+
+def _set_principled_passes(view_layer, cross: bool) -> None:
+    """Combined; a cross-polarized view also the Diffuse and Glossy passes (Color, Direct,
+    Indirect) and Position/Normal, from which the core makes its photo."""
+    _set_passes(view_layer, geometry=cross)
+    for kind in ("diffuse", "glossy"):
+        for part in ("direct", "indirect", "color"):
+            setattr(view_layer, f"use_pass_{kind}_{part}", cross)
+
+
+def _principled_face_renders(scene, spec: SceneSpec, cam, head, bars, progress, out: RawRenders) -> dict:
+    """The principled-sss route: one render per pair (only its bars on), the all-on render, and
+    the twin's pair renders (synth.principled.render_seeds)."""
+    st = spec.settings
+    seeds = render_seeds(st.seed, st.twin_seed, len(spec.pair_names))
+    _set_principled_passes(scene.view_layers[VIEW_LAYER], cam.polarizer_angle_deg is not None)
+    scene.cycles.samples = st.pair_samples
+    pairs = dict(spec.rig.pairs)
+    jobs = [("pairs", n, pairs[n], seeds["pairs"][k], "") for k, n in enumerate(spec.pair_names)]
+    jobs.append(("all_on", "all_on", list(bars), seeds["all_on"], ""))
+    jobs += [("twin", n, pairs[n], seeds["twin"][k], "_twin") for k, n in enumerate(spec.pair_names)
+             if seeds["twin"]]
+    paths: dict = {"pairs": {}, "twin": {}}
+    for group, name, lit, seed, suffix in jobs:
+        for bar_name, obj in bars.items():
+            obj.hide_render = bar_name not in lit
+        scene.cycles.seed = int(seed)
+        progress(f"render {cam.name} {name}{suffix.replace('_', ' ')} ({cam.width}x{cam.height}, "
+                 f"{st.pair_samples} spp, seed {seed})")
+        path = render_to(scene, spec.out_dir / f"{cam.name}_{name}{suffix}.exr", st.quiet)
+        if group == "all_on":
+            paths["all_on"] = path
+        else:
+            paths[group][name] = path
+    for obj in bars.values():
+        obj.hide_render = False
+    _set_principled_passes(scene.view_layers[VIEW_LAYER], cross=False)
+    return paths

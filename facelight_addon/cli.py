@@ -41,7 +41,7 @@ def cmd_synth(args) -> int:
     from .synth import run_synth
 
     record = run_synth(Path(args.out), preset=args.preset, seed=args.seed, progress=progress,
-                       noise_twin=not args.no_noise_twin)
+                       noise_twin=not args.no_noise_twin, skin=args.skin, roughness=args.roughness)
     summary = getattr(record, "summary", None)
     progress(summary() if callable(summary) else f"wrote {args.out}")
     return 0
@@ -143,11 +143,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="render a synthetic capture with ground truth in Cycles",
                        description="Procedural head, ground-truth maps, the paper's rig, rendered by Cycles.")
     p.add_argument("out", help="output capture folder (replaced atomically)")
-    p.add_argument("--preset", default="tiny", choices=("tiny", "sample", "studio"))
+    p.add_argument("--preset", default="tiny", choices=("tiny", "sample", "bench", "studio"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-noise-twin", action="store_true",
                    help="one face render per camera (half the render time): no noise twin (gt/twin, for fit "
                         "--noise-twin) and the all-on photo the sum of the pair photos, sharing their noise")
+    p.add_argument("--skin", default="facelight", choices=("facelight", "principled-sss"),
+                   help="facelight (default): FaceLight's own model, diffuse and specular renders composed with "
+                        "the (1 - s0) polarization factors; principled-sss: Cycles's own Principled BSDF layering "
+                        "and Fresnel with random-walk subsurface scattering, one render per view and frame "
+                        "(docs/synthetic-captures.md)")
+    p.add_argument("--roughness", type=float, default=0.45,
+                   help="Principled Roughness of the skin (GGX alpha = roughness^2; default 0.45), in "
+                        "ground_truth.params")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("calibrate", help="reconstruct the LED bars as near-field lights (lights.json)",
@@ -213,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", default="baseline,positional,polarized", help="fit: model variants")
     p.add_argument("--resolutions", default="256,512,1024", help="fit: map resolutions")
     p.add_argument("--lights", default=None, help="fit: lights.json (default: CAPTURE/lights.json)")
+    p.add_argument("--sss", default="auto", choices=("auto", "on", "off", "both"),
+                   help="fit: the fits' subsurface scattering (auto: on when the capture was rendered with it, "
+                        "ground_truth.params.subsurface; both: the capture's own setting, then the other)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("import-cameras", help="convert COLMAP or OpenCV calibrations to capture cameras",

@@ -25,13 +25,18 @@ so |R - P|^2 - |P - Q|^2 / 2 estimates a re-render's own error |R - T|^2 without
 sampling of the images and for sums over UV cells alike (fit.py, FitOptions.noise_twin). A pair
 frame gets ~1/16 of a render's samples through its light group (~13 % noise per pixel on the
 sample capture), so without this every light model's held-out error sits near the photos' noise.
+
+That is the default route, skin "facelight": FaceLight's own reflectance model. `skin=
+"principled-sss"` (synth --skin principled-sss, synth.principled) renders Cycles's own Principled
+BSDF with random-walk subsurface scattering instead, one render per view and frame: photos that
+are not FaceLight's model, to check what the fit's defaults do on a capture rendered differently.
 """
 
 from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -74,10 +79,12 @@ class SynthRecord:
     bytes: int
     seconds: dict[str, float] = field(default_factory=dict)
     validation_problems: list[str] = field(default_factory=list)
+    skin: str = "facelight"
 
     def summary(self) -> str:
         t = self.seconds
-        return (f"wrote {self.out}: preset {self.preset}, seed {self.seed}, {self.cameras} cameras "
+        return (f"wrote {self.out}: preset {self.preset}{'' if self.skin == 'facelight' else ', skin ' + self.skin}, "
+                f"seed {self.seed}, {self.cameras} cameras "
                 f"{self.image_size[0]}x{self.image_size[1]}, {self.bars} bars, {self.frames} frames, "
                 f"{self.triangles} triangles, maps {self.map_resolution}^2, {self.files} files, "
                 f"{self.bytes / 1e6:.1f} MB, {t.get('total', 0):.1f} s "
@@ -100,12 +107,13 @@ def _write_maps(folder: Path, maps) -> dict[str, str]:
 
 def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
               progress: Callable[[str], None] | None = None, keep_raw: bool = False,
-              noise_twin: bool = True) -> SynthRecord:
+              noise_twin: bool = True, skin: str = "facelight", roughness: float = ROUGHNESS) -> SynthRecord:
     """Render a synthetic capture into `out` (replaced whole). See the module docstring; without
-    `noise_twin` one face render per camera, the all-on photo the sum of the pair photos."""
-    from ..exr import write_exr
+    `noise_twin` one face render per camera, the all-on photo the sum of the pair photos (skin
+    "facelight"; "principled-sss" renders all-on on its own either way, synth.principled).
+    `roughness`: Principled's Roughness (GGX alpha = roughness^2), recorded in ground_truth.params."""
     from ..mesh import write_obj
-    from . import head, maps as maps_mod, rig as rig_mod
+    from . import head, maps as maps_mod, principled, rig as rig_mod
     from .scene import RenderSettings, SceneSpec
 
     progress = progress or (lambda s: None)
@@ -113,6 +121,7 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
     seed = int(seed)
     if seed < 0:
         raise FaceLightError(f"seed must be >= 0 (got {seed})")
+    skin, roughness = check_skin(skin), check_roughness(roughness)
     out = Path(out)
     render_mod = import_blender_side("blender_render.synth_render", "synth")  # fail early without bpy
     seconds: dict[str, float] = {}
@@ -131,6 +140,11 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
         t0 = time.perf_counter()
         progress(f"synth {preset}: ground-truth maps {p.map_resolution}^2")
         gt_maps = maps_mod.make_maps(p.map_resolution, seed)
+        clipped = 0
+        if skin == "principled-sss":  # the ground truth is the specular intensity the level renders
+            _, rendered = principled.specular_level(gt_maps.specular, SPECULAR_SCALE)
+            clipped = int(np.count_nonzero(rendered != gt_maps.specular))
+            gt_maps = replace(gt_maps, specular=rendered)
         map_rel = _write_maps(tmp, gt_maps)
         step("maps", t0)
 
@@ -143,73 +157,61 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
 
         raw_dir = tmp / ".raw"
         pair_names = [name for name, _ in rig.pairs]
-        spec = SceneSpec(mesh=mesh, maps=gt_maps, rig=rig, roughness=ROUGHNESS, ior=IOR,
+        twin_seed = seed + TWIN_SEED_OFFSET if noise_twin else None
+        spec = SceneSpec(mesh=mesh, maps=gt_maps, rig=rig, roughness=roughness, ior=IOR,
                          specular_scale=SPECULAR_SCALE,
                          settings=RenderSettings(samples=p.samples, mirror_samples=p.mirror_samples, seed=seed,
                                                  max_bounces=p.max_bounces, diffuse_bounces=p.diffuse_bounces,
-                                                 glossy_bounces=p.glossy_bounces,
-                                                 twin_seed=seed + TWIN_SEED_OFFSET if noise_twin else None),
-                         out_dir=raw_dir, pair_names=pair_names)
-        pair_bars = {name: rig.bars_of_pair(name) for name in pair_names}
-        frame_images: dict[str, dict[str, str]] = {"all_on": {}, **{n: {} for n in pair_names}}
-        twin_images: dict[str, dict[str, str]] = {n: {} for n in pair_names}
-        mirror_images: dict[str, str] = {}
-        t_compose = [0.0]
+                                                 glossy_bounces=p.glossy_bounces, twin_seed=twin_seed,
+                                                 pair_samples=p.pair_samples),
+                         out_dir=raw_dir, pair_names=pair_names, skin=skin,
+                         subsurface=principled.skin_subsurface() if skin == "principled-sss" else None)
+        writer = _PhotoWriter(tmp, pair_names, keep_raw)
+        compose = _PrincipledPhotos(rig, roughness, p.bar_points_for_ratio) if skin == "principled-sss" else \
+            _ComponentPhotos(rig, roughness, p.bar_points_for_ratio)
 
         def on_camera(cam, paths):
             """Compose one camera's photos from its raw renders as soon as they exist."""
             t1 = time.perf_counter()
             progress(f"synth {preset}: polarization composition {cam.name}"
                      f"{' (cross-polarized)' if cam.cross_polarized else ''}")
-            frames, mirror = _compose_one(cam, paths, pair_names, pair_bars, p.bar_points_for_ratio)
-            if "diffuse_twin" in paths:
-                second, _ = _compose_one(cam, {"diffuse": paths["diffuse_twin"], "specular": paths["specular_twin"]},
-                                         pair_names, pair_bars, p.bar_points_for_ratio)
-                frames["all_on"] = second.pop("all_on")
-                for name, img in second.items():
-                    rel = f"{TWIN_DIR}/{name}/{cam.name}.exr"
-                    write_exr(tmp / rel, np.maximum(img, 0.0), half=True)
-                    twin_images[name][cam.name] = rel
-            for name, img in frames.items():
-                rel = f"frames/{name}/{cam.name}.exr"
-                write_exr(tmp / rel, np.maximum(img, 0.0), half=True)
-                frame_images[name][cam.name] = rel
-            rel = f"mirror/{cam.name}.exr"
-            write_exr(tmp / rel, np.maximum(mirror, 0.0), half=True)
-            mirror_images[cam.name] = rel
-            if not keep_raw:
-                for path in paths.values():
-                    Path(path).unlink(missing_ok=True)
-            t_compose[0] += time.perf_counter() - t1
+            writer.camera(cam, *compose(cam, paths), paths)
+            writer.seconds += time.perf_counter() - t1
 
         t0 = time.perf_counter()
         raw = render_mod.render_capture(spec, progress, on_camera=on_camera)
         seconds["render_face"] = round(raw.seconds.get("face_renders", 0.0), 3)
         seconds["render_mirror"] = round(raw.seconds.get("mirror_renders", 0.0), 3)
-        seconds["compose"] = round(t_compose[0], 3)
+        seconds["compose"] = round(writer.seconds, 3)
         step("render_and_compose", t0)
         if keep_raw:
             shutil.move(str(raw_dir), str(tmp / "raw_renders"))
         else:
             shutil.rmtree(raw_dir, ignore_errors=True)
 
+        params = _params(p, seed, noise_twin, roughness)
+        if skin == "principled-sss":
+            params = principled.params_update(params, spec.subsurface,
+                                              principled.render_seeds(seed, twin_seed, len(pair_names)),
+                                              p.pair_samples, SPECULAR_SCALE, clipped, noise_twin)
         doc = {
             "format": "facelight-capture",
             "version": 1,
             "cameras": [c.to_dict() for c in rig.cameras],
             "bars": [{"name": b.name, "width": b.width, "height": b.height, "polarizer_axis": "width"}
                      for b in rig.bars],
-            "mirror_sphere": {"radius": rig.sphere_radius, "images": mirror_images,
+            "mirror_sphere": {"radius": rig.sphere_radius, "images": writer.mirror_images,
                               "annotations": "mirror/annotations.json"},
             "mesh": "geometry/face.obj",
-            "frames": [{"name": "all_on", "lights_on": "all", "images": frame_images["all_on"]}]
-            + [{"name": n, "lights_on": list(dict(rig.pairs)[n]), "images": frame_images[n]} for n in pair_names],
+            "frames": [{"name": "all_on", "lights_on": "all", "images": writer.frame_images["all_on"]}]
+            + [{"name": n, "lights_on": list(dict(rig.pairs)[n]), "images": writer.frame_images[n]}
+               for n in pair_names],
             "ground_truth": {
                 "lights": "gt/lights.json",
                 "maps": map_rel,
-                "params": _params(p, seed, noise_twin),
-                **({"noise_twin": {"seed": seed + TWIN_SEED_OFFSET, "samples": p.samples, "images": twin_images}}
-                   if noise_twin else {}),
+                "params": params,
+                **({"noise_twin": {"seed": twin_seed, "samples": params["render"]["samples"],
+                                   "images": writer.twin_images}} if noise_twin else {}),
             },
         }
         from ..capture import save_capture
@@ -228,11 +230,100 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
     rec = SynthRecord(
         out=str(out), preset=p.name, seed=seed, cameras=len(rig.cameras), bars=len(rig.bars),
         frames=1 + len(pair_names), triangles=mesh.n_faces, map_resolution=p.map_resolution,
-        image_size=(p.width, p.height), sphere_image_radius_px=p.sphere_image_radius_px, samples=p.samples,
-        files=len(files), bytes=sum(f.stat().st_size for f in files), seconds=seconds,
-        validation_problems=problems,
+        image_size=(p.width, p.height), sphere_image_radius_px=p.sphere_image_radius_px,
+        samples=params["render"]["samples"], files=len(files), bytes=sum(f.stat().st_size for f in files),
+        seconds=seconds, validation_problems=problems, skin=skin,
     )
     return rec
+
+
+def check_skin(skin: str) -> str:
+    from .principled import SKINS
+
+    if skin not in SKINS:
+        raise FaceLightError(f"--skin must be one of {', '.join(SKINS)} (got {skin!r})")
+    return skin
+
+
+def check_roughness(roughness) -> float:
+    """Principled clamps Roughness to [0, 1]; 0 would make the GGX lobe a delta (no alpha)."""
+    r = float(roughness)
+    if not (0.0 < r <= 1.0):
+        raise FaceLightError(f"--roughness must be in (0, 1] (got {roughness})")
+    return r
+
+
+class _PhotoWriter:
+    """Writes each camera's photos (half float) and records their paths for capture.json."""
+
+    def __init__(self, folder: Path, pair_names: list[str], keep_raw: bool):
+        self.folder, self.keep_raw = folder, keep_raw
+        self.frame_images: dict[str, dict[str, str]] = {"all_on": {}, **{n: {} for n in pair_names}}
+        self.twin_images: dict[str, dict[str, str]] = {n: {} for n in pair_names}
+        self.mirror_images: dict[str, str] = {}
+        self.seconds = 0.0
+
+    def camera(self, cam, frames: dict, twin: dict, mirror, raw_paths: dict) -> None:
+        from ..exr import write_exr
+
+        for name, img in twin.items():
+            rel = f"{TWIN_DIR}/{name}/{cam.name}.exr"
+            write_exr(self.folder / rel, np.maximum(img, 0.0), half=True)
+            self.twin_images[name][cam.name] = rel
+        for name, img in frames.items():
+            rel = f"frames/{name}/{cam.name}.exr"
+            write_exr(self.folder / rel, np.maximum(img, 0.0), half=True)
+            self.frame_images[name][cam.name] = rel
+        rel = f"mirror/{cam.name}.exr"
+        write_exr(self.folder / rel, np.maximum(mirror, 0.0), half=True)
+        self.mirror_images[cam.name] = rel
+        if not self.keep_raw:
+            for path in _raw_files(raw_paths):
+                Path(path).unlink(missing_ok=True)
+
+
+def _raw_files(paths: dict):
+    for v in paths.values():
+        if isinstance(v, dict):
+            yield from v.values()
+        else:
+            yield v
+
+
+class _ComponentPhotos:
+    """The facelight route: photos composed from the diffuse and specular light-group renders
+    (compose.compose_camera); (frames, twin frames, mirror photo) of one camera."""
+
+    def __init__(self, rig, roughness: float, points_per_bar: int):
+        self.rig, self.roughness, self.points = rig, roughness, points_per_bar
+        self.pair_names = [name for name, _ in rig.pairs]
+        self.pair_bars = {name: rig.bars_of_pair(name) for name in self.pair_names}
+
+    def __call__(self, cam, paths):
+        frames, mirror = _compose_one(cam, paths, self.pair_names, self.pair_bars, self.points, self.roughness)
+        twin = {}
+        if "diffuse_twin" in paths:
+            second, _ = _compose_one(cam, {"diffuse": paths["diffuse_twin"], "specular": paths["specular_twin"]},
+                                     self.pair_names, self.pair_bars, self.points, self.roughness)
+            frames["all_on"] = second.pop("all_on")
+            twin = second
+        return frames, twin, mirror
+
+
+class _PrincipledPhotos(_ComponentPhotos):
+    """The principled-sss route: each frame's photo from its own render (synth.principled)."""
+
+    def __call__(self, cam, paths):
+        from .principled import photo_of_render
+
+        def photo(path, bars):
+            return photo_of_render(cam, path, bars, self.roughness, IOR, self.points, _read_layers)
+
+        frames = {n: photo(path, self.pair_bars[n]) for n, path in paths["pairs"].items()}
+        frames["all_on"] = photo(paths["all_on"], self.rig.bars)
+        twin = {n: photo(path, self.pair_bars[n]) for n, path in paths["twin"].items()}
+        combined = "ViewLayer.Combined"
+        return frames, twin, _read_layers(paths["mirror"], [combined])[combined]
 
 
 def _read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict[str, np.ndarray]:
@@ -258,7 +349,7 @@ def _read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dic
     return out
 
 
-def _compose_one(cam, paths, pair_names, pair_bars, points_per_bar):
+def _compose_one(cam, paths, pair_names, pair_bars, points_per_bar, roughness=ROUGHNESS):
     from . import compose
 
     combined = "ViewLayer.Combined"
@@ -270,21 +361,21 @@ def _compose_one(cam, paths, pair_names, pair_bars, points_per_bar):
     diffuse = {n: d[f"{combined}_{n}"] for n in pair_names}
     specular = {n: s[f"{combined}_{n}"] for n in pair_names}
     frames = compose.compose_camera(cam, diffuse, specular, geo["ViewLayer.Position"], geo["ViewLayer.Normal"],
-                                    alpha, pair_bars, ROUGHNESS, IOR, SPECULAR_SCALE, points_per_bar)
+                                    alpha, pair_bars, roughness, IOR, SPECULAR_SCALE, points_per_bar)
     mirror = None if paths.get("mirror") is None else _read_layers(paths["mirror"], [combined])[combined]
     return frames, mirror
 
 
-def _params(p: Preset, seed: int, noise_twin: bool = True) -> dict:
+def _params(p: Preset, seed: int, noise_twin: bool = True, roughness: float = ROUGHNESS) -> dict:
     return {
         "preset": p.name,
         "seed": seed,
-        "roughness": ROUGHNESS,
-        "ggx_alpha": ROUGHNESS ** 2,
+        "roughness": roughness,
+        "ggx_alpha": roughness ** 2,
         "ior": IOR,
         "specular_model": "rho_s * D_GGX * G2_smith_height_correlated * F_dielectric(ior, h.l) / (4 cos_i cos_o)",
         "diffuse_model": "albedo / pi (Lambert), times (1 - s0) of the polarized Fresnel gain",
-        "principled": {"Base Color": "diffuse", "Roughness": ROUGHNESS, "IOR": IOR,
+        "principled": {"Base Color": "diffuse", "Roughness": roughness, "IOR": IOR,
                        "Specular IOR Level": "0.5 * specular (approx.; rendered exactly by a closure weight)",
                        "Specular Tint": [1.0, 1.0, 1.0], "Diffuse Roughness": 0.0, "Subsurface Weight": 0.0,
                        "distribution": "GGX"},

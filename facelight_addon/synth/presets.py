@@ -24,9 +24,16 @@ class Preset:
     max_bounces: int = 4
     diffuse_bounces: int = 3
     glossy_bounces: int = 2
+    # principled-sss route: samples per pixel of each per-frame render (all samples on that frame's
+    # bars, where a light-group pass of the facelight route gets ~1/16 of a render's). Not in
+    # to_dict, which ground_truth.params records for the facelight route as it always was; the
+    # principled-sss params add it.
+    pair_samples: int = 8
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d.pop("pair_samples")
+        return d
 
 
 ALL_TRIPLETS = (0, 1, 2, 3)
@@ -40,6 +47,10 @@ PRESETS = {
     # at 16 spp the pair photos were 21-35 % noise per pixel, far above a real camera's;
     # the mirror photos at 64 spp: the outline stage of the light fit reads every edge pixel's coverage
     "sample": Preset("sample", 384, 512, ALL_TRIPLETS, ALL_PAIRS, 1024, (220, 130), 155.0, 64, 64, 200_000, 4),
+    # the principled-sss benchmark capture: the full rig at half the sample's image size (sphere at
+    # 78 px), rendered in ~15 min on 2 cores with one render per view and frame
+    "bench": Preset("bench", 192, 256, ALL_TRIPLETS, ALL_PAIRS, 1024, (220, 130), 78.0, 64, 64, 200_000, 4,
+                    pair_samples=8),
     # full resolution (not rendered in tests)
     "studio": Preset("studio", 1536, 2048, ALL_TRIPLETS, ALL_PAIRS, 2048, (360, 220), 620.0, 128, 32, 400_000, 8),
 }

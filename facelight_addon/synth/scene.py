@@ -21,6 +21,24 @@ class RenderSettings:
     threads: int = 0  # 0: Cycles picks (all cores)
     quiet: bool = True  # keep Cycles's per-render log lines off stdout
     twin_seed: int | None = None  # render the face again with this seed (all-on photo, noise twin)
+    pair_samples: int = 0  # principled-sss route: samples per pixel of each per-pair render
+
+
+@dataclass(frozen=True)
+class Subsurface:
+    """Principled's random-walk subsurface scattering for the principled-sss route.
+
+    `radius_m` is Cycles's Subsurface Radius (per RGB channel, metres) with Subsurface Scale
+    `scale`: the mean free path of the medium; Cycles derives the scattering and absorption
+    coefficients from it and from the Base Color (the surface's multiple-scattering albedo).
+    """
+
+    method: str  # Principled's subsurface_method (a random-walk variant)
+    weight: float  # Subsurface Weight
+    radius_m: tuple[float, float, float]
+    scale: float
+    ior: float  # Subsurface IOR (used by RANDOM_WALK_SKIN at the entry and exit boundary)
+    anisotropy: float
 
 
 @dataclass
@@ -32,6 +50,8 @@ class SceneSpec:
     Diffuse Roughness 0 (Lambert), Subsurface Weight 0, Specular Tint white. Two renders per view:
     diffuse (Specular IOR Level 0) and specular (black Base Color, Specular IOR Level 0.5, the
     closure weighted by specular / `specular_scale` through a Mix Shader).
+    skin "principled-sss" instead renders one Principled material per view and pair (Cycles's own
+    layering and Fresnel, `subsurface` on; Specular IOR Level = specular / `specular_scale`).
     """
 
     mesh: Mesh
@@ -43,13 +63,16 @@ class SceneSpec:
     settings: RenderSettings
     out_dir: Path
     pair_names: list[str] = field(default_factory=list)
+    skin: str = "facelight"  # "facelight" (component renders, composed) or "principled-sss"
+    subsurface: Subsurface | None = None  # principled-sss only
 
 
 @dataclass
 class RawRenders:
     """Multilayer EXRs written by Cycles, per camera name: passes 'ViewLayer.Combined',
     'ViewLayer.Combined_<pair>' (one light group per pair), and in the specular render also
-    'ViewLayer.Normal' and 'ViewLayer.Position'."""
+    'ViewLayer.Normal' and 'ViewLayer.Position'. The principled-sss route leaves these empty and
+    hands each camera's renders to on_camera (synth_render.render_capture)."""
 
     diffuse: dict[str, Path]
     specular: dict[str, Path]
