@@ -24,6 +24,7 @@ bpy = pytest.importorskip("bpy")
 from facelight_addon.exr import read_exr  # noqa: E402
 from facelight_addon.polarization import fresnel_unpolarized  # noqa: E402
 from blender_render import synth_render as sr  # noqa: E402
+from facelight_addon.synth.principled import skin_subsurface  # noqa: E402
 
 W = H = 64
 SCALE = 1.0  # ortho_scale: the image spans 1 m x 1 m of the plane
@@ -99,9 +100,13 @@ def expected_specular():
     return RADIANCE * np.sum(f * cos_i * cos_l / r2, axis=-1) * dA
 
 
-def _render(tmp_path, name, build_material, samples=256, mirror=False):
+def _render(tmp_path, name, build_material, samples=256, mirror=False, passes=None):
+    """The Combined pass's red channel; with `passes` (view-layer use_pass_* names) every part of
+    the multilayer EXR instead, {part name: (H, W, 3)}."""
     scene = sr.reset_scene()
     sr.deterministic_cycles(scene, samples, seed=1, max_bounces=1, diffuse_bounces=1, glossy_bounces=1)
+    for kind in passes or ():
+        setattr(scene.view_layers[0], f"use_pass_{kind}", True)
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = W, H, 100
     me = bpy.data.meshes.new("plane")
     s = 5.0
@@ -121,6 +126,12 @@ def _render(tmp_path, name, build_material, samples=256, mirror=False):
     cam.location = (0.0, 0.0, 0.3 if not mirror else 2.0)
     scene.camera = cam
     path = sr.render_to(scene, tmp_path / f"{name}.exr")
+    if passes is not None:
+        import OpenEXR
+
+        parts = {part.name(): part.channels for part in OpenEXR.File(str(path), separate_channels=True).parts}
+        return {name.split(".", 1)[1]: np.stack([np.asarray(ch[f"{name}.{c}"].pixels, np.float64) for c in "RGB"], -1)
+                for name, ch in parts.items() if f"{name}.R" in ch}
     return read_exr(path, ["R", "G", "B"], part="ViewLayer.Combined", layer="ViewLayer.Combined")[..., 0]
 
 
@@ -141,7 +152,16 @@ def _material(kind, fac=None):
             b.inputs["Roughness"].default_value = 0.0
         else:
             b = sr._principled(nodes, ROUGHNESS, IOR)
-            if kind == "principled_diffuse":
+            if kind.startswith("principled_sss"):  # the principled-sss route's subsurface scattering
+                sub = skin_subsurface()
+                b.subsurface_method = sub.method
+                b.inputs["Subsurface Weight"].default_value = sub.weight if kind == "principled_sss" else 0.0
+                b.inputs["Subsurface Radius"].default_value = sub.radius_m
+                b.inputs["Subsurface Scale"].default_value = sub.scale
+                b.inputs["Subsurface IOR"].default_value = sub.ior
+                b.inputs["Base Color"].default_value = (ALBEDO, 0.33, 0.25, 1)
+                b.inputs["Specular IOR Level"].default_value = 0.5
+            elif kind == "principled_diffuse":
                 b.inputs["Base Color"].default_value = (ALBEDO, ALBEDO, ALBEDO, 1)
                 b.inputs["Specular IOR Level"].default_value = 0.0
             elif kind == "principled_full":
@@ -228,3 +248,32 @@ def test_mirror_sees_the_light_radiance(tmp_dir):
     inside = img[img > 0.5 * RADIANCE]
     assert inside.size > 20
     assert np.median(inside) == pytest.approx(RADIANCE, rel=1e-3)
+
+
+SPLIT_PASSES = ("diffuse_direct", "diffuse_indirect", "diffuse_color", "glossy_direct", "glossy_indirect",
+                "glossy_color", "subsurface_direct", "subsurface_indirect", "subsurface_color")
+
+
+def test_principled_subsurface_light_is_inside_the_diffuse_passes(tmp_dir):
+    """bpy 5.0.1: with random-walk SSS on, Cycles writes no Subsurface parts (even with the
+    passes switched on), and Combined = Diffuse Color x (Direct + Indirect) + Glossy Color x
+    (Direct + Indirect): the subsurface light is in the diffuse passes. Its share is not small:
+    the same plane without SSS has a diffuse part within 10 % of it (measured 0.954 / 0.935 / 0.925
+    R, G, B with this scene's 1 bounce; 0.994 / 0.975 / 0.965 with the captures' 4): the light is
+    there, not lost. The principled-sss route's cross-polarized photos rely on this
+    (synth.principled)."""
+    parts = {}
+    for kind in ("principled_sss", "principled_sss_off"):
+        parts[kind] = _render(tmp_dir, kind, _material(kind), samples=64, passes=SPLIT_PASSES)
+    p = parts["principled_sss"]
+    assert not [k for k in p if k.lower().startswith("subsurface")], sorted(p)
+    diffuse = p["Diffuse Color"] * (p["Diffuse Direct"] + p["Diffuse Indirect"])
+    glossy = p["Glossy Color"] * (p["Glossy Direct"] + p["Glossy Indirect"])
+    np.testing.assert_allclose(diffuse + glossy, p["Combined"], rtol=1e-5, atol=1e-7)
+    q = parts["principled_sss_off"]
+    plain = q["Diffuse Color"] * (q["Diffuse Direct"] + q["Diffuse Indirect"])
+    sel = plain.mean(-1) > 0.3 * plain.mean(-1).max()
+    ratio = diffuse[sel].sum(0) / plain[sel].sum(0)
+    print("diffuse passes with SSS / without, R G B:", np.round(ratio, 4), "glossy share",
+          round(float(glossy[sel].sum() / p["Combined"][sel].sum()), 4))
+    assert np.all(np.abs(ratio - 1) < 0.1)

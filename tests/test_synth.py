@@ -330,3 +330,235 @@ def test_without_the_noise_twin_all_on_is_the_sum_of_the_pairs(tmp_path):
         total = sum(read_exr(out / f"frames/{p}/{cam}.exr").astype(np.float64) for p in pairs)
         np.testing.assert_allclose(read_exr(out / f"frames/all_on/{cam}.exr"), total, rtol=2e-3, atol=1e-4)
     assert rec.frames == 3
+
+
+# --- the facelight route is unchanged; the options ---------------------------------------------
+GOLDEN = Path(__file__).parent / "data" / "synth_tiny_seed0.sha256"
+
+
+def test_the_default_route_is_byte_identical_to_its_golden_hashes(tmp_path):
+    """`synth --preset tiny --seed 0` writes exactly the files it wrote before the principled-sss
+    route and --roughness existed (SHA-256 of every file, recorded with bpy 5.0.1 at commit 367418b:
+    tests/data/synth_tiny_seed0.sha256). Another bpy may render other bits: skipped there."""
+    bpy = pytest.importorskip("bpy")
+    if bpy.app.version_string != "5.0.1":
+        pytest.skip(f"golden hashes are of bpy 5.0.1 (this is {bpy.app.version_string})")
+    from facelight_addon.synth import run_synth
+
+    want = {}
+    for line in GOLDEN.read_text().splitlines():
+        if line and not line.startswith("#"):
+            digest, name = line.split(maxsplit=1)
+            want[name] = digest
+    out = tmp_path / "tiny0"
+    run_synth(out, "tiny", seed=0)
+    assert _hashes(out) == want
+
+
+def test_bad_skin_and_roughness_are_named():
+    from facelight_addon.synth import check_roughness, check_skin
+
+    for bad in (0.0, -0.2, 1.5):
+        with pytest.raises(FaceLightError, match="--roughness must be in"):
+            check_roughness(bad)
+    assert check_roughness(0.3) == 0.3
+    with pytest.raises(FaceLightError, match="--skin must be one of facelight, principled-sss"):
+        check_skin("phong")
+
+
+def test_roughness_option_is_rendered_and_recorded(tiny_runs, tmp_path):
+    """--roughness 0.3 (facelight route): recorded in ground_truth.params, and the specular
+    render's highlights are brighter at their peak than at the default 0.45 (a narrower lobe)."""
+    from facelight_addon.exr import read_exr
+    from facelight_addon.synth import run_synth
+
+    a, *_ = tiny_runs
+    out = tmp_path / "r03"
+    run_synth(out, "tiny", seed=5, noise_twin=False, keep_raw=True, roughness=0.3)
+    params = json.loads((out / "capture.json").read_text())["ground_truth"]["params"]
+    assert params["roughness"] == 0.3 and params["ggx_alpha"] == pytest.approx(0.09)
+    assert params["principled"]["Roughness"] == 0.3
+    peak = {}
+    for name, root in (("0.3", out), ("0.45", a)):
+        spec = read_exr(root / "raw_renders/cam00_specular.exr", ["R", "G", "B"], part="ViewLayer.Combined",
+                        layer="ViewLayer.Combined").mean(-1)
+        peak[name] = float(np.quantile(spec, 0.999))
+    print("specular render's 99.9th percentile:", peak)
+    assert peak["0.3"] > 1.5 * peak["0.45"]
+
+
+# --- the principled-sss route ----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def principled_run(tmp_path_factory):
+    pytest.importorskip("bpy")
+    from facelight_addon.synth import run_synth
+
+    out = tmp_path_factory.mktemp("synth_principled") / "p"
+    rec = run_synth(out, "tiny", seed=5, skin="principled-sss", keep_raw=True)
+    return out, rec
+
+
+def _raw_part(path, name, channels=("R", "G", "B")):
+    from facelight_addon.synth import _read_layers
+
+    return _read_layers(path, [f"ViewLayer.{name}"], channels)[f"ViewLayer.{name}"].astype(np.float64)
+
+
+def test_principled_capture_validates_and_records_its_route(principled_run):
+    import subprocess
+    import sys
+
+    from facelight_addon.exr import read_exr
+    from facelight_addon.synth import principled
+
+    out, rec = principled_run
+    r = subprocess.run([sys.executable, "-m", "facelight_addon", "validate", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert rec.validation_problems == [] and rec.skin == "principled-sss" and "skin principled-sss" in rec.summary()
+    gt = json.loads((out / "capture.json").read_text())["ground_truth"]
+    params = gt["params"]
+    assert params["skin"] == "principled-sss" and params["roughness"] == 0.45
+    sub = params["subsurface"]
+    assert sub["method"].startswith("RANDOM_WALK") and sub["weight"] > 0 and sub["scale"] == 1.0
+    radius = np.array(sub["radius_m"])
+    assert np.all((0.1e-3 < radius) & (radius < 5e-3)) and radius[0] > radius[1] > radius[2]  # red goes deepest
+    assert "Jensen" in sub["radius_source"] and params["principled"]["Subsurface Radius"] == sub["radius_m"]
+    assert params["specular_level_mapping"]["clip"] == [0.0, 1.0]
+    render = params["render"]
+    assert render["samples"] == 8 and gt["noise_twin"]["samples"] == 8
+    seeds = render["pair_seeds"] + render["twin_seeds"] + [render["all_on_seed"]]
+    assert len(seeds) == 5 and len(set(seeds)) == 5 and params["all_on_seed"] == render["all_on_seed"]
+    # the ground-truth specular is what the level rendered: 2 x clip(rho_s / 2) of the maps
+    _, rendered = principled.specular_level(maps.make_maps(256, 5).specular, 2.0)
+    np.testing.assert_array_equal(read_exr(out / "gt/specular.exr"), rendered)
+
+
+def test_principled_photos_are_cycles_passes(principled_run):
+    """Unpolarized photos are the Combined pass of their own render (to half-float rounding); a
+    cross-polarized photo is 0.5 x its render's diffuse passes + the analyzer leak x its glossy
+    passes, the leak from compose.pair_factors at the render's Position/Normal; the diffuse and
+    glossy passes add up to Combined (the subsurface light is inside the diffuse ones)."""
+    from facelight_addon.capture import load_capture
+    from facelight_addon.exr import read_exr
+    from facelight_addon.polarization import analyzer_axis_world
+    from facelight_addon.synth import compose, principled
+
+    out, _ = principled_run
+    cap = load_capture(out)
+    rig = rig_mod.make_rig(presets.get_preset("tiny"), 5)
+    raw = out / "raw_renders"
+    for cam in cap.cameras:
+        for frame in ("pair03", "pair12", "all_on"):
+            photo = read_exr(out / f"frames/{frame}/{cam.name}.exr").astype(np.float64)
+            path = raw / f"{cam.name}_{frame}.exr"
+            combined = _raw_part(path, "Combined")
+            if cam.polarizer_angle_deg is None:
+                np.testing.assert_allclose(photo, combined, rtol=1e-3, atol=1e-5)
+                continue
+            d, g = (_raw_part(path, f"{k} Color") * (_raw_part(path, f"{k} Direct") + _raw_part(path, f"{k} Indirect"))
+                    for k in ("Diffuse", "Glossy"))
+            np.testing.assert_allclose(d + g, combined, rtol=1e-5, atol=1e-7)
+            alpha = _raw_part(path, "Combined", ("A",))[..., 0]
+            geom = compose.pixel_geometry(cam, _raw_part(path, "Position", "XYZ"), _raw_part(path, "Normal", "XYZ"),
+                                          alpha)
+            bars = rig.bars if frame == "all_on" else rig.bars_of_pair(frame)
+            leak = compose.pair_factors(geom, bars, 0.45, 1.4, analyzer_axis_world(cam.world_to_camera, 90.0),
+                                        4).specular_analyzed
+            want = 0.5 * (d + g).reshape(-1, 3)
+            want[geom.index] = 0.5 * d.reshape(-1, 3)[geom.index] + g.reshape(-1, 3)[geom.index] * leak[:, None]
+            np.testing.assert_allclose(photo, want.reshape(photo.shape), rtol=1e-3, atol=1e-5)
+            # the analyzer passes only a weak share of the glossy light (0.5 would be no polarization at all)
+            share = float((photo - 0.5 * d).sum() / g.sum())
+            print(f"{cam.name} {frame}: glossy share of Combined {g.sum() / combined.sum():.3f}, leak {share:.3f}")
+            assert 0.0 <= share < 0.25 and g.sum() > 0.01 * combined.sum()
+    assert principled.DIFFUSE_PASSES[0] == "Diffuse Color"
+
+
+def _plane_with_a_shadow_edge(build_material):
+    """`build_material()` on a plane under a small area light 0.6 m above, half shadowed by a black occluder 1 mm above
+    it (edge along y at x = 0, penumbra ~0.03 mm), seen from above by an orthographic camera
+    24 mm x 6 mm wide (0.25 mm pixels); returns the Combined image."""
+    import bpy
+    from blender_render import synth_render as sr
+    from facelight_addon.exr import read_exr
+
+    scene = sr.reset_scene()
+    sr.deterministic_cycles(scene, 64, seed=1)
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 96, 24, 100
+    s = 0.1  # the plane and the occluder: 0.2 m, far beyond the view
+    uv = [(0, 0), (1, 0), (1, 1), (0, 1)]
+    plane = sr.mesh_object("plane", [(-s, -s, 0), (s, -s, 0), (s, s, 0), (-s, s, 0)], [(0, 1, 2), (0, 2, 3)],
+                           uv, [(0, 1, 2), (0, 2, 3)], scene.collection)
+    plane.data.materials.append(build_material())
+    occluder = sr.mesh_object("occluder", [(0, -s, 1e-3), (s, -s, 1e-3), (s, s, 1e-3), (0, s, 1e-3)],
+                              [(0, 1, 2), (0, 2, 3)], uv, [(0, 1, 2), (0, 2, 3)], scene.collection)
+    black = bpy.data.materials.new("black")
+    sr.ensure_nodes(black).nodes.clear()
+    p = sr._principled(black.node_tree.nodes, 0.5, 1.4)
+    p.inputs["Base Color"].default_value = (0, 0, 0, 1)
+    p.inputs["Specular IOR Level"].default_value = 0.0
+    out = black.node_tree.nodes.new("ShaderNodeOutputMaterial")
+    black.node_tree.links.new(p.outputs["BSDF"], out.inputs["Surface"])
+    occluder.data.materials.append(black)
+    occluder.visible_camera = False
+    light = np.eye(4)
+    light[:3, 3] = (0.0, 0.0, 0.6)  # emits along local -Z: down
+    sr.area_light("light", 0.02, 0.02, [2000.0] * 3, light, scene.collection)
+    cam_data = bpy.data.cameras.new("cam")
+    cam_data.type, cam_data.ortho_scale = "ORTHO", 0.024
+    cam = bpy.data.objects.new("cam", cam_data)
+    scene.collection.objects.link(cam)
+    cam.location = (0.0, 0.0, 0.3)
+    scene.camera = cam
+    import tempfile
+
+    path = sr.render_to(scene, Path(tempfile.mkdtemp()) / "edge.exr", quiet=True)
+    return read_exr(path, ["R", "G", "B"], part="ViewLayer.Combined", layer="ViewLayer.Combined").astype(np.float64)
+
+
+def _edge_spread_mm(profile, pixel_mm, reach_mm=5.0):
+    """How far light crosses a falling edge: with p the profile scaled to 1 on the lit plateau and 0
+    in the shadow (the outer sixths), the light beyond the ideal step at p = 0.5 on the shadow side
+    plus the light missing on the lit side, within `reach_mm` of the edge, in mm (signed sums, so
+    the photo noise averages out)."""
+    k = len(profile) // 6
+    p = (profile - profile[-k:].mean()) / (profile[:k].mean() - profile[-k:].mean())
+    i = int(np.argmax(p < 0.5))
+    x50 = i - 1 + (p[i - 1] - 0.5) / (p[i - 1] - p[i])  # in pixels, between pixel centres
+    x = np.arange(len(p))
+    lit = np.clip(x50 - (x - 0.5), 0.0, 1.0)  # the ideal step, integrated over each pixel
+    near = np.abs(x - x50) <= reach_mm / pixel_mm
+    side = np.where(x > x50, 1.0, -1.0)
+    return float(np.sum((side * (p - lit))[near]) * pixel_mm)
+
+
+def test_principled_sss_blurs_a_shadow_edge():
+    """Subsurface scattering is on: the route's material (synth_render.principled_sss_material with
+    principled.skin_subsurface, as the capture renders it) carries light across a sharp shadow
+    edge, where the facelight route's diffuse material keeps a step; red (the longest mean free
+    path) spreads most. Measured spread (mm, R G B): facelight 0.004 (all channels), principled-sss
+    0.236 / 0.216 / 0.171. Cycles applies the albedo at the visible point, so an albedo edge under
+    even light stays sharp either way (checked by hand: 10-90 % width 0.22 mm, a pixel, in both):
+    SSS shows in the irradiance, as the fit's texture-space SSS models it."""
+    pytest.importorskip("bpy")
+    from blender_render import synth_render as sr
+    from facelight_addon.synth import principled
+
+    n = 2048  # texels along u: 0.1 mm on the 0.2 m plane
+    albedo = np.broadcast_to(np.array([0.5, 0.33, 0.25], np.float32), (4, n, 3)).copy()
+    level = np.full((4, n), 0.25, np.float32)
+    flat = np.broadcast_to(np.array([0.5, 0.5, 1.0], np.float32), (4, n, 3)).copy()
+    widths = {}
+    for route in ("facelight", "principled-sss"):
+        if route == "facelight":
+            def build():
+                return sr.maps_materials(albedo, 2 * level, flat, 0.45, 1.4, 2.0, name="edge")[0]
+        else:
+            def build():
+                return sr.principled_sss_material(albedo, level, flat, 0.45, 1.4, principled.skin_subsurface())
+        profile = _plane_with_a_shadow_edge(build).mean(axis=0)
+        widths[route] = [_edge_spread_mm(profile[:, c], 0.25) for c in range(3)]
+    print("shadow edge spread (mm, R G B):", {k: np.round(v, 3).tolist() for k, v in widths.items()})
+    assert max(widths["facelight"]) < 0.03  # a step: far below the 0.25 mm pixel
+    assert widths["principled-sss"][0] > max(0.15, 10 * widths["facelight"][0])
+    assert widths["principled-sss"][0] > widths["principled-sss"][2]
