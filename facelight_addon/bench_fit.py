@@ -8,10 +8,14 @@ What runs (exactly; `plan` in the record says the same for a given run):
   lights (`ground_truth.lights`, said so in the plan).
 - One fit per model (`--models`) x resolution (`--resolutions`), each in a fresh subprocess
   `python -m facelight_addon fit CAPTURE --lights L --model M --resolution R --holdout H
-  --no-sss [--noise-twin] --out RUNS/M_R/maps`, so that fit.json's peak_memory_bytes (peak RSS of
-  the process) belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the capture has).
-  The synthetic captures are rendered without subsurface scattering, so every fit runs with
-  --no-sss; --noise-twin when the capture's ground_truth.noise_twin has every held-out frame.
+  [--no-sss] [--noise-twin] --out RUNS/M_R[_sss]/maps`, so that fit.json's peak_memory_bytes (peak
+  RSS of the process) belongs to that fit alone. H = pair03,pair07,pair11,pair15 (those the
+  capture has). Subsurface scattering (`--sss auto|on|off|both`, default auto): the fit's
+  texture-space SSS on when the capture was rendered with subsurface scattering
+  (ground_truth.params.subsurface, synth --skin principled-sss), --no-sss when not (the facelight
+  route's captures have none); both: each fit with the capture's own setting first (the reference
+  for the plan check, the targets and the time exponents) and again with the other.
+  --noise-twin when the capture's ground_truth.noise_twin has every held-out frame.
 - Plan check, at the smallest resolution (or the smallest one a check applies to) on the
   reference model (polarized if run, else the first model): one extra fit per switchable work-saving decision (PLAN_CHECKS: shadow_samples 0
   instead of 1; fresnel_cells 10 instead of the default 5; the specular gain per bar centre
@@ -29,7 +33,10 @@ What runs (exactly; `plan` in the record says the same for a given run):
 
 Errors over the observed skin texels (fit mask.exr > 0.5 and ground-truth mask coverage >= 0.5),
 the ground-truth maps area-averaged down to the fit resolution (block means weighted by the
-ground-truth mask; normals renormalized): albedo RMSE over texels and RGB; specular relative error
+ground-truth mask; normals renormalized): albedo RMSE over texels and RGB, its signed bias per
+channel, and the scale-corrected RMSE (each channel of the fitted albedo times its least-squares
+factor against the ground truth, sum f g / sum f^2, then the RMSE; the factors are reported: what
+an albedo that is right up to one exposure or colour scale per channel scores); specular relative error
 mean |fit - gt| / mean gt (and the signed bias mean fit / mean gt - 1); normal angular error mean
 and median in degrees. Re-render errors: fit.json fit_rel_rmse (fit frames) and holdout_rel_rmse
 (held-out frames), their sums over UV cells, and with the noise twin the held-out errors with the
@@ -105,6 +112,32 @@ def parse_list(text, kind, what):
     return vals
 
 
+SSS_CHOICES = ("auto", "on", "off", "both")
+
+
+def capture_has_sss(capture) -> bool:
+    """Whether a synthetic capture was rendered with subsurface scattering: its
+    ground_truth.params.subsurface has a weight > 0 (synth --skin principled-sss)."""
+    sub = ((capture.ground_truth or {}).get("params") or {}).get("subsurface") or {}
+    return isinstance(sub, dict) and isinstance(sub.get("weight"), (int, float)) and sub["weight"] > 0
+
+
+def sss_settings(choice, has_sss: bool) -> list[bool]:
+    """The fits' SSS settings, the reference (the capture's own with auto and both) first."""
+    choice = choice or "auto"
+    if choice not in SSS_CHOICES:
+        raise FaceLightError(f"--sss must be one of {', '.join(SSS_CHOICES)} (got {choice!r})")
+    return {"auto": [has_sss], "on": [True], "off": [False], "both": [has_sss, not has_sss]}[choice]
+
+
+SSS_RUN_TEXT = {True: "the fit's texture-space SSS", False: "--no-sss"}
+
+
+def run_key(model, R, sss: bool, check=None) -> str:
+    """A run's folder name: M_R (SSS off, as before the option existed), M_R_sss, and _<check>."""
+    return f"{model}_{R}" + ("_sss" if sss else "") + (f"_{check}" if check else "")
+
+
 def _f(x, fmt="{:.3f}", none="–"):
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return none
@@ -160,6 +193,9 @@ def map_errors(fit: dict, gt: dict, mesh_normal=None) -> dict:
     gd, gs, gn = d[sel], s[sel], n[sel]
     out["albedo_rmse"] = float(np.sqrt(np.mean((fd - gd) ** 2)))
     out["albedo_bias_rgb"] = [float(v) for v in (fd - gd).mean(axis=0)]
+    factors, rmse = scale_corrected_rmse(fd, gd)
+    out["albedo_scale_factors_rgb"] = [float(v) for v in factors]
+    out["albedo_rmse_scale_corrected"] = rmse
     out["albedo_gt_mean_rgb"] = [float(v) for v in gd.mean(axis=0)]
     out["specular_rel_error"] = float(np.mean(np.abs(fs_ - gs)) / max(float(np.mean(gs)), 1e-300))
     out["specular_bias"] = float(np.mean(fs_) / max(float(np.mean(gs)), 1e-300) - 1.0)
@@ -171,6 +207,16 @@ def map_errors(fit: dict, gt: dict, mesh_normal=None) -> dict:
     if mesh_normal is not None:
         out["mesh_normal_mean_deg"] = float(np.mean(angles_deg(np.asarray(mesh_normal, np.float64)[sel], gn)))
     return out
+
+
+def scale_corrected_rmse(fit, gt) -> tuple[np.ndarray, float]:
+    """(per-channel factors k, RMSE of k * fit - gt) for (N, C) values: k_c = sum f g / sum f^2
+    minimizes sum (k_c f - g)^2 channel by channel. What is left is the albedo's error beyond a
+    global scale per channel (the exposure and colour balance of the lights, or a fit's scale bias)."""
+    f, g = np.asarray(fit, np.float64), np.asarray(gt, np.float64)
+    ff = np.sum(f * f, axis=0)
+    k = np.where(ff > 0, np.sum(f * g, axis=0) / np.where(ff > 0, ff, 1.0), 1.0)
+    return k, float(np.sqrt(np.mean((k * f - g) ** 2)))
 
 
 _MESH_NORMALS: dict = {}
@@ -315,26 +361,32 @@ class BenchFitRecord:
     environment: dict = field(default_factory=dict)
     time_s: float = 0.0
     plot: str | None = None
+    sss: list = field(default_factory=lambda: [False])  # the fits' SSS settings, the reference first
+    capture_sss: bool = False  # the capture was rendered with subsurface scattering
 
     def to_dict(self) -> dict:
         return {"benchmark": "fit", "capture": self.capture, "lights": self.lights, "models": self.models,
-                "resolutions": self.resolutions, "seed": self.seed, "sss": False, "plan": self.plan,
+                "resolutions": self.resolutions, "seed": self.seed, "sss": self.sss[0], "sss_settings": self.sss,
+                "capture_sss": self.capture_sss, "plan": self.plan,
                 "rows": self.rows, "plan_checks": self.plan_checks, "plan_decisions": self.plan_decisions,
                 "time_exponents": self.exponents, "targets": self.targets, "failures": self.failures,
                 "views": self.views, "environment": self.environment, "time_s": self.time_s, "plot": self.plot}
 
     def markdown(self) -> str:
-        L = [f"Capture `{self.capture}`, lights `{self.lights}`, subsurface scattering off (`--no-sss`: the "
-             f"synthetic capture is rendered without it); bench total {self.time_s:.0f} s.", ""]
-        L += ["| model | R | albedo RMSE | albedo bias R,G,B | specular rel. err | specular bias | normal mean ° "
+        L = [f"Capture `{self.capture}`, lights `{self.lights}`, {self.sss_text()}; bench total "
+             f"{self.time_s:.0f} s.", ""]
+        L += ["| model | R | SSS | albedo RMSE | albedo bias R,G,B | albedo RMSE, scale-corrected "
+              "| scale factors R,G,B | specular rel. err | specular bias | normal mean ° "
               "| normal median ° | mesh normal ° | re-render fit % | held-out % | held-out photo noise % "
               "| held-out lower views % | held-out upper views % | held-out, cells % | held-out lower, cells % "
-              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 20]
+              "| time s | peak GiB | commit | fit src |", "|" + "---|" * 23]
         for r in self.rows:
             e, rr = r.get("errors", {}), r.get("rerender", {})
-            bias = e.get("albedo_bias_rgb")
-            L.append(f"| {r['model']} | {r['resolution']} | {_f(e.get('albedo_rmse'), '{:.4f}')} "
+            bias, k = e.get("albedo_bias_rgb"), e.get("albedo_scale_factors_rgb")
+            L.append(f"| {r['model']} | {r['resolution']} | {_on(r.get('sss'))} | {_f(e.get('albedo_rmse'), '{:.4f}')} "
                      f"| {', '.join(f'{b:+.3f}' for b in bias) if bias else '–'} "
+                     f"| {_f(e.get('albedo_rmse_scale_corrected'), '{:.4f}')} "
+                     f"| {', '.join(f'{v:.3f}' for v in k) if k else '–'} "
                      f"| {_f(_pct(e.get('specular_rel_error')), '{:.1f} %')} | {_f(_pct(e.get('specular_bias')), '{:+.1f} %')} "
                      f"| {_f(e.get('normal_mean_deg'), '{:.2f}')} | {_f(e.get('normal_median_deg'), '{:.2f}')} "
                      f"| {_f(e.get('mesh_normal_mean_deg'), '{:.2f}')} "
@@ -345,7 +397,9 @@ class BenchFitRecord:
                      f"| {_f(r.get('total_seconds'), '{:.1f}')} | {_f(_gib(r.get('peak_memory_bytes')), '{:.2f}')} "
                      f"| {(r.get('commit') or '?')[:7]}{'*' if r.get('sources_differ') else ''} "
                      f"| {_src_id(r.get('sources'))} |")
-        L += ["", "Mesh normal °: the mesh's own normals (the fit's start and prior) scored over the same texels. "
+        L += ["", "Albedo RMSE, scale-corrected: each channel of the fitted albedo times its least-squares factor "
+              "against the ground truth (the scale factors, sum f g / sum f²), then the RMSE.",
+              "", "Mesh normal °: the mesh's own normals (the fit's start and prior) scored over the same texels. "
               "Cells: the re-render residuals and photo values summed over 1/32 x 1/32 cells of the UV map before "
               "the RMS, so the photos' per-pixel noise averages out and a light model's low-frequency shading "
               "error stays."]
@@ -359,11 +413,12 @@ class BenchFitRecord:
                     stage_names.append(k)
         if stage_names:
             L += ["", "Run time per stage (seconds; the level stages summed over the coarse-to-fine levels):", "",
-                  "| model | R | levels | " + " | ".join(stage_names) + " | total | wall (process) |",
-                  "|" + "---|" * (len(stage_names) + 5)]
+                  "| model | R | SSS | levels | " + " | ".join(stage_names) + " | total | wall (process) |",
+                  "|" + "---|" * (len(stage_names) + 6)]
             for r in self.rows:
                 st = r.get("stage_seconds", {})
-                L.append(f"| {r['model']} | {r['resolution']} | {','.join(map(str, r.get('levels', [])))} | "
+                L.append(f"| {r['model']} | {r['resolution']} | {_on(r.get('sss'))} | "
+                         f"{','.join(map(str, r.get('levels', [])))} | "
                          + " | ".join(_f(st.get(k), "{:.1f}") for k in stage_names)
                          + f" | {_f(r.get('total_seconds'), '{:.1f}')} | {_f(r.get('wall_s'), '{:.1f}')} |")
         if any(r.get("rerender", {}).get("holdout_denoised") is not None for r in self.rows):
@@ -374,10 +429,10 @@ class BenchFitRecord:
             L += ["", "Held-out re-render errors with the photos' noise taken out (the capture's noise twin: the pair "
                   "frames rendered again with another seed; |R − P|² − |P − Q|²/2 estimates |R − T|² against the "
                   "noise-free image T without bias, facelight_addon.synth):", "",
-                  "| model | R | " + " | ".join(c[0] for c in cols) + " |", "|" + "---|" * (len(cols) + 2)]
+                  "| model | R | SSS | " + " | ".join(c[0] for c in cols) + " |", "|" + "---|" * (len(cols) + 3)]
             for r in self.rows:
                 rr = r.get("rerender", {})
-                L.append(f"| {r['model']} | {r['resolution']} | "
+                L.append(f"| {r['model']} | {r['resolution']} | {_on(r.get('sss'))} | "
                          + " | ".join(_f(_pct(rr.get(k)), "{:.2f}") for _, k in cols) + " |")
         if self.exponents:
             L += ["", "Time exponent (log time ratio / log texel ratio, smallest to largest resolution): "
@@ -433,6 +488,12 @@ class BenchFitRecord:
         L += ["", "What ran:", ""] + [f"- {p}" for p in self.plan]
         return "\n".join(L) + "\n"
 
+    def sss_text(self) -> str:
+        rendered = "rendered with subsurface scattering" if self.capture_sss else "rendered without it"
+        runs = " and ".join(f"{_on(x)} ({SSS_RUN_TEXT[x]})" for x in self.sss)
+        return (f"subsurface scattering {runs} (the capture is {rendered}; targets, time exponents and the "
+                f"plan check from the {_on(self.sss[0])} runs)")
+
     def summary(self) -> str:
         v = ", ".join(f"{t['label']}: {t['verdict']}" for t in self.targets)
         return (f"bench fit: {len(self.rows)} fits + {len(self.plan_checks)} plan checks on {self.capture} in "
@@ -465,6 +526,10 @@ def _src_id(sources):
     return hashlib.sha1(" ".join(sources).encode()).hexdigest()[:7] if sources else "?"
 
 
+def _on(sss) -> str:
+    return "on" if sss else "off"
+
+
 def _pct(x):
     return None if x is None else 100.0 * x
 
@@ -474,19 +539,19 @@ def _gib(x):
 
 
 # --- running one fit --------------------------------------------------------------------------
-def fit_argv(capture, lights, model, R, holdout, out, overrides=None, noise_twin=False) -> list:
+def fit_argv(capture, lights, model, R, holdout, out, overrides=None, noise_twin=False, sss=False) -> list:
     """The command line (after the interpreter) of one benchmark fit (`noise_twin`: also score the
-    held-out frames against the capture's noise twin)."""
+    held-out frames against the capture's noise twin; `sss`: the fit's texture-space SSS on)."""
     overrides = dict(overrides or {})
     if set(overrides) - {"shadow_samples"}:
-        opts = {"model": model, "resolution": R, "sss": False, "holdout": list(holdout), **overrides,
+        opts = {"model": model, "resolution": R, "sss": bool(sss), "holdout": list(holdout), **overrides,
                 **({"noise_twin": True} if noise_twin else {})}
         return ["-m", "facelight_addon.bench_fit", "fit-options", json.dumps(opts), str(capture), str(lights), str(out)]
     argv = ["-m", "facelight_addon", "fit", str(capture), "--lights", str(lights), "--model", model,
             "--resolution", str(R)]
     if holdout:
         argv += ["--holdout", ",".join(holdout)]
-    argv += ["--no-sss"] + (["--noise-twin"] if noise_twin else [])
+    argv += ([] if sss else ["--no-sss"]) + (["--noise-twin"] if noise_twin else [])
     if "shadow_samples" in overrides:
         argv += ["--shadow-samples", str(overrides["shadow_samples"])]
     return argv + ["--out", str(out)]
@@ -740,14 +805,17 @@ def plot(rows, path: Path, title: str) -> Path | None:
     if denoised:
         panels.append((axes[2], lambda r: _pct(r["rerender"].get("holdout_denoised"))))
     marks = {"baseline": ("o", "tab:gray"), "positional": ("s", "tab:blue"), "polarized": ("^", "tab:red")}
-    for model in dict.fromkeys(r["model"] for r in rows):
-        rs = sorted((r for r in rows if r["model"] == model and r.get("total_seconds")), key=lambda r: r["resolution"])
+    for model, sss in dict.fromkeys((r["model"], bool(r.get("sss"))) for r in rows):
+        rs = sorted((r for r in rows if r["model"] == model and bool(r.get("sss")) == sss and r.get("total_seconds")),
+                    key=lambda r: r["resolution"])
         mk, col = marks.get(model, ("d", None))
+        style = {"ls": "--", "mfc": "none"} if sss else {}
+        label = f"{model}, SSS" if sss else model
         for ax, get in panels:
             pts = [(r["total_seconds"], get(r), r["resolution"]) for r in rs if get(r) is not None]
             if not pts:
                 continue
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=mk, color=col, label=model)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=mk, color=col, label=label, **style)
             for x, y, R in pts:
                 ax.annotate(f"{R}²", (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
     # the floor of the raw error: the photos' noise per texel sample (the noise twin's), else the
@@ -841,13 +909,18 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
     do_checks = bool(getattr(args, "plan_checks", True))
     ref_model = "polarized" if "polarized" in models else models[0]
     R0 = resolutions[0]
-    rec = BenchFitRecord(str(path), str(lights), models, resolutions, seed)
+    has_sss = capture_has_sss(capture)
+    settings = sss_settings(getattr(args, "sss", None), has_sss)
+    rec = BenchFitRecord(str(path), str(lights), models, resolutions, seed, sss=settings, capture_sss=has_sss)
     rec.views = {"upper": upper, "lower": lower,
                  "z": {c.name: round(float(c.center[2]), 4) for c in capture.cameras}}
     plan += [
-        f"fits: models {', '.join(models)} x resolutions {', '.join(map(str, resolutions))}, each in a fresh process "
-        "(`python -m facelight_addon fit ... --no-sss`), coarse to fine from 256",
-        "subsurface scattering off for every fit (--no-sss): the synthetic capture is rendered without it",
+        f"fits: models {', '.join(models)} x resolutions {', '.join(map(str, resolutions))}"
+        f"{' x SSS ' + ' and '.join(_on(x) for x in settings) if len(settings) > 1 else ''}, each in a fresh process "
+        f"(`python -m facelight_addon fit ...{'' if settings[0] else ' --no-sss'}`), coarse to fine from 256",
+        "subsurface scattering " + " and ".join(f"{_on(x)} ({SSS_RUN_TEXT[x]})" for x in settings)
+        + (": the capture is rendered with it (ground_truth.params.subsurface)" if has_sss else
+           ": the synthetic capture is rendered without it"),
         f"held out: {', '.join(holdout) or 'none'} (only re-rendered and scored); fitted: the other "
         f"{len(names) - len(holdout)} frames",
         "held-out frames also scored against the capture's noise twin (--noise-twin): the errors with the photos' "
@@ -879,16 +952,17 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
     order = [ref_model] + [m for m in models if m != ref_model]
     jobs = []
     for R in resolutions:
-        jobs += [(f"{m}_{R}", m, R, None) for m in order]
-        if do_checks:
-            jobs += [(f"{ref_model}_{R}_{k}", ref_model, R, k) for k in PLAN_CHECKS
-                     if check_resolution(k, resolutions) == R]
+        for sss in settings:
+            jobs += [(run_key(m, R, sss), m, R, None, sss) for m in order]
+            if do_checks and sss == settings[0]:
+                jobs += [(run_key(ref_model, R, sss, k), ref_model, R, k, sss) for k in PLAN_CHECKS
+                         if check_resolution(k, resolutions) == R]
     infos = {}
-    for ji, (key, m, R, check) in enumerate(jobs):
+    for ji, (key, m, R, check, sss) in enumerate(jobs):
         if ji:  # the record so far, so a stopped bench still leaves every finished run's figures
             _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=False)
         argv = fit_argv(path, lights, m, R, holdout, runs / key / "maps",
-                        PLAN_CHECKS[check][1] if check else None, noise_twin=twin)
+                        PLAN_CHECKS[check][1] if check else None, noise_twin=twin, sss=sss)
         info = run_one(key, argv, runs / key, progress, reuse=reuse, code=code)
         infos[key] = info
         if "report" not in info:
@@ -896,7 +970,8 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
             continue
         if check is None:
             try:
-                rec.rows.append(_row(key, m, R, info, gt, upper, lower, mesh_normal_image(capture, R)))
+                rec.rows.append(dict(_row(key, m, R, info, gt, upper, lower, mesh_normal_image(capture, R)),
+                                     sss=sss))
             except FaceLightError as err:
                 rec.failures.append({"key": key, "error": f"scoring: {err}"})
     return _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final=True)
@@ -904,13 +979,15 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
 
 def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, progress, final):
     """Plan checks, exponents, targets, plot and the files, from the runs finished so far."""
-    rec.rows.sort(key=lambda r: (r["resolution"], models.index(r["model"])))
+    ref_sss = rec.sss[0]
+    rec.rows.sort(key=lambda r: (r["resolution"], r.get("sss") != ref_sss, models.index(r["model"])))
+    ref_rows = [r for r in rec.rows if r.get("sss", False) == ref_sss]
     rec.plan_decisions, rec.plan_checks, rec.exponents = [], [], {}
     # the plan decisions of the reference run at R0, then those only a check's larger reference has
     seen = set()
     resolutions = [R0] + sorted({check_resolution(k, rec.resolutions) for k in PLAN_CHECKS} - {None, R0})
     for R in resolutions:
-        info = infos.get(f"{ref_model}_{R}", {})
+        info = infos.get(run_key(ref_model, R, ref_sss), {})
         for d in info.get("report", {}).get("plan", []):
             if d.get("decision") in seen:
                 continue
@@ -918,14 +995,14 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
             sw = [k for k, v in PLAN_CHECKS.items() if d.get("decision", "").lower().startswith(v[0].lower())]
             rec.plan_decisions.append({
                 "decision": d.get("decision"), "reason": d.get("reason"), "saving": d.get("saving"),
-                "reference": f"{ref_model}_{R}",
+                "reference": run_key(ref_model, R, ref_sss),
                 "switch": (f"switchable: checked below ({sw[0]})" if sw and do_checks else
                            "switchable" if sw else _other_switch(d.get("decision", "")))})
     if do_checks:
         for k, (dec, over, label) in PLAN_CHECKS.items():
             Rk = check_resolution(k, rec.resolutions)
-            ref_key = f"{ref_model}_{Rk}"
-            info = infos.get(f"{ref_model}_{Rk}_{k}", {})
+            ref_key = run_key(ref_model, Rk, ref_sss)
+            info = infos.get(run_key(ref_model, Rk, ref_sss, k), {})
             if Rk is None or "report" not in info or "report" not in infos.get(ref_key, {}):
                 continue
             ref_rep = infos[ref_key]["report"]
@@ -942,7 +1019,8 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
             base = t if not off_is_ref else t_ref
             below = all(ch.get(x, 1.0) < 0.01 for x in ("albedo_rel_rms", "specular_rel_mean_abs", "normal_rel_rms"))
             rec.plan_checks.append({
-                "key": f"{ref_model}_{Rk}_{k}", "reference": ref_key, "decision": dec, "label": label, "options": over,
+                "key": run_key(ref_model, Rk, ref_sss, k), "reference": ref_key, "decision": dec, "label": label,
+                "options": over,
                 "seconds": t, "reference_seconds": t_ref, "saving_s": saving, "total_saving_s": total_saving,
                 "saving_pct": 100.0 * saving / base if base else None, "change": ch,
                 "below_1pct": "yes" if below else "no", "commit": info.get("commit"),
@@ -958,12 +1036,12 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                          if off_is_ref else COSTLIER_NOTE.get(k, "the saving is the reference's against the switched run"))})
 
     for m in models:
-        pts = [(r["resolution"], r["total_seconds"]) for r in rec.rows if r["model"] == m]
+        pts = [(r["resolution"], r["total_seconds"]) for r in ref_rows if r["model"] == m]
         if len(pts) >= 2:
             pts.sort()
             rec.exponents[m] = {"exponent": time_exponent(pts), "from": pts[0][0], "to": pts[-1][0],
                                 "seconds": dict((str(a), b) for a, b in pts)}
-    rec.targets = targets(rec.rows)
+    rec.targets = targets(ref_rows)
     rec.time_s = time.perf_counter() - t_all
     if hasattr(os, "getloadavg"):
         rec.environment["load_average_at_end"] = list(os.getloadavg())
@@ -972,7 +1050,8 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
     if rec.rows:
         commits = sorted({(r.get("commit") or "?")[:7] for r in rec.rows})
         rec.plot = str(plot(rec.rows, out.with_suffix(".png"),
-                            f"{path.name}: error against fit run time (no SSS; commit {', '.join(commits)})"))
+                            f"{path.name}: error against fit run time (SSS {' and '.join(map(_on, rec.sss))}; "
+                            f"commit {', '.join(commits)})"))
     md = rec.markdown()
     write_json_atomic(out, dict(rec.to_dict(), complete=final))
     write_text_atomic(out.with_suffix(".md"), "# bench fit\n\n" + ("" if final else "(partial: the bench is still "

@@ -49,6 +49,42 @@ def test_map_errors_against_a_finer_ground_truth():
     assert ch["albedo_rel_rms"] == 0.0 and ch["specular_rel_mean_abs"] == 0.0 and ch["normal_mean_deg"] < 1e-6
 
 
+def test_scale_corrected_albedo_rmse_by_hand():
+    """Each channel of the fitted albedo scaled by its least-squares factor sum f g / sum f^2, then
+    the RMSE. By hand: f = (1, 2), g = (2, 3): k = 8 / 5 = 1.6, residuals -0.4 and 0.2, RMSE
+    sqrt(0.1); a fit that is the truth up to a scale per channel scores 0 with k = 1 / scale."""
+    k, rmse = bf.scale_corrected_rmse(np.array([[1.0], [2.0]]), np.array([[2.0], [3.0]]))
+    assert k == pytest.approx([1.6]) and rmse == pytest.approx(np.sqrt(0.1))
+    rng = np.random.default_rng(0)
+    g = rng.uniform(0.1, 0.8, size=(50, 3))
+    k, rmse = bf.scale_corrected_rmse(g * [0.8, 1.0, 1.25], g)
+    assert k == pytest.approx([1.25, 1.0, 0.8]) and rmse == pytest.approx(0.0, abs=1e-12)
+    # in map_errors: a fit 10 % dark in red and 20 % bright in blue has a bias but no scale-corrected error
+    gt = _maps(8)
+    gt["diffuse"] = np.repeat(np.repeat(rng.uniform(0.1, 0.8, size=(4, 4, 3)), 2, axis=0), 2, axis=1)
+    fit = _maps(4)
+    fit["diffuse"] = bf.area_average(gt["diffuse"], 4)[0] * [0.9, 1.0, 1.2]
+    e = bf.map_errors(fit, gt)
+    assert e["albedo_rmse"] > 0.02 and e["albedo_bias_rgb"][0] < 0 < e["albedo_bias_rgb"][2]
+    assert e["albedo_scale_factors_rgb"] == pytest.approx([1 / 0.9, 1.0, 1 / 1.2])
+    assert e["albedo_rmse_scale_corrected"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_sss_settings_follow_the_capture():
+    assert bf.sss_settings("auto", True) == [True] and bf.sss_settings(None, False) == [False]
+    assert bf.sss_settings("both", True) == [True, False] and bf.sss_settings("both", False) == [False, True]
+    assert bf.sss_settings("off", True) == [False] and bf.sss_settings("on", False) == [True]
+    with pytest.raises(FaceLightError, match="--sss must be one of"):
+        bf.sss_settings("maybe", True)
+    assert bf.run_key("polarized", 256, False) == "polarized_256"  # the runs made before --sss are reused
+    assert bf.run_key("polarized", 512, True, "shadow0") == "polarized_512_sss_shadow0"
+    cap = Namespace(ground_truth={"params": {"subsurface": {"weight": 1.0}}})
+    assert bf.capture_has_sss(cap) and not bf.capture_has_sss(Namespace(ground_truth={"params": {}}))
+    argv = bf.fit_argv("c", "l", "polarized", 256, ["pair03"], "o", sss=True)
+    assert "--no-sss" not in argv and argv[-2:] == ["--out", "o"]
+    assert json.loads(bf.fit_argv("c", "l", "polarized", 256, [], "o", {"fresnel_cells": 10}, sss=True)[3])["sss"]
+
+
 class _Cam:
     def __init__(self, name, z):
         self.name, self.center = name, np.array([0.0, -0.7, z])
