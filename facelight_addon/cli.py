@@ -224,6 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sss", default="auto", choices=("auto", "on", "off", "both"),
                    help="fit: the fits' subsurface scattering (auto: on when the capture was rendered with it, "
                         "ground_truth.params.subsurface; both: the capture's own setting, then the other)")
+    p.add_argument("--no-plan-check", dest="plan_checks", action="store_false",
+                   help="fit: skip the plan check (the extra fits with each work-saving decision switched)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("import-cameras", help="convert COLMAP or OpenCV calibrations to capture cameras",
