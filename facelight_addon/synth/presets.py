@@ -52,7 +52,8 @@ PRESETS = {
     "bench": Preset("bench", 192, 256, ALL_TRIPLETS, ALL_PAIRS, 1024, (220, 130), 78.0, 64, 64, 200_000, 4,
                     pair_samples=8),
     # full resolution (not rendered in tests)
-    "studio": Preset("studio", 1536, 2048, ALL_TRIPLETS, ALL_PAIRS, 2048, (360, 220), 620.0, 128, 32, 400_000, 8),
+    "studio": Preset("studio", 1536, 2048, ALL_TRIPLETS, ALL_PAIRS, 2048, (360, 220), 620.0, 128, 32, 400_000, 8,
+                     pair_samples=16),
 }
 
 
