@@ -14,6 +14,10 @@ coarser level), `smoothness` towards the mean of its neighbours' normals; either
 texel's own data term (mean diagonal of its normal block) or, with `normal_sigma` /
 `smoothness_sigma`, absolute Gaussian priors of that standard deviation in the units of a chi^2
 data cost. Texels with no data keep the prior.
+
+On rho_s: a Gaussian prior (`specular_prior_mean`, weight 1/sigma^2 in the same chi^2 units,
+fit_specular.SpecularPrior) in both the LM and the final linear solve, so that a texel whose
+specular no camera sees takes the face's typical value instead of running to a bound.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from .errors import FaceLightError
 from .fit_terms import Terms
 
 __all__ = ["SolverOptions", "SolverState", "evaluate", "normal_of", "coordinates_of", "neighbour_mean", "solve_texels",
-           "solve_albedo"]
+           "solve_albedo", "specular_information", "rho_s_information"]
 
 
 def _unit(a):
@@ -60,6 +64,10 @@ class SolverOptions:
     specular_smoothness: float = 0.0
     albedo_max: float = 1.0
     specular_max: float = 4.0
+    # Gaussian prior on rho_s (fit_specular.SpecularPrior): mean, and weight (a number, or (T,) per
+    # texel) in the units of the data cost (a chi^2 with noise weights: 1 / sigma^2); None / 0: none
+    specular_prior_mean: float | None = None
+    specular_prior_weight: float | np.ndarray = 0.0
     max_normal_step: float = 0.35  # radians per iteration
     max_outer_step: float = 0.08  # trust radius about the expansion normal (the specular is linear about it)
     damping: float = 1e-3  # initial Marquardt factor
@@ -76,6 +84,9 @@ class SolverState:
     rho_s: np.ndarray
     history: list = field(default_factory=list)  # per iteration: cost, accepted share, seconds
     reference: np.ndarray | None = None  # the data weights the albedo solve's smoothness was scaled by
+    # (T,) the data's Gauss-Newton curvature of rho_s at the final normals (solve_albedo's A[:, 3, 3],
+    # the prior not included): its information, 1 / variance in chi^2 units with noise weights
+    specular_information: np.ndarray | None = None
 
 
 def normal_of(terms: Terms, ab):
@@ -328,6 +339,43 @@ def _value_terms(x, target, vscale, lam):
     return (w * d * d).sum(axis=1), w, w * d
 
 
+def _specular_prior_terms(rho_s, opts: SolverOptions):
+    """The Gaussian prior on rho_s: cost (T,), its curvature (scalar or (T,)) and gradient (T,)
+    (None: off)."""
+    w = np.asarray(opts.specular_prior_weight, np.float64)
+    if opts.specular_prior_mean is None or not np.any(w > 0):
+        return 0.0, 0.0, None
+    if w.ndim and w.shape != np.shape(rho_s):
+        raise FaceLightError(f"specular_prior_weight has {w.size} entries for {np.size(rho_s)} texels")
+    d = rho_s - float(opts.specular_prior_mean)
+    return w * d * d, w, w * d
+
+
+def specular_information(moments, ab) -> np.ndarray:
+    """(T,) the data's Gauss-Newton curvature of rho_s at the coordinates `ab` (solve_albedo's
+    A[:, 3, 3]): 1 / its variance in chi^2 units with the other unknowns held."""
+    return _frame_moments(_texel_last(moments), ab)[3, 3].sum(axis=0)
+
+
+def rho_s_information(terms: Terms, state: SolverState, opts: SolverOptions, prior=None, moments=None) -> np.ndarray:
+    """(T,) the information on rho_s with the albedo and the normal profiled out: the Schur
+    complement 1 / [H^-1]_33 of the LM's Gauss-Newton matrix (data, and the normal prior's
+    curvature) at the state. Where a highlight's place trades against the normal, this is far
+    below H[:, 3, 3]: such a texel's rho_s is not observed, whatever its highlight's brightness."""
+    Z = _texel_last(data_moments(terms) if moments is None else moments)
+    _, H, _ = _moment_system(Z, state.albedo, state.rho_s, state.ab)
+    scale = _scale(H)
+    _, rH, _ = _reg_terms(terms, state.ab, prior, scale, opts)
+    H = H.copy()
+    H[:, 4:, 4:] += rH
+    others = np.array([0, 1, 2, 4, 5])
+    K = H[:, others][:, :, others]
+    K[:, np.arange(5), np.arange(5)] += 1e-9 * np.maximum(np.einsum("tii->t", H), 1e-30)[:, None]
+    h = H[:, others, 3]
+    schur = H[:, 3, 3] - np.einsum("ti,ti->t", h, _solve_spd_batch(K, h))
+    return np.clip(np.nan_to_num(schur, nan=0.0, posinf=0.0), 0.0, None)
+
+
 def _scale(H):
     """Each texel's data weight on its normal (the regularizers' unit)."""
     s = 0.5 * (H[:, 4, 4] + H[:, 5, 5])
@@ -352,7 +400,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
     vscale = np.maximum(np.einsum("tii->ti", H)[:, :4], 1e-30)
     x_of = lambda st: np.concatenate([st.albedo, st.rho_s[:, None]], axis=1)
     vc, vH, vg = _value_terms(x_of(state), value_target, vscale, opts.value_smoothness)
-    total = cost + rc + vc
+    sc, sH, sg = _specular_prior_terms(state.rho_s, opts)
+    total = cost + rc + vc + sc
     mu = np.full(T, opts.damping)
     state.history.append({"level": label, "iteration": 0, "cost": float(total.sum()), "accepted": 1.0,
                           "seconds": time.perf_counter() - t0})
@@ -367,6 +416,9 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         if vH is not None:
             A[:, idx[:4], idx[:4]] += vH
             b[:, :4] += vg
+        if sg is not None:
+            A[:, 3, 3] += sH
+            b[:, 3] += sg
         diag = np.einsum("tii->ti", A).copy()
         # Marquardt scaling with a floor at 1e-6 of the texel's mean diagonal: a direction the data
         # do not see (rho_s when eta -> 1) is damped, not thrown to its bound
@@ -388,7 +440,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         c_new, H_new, g_new = _moment_system(Z, trial.albedo, trial.rho_s, trial.ab)
         rc_n, rH_n, rg_n = _reg_terms(terms, trial.ab, prior, scale, opts, smooth_target)
         vc_n, _, vg_n = _value_terms(x_of(trial), value_target, vscale, opts.value_smoothness)
-        tot_new = c_new + rc_n + vc_n
+        sc_n, _, sg_n = _specular_prior_terms(trial.rho_s, opts)
+        tot_new = c_new + rc_n + vc_n + sc_n
         ok = np.isfinite(tot_new) & (tot_new <= total)
         state.ab = np.where(ok[:, None], trial.ab, state.ab)
         state.albedo = np.where(ok[:, None], trial.albedo, state.albedo)
@@ -399,6 +452,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         rg = np.where(ok[:, None], rg_n, rg)
         if vg is not None:
             vg = np.where(ok[:, None], vg_n, vg)
+        if sg is not None:
+            sg = np.where(ok, sg_n, sg)
         before = float(total.sum())
         total = np.where(ok, tot_new, total)
         mu = np.where(ok, np.maximum(mu / 3.0, 1e-9), np.minimum(mu * 4.0, 1e9))
@@ -498,7 +553,9 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
     unconstrained solve, then the out-of-bounds variables clamped and the others solved again.
     With `albedo_smoothness` / `specular_smoothness` > 0 and `neighbours` the texels are coupled by
     a first-difference penalty (weight x the median data weight of that variable) and the sparse
-    system of the tile is solved at once (scipy.sparse), then clamped.
+    system of the tile is solved at once (scipy.sparse), then clamped. The Gaussian prior on rho_s
+    (`specular_prior_mean`, `specular_prior_weight`) is added to each texel's normal equations;
+    `state.specular_information` receives the data's own curvature of rho_s (without the prior).
 
     Tiles: `reference` (4,) the data weights the smoothness is scaled by (default: this tile's
     medians, stored in `state.reference`; pass the level's first tile's so that every tile is
@@ -517,6 +574,12 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
     A[:, 3, 3] = W[3, 3].sum(axis=0)
     b[:, 0:3] = W[0, 6].T
     b[:, 3] = W[3, 6].sum(axis=0)
+    state.specular_information = A[:, 3, 3].copy()
+    diag = np.einsum("tii->ti", A).copy()  # the data's own weights (the smoothness' unit), before the prior
+    _, sH, sg = _specular_prior_terms(state.rho_s, opts)
+    if sg is not None:  # the Gaussian prior on rho_s: sH (rho_s - mean)^2 added to the cost
+        A[:, 3, 3] += sH
+        b[:, 3] += sH * float(opts.specular_prior_mean)
     lo = np.zeros(4)
     hi = np.array([opts.albedo_max] * 3 + [opts.specular_max])
     x0 = np.concatenate([state.albedo, state.rho_s[:, None]], axis=1)
@@ -526,7 +589,6 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
         from scipy import sparse
 
         i, j = _laplacian_pairs(neighbours)
-        diag = np.einsum("tii->ti", A)
         # a ridge towards the current values at 1e-6 of each variable's median data weight keeps
         # the system regular where a texel has no data for a variable
         med = np.array([np.median(diag[:, p][diag[:, p] > 0]) if np.any(diag[:, p] > 0) else 1.0 for p in range(4)])
