@@ -31,7 +31,7 @@ from . import reflectance as rf
 from .errors import FaceLightError
 
 __all__ = ["LightSet", "FresnelGrid", "Terms", "build_terms", "expand_specular", "specular_kernel_for",
-           "light_set_from_bars", "light_set_from_envmap"]
+           "light_set_from_bars", "light_set_from_envmap", "select_texels"]
 
 _INV_PI = 1.0 / np.pi
 
@@ -248,6 +248,21 @@ class Terms:
         arrays = [self.obs_texel, self.obs_view, self.texel_start, self.to_view, self.M, self.y, self.w,
                   self.light_l, self.light_e, self.spec_gain, self.S0, self.SG]
         return int(sum(a.nbytes for a in arrays if a is not None))
+
+
+def select_texels(terms: Terms, texels) -> Terms:
+    """The terms of a subset of the texels (`texels`: sorted local indices), copied: texel i of
+    the result is texel texels[i] (the roughness search works on the texels that see a highlight)."""
+    texels = np.asarray(texels, dtype=np.int64)
+    ts_ = terms.texel_start
+    counts = ts_[texels + 1] - ts_[texels]
+    rows = np.repeat(ts_[texels] - np.r_[0, np.cumsum(counts)[:-1]], counts) + np.arange(int(counts.sum()))
+    pick = lambda a: None if a is None else a[rows]  # noqa: E731
+    per_texel = lambda a: None if a is None else a[texels]  # noqa: E731
+    return Terms(np.repeat(np.arange(len(texels)), counts), terms.obs_view[rows], np.r_[0, np.cumsum(counts)],
+                 terms.to_view[rows], terms.M[rows], terms.y[rows], terms.w[rows], terms.light_l[texels],
+                 terms.light_e[texels], terms.light_col, terms.spec_gain[rows], per_texel(terms.n_e),
+                 per_texel(terms.t1), per_texel(terms.t2), pick(terms.S0), pick(terms.SG), dict(terms.stats))
 
 
 def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: LightSet, model: rf.Model,
