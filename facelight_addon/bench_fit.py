@@ -58,8 +58,8 @@ HOLDOUT = ("pair03", "pair07", "pair11", "pair15")
 MODELS = ("baseline", "positional", "polarized")
 TARGET_RES = 512
 GB = 1e9
-FIT_SOURCES = ("fit.py", "fit_terms.py", "fit_solver.py", "reflectance.py", "polarization.py", "texture_space.py",
-               "raycast.py", "sss.py")
+FIT_SOURCES = ("fit.py", "fit_terms.py", "fit_solver.py", "fit_specular.py", "reflectance.py", "polarization.py",
+               "texture_space.py", "raycast.py", "sss.py")
 #: switchable work-saving decisions: key -> (plan decision it switches, FitOptions overrides, label)
 PLAN_CHECKS = {
     "shadow0": ("shadow rays", {"shadow_samples": 0}, "shadow_samples 0 (no shadow rays) vs 1"),
@@ -282,6 +282,9 @@ def _sources_hash(code: Path | None = None) -> list:
     here = (Path(code) / "facelight_addon") if code else Path(__file__).resolve().parent
     out = []
     for name in FIT_SOURCES:
+        if not (here / name).exists():  # a commit from before the file existed
+            out.append(None)
+            continue
         data = (here / name).read_bytes()
         out.append(hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest())
     return out
@@ -449,7 +452,10 @@ OTHER_SWITCHES = {"subsurface": "a model choice (--no-sss), not a work saving: n
                   "mueller": "follows from the capture and --model: not checked",
                   "no mueller": "follows from the capture: not checked",
                   "distant lights": "follows from --model: not checked",
-                  "near-field": "the per-bar transmission has no FitOptions switch: not checked"}
+                  "near-field": "the per-bar transmission has no FitOptions switch: not checked",
+                  "roughness": "a model parameter (estimated, or fixed by --roughness): not checked",
+                  "rho_s shrunk": "an accuracy choice (FitOptions.specular_prior_sigma), not a work saving: not checked",
+                  "no prior on rho_s": "an accuracy choice (FitOptions.specular_prior_sigma): not checked"}
 
 
 def _other_switch(decision: str) -> str:
@@ -538,7 +544,8 @@ def run_one(key, argv, run_dir: Path, progress, reuse=True, code=None) -> dict:
     snap.mkdir(exist_ok=True)
     src = (Path(code[0]) / "facelight_addon") if code else Path(__file__).resolve().parent
     for name in FIT_SOURCES:
-        (snap / name).write_bytes((src / name).read_bytes())
+        if (src / name).exists():
+            (snap / name).write_bytes((src / name).read_bytes())
     progress(f"{key}: {' '.join(['python'] + argv)}" + (f" (code of {code[1][:7]})" if code else ""))
     env, cmd = None, [sys.executable] + argv
     if code:
@@ -633,7 +640,7 @@ def _committed_sources(commit):
             for name in FIT_SOURCES:
                 r = subprocess.run(["git", "rev-parse", f"{commit}:facelight_addon/{name}"], cwd=root,
                                    capture_output=True, text=True, timeout=10)
-                out.append(r.stdout.strip())
+                out.append(r.stdout.strip() if r.returncode == 0 else None)  # None: not in that commit
             _COMMITTED[commit] = out
         except (OSError, subprocess.SubprocessError):
             _COMMITTED[commit] = None

@@ -68,9 +68,9 @@ def cmd_fit(args) -> int:
                       normal_prior_deg=None if args.normal_prior_deg == 0 else args.normal_prior_deg, alternate=args.alternate,
                       fresnel_per_light=not args.fresnel_per_bar, separation_fresnel=args.separation_fresnel,
                       specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness,
-                      noise_twin=args.noise_twin)
-    if args.roughness is not None:
-        opts.roughness = args.roughness
+                      noise_twin=args.noise_twin,
+                      specular_prior_sigma=None if args.specular_prior_sigma == 0 else args.specular_prior_sigma)
+    opts.roughness = _roughness_arg(args.roughness)
     state = {"last": -1.0}
 
     def report(fraction, message):
@@ -85,8 +85,39 @@ def cmd_fit(args) -> int:
              + (f"{100 * r['holdout_rel_rmse']:.1f} % (held out), " if r["holdout_rel_rmse"] is not None else "")
              + (f"{100 * r['holdout_rel_rmse_denoised']:.1f} % (held out, photo noise removed), "
                 if r.get("holdout_rel_rmse_denoised") is not None else "")
+             + _specular_summary(r)
              + f"{r['total_seconds']:.1f} s, peak {r['peak_memory_bytes'] / 2**30:.2f} GiB; wrote {result.out_dir}")
     return 0
+
+
+def _roughness_arg(text: str):
+    """--roughness: "estimate" (None: fit_specular searches it) or a number in (0, 1] (fixed)."""
+    if text is None or str(text).strip().lower() == "estimate":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise FaceLightError(f"--roughness must be a number in (0, 1] or 'estimate' (got {text!r})") from None
+
+
+def _specular_summary(r: dict) -> str:
+    """The CLI's words for fit.json's roughness and rho_s prior."""
+    rough, prior = r.get("roughness") or {}, r.get("specular_prior") or {}
+    out = []
+    if rough.get("value") is not None:
+        if rough.get("estimated"):
+            sig = rough.get("sigma")
+            out.append(f"roughness {rough['value']:.3f}" + (f" +- {sig:.3f}" if sig is not None else "")
+                       + f" (estimated, {rough.get('evaluations', 0)} evaluations, "
+                         f"{(rough.get('seconds') or {}).get('total', 0.0):.1f} s)")
+        else:
+            out.append(f"roughness {rough['value']:g} (fixed)")
+    if prior.get("applied"):
+        out.append(f"rho_s prior {prior['mean']:.3f} +- {prior['sigma']:g} on "
+                   f"{100 * prior['fallback_share']:.1f} % of the texels")
+    elif prior:
+        out.append(f"no rho_s prior ({100 * prior.get('fallback_share', 0):.1f} % of the texels poorly observed)")
+    return ", ".join(out) + ", " if out else ""
 
 
 def cmd_bench(args) -> int:
@@ -178,7 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", default=None, help="comma-separated frames to fit (default: all not held out)")
     p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
     p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
-    p.add_argument("--roughness", type=float, default=None, help="global specular roughness (default 0.45)")
+    p.add_argument("--roughness", default="estimate",
+                   help="global specular roughness (GGX alpha = r^2): a number in (0, 1] fixes it; 'estimate' "
+                        "(the default) searches it over 0.2..0.8 at the coarsest level")
+    p.add_argument("--specular-prior-sigma", type=float, default=0.3,
+                   help="standard deviation (rho_s units) of the Gaussian prior that holds rho_s at the face's median "
+                        "where no highlight is seen (0.3; 0: no prior)")
     p.add_argument("--normal-prior", type=float, default=0.03,
                    help="relative pull of normals towards the mesh's, used without --normal-prior-deg (0.03)")
     p.add_argument("--normal-prior-deg", type=float, default=2.0,

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import fit_solver as fs
+from . import fit_specular as fsp
 from . import fit_terms as ft
 from . import reflectance as rf
 from . import texture_space as ts
@@ -32,7 +33,7 @@ __all__ = ["MODELS", "FitOptions", "FitResult", "FitCancelled", "run_fit", "leve
 #: name -> (light model, polarization mode); design.md's table ("full" adds indirect light)
 MODELS = {"baseline": ("envmap", "separation"), "positional": ("points", "separation"),
           "polarized": ("points", "mueller"), "full": ("points", "mueller")}
-MAP_FILES = ("diffuse.exr", "specular.exr", "normal.exr", "normal_tangent.exr", "mask.exr")
+MAP_FILES = ("diffuse.exr", "specular.exr", "normal.exr", "normal_tangent.exr", "mask.exr", "specular_confidence.exr")
 COARSEST = 256
 
 
@@ -47,7 +48,14 @@ class FitOptions:
     sss: bool = True
     frames: list | None = None  # frames to fit (default: every frame not held out)
     holdout: list = field(default_factory=list)  # frames only re-rendered and scored
-    roughness: float = 0.45  # the global specular roughness (alpha = r^2)
+    # the global specular roughness (alpha = r^2): None estimates it (fit_specular: a 1-D search over
+    # roughness_range at the coarsest level), a number fixes it
+    roughness: float | None = None
+    roughness_range: tuple = fsp.ROUGHNESS_RANGE
+    # Gaussian prior on rho_s about the face's median (fit_specular), standard deviation in rho_s
+    # units; None: no prior (rho_s unregularised where no highlight is seen)
+    specular_prior_sigma: float | None = fsp.SPECULAR_PRIOR_SIGMA
+    specular_texels: int = 8192  # the seeded subset of the coarsest level's texels the specular pass uses
     ior: float = 1.4
     lobe: str = "ggx"
     shadow_samples: int = 1
@@ -101,6 +109,18 @@ class FitOptions:
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
                 raise FaceLightError(f"{name} must be a positive number of degrees, or unset (got {v})")
+        r = self.roughness
+        if r is not None and not (isinstance(r, (int, float)) and np.isfinite(r) and 0 < r <= 1):
+            raise FaceLightError(f"roughness must be in (0, 1], or unset to estimate it (got {r!r})")
+        rr = self.roughness_range
+        if not (len(rr) == 2 and all(isinstance(x, (int, float)) and np.isfinite(x) for x in rr)
+                and 0 < rr[0] < rr[1] <= 1):
+            raise FaceLightError(f"roughness_range must be (low, high) with 0 < low < high <= 1 (got {rr!r})")
+        v = self.specular_prior_sigma
+        if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+            raise FaceLightError(f"specular_prior_sigma must be a positive number of rho_s units, or unset (got {v!r})")
+        if not (isinstance(self.specular_texels, int) and self.specular_texels >= 1):
+            raise FaceLightError(f"specular_texels must be a positive integer (got {self.specular_texels!r})")
 
 
 @dataclass
@@ -334,6 +354,80 @@ def _robust_weights(terms, state, base_w, noise_abs, c):
     return base_w / (1.0 + (r / (c * noise_abs)) ** 2)
 
 
+def _frame_scale(y, valid):
+    """(F,) each frame's typical photo value: the median over observations of the mean over RGB
+    (positive values only; 1 where a frame has none). The noise weights' unit."""
+    out = np.ones(y.shape[1])
+    for f in range(y.shape[1]):
+        vals = y[valid[:, f], f].mean(axis=1)
+        vals = vals[vals > 0]
+        if vals.size:
+            out[f] = float(np.median(vals))
+    return out
+
+
+def _weigh(terms, y, valid, ow, ov, noise, frame_scale, fit_mask):
+    """Fill the terms' photo values and weights: ow / (relative noise x frame scale)^2 on the fit
+    frames' valid samples, 0 elsewhere. Returns (base weights, the expected noise (O, F))."""
+    terms.y[...] = np.where(valid[..., None], y, 0.0)
+    noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
+    base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
+    terms.w[...] = base_w
+    return base_w, noise_abs
+
+
+def _prior_options(prior):
+    """SolverOptions fields of the rho_s prior (fit_specular.SpecularPrior or None)."""
+    if prior is None:
+        return {"specular_prior_mean": None, "specular_prior_weight": 0.0}
+    return {"specular_prior_mean": prior.mean, "specular_prior_weight": prior.weight}
+
+
+def _pair_weight(information, sopt, reference):
+    """The rho_s first-difference weight of solve_albedo (specular_smoothness x the median data
+    weight of rho_s, the level's first tile's when given)."""
+    med = float(reference[3]) if reference is not None and reference[3] > 0 else 0.0
+    if med <= 0:
+        pos = information[information > 0]
+        med = float(np.median(pos)) if pos.size else 0.0
+    return sopt.specular_smoothness * med
+
+
+def _tile_prior(sopt, prior, information, data_weight, neighbours, reference):
+    """The solver options of a tile's LM and of its linear solve with the rho_s prior's per-texel
+    weights: fit_specular.SpecularPrior.weights of the `information` (albedo and normal profiled
+    out) pooled by the smoothness (pair weight as solve_albedo's: from the data weights
+    `data_weight`, A[:, 3, 3], or `reference`). The LM solves rho_s with the normal, so it takes
+    them as they are; the linear solve holds the normal fixed, where the data's curvature is
+    A[:, 3, 3], so there they are scaled by A[:, 3, 3] / information: the prior weighs against the
+    data as in the joint problem (else a texel whose normal took part of the highlight keeps the
+    rho_s that normal wants)."""
+    if prior is None:
+        return sopt, sopt
+    pooled = fsp.pooled_precision(information, neighbours, _pair_weight(data_weight, sopt, reference))
+    w = prior.weights(pooled)
+    ratio = np.clip(data_weight / np.maximum(information, 1e-12 * np.maximum(data_weight, 1e-300)), 1.0, 1e6)
+    return replace(sopt, specular_prior_weight=w), replace(sopt, specular_prior_weight=w * ratio)
+
+
+def _specular_pass(packed, normal0, opts, sopt, ls, fit_mask, noise, frame_scale, prior_on, check_cancel, say):
+    """fit_specular.estimate_specular on the prepared subset `packed` (fit.prepare's tuple) at the
+    coarsest level, on the fit frames only: the roughness (searched, or the fixed one) and the rho_s
+    prior (None when off). Returns (RoughnessEstimate, SpecularPrior or None)."""
+    terms, ot, ov, ow, y, valid, _, hint, _, _ = packed
+    base_w, noise_abs = _weigh(terms, y, valid, ow, ov, noise, frame_scale, fit_mask)
+    fi = np.flatnonzero(fit_mask)
+    tf = _fit_view(terms, fi)
+    ls_fit = replace(ls, member=ls.member[fi], frame_names=[ls.frame_names[f] for f in fi])
+    bw, na = base_w[:, fi], noise_abs[:, fi]
+    reweight = (lambda t, st: _robust_weights(t, st, bw, na, opts.robust)) if opts.robust > 0 else None
+    return fsp.estimate_specular(
+        tf, ls_fit, hint, normal0, replace(sopt, **_prior_options(None)), lobe_kind=opts.lobe,
+        roughness=opts.roughness, bounds=tuple(opts.roughness_range),
+        prior_sigma=opts.specular_prior_sigma if prior_on else None, outer=opts.start_outer_iterations,
+        reweight=reweight, cancel=check_cancel, say=lambda m: say(0.0, m))
+
+
 def _frame_bars(capture):
     bars = capture.bars
 
@@ -377,7 +471,7 @@ def _plan_lights(capture, lights, opts, frames, plan, mesh=None):
     elif mode == "mueller":
         plan.append({"decision": "Mueller model", "reason": f"{len(polarized_views)} cross-polarized views, "
                      f"{len(polarized_bars)} polarized bars"})
-    lobe = rf.make_lobe(opts.lobe, opts.roughness)
+    lobe = rf.make_lobe(opts.lobe, fsp.ROUGHNESS_START if opts.roughness is None else opts.roughness)
     model = rf.Model(lobe=lobe, ior=opts.ior, polarization=mode, separation_fresnel=opts.separation_fresnel)
     if mode == "separation":
         plan.append({"decision": f"perfect separation, {opts.separation_fresnel} Fresnel in the unfiltered views",
@@ -608,6 +702,10 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                      "saving": "one model evaluation and residual pass per tile of each coarser level"})
     prev = None
     lit_prev = None  # the coarser level's surely-lit (texel, light) pairs (shadow rays near shadows only)
+    # the specular pass (fit_specular) at the first level: the roughness when it is estimated, and the
+    # prior on rho_s; the prior needs a chi^2 cost, so noise weights
+    prior_on = opts.specular_prior_sigma is not None and opts.noise_weights
+    spec_est, spec_prior = None, None
     frame_scale = None
     noise = None
     iterations = []
@@ -678,7 +776,9 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                                 normals_only=opts.alternate,
                                 value_smoothness=opts.value_smoothness,
                                 albedo_smoothness=opts.albedo_smoothness * smooth_scale,
-                                specular_smoothness=opts.specular_smoothness * smooth_scale)
+                                specular_smoothness=opts.specular_smoothness * smooth_scale,
+                                **_prior_options(spec_prior))
+        spec_info = np.zeros(geom.n_texels)  # each texel's rho_s information, pooled (the final level's)
 
         def prepare(tex):
             """Shadow rays, photo samples, lighting terms and the first specular expansion of a tile
@@ -717,13 +817,32 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
 
         from concurrent.futures import ThreadPoolExecutor
 
-        pool = ThreadPoolExecutor(1) if opts.overlap_tiles and len(tiles) > 1 else None
+        spec_sub = None
+        if li == 0 and (opts.roughness is None or prior_on):  # a seeded subset of the level's texels
+            rng = np.random.default_rng(0)
+            spec_sub = np.sort(rng.choice(observed, min(opts.specular_texels, observed.size), replace=False))
+        pool = ThreadPoolExecutor(1) if opts.overlap_tiles and (len(tiles) > 1 or spec_sub is not None) else None
         try:
-            nxt = pool.submit(prepare, tiles[0]) if pool else None
-            if noise is None:  # while the first tile is prepared
+            first = tiles[0] if spec_sub is None else spec_sub
+            nxt = pool.submit(prepare, first) if pool else None
+            if noise is None:  # while the first tile (or the specular subset) is prepared
                 t = time.perf_counter()
                 noise = _photo_noise(photos, cams, opts.noise_weights, check_cancel)
                 stats["seconds"]["photo_noise"] = time.perf_counter() - t
+            if spec_sub is not None:
+                t = time.perf_counter()
+                say(li / n_levels, f"level {R}: specular pass on {spec_sub.size} texels")
+                packed = nxt.result() if pool else prepare(spec_sub)
+                # the subset's own frame scale; the tiles keep the first tile's (the weights as before)
+                spec_est, spec_prior = _specular_pass(packed, normal0[spec_sub], opts, sopt, ls, fit_mask, noise,
+                                                      _frame_scale(packed[4], packed[5]), prior_on, check_cancel,
+                                                      say)
+                del packed
+                # every tile from here on (prepare reads `model`) uses the roughness found
+                model = replace(model, lobe=rf.make_lobe(opts.lobe, spec_est.roughness))
+                sopt = replace(sopt, **_prior_options(spec_prior))
+                stats["seconds"]["specular_pass"] = time.perf_counter() - t
+                nxt = pool.submit(prepare, tiles[0]) if pool else None
             for k, tex in enumerate(tiles):
                 check_cancel()
                 frac0 = (li + k / len(tiles)) / n_levels
@@ -742,15 +861,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                 stats["texel_light_pairs"] += terms.stats["texel_light_pairs"]
                 stats["terms_bytes_max"] = max(stats["terms_bytes_max"], terms.nbytes())
                 if frame_scale is None:
-                    frame_scale = np.empty(len(frames))
-                    for f in range(len(frames)):
-                        vals = y[valid[:, f], f].mean(axis=1)
-                        vals = vals[vals > 0]
-                        frame_scale[f] = float(np.median(vals)) if vals.size else 1.0
-                terms.y[...] = np.where(valid[..., None], y, 0.0)
-                noise_abs = noise[ov] * frame_scale[None, :]  # (O, F) expected noise of each observation
-                base_w = np.where(valid & fit_mask[None, :], ow[:, None] / noise_abs ** 2, 0.0)
-                terms.w[...] = base_w
+                    frame_scale = _frame_scale(y, valid)
+                base_w, noise_abs = _weigh(terms, y, valid, ow, ov, noise, frame_scale, fit_mask)
                 stats["seconds"]["terms"] += time.perf_counter() - t
                 t = time.perf_counter()
                 # texels whose fit frames carry any light and any observation
@@ -777,18 +889,25 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                             tf.w = _robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
                         stats["seconds"]["specular_reexpand"] += time.perf_counter() - ts_
                     Z = fs.data_moments(tf)
+                    # the rho_s prior where this tile's texels and their neighbourhood are blind
+                    sopt_lm, sopt_t = _tile_prior(sopt, spec_prior, fs.rho_s_information(tf, state, sopt, prior, Z),
+                                                  fs.specular_information(Z, state.ab), nb, level_ref)
                     if opts.alternate:
-                        fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
+                        fs.solve_albedo(tf, state, sopt_t, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
                     smooth = (fs.neighbour_mean(fs.normal_of(terms, state.ab)[0], nb)
                               if opts.smoothness > 0 or opts.smoothness_deg is not None else None)
                     vt = _value_mean(np.concatenate([state.albedo, state.rho_s[:, None]], 1), nb) \
                         if opts.value_smoothness > 0 else None
                     prog = (lambda f, m, a=frac0, b=1.0 / (n_levels * len(tiles)), o=oi_, no=outer:
                             say(a + b * (o + f) / no, f"level {R}: {m}"))
-                    fs.solve_texels(tf, state, sopt, prior=prior, smooth_target=smooth, value_target=vt,
+                    fs.solve_texels(tf, state, sopt_lm, prior=prior, smooth_target=smooth, value_target=vt,
                                     cancel=check_cancel, progress=prog, label=f"{R}/{oi_}", moments=Z)
-                fs.solve_albedo(tf, state, sopt, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
+                fs.solve_albedo(tf, state, sopt_t, neighbours=nb, moments=Z, reference=level_ref, boundary=bnd)
                 level_ref = state.reference if level_ref is None else level_ref
+                if li == n_levels - 1:  # the confidence map: the final level's rho_s information, pooled
+                    info = fs.rho_s_information(tf, state, sopt, prior, Z)
+                    spec_info[tex] = fsp.pooled_precision(info, nb, _pair_weight(state.specular_information, sopt,
+                                                                                 level_ref))
                 # the solve's own time: the re-expansions inside the loop are their own stage
                 stats["seconds"]["solve"] += time.perf_counter() - t - (stats["seconds"]["specular_reexpand"] - re0)
                 level_iters.append(state.history)
@@ -820,10 +939,74 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                      "relative_noise": {fr.name: round(float(np.median(noise[:, f])), 4)
                                         for f, fr in enumerate(frames)}})
     check_cancel()
+    spec_doc, confidence = _specular_report(opts, spec_est, spec_prior, prior_on, spec_info, solved, plan,
+                                            levels[0])
     report = _report(opts, model, plan, clock, level_stats, iterations, sums, cams, frame_names, fit_mask)
+    report["model_params"]["roughness"] = spec_doc["roughness"]["value"]
+    report.update(spec_doc)
     t = time.perf_counter()
-    maps = _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t)
+    maps = _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t, confidence)
     return FitResult(out_dir, report, maps)
+
+
+def _specular_report(opts, est, prior, prior_on, information, solved, plan, R0):
+    """fit.json's `roughness` and `specular_prior` and their plan decisions, and the confidence
+    map's values (N,): P / (P + 1 / sigma^2) on the solved texels, 0 elsewhere, P = `information`,
+    each texel's rho_s information (albedo and normal profiled out) pooled over its neighbourhood
+    by the smoothness (fit_specular.pooled_precision)."""
+    if est is None:  # roughness fixed and no prior: no specular pass ran
+        est = fsp.RoughnessEstimate(float(opts.roughness), False)
+    if est.estimated:
+        lo, hi = est.bounds
+        sig = "–" if est.sigma is None else f"{est.sigma:.4f}"
+        plan.append({"id": "roughness", "decision": f"roughness estimated: {est.roughness:.4f} +- {sig}",
+                     "reason": f"one lobe width for the face, seen through the highlights' shape: Brent's method "
+                               f"over {lo:g}..{hi:g} (alpha {lo * lo:.2f}..{hi * hi:.2f}) after a "
+                               f"{fsp.GRID_POINTS}-point grid, on the {est.texels} texels of a seeded subset at "
+                               f"{R0}^2 whose rho_s is well observed, profiled over each texel's albedo, rho_s and "
+                               f"normal; +- from the profiled chi^2's curvature (the photos' noise alone; chi^2/dof "
+                               f"{(est.chi2_per_dof or 0):.2f}, scaled by its square root where above 1: "
+                               f"{(est.sigma_model or 0):.4f}; where model errors dominate the residuals neither is a "
+                               f"bound on the bias)"
+                               + ("; at a bound of the range: the bound is used (the data want a lobe outside what "
+                                  "skin has: a model or light error)" if est.at_bound else ""),
+                     "cost": f"{len(est.candidates)} profile evaluations, {est.seconds.get('total', 0.0):.1f} s"})
+    else:
+        plan.append({"id": "roughness", "decision": f"roughness fixed: {est.roughness:g}",
+                     "reason": "FitOptions.roughness (--roughness): not estimated"})
+    sigma = prior.sigma if prior is not None else (opts.specular_prior_sigma or fsp.SPECULAR_PRIOR_SIGMA)
+    w = 1.0 / sigma ** 2
+    info = np.maximum(np.nan_to_num(information, nan=0.0), 0.0)
+    confidence = np.where(solved, info / (info + w), 0.0)
+    n_solved = int(solved.sum())
+    fallback = int(np.count_nonzero(solved & (confidence < 0.5)))
+    share = fallback / max(n_solved, 1)
+    doc = {"sigma": sigma, "weight": round(w, 4), "applied": prior is not None,
+           "fallback_texels": fallback, "solved_texels": n_solved, "fallback_share": round(share, 5),
+           "confidence": "P / (P + 1 / sigma^2), P = the texel's rho_s information (albedo and normal profiled "
+                         "out) pooled over its neighbourhood by the smoothness (specular_confidence.exr; < 0.5: "
+                         "the prior holds it)"}
+    if prior is not None:
+        doc.update(prior.to_dict())
+        doc.update({"fallback_texels": fallback, "fallback_share": round(share, 5)})
+        plan.append({"id": "specular_prior",
+                     "decision": f"rho_s shrunk towards the face's median {prior.mean:.3f} (sigma {sigma:g}) where "
+                                 f"it is unobserved: {100 * share:.1f} % of the texels fell back to it",
+                     "reason": "where no highlight reaches a camera rho_s is unobservable and would run to a bound "
+                               "on noise; a Gaussian prior in both solves, sigma = skin's regional spread of rho_s "
+                               "(docs/fit.md), its weight fading to 0 where the texel's rho_s information, pooled "
+                               "over its neighbourhood by the smoothness, reaches 1 / sigma^2; fallen back: below "
+                               f"that (the standard error above sigma); the mean: {prior.source} "
+                               f"({prior.well_observed} of {prior.texels} texels)",
+                     "mean": round(prior.mean, 5), "sigma": sigma, "fallback_share": round(share, 5)})
+    else:
+        why = ("noise weights off (FitOptions.noise_weights): the cost is not a chi^2, so a sigma in rho_s units "
+               "has no weight to compare with" if opts.specular_prior_sigma is not None
+               else "FitOptions.specular_prior_sigma unset")
+        plan.append({"id": "specular_prior", "decision": "no prior on rho_s",
+                     "reason": why + f"; {100 * share:.1f} % of the texels are unobserved (pooled information < "
+                                     f"1 / {sigma:g}^2) and keep the data's unregularised value"})
+    return {"roughness": est.to_dict(), "specular_prior": doc}, confidence
 
 
 def _fit_view(terms, frames):
@@ -1030,10 +1213,11 @@ def _tangent_space(geom, normal):
     return fs._unit(t)
 
 
-def _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t0):
+def _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t0, confidence=None):
     from .exr import write_exr
 
-    for name, a in (("normal", normal), ("diffuse", albedo), ("specular", rho_s)):
+    for name, a in (("normal", normal), ("diffuse", albedo), ("specular", rho_s),
+                    ("specular confidence", np.zeros(1) if confidence is None else confidence)):
         if not np.all(np.isfinite(a)):
             raise FaceLightError(f"internal error: the fitted {name} map has NaN/inf; nothing was written")
     with atomic_dir(out_dir) as tmp:
@@ -1045,6 +1229,9 @@ def _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t0)
         img[geom.to_image(np.ones(geom.n_texels, np.float32), fill=0.0) == 0] = (0.5, 0.5, 1.0)
         write_exr(tmp / "normal_tangent.exr", img)
         write_exr(tmp / "mask.exr", geom.to_image(solved.astype(np.float32), dilate=False))
+        if confidence is None:
+            confidence = np.zeros(geom.n_texels)
+        write_exr(tmp / "specular_confidence.exr", geom.to_image(confidence.astype(np.float32), dilate=False))
         clock.add("write", time.perf_counter() - t0)
         report["stages"] = clock.stages
         report["total_seconds"] = round(clock.elapsed(), 3)
