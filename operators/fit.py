@@ -58,6 +58,11 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
                                         "Replaced whole when the fit completes")
     sss: BoolProperty(name="Subsurface Scattering", default=True,
                       description="Model subsurface scattering in the fit")
+    estimate_roughness: BoolProperty(name="Estimate Roughness", default=True,  # the core's FitOptions default
+                                     description="Search the global specular roughness (0.2-0.8) at the coarsest "
+                                                 "level; off: use the value below")
+    roughness: FloatProperty(name="Roughness", default=0.45, min=0.05, max=1.0, precision=3,
+                             description="The fixed global specular roughness (GGX alpha = roughness^2)")
     separation_fresnel: EnumProperty(
         name="Fresnel", items=SEPARATION_FRESNEL, default="p",  # the core's FitOptions default
         description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
@@ -77,6 +82,7 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
                                  description="Relative RMSE on held-out frames (-1: none held out)")
     fitted_model: StringProperty(name="Fitted model")
     fitted_resolution: IntProperty(name="Fitted resolution")
+    fitted_roughness: StringProperty(name="Roughness", description="The roughness of the fit (fit.json)")
     peak_memory_mb: FloatProperty(name="Peak memory (MB)")
     loaded_maps: StringProperty(name="Loaded maps", description="Maps folder the material shows")
     material_summary: StringProperty(name="Material")
@@ -128,6 +134,7 @@ def results_from_report(state, report: dict | None) -> None:
     state.stages.clear()
     state.total_seconds, state.final_error, state.error_label = 0.0, 0.0, ""
     state.fitted_model, state.fitted_resolution, state.peak_memory_mb = "", 0, 0.0
+    state.fitted_roughness = ""
     if not report:
         return
     for st in report.get("stages") or []:
@@ -152,6 +159,19 @@ def results_from_report(state, report: dict | None) -> None:
         state.fitted_resolution = int(report.get("resolution") or 0)
     with contextlib.suppress(TypeError, ValueError):
         state.peak_memory_mb = float(report.get("peak_memory_bytes") or 0) / 2**20
+    state.fitted_roughness = roughness_text(report)
+
+
+def roughness_text(report: dict) -> str:
+    """fit.json's roughness in words ("0.452 +- 0.003 (estimated)", "0.45 (fixed)", "" if none)."""
+    r = report.get("roughness") if isinstance(report, dict) else None
+    if isinstance(r, dict) and isinstance(r.get("value"), (int, float)):
+        if r.get("estimated"):
+            sig = r.get("sigma")
+            return f"{r['value']:.3f}" + (f" +- {sig:.3f}" if isinstance(sig, (int, float)) else "") + " (estimated)"
+        return f"{r['value']:g} (fixed)"
+    value = (report.get("model_params") or {}).get("roughness") if isinstance(report, dict) else None
+    return f"{value:g}" if isinstance(value, (int, float)) else ""
 
 
 def redraw(context=None) -> None:
@@ -207,14 +227,15 @@ class _Job(worker.Job):
             raise worker.Cancelled() from None
 
 
-def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p"):
-    """The core's FitOptions, checked; raises FaceLightError (or ImportError when the core has
-    no fit)."""
+def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p", roughness=None):
+    """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; raises
+    FaceLightError (or ImportError when the core has no fit)."""
     from ..facelight_addon.fit import FitOptions
 
     try:
         opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),
-                          separation_fresnel=str(separation_fresnel))
+                          separation_fresnel=str(separation_fresnel),
+                          roughness=None if roughness is None else float(roughness))
     except (TypeError, ValueError) as err:
         raise FaceLightError(str(err).splitlines()[0] if str(err) else type(err).__name__) from None
     check = getattr(opts, "check", None)
@@ -277,7 +298,8 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
             return None
         out = output_folder(state, capture)
         try:
-            opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel)
+            opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel,
+                                None if state.estimate_roughness else state.roughness)
         except ImportError as err:
             self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
             return None

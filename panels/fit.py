@@ -56,6 +56,11 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         if state.model in ("baseline", "positional"):  # the separation model's Fresnel curve
             col.prop(state, "separation_fresnel")
         col.prop(state, "sss")
+        row = col.row(align=True)
+        row.prop(state, "estimate_roughness")
+        sub = row.row(align=True)
+        sub.enabled = not state.estimate_roughness
+        sub.prop(state, "roughness", text="")
         col.prop(state, "apply_material")
         col = box.column(align=True)
         col.prop(state, "lights_path", text="Lights")
@@ -81,6 +86,10 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         if state.fitted_model:
             box.label(text=f"Fitted: {state.fitted_model}, {state.fitted_resolution} x {state.fitted_resolution}",
                       icon="SHADING_TEXTURE")
+        if state.fitted_roughness:
+            row = box.split(factor=0.68)
+            row.label(text="Roughness")
+            row.label(text=state.fitted_roughness)
         if state.error_label:
             row = box.split(factor=0.68)
             row.label(text=state.error_label[0].upper() + state.error_label[1:])

@@ -375,3 +375,26 @@ def test_separation_fresnel_reaches_the_core(ext, tiny):
     with pytest.raises(Exception, match="separation_fresnel") as excinfo:  # the extension's own class
         fit_ops.make_options("positional", 256, False, "s")
     assert type(excinfo.value).__name__ == "FaceLightError"
+
+
+@needs_fit
+def test_roughness_choice_reaches_the_core(ext, tiny):
+    """The panel estimates the roughness by default (the core's default), a fixed value becomes
+    FitOptions.roughness, a bad one is refused in one line; the result shows fit.json's roughness."""
+    fit_ops = _sub("operators.fit")
+    state = _fit_state(tiny)
+    from facelight_addon.fit import FitOptions
+
+    assert state.estimate_roughness and FitOptions().roughness is None
+    assert fit_ops.make_options("polarized", 256, False, "p", None).roughness is None
+    state.estimate_roughness, state.roughness = False, 0.3
+    assert fit_ops.make_options(state.model, 256, False, "p",
+                                None if state.estimate_roughness else state.roughness).roughness == pytest.approx(0.3)
+    with pytest.raises(Exception, match="roughness") as excinfo:
+        fit_ops.make_options("polarized", 256, False, "p", 1.5)
+    assert type(excinfo.value).__name__ == "FaceLightError"
+    fit_ops.results_from_report(state, {"model": "polarized", "resolution": 256,
+                                        "roughness": {"value": 0.4521, "estimated": True, "sigma": 0.0031}})
+    assert state.fitted_roughness == "0.452 +- 0.003 (estimated)"
+    fit_ops.results_from_report(state, {"roughness": {"value": 0.3, "estimated": False}})
+    assert state.fitted_roughness == "0.3 (fixed)"
