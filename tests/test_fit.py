@@ -317,17 +317,24 @@ def test_outer_loop_converges_on_every_well_lit_texel(head):
 SCALE = 4  # camera resolution factor of the exact capture
 
 
-@pytest.fixture(scope="module")
-def exact_capture(tiny_master, tmp_path_factory):
+def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed=0, facing=0.6, mesh_normals=False):
     """A capture whose photos are FaceLight's own model: the frontal patch of the tiny head
-    (z in 0.01..0.05 m, faces turned to the cameras), the cameras at 4x resolution, one frame per
-    bar, and photos P (per camera and frame) solved so that bilinear sampling at every observed
-    texel's projection returns the exact model value (least-norm P = B^T (B B^T)^-1 y, B the
-    sparse bilinear-sampling matrix): the fit sees exactly y, whatever the pixel footprint."""
+    (z in 0.01..0.05 m, faces turned to the cameras: cosine to them above `facing`), the
+    cameras at 4x resolution, one frame per bar, and photos P (per camera and frame) solved so
+    that bilinear sampling at every observed texel's projection returns the model value (least-norm
+    P = B^T (B B^T)^-1 y, B the sparse bilinear-sampling matrix): the fit sees exactly y, whatever
+    the pixel footprint. y: the ground-truth maps (rho_s = `specular` everywhere when given, then
+    also written to gt/specular.exr) under GGX of `roughness`, plus Gaussian noise of `noise` x the
+    frame's median value per sample (seeded): the fit's noise model (fit with `_known_noise`, the
+    photo-noise measurement cannot read such photos). `mesh_normals`: the true normals are the
+    mesh's (written to gt/normal.exr): no normal detail for the normal prior to hold back.
+
+    Returns the bake, the observed texels, the truth, which texels the frames determine and each
+    observed texel's `highlight`: its brightest specular light over its observations and frames,
+    in units of the frame's median photo value (the noise's unit)."""
     from scipy import sparse
     from scipy.sparse.linalg import splu
 
-    src, dst = tiny_master, tmp_path_factory.mktemp("fit") / "exact"
     (dst / "geometry").mkdir(parents=True)
     shutil.copytree(src / "gt", dst / "gt")
     (dst / "mirror").mkdir()
@@ -338,9 +345,11 @@ def exact_capture(tiny_master, tmp_path_factory):
     def frontal(m, fc):
         d = centre - fc
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return (np.sum(m.face_normals() * d, axis=1) > 0.6) & (fc[:, 2] > 0.01) & (fc[:, 2] < 0.05)
+        return (np.sum(m.face_normals() * d, axis=1) > facing) & (fc[:, 2] > 0.01) & (fc[:, 2] < 0.05)
 
     _crop_mesh(src / "geometry/face.obj", dst / "geometry/face.obj", frontal)
+    if specular is not None:
+        write_exr(dst / "gt/specular.exr", np.full_like(read_exr(src / "gt/specular.exr"), specular))
     for c in doc["cameras"]:
         K = np.array(c["K"])
         K[:2, :2] *= SCALE
@@ -363,7 +372,7 @@ def exact_capture(tiny_master, tmp_path_factory):
     rc = RayCaster(mesh)
     cams = cap.cameras
     views = [rf.View.from_camera(c) for c in cams]
-    ls, model = fit._plan_lights(cap, lights, fit.FitOptions(), [f.name for f in cap.frames], [])
+    ls, model = fit._plan_lights(cap, lights, _options(roughness=roughness), [f.name for f in cap.frames], [])
     fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=fit.FitOptions().fresnel_cells)
     geom = ts.bake(mesh, R)
     vis = ts.visibility(geom, cams, rc)
@@ -371,13 +380,23 @@ def exact_capture(tiny_master, tmp_path_factory):
     obs = np.flatnonzero(nv > 0)
     shadow = ts.light_visibility(geom, ts.LightPoints.from_lights(lights), rc, 1, texels=obs).fraction()
     ot, ov, _ = fit._observations(vis, obs, np.ones(len(cams), bool))
+    if mesh_normals:
+        write_exr(dst / "gt/normal.exr", geom.to_image(geom.normal.astype(np.float32)))
     gt = {"diffuse": geom.from_image(read_exr(dst / "gt/diffuse.exr")).astype(np.float64),
           "specular": geom.from_image(read_exr(dst / "gt/specular.exr")).astype(np.float64),
           "normal": fs._unit(geom.from_image(read_exr(dst / "gt/normal.exr")).astype(np.float64))}
     terms = ft.build_terms(geom.position[obs], geom.normal[obs], ot, ov, views, ls, model, fresnel, shadow)
     ft.expand_specular(terms, ls, gt["normal"][obs], geom.tangent[obs].astype(np.float64), model.lobe)
     D, S = fs.evaluate(terms, np.zeros((obs.size, 2)))
-    Y = gt["diffuse"][obs][ot][:, None, :] * D + gt["specular"][obs][ot][:, None, None] * S
+    Dd = gt["diffuse"][obs][ot][:, None, :] * D
+    Ss = gt["specular"][obs][ot][:, None, None] * S
+    Y = Dd + Ss
+    scale = np.array([np.median(Y[:, f].mean(axis=1)[Y[:, f].mean(axis=1) > 0]) for f in range(Y.shape[1])])
+    highlight = np.zeros(obs.size)
+    np.maximum.at(highlight, ot, (Ss.mean(axis=2) / scale[None, :]).max(axis=1))
+    if noise > 0:
+        rng = np.random.default_rng(seed)
+        Y = Y + noise * scale[None, :, None] * rng.standard_normal(Y.shape)
     worst = 0.0
     for v, cam in enumerate(cams):
         sel = np.flatnonzero(ov == v)
@@ -400,10 +419,20 @@ def exact_capture(tiny_master, tmp_path_factory):
     c0 = np.einsum("tjk,tk->tj", l, geom.normal[obs])
     c1 = np.einsum("tjk,tk->tj", l, gt["normal"][obs])
     determined = (np.minimum(c0, c1) > 0.05).all(1) & (shadow.T > 0).all(1) & (nv[obs] >= 2)
-    res = fit.run_fit(dst, dst / "gt/lights.json",
-                      _options(resolution=R, sss=False, noise_weights=False, **NO_REG), dst / "maps")
     return {"dir": dst, "geom": geom, "obs": obs, "gt": gt, "determined": determined, "photo_error": worst,
-            "result": res, "maps": _maps(dst / "maps", geom)}
+            "highlight": highlight, "n_views": nv[obs]}
+
+
+@pytest.fixture(scope="module")
+def exact_capture(tiny_master, tmp_path_factory):
+    """`_make_exact_capture` (noise-free, the tiny head's own maps) and its fit with the
+    regularizers off; the roughness fixed at the photos' 0.45: this checks the per-texel solve
+    (the roughness estimate has its own tests)."""
+    ex = _make_exact_capture(tiny_master, tmp_path_factory.mktemp("fit") / "exact")
+    dst = ex["dir"]
+    res = fit.run_fit(dst, dst / "gt/lights.json",
+                      _options(resolution=R, sss=False, noise_weights=False, roughness=0.45, **NO_REG), dst / "maps")
+    return {**ex, "result": res, "maps": _maps(dst / "maps", ex["geom"])}
 
 
 def _exact_errors(ex):
@@ -549,6 +578,34 @@ def test_undetermined_specular_stays_at_its_start():
     terms, ls, model, n0, hint, gt = _plane_problem(lights, views, ior=1.0001, axes=axes)
     state, n, _ = _solve_plane(terms, ls, model, n0, hint)
     np.testing.assert_allclose(state.rho_s, 0.5, atol=0.1)
+
+
+def test_rho_s_prior_enters_the_lm_and_the_linear_solve():
+    """Texels without specular information (every specular term zero) take the prior's mean in
+    both the LM and the bounded linear solve; texels whose rho_s the data fix keep the data's
+    value; without the prior the unobserved ones stay where they started."""
+    lights = [_dir(30, 90), _dir(45, 200), _dir(20, 300), _dir(35, 0)]
+    views = [_dir(30, 270), _dir(30, 20), _dir(10, 150)]
+    terms, ls, model, n0, hint, gt = _plane_problem(lights, views, T=8)
+    T, half = len(n0), len(n0) // 2
+    dark = terms.obs_texel < half
+    terms.S0[dark] = 0.0
+    terms.SG[dark] = 0.0
+    D, S = fs.evaluate(terms, np.zeros((T, 2)))
+    terms.y[...] = gt["albedo"][terms.obs_texel][:, None, :] * D + gt["rho_s"][terms.obs_texel][:, None, None] * S
+    terms.w[...] = 1e6  # a chi^2 of strong data
+    for mean in (None, 0.9):
+        sopt = fs.SolverOptions(iterations=8, normal_prior=0.01, specular_prior_mean=mean,
+                                specular_prior_weight=0.0 if mean is None else 1.0 / 0.3 ** 2)
+        st = fs.SolverState(np.zeros((T, 2)), np.full((T, 3), 0.5), np.full(T, 0.5), [])
+        fs.solve_texels(terms, st, sopt, prior=n0)
+        lm = st.rho_s.copy()
+        fs.solve_albedo(terms, st, sopt)
+        assert np.all(st.specular_information[:half] == 0.0) and np.all(st.specular_information[half:] > 1e3)
+        want = 0.5 if mean is None else mean
+        np.testing.assert_allclose(lm[:half], want, atol=1e-3)
+        np.testing.assert_allclose(st.rho_s[:half], want, atol=1e-6)
+        np.testing.assert_allclose(st.rho_s[half:], gt["rho_s"][half:], rtol=1e-3)
 
 
 # --- 2b. stiff cases through run_fit (the strip) ----------------------------------------------
@@ -783,11 +840,17 @@ def bad_inputs(tiny_master, tmp_path_factory):
                                     ["--lights", str(work / "noenv.json"), "--model", "baseline"], "env"),
         "negative normal prior": (dict(lights_path=lights, options=_fast(normal_prior_deg=-1.0)),
                                   ["--lights", lights, "--normal-prior-deg", "-1"], "normal_prior_deg"),
+        "roughness above 1": (dict(lights_path=lights, options=_fast(roughness=1.5)),
+                              ["--lights", lights, "--roughness", "1.5"], "roughness"),
+        "roughness not a number": (dict(lights_path=lights, options=_fast(roughness="rough")),
+                                   ["--lights", lights, "--roughness", "rough"], "roughness"),
+        "negative specular prior": (dict(lights_path=lights, options=_fast(specular_prior_sigma=-0.1)),
+                                    ["--lights", lights, "--specular-prior-sigma", "-0.1"], "specular_prior_sigma"),
     }
 
 
 CASES = ["missing lights.json", "unknown holdout", "model full", "resolution 100", "baseline without envmap",
-         "negative normal prior"]
+         "negative normal prior", "roughness above 1", "roughness not a number", "negative specular prior"]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -955,11 +1018,13 @@ def test_separation_fresnel_p_is_the_p_curve_in_the_unfiltered_views(strip_maste
     """--separation-fresnel p (the paper's reading of the baseline, the default): the positional
     model's unfiltered views take the p-polarized curve, which is below the unpolarized one at
     every angle short of normal incidence, so the fitted rho_s rises; the plan says which curve
-    ran."""
+    ran. The rho_s prior off: this compares the data's rho_s (with the prior, the ~97 % of the
+    strip's texels that no highlight of pair12 reaches would sit at the prior's mean)."""
     assert fit.FitOptions().separation_fresnel == "p"
     runs = {}
     for curve in ("unpolarized", "p"):
-        work, res = _fit_copy(strip_master, tmp_path / curve, model="positional", separation_fresnel=curve)
+        work, res = _fit_copy(strip_master, tmp_path / curve, model="positional", separation_fresnel=curve,
+                              specular_prior_sigma=None)
         entry = [p for p in res.report["plan"] if p["decision"].startswith("perfect separation")]
         assert len(entry) == 1 and f"{curve} Fresnel" in entry[0]["decision"]
         mask = read_exr(work / "maps/mask.exr") > 0
@@ -1024,3 +1089,96 @@ def test_noise_twin_needs_a_twin_and_held_out_frames(strip_master, tmp_path):
     with pytest.raises(FaceLightError, match="noise_twin") as err:
         fit.run_fit(work, work / "gt/lights.json", _fast(holdout=["pair03"], noise_twin=True), work / "maps")
     assert "\n" not in str(err.value) and not (work / "maps").exists()
+
+
+# --- issue 12: the rho_s prior where no highlight is seen, the roughness estimated ----------------
+def _known_noise(monkeypatch, level):
+    """The exact captures' photos are least-norm images the photo-noise measurement cannot read:
+    give the fit the noise that was added."""
+    monkeypatch.setattr(fit, "photo_noise", lambda img, band=16: float(level))
+
+
+def test_rho_s_never_saturates_where_no_highlight_reaches_a_camera(tiny_master, tmp_path, monkeypatch):
+    """Constant rho_s = 0.8 on a wide patch of the tiny head (cosine to the cameras > 0: its far
+    side sees the lights' highlights nowhere), the true normals the mesh's, 10 % noise per sample
+    (the sample capture's pair frames have ~11 %): on about half of the texels no highlight
+    reaches any camera (their brightest specular light is below 1 % of the frame's typical photo
+    value, a tenth of the noise: rho_s is unobservable there), on 7 % it is above 30 %. The fitted
+    rho_s stays within 2x of the truth everywhere (without the prior ~40 texels ran above it and a
+    quarter of them below half of it), the prior's mean is the truth's, and the confidence map is
+    low where no highlight reaches a camera and high where one does."""
+    truth, noise = 0.8, 0.1
+    _known_noise(monkeypatch, noise)
+    ex = _make_exact_capture(tiny_master, tmp_path / "cap", specular=truth, noise=noise, seed=1, facing=0.0,
+                             mesh_normals=True)
+    dark, lit = ex["highlight"] < 0.01, ex["highlight"] > 0.3
+    assert dark.mean() > 0.4 and lit.mean() > 0.05  # the set-up: half the patch sees no highlight
+    res = fit.run_fit(ex["dir"], ex["dir"] / "gt/lights.json", _options(resolution=R, sss=False), ex["dir"] / "maps")
+    m = _maps(ex["dir"] / "maps", ex["geom"])
+    conf_img = read_exr(ex["dir"] / "maps/specular_confidence.exr").astype(np.float64)
+    obs = ex["obs"]
+    solved = m["at"]["mask"][obs] == 1.0
+    rho = m["at"]["specular"][obs]
+    conf = ex["geom"].from_image(conf_img)[obs]
+    prior = res.report["specular_prior"]
+    print(f"solved {solved.sum()}, rho_s max {rho[solved].max():.3f}, p1 {np.percentile(rho[solved], 1):.3f}; "
+          f"confidence median: no highlight {np.median(conf[dark & solved]):.3f}, highlight "
+          f"{np.median(conf[lit & solved]):.3f}; prior {prior['mean']:.3f}, fallback {prior['fallback_share']:.3f}")
+    assert solved.sum() > 3000
+    assert rho[solved].max() <= 2 * truth
+    assert np.mean(rho[solved] < 0.5 * truth) < 0.01
+    assert prior["applied"] and abs(prior["mean"] - truth) < 0.05
+    # the confidence map: one channel, the maps' layout, in [0, 1], 0 off the solved texels
+    assert conf_img.shape == (R, R) and conf_img.min() >= 0.0 and conf_img.max() <= 1.0
+    assert np.all(conf_img[m["mask"] == 0] == 0.0)
+    print(f"share below 0.5: no highlight {np.mean(conf[dark & solved] < 0.5):.3f}, highlight "
+          f"{np.mean(conf[lit & solved] < 0.5):.3f}")
+    assert np.median(conf[dark & solved]) < 0.3 and np.median(conf[lit & solved]) > 0.75
+    assert np.mean(conf[dark & solved] < 0.5) > 0.9 and np.mean(conf[lit & solved] >= 0.5) > 0.75
+    # fit.json's fallback share is the map's share of texels below 0.5
+    np.testing.assert_allclose(prior["fallback_share"], np.mean(conf[solved] < 0.5), atol=1e-3)
+    entry = [p for p in res.report["plan"] if p.get("id") == "specular_prior"]
+    assert len(entry) == 1 and entry[0]["sigma"] == prior["sigma"] and "fell back" in entry[0]["decision"]
+
+
+@pytest.mark.parametrize("roughness", [0.3, 0.45, 0.6])
+def test_roughness_is_estimated_from_forward_model_photos(tiny_master, tmp_path, monkeypatch, roughness):
+    """Photos of the frontal patch (the tiny head's own maps and normal detail) rendered with GGX of
+    roughness 0.3 / 0.45 / 0.6 and 3 % noise per sample: the fit's default (roughness estimated)
+    recovers it within 0.05 (measured: 0.317, 0.4505, 0.588; the normal detail, tilted by more than
+    the 2-degree normal prior allows, and the seed's robust weights bias it: with the mesh's normals
+    as the truth 0.301, 0.4498, 0.593), fit.json records the search (candidates, costs, seconds)
+    with a finite uncertainty, and the fit uses the value found (model_params, the plan)."""
+    noise = 0.03
+    _known_noise(monkeypatch, noise)
+    ex = _make_exact_capture(tiny_master, tmp_path / "cap", roughness=roughness, noise=noise, seed=2)
+    res = fit.run_fit(ex["dir"], ex["dir"] / "gt/lights.json", _options(resolution=R, sss=False), ex["dir"] / "maps")
+    est = res.report["roughness"]
+    print(f"roughness {roughness}: estimated {est['value']:.4f} +- {est['sigma']:.4f} (model-scaled "
+          f"{est['sigma_model']:.4f}, chi2/dof {est['chi2_per_dof']:.3f}), {est['evaluations']} evaluations on "
+          f"{est['texels']} texels, {est['seconds']['total']:.2f} s")
+    assert est["estimated"] and not est["at_bound"]
+    assert abs(est["value"] - roughness) <= 0.05
+    assert 0 < est["sigma"] < 0.05 and est["sigma_model"] >= est["sigma"]
+    assert res.report["model_params"]["roughness"] == est["value"]
+    costs = {c["roughness"]: c["cost"] for c in est["candidates"]}
+    assert len(costs) == est["evaluations"] >= 8
+    assert min(costs, key=costs.get) == pytest.approx(est["value"], abs=1e-5)  # the best candidate is the answer
+    assert all(c["seconds"] >= 0 for c in est["candidates"]) and est["seconds"]["total"] > 0
+    entry = [p for p in res.report["plan"] if p.get("id") == "roughness"]
+    assert len(entry) == 1 and entry[0]["decision"].startswith("roughness estimated")
+
+
+def test_roughness_fixed_by_the_option_and_the_cli(strip_master, tmp_path):
+    """FitOptions.roughness (and --roughness) fixes it: no search, fit.json says so; the default
+    estimates it."""
+    assert fit.FitOptions().roughness is None
+    work, res = _fit_copy(strip_master, tmp_path, roughness=0.3)
+    est = res.report["roughness"]
+    assert est["value"] == 0.3 and not est["estimated"] and est["candidates"] == []
+    assert res.report["model_params"]["roughness"] == 0.3
+    assert [p["decision"] for p in res.report["plan"] if p.get("id") == "roughness"] == ["roughness fixed: 0.3"]
+    from facelight_addon.cli import build_parser, _roughness_arg
+
+    assert _roughness_arg(build_parser().parse_args(["fit", "x"]).roughness) is None
+    assert _roughness_arg(build_parser().parse_args(["fit", "x", "--roughness", "0.35"]).roughness) == 0.35
