@@ -107,7 +107,7 @@ def _specular_summary(r: dict) -> str:
     if rough.get("value") is not None:
         if rough.get("estimated"):
             sig = rough.get("sigma")
-            out.append(f"roughness {rough['value']:.3f}" + (f" +- {sig:.3f}" if sig is not None else "")
+            out.append(f"roughness {rough['value']:.4f}" + (f" +- {sig:.2g}" if sig is not None else "")
                        + f" (estimated, {rough.get('evaluations', 0)} evaluations, "
                          f"{(rough.get('seconds') or {}).get('total', 0.0):.1f} s)")
         else:

@@ -163,12 +163,12 @@ def results_from_report(state, report: dict | None) -> None:
 
 
 def roughness_text(report: dict) -> str:
-    """fit.json's roughness in words ("0.452 +- 0.003 (estimated)", "0.45 (fixed)", "" if none)."""
+    """fit.json's roughness in words ("0.4521 +- 0.0031 (estimated)", "0.45 (fixed)", "" if none)."""
     r = report.get("roughness") if isinstance(report, dict) else None
     if isinstance(r, dict) and isinstance(r.get("value"), (int, float)):
         if r.get("estimated"):
             sig = r.get("sigma")
-            return f"{r['value']:.3f}" + (f" +- {sig:.3f}" if isinstance(sig, (int, float)) else "") + " (estimated)"
+            return f"{r['value']:.4f}" + (f" +- {sig:.2g}" if isinstance(sig, (int, float)) else "") + " (estimated)"
         return f"{r['value']:g} (fixed)"
     value = (report.get("model_params") or {}).get("roughness") if isinstance(report, dict) else None
     return f"{value:g}" if isinstance(value, (int, float)) else ""

@@ -395,6 +395,6 @@ def test_roughness_choice_reaches_the_core(ext, tiny):
     assert type(excinfo.value).__name__ == "FaceLightError"
     fit_ops.results_from_report(state, {"model": "polarized", "resolution": 256,
                                         "roughness": {"value": 0.4521, "estimated": True, "sigma": 0.0031}})
-    assert state.fitted_roughness == "0.452 +- 0.003 (estimated)"
+    assert state.fitted_roughness == "0.4521 +- 0.0031 (estimated)"
     fit_ops.results_from_report(state, {"roughness": {"value": 0.3, "estimated": False}})
     assert state.fitted_roughness == "0.3 (fixed)"
