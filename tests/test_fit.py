@@ -1145,9 +1145,9 @@ def test_rho_s_never_saturates_where_no_highlight_reaches_a_camera(tiny_master, 
 def test_roughness_is_estimated_from_forward_model_photos(tiny_master, tmp_path, monkeypatch, roughness):
     """Photos of the frontal patch (the tiny head's own maps and normal detail) rendered with GGX of
     roughness 0.3 / 0.45 / 0.6 and 3 % noise per sample: the fit's default (roughness estimated)
-    recovers it within 0.05 (measured: 0.317, 0.4505, 0.588; the normal detail, tilted by more than
-    the 2-degree normal prior allows, and the seed's robust weights bias it: with the mesh's normals
-    as the truth 0.301, 0.4498, 0.593), fit.json records the search (candidates, costs, seconds)
+    recovers it within 0.05 (measured: 0.3165, 0.4506, 0.5881; the normal detail, tilted by more
+    than the 2-degree normal prior allows, and the seed's robust weights bias it: with the mesh's
+    normals as the truth 0.3015, 0.4498, 0.5927), fit.json records the search (candidates, costs, seconds)
     with a finite uncertainty, and the fit uses the value found (model_params, the plan)."""
     noise = 0.03
     _known_noise(monkeypatch, noise)
