@@ -23,6 +23,7 @@ problem's sparsity (each corner depends on c and its own bar only).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 
@@ -347,6 +348,18 @@ class LightModel:
     def rect(bar: BarData, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return p[:3], bar.R0 @ Rotation.from_rotvec(p[3:]).as_matrix()
 
+    @contextlib.contextmanager
+    def frozen(self):
+        """Finite differences about the last point evaluated: the outline stage keeps that point's
+        nuisance columns (variable projection with a frozen basis) and recomputes only the
+        coverage, a fifth of its work."""
+        freeze = getattr(self.edges, "freeze", None)
+        if freeze is None:
+            yield
+            return
+        with freeze():
+            yield
+
     def corner_pixels(self, bar: BarData, p: np.ndarray, c: np.ndarray) -> np.ndarray:
         t, R = self.rect(bar, p)
         local = CORNER_SIGNS[bar.corner_idx] * [bar.width, bar.height]
@@ -399,22 +412,24 @@ FD_STEP_SPHERE = 1e-8
 BAR_SCALE = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
 
 
-def _dense_fd(fun, x, step) -> tuple[np.ndarray, int]:
-    """Forward-difference Jacobian with absolute steps; returns (J, evaluations)."""
+def _dense_fd(fun, x, step, model: "LightModel | None" = None) -> tuple[np.ndarray, int]:
+    """Forward-difference Jacobian with absolute steps (about x's own evaluation, frozen when
+    `model` is given: LightModel.frozen); returns (J, evaluations)."""
     f0 = fun(x)
     J = np.empty((f0.size, x.size))
-    for k in range(x.size):
-        xp = x.copy()
-        xp[k] += step[k] if np.ndim(step) else step
-        J[:, k] = (fun(xp) - f0) / (xp[k] - x[k])
+    with model.frozen() if model is not None else contextlib.nullcontext():
+        for k in range(x.size):
+            xp = x.copy()
+            xp[k] += step[k] if np.ndim(step) else step
+            J[:, k] = (fun(xp) - f0) / (xp[k] - x[k])
     return J, x.size + 1
 
 
 class _Counted:
     """fun/jac pair for least_squares with absolute-step finite differences and evaluation counts."""
 
-    def __init__(self, fun, step):
-        self.fun, self.step, self.evaluations = fun, step, 0
+    def __init__(self, fun, step, model: "LightModel | None" = None):
+        self.fun, self.step, self.evaluations, self.model = fun, step, 0, model
         self._last = (None, None)
 
     def residuals(self, x):
@@ -428,12 +443,13 @@ class _Counted:
         if lx is None or not np.array_equal(lx, x):
             f0 = self.residuals(x)
         J = np.empty((f0.size, x.size))
-        for k in range(x.size):
-            xp = np.array(x, dtype=np.float64, copy=True)
-            step = self.step[k] if np.ndim(self.step) else self.step
-            xp[k] += step
-            J[:, k] = (self.fun(xp) - f0) / step
-            self.evaluations += 1
+        with self.model.frozen() if self.model is not None else contextlib.nullcontext():
+            for k in range(x.size):
+                xp = np.array(x, dtype=np.float64, copy=True)
+                step = self.step[k] if np.ndim(self.step) else self.step
+                xp[k] += step
+                J[:, k] = (self.fun(xp) - f0) / step
+                self.evaluations += 1
         return J
 
 
@@ -450,7 +466,7 @@ def solve_blocks(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: 
     for outer in range(1, opts.outer_iterations + 1):
         P_before, c_before = P.copy(), c.copy()
         for j in range(len(model.bars)):
-            f = _Counted(lambda p, j=j: model.bar_residuals(j, p, c), FD_STEP_BAR)
+            f = _Counted(lambda p, j=j: model.bar_residuals(j, p, c), FD_STEP_BAR, model)
             sol = least_squares(f.residuals, P[j], jac=f.jac, method="trf", loss=opts.loss, f_scale=opts.f_scale,
                                 x_scale=BAR_SCALE, max_nfev=opts.max_nfev, xtol=opts.xtol, ftol=opts.ftol)
             P[j] = sol.x
@@ -458,7 +474,7 @@ def solve_blocks(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: 
             if not sol.success:
                 messages.append(f"{model.bars[j].name}: {sol.message}")
         if fit_sphere:
-            f = _Counted(lambda cc: model.all_residuals(P, cc), np.full(3, FD_STEP_SPHERE))
+            f = _Counted(lambda cc: model.all_residuals(P, cc), np.full(3, FD_STEP_SPHERE), model)
             sol = least_squares(f.residuals, c, jac=f.jac, method="trf", loss=opts.loss, f_scale=opts.f_scale,
                                 x_scale=model.radius * 0.01, max_nfev=opts.max_nfev, xtol=opts.xtol, ftol=opts.ftol)
             c = sol.x
@@ -524,26 +540,27 @@ def solve_joint(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: b
     for it in range(1, (max_iterations or opts.joint_max_nfev) + 1):
         # Jacobian in scaled units (1 cm, 10 mrad, R/100)
         Jb = [np.empty((b.size, 6)) for b in blocks]
-        for k in range(6):
-            h = FD_STEP_BAR[k]
-            for j in range(nb):
-                p = P[j].copy()
-                p[k] += h
-                r = model.bar_residuals(j, p, c)
-                Jb[j][:, k] = np.where(np.isfinite(r), r - blocks[j], 0.0) / h * BAR_SCALE[k]
-        evaluations += 6
         Jc = [np.zeros((b.size, 3)) for b in blocks]
         Jt = np.zeros((tail.size, 3))
-        if fit_sphere:
-            for k in range(3):
-                cc = c.copy()
-                cc[k] += FD_STEP_SPHERE
-                bk, tk = evaluate(P, cc)
+        with model.frozen():  # about the point `blocks` was evaluated at
+            for k in range(6):
+                h = FD_STEP_BAR[k]
                 for j in range(nb):
-                    Jc[j][:, k] = (bk[j] - blocks[j]) / FD_STEP_SPHERE * sc_c
-                if tail.size:
-                    Jt[:, k] = (tk - tail) / FD_STEP_SPHERE * sc_c
-            evaluations += 3
+                    p = P[j].copy()
+                    p[k] += h
+                    r = model.bar_residuals(j, p, c)
+                    Jb[j][:, k] = np.where(np.isfinite(r), r - blocks[j], 0.0) / h * BAR_SCALE[k]
+            evaluations += 6
+            if fit_sphere:
+                for k in range(3):
+                    cc = c.copy()
+                    cc[k] += FD_STEP_SPHERE
+                    bk, tk = evaluate(P, cc)
+                    for j in range(nb):
+                        Jc[j][:, k] = (bk[j] - blocks[j]) / FD_STEP_SPHERE * sc_c
+                    if tail.size:
+                        Jt[:, k] = (tk - tail) / FD_STEP_SPHERE * sc_c
+                evaluations += 3
         _, w = cost_of(blocks, tail)
         wb = np.split(w, np.cumsum([b.size for b in blocks]))
         A = [J.T @ (wj[:, None] * J) for J, wj in zip(Jb, wb[:nb])]
@@ -658,7 +675,7 @@ def prior_effects(model: LightModel, P: np.ndarray, c: np.ndarray) -> dict:
         return out
     for j, bar in enumerate(model.bars):
         p = P[j]
-        Jd, _ = _dense_fd(lambda q: model.data_residuals(j, q, c), p, FD_STEP_BAR)
+        Jd, _ = _dense_fd(lambda q: model.data_residuals(j, q, c), p, FD_STEP_BAR, model)
         Jp, _ = _dense_fd(lambda q: model.prior_residuals(j, q), p, FD_STEP_BAR)
         rd, rp = model.data_residuals(j, p, c), model.prior_residuals(j, p)
         dp = np.linalg.lstsq(Jd.T @ Jd, Jp.T @ rp, rcond=1e-12)[0] if Jd.size else np.zeros(6)
@@ -687,7 +704,7 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
     # condition: the whole problem's Jacobian, scaled by column (block structure, one bar at a time)
     blocks, bar_cond, edge_rms = [], {}, {}
     for j, bar in enumerate(model.bars):
-        Jb, _ = _dense_fd(lambda p: model.bar_residuals(j, p, c), P[j], FD_STEP_BAR)
+        Jb, _ = _dense_fd(lambda p: model.bar_residuals(j, p, c), P[j], FD_STEP_BAR, model)
         bar_cond[bar.name] = _scaled_condition(Jb)
         blocks.append(Jb)
         if model.edges is not None:
@@ -702,7 +719,7 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
         r0 += Jb.shape[0]
     if fit_sphere:
         Jc, _ = _dense_fd(lambda cc: np.concatenate([model.bar_residuals(j, P[j], cc) for j in range(len(model.bars))]),
-                          c, np.full(3, FD_STEP_SPHERE))
+                          c, np.full(3, FD_STEP_SPHERE), model)
         J[:, -3:] = Jc
     cond = _scaled_condition(J)
     worst = max(bar_cond.values()) if bar_cond else 0.0

@@ -28,6 +28,7 @@ its corners-only fit (solved again with the rest), and the record says so.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 
@@ -45,6 +46,15 @@ from .mirror_sphere import project_reflection, ray_sphere, reflect
 #: whatever widens or narrows it in the photos (the blur's shape, the optics) must not be taken
 #: for yaw: on 1.6 px reflections a blur model 20 % too wide yawed the bars by 20°
 WIDTH_STEP = 0.02
+#: the columns eliminated freely per group: background (constant and its gradient across the
+#: group: the studio the sphere reflects, 0.3 % of coverage on the matrix's lit studio), radiance,
+#: apparent width
+FREE_COLUMNS = 5
+#: the nuisances' columns, forward differences: the coverage with the pixels moved by SHIFT_STEP_PX,
+#: the bar longer by STRETCH_STEP (relative) and turned about its normal by TURN_STEP (rad)
+SHIFT_STEP_PX = 0.25
+STRETCH_STEP = 0.005
+TURN_STEP = 0.002
 #: a view blurred by less than this (px) is taken as sharp: one cell per pixel, no blur
 BLUR_MIN_PX = 0.05
 #: a truncated Gaussian: this many sigmas
@@ -52,8 +62,10 @@ BLUR_TRUNCATE = 4.0
 
 
 def cells_per_pixel(blur: float) -> int:
-    """Cells per pixel side: 1 for a sharp view, else enough that the Gaussian spans a cell or more."""
-    return 1 if blur < BLUR_MIN_PX else int(min(4, max(2, np.ceil(1.0 / blur))))
+    """Cells per pixel side: 1 for a sharp view, else enough that the Gaussian spans two cells
+    (2 to 4: against a 4x finer continuous blur of 1 px of a 1.6 px reflection, 2 cells left
+    0.0008 of coverage, 4 cells 0.0004)."""
+    return 1 if blur < BLUR_MIN_PX else int(min(4, max(2, np.ceil(2.0 / blur))))
 
 
 @dataclass
@@ -65,6 +77,8 @@ class OutlineOptions:
     blur: float | None = None  # the photos' Gaussian blur (px) in every view; None: estimated per view
     blur_range: tuple[float, float] = (0.0, 2.0)  # the estimate's search range (px)
     blur_rounds: int = 4  # solves with the blur measured after the previous one, at most
+    model_sigma: float | None = None  # the shift nuisance's prior (px); None: estimated (estimate_model_sigma)
+    model_sigma_floor: float = 0.005  # px: the start of that estimate and its floor
     edge_sigma_floor: float = 1e-3  # coverage units: the pixels' noise is never taken as below this
     drop_chi2: float = 20.0  # a bar's corner chi^2 may grow by this much (its 6 dof + 4 sd) before the stage is dropped for it
     loss: str = "soft_l1"
@@ -212,10 +226,12 @@ def _cell_coverage(p, r, on, corners: np.ndarray, rect, width: float, height: fl
     return np.where(ok, out, 0.0)
 
 
-def grouped_residuals(columns: list[np.ndarray], y: np.ndarray, group: np.ndarray, G: int) -> np.ndarray:
+def grouped_residuals(columns: list[np.ndarray], y: np.ndarray, group: np.ndarray, G: int,
+                      ridge: np.ndarray | None = None, coefficients: bool = False):
     """y minus its least-squares fit by `columns` (each (n,)) within each group (variable
-    projection: each group's coefficients are eliminated exactly); a tiny ridge keeps groups
-    whose columns are dependent solvable."""
+    projection: each group's coefficients are eliminated exactly). `ridge` (k,): a Gaussian prior
+    on each column's coefficient, as 1/variance relative to the residuals' (0: free); a tiny
+    ridge keeps groups whose columns are dependent solvable. With `coefficients`, also (G, k)."""
     X = np.stack(columns)  # (k, n)
     k = X.shape[0]
     A = np.empty((G, k, k))
@@ -224,10 +240,14 @@ def grouped_residuals(columns: list[np.ndarray], y: np.ndarray, group: np.ndarra
         b[:, i] = np.bincount(group, X[i] * y, G)
         for m in range(i, k):
             A[:, i, m] = A[:, m, i] = np.bincount(group, X[i] * X[m], G)
-    ridge = 1e-10 * np.maximum(np.einsum("gii->g", A), 1e-300)
-    A += ridge[:, None, None] * np.eye(k)
+    tiny = 1e-10 * np.maximum(np.einsum("gii->g", A), 1e-300)
+    A += tiny[:, None, None] * np.eye(k)
+    if ridge is not None:  # (k,) or (G, k)
+        r_ = np.broadcast_to(np.asarray(ridge, dtype=np.float64), (G, k))
+        A[:, np.arange(k), np.arange(k)] += r_
     beta = np.linalg.solve(A, b[..., None])[..., 0]  # (G, k)
-    return y - np.einsum("kn,nk->n", X, beta[group])
+    r = y - np.einsum("kn,nk->n", X, beta[group])
+    return (r, beta) if coefficients else r
 
 
 def _fit_radiance(cov: np.ndarray, y: np.ndarray, group: np.ndarray, G: int) -> np.ndarray:
@@ -251,6 +271,7 @@ class Group:
     index: np.ndarray
     y: np.ndarray
     scale: float = 1.0  # the group's radiance L at the stage-1 geometry (residuals' unit)
+    half_length_px: float = 1.0  # half the reflection's length in the image (the nuisances' lever arm)
 
 
 @dataclass
@@ -269,6 +290,16 @@ class BarPixels:
         self.cam = np.concatenate([np.full(x.y.size, x.view) for x in g]).astype(int) if g else np.zeros(0, int)
         self.group = np.concatenate([np.full(x.y.size, k) for k, x in enumerate(g)]).astype(int) if g else np.zeros(0, int)
         self.scale = np.array([x.scale for x in g]) if g else np.zeros(0)
+        self.half_length = np.array([x.half_length_px for x in g]) if g else np.zeros(0)
+        # each pixel's place in its group, from the group's centre, in tens of pixels (the
+        # background gradient's columns)
+        du, dv = [], []
+        for x in g:
+            r, c = np.divmod(x.index, x.shape[1])
+            du.append((c - c.mean()) / 10.0)
+            dv.append((r - r.mean()) / 10.0)
+        self.du = np.concatenate(du) if g else np.zeros(0)
+        self.dv = np.concatenate(dv) if g else np.zeros(0)
 
 
 class _Rasters:
@@ -276,14 +307,16 @@ class _Rasters:
     not depend on the geometry) and which cells each group evaluates (its measured pixels' cells
     in a sharp view, its whole raster in a blurred one)."""
 
-    def __init__(self, cameras: list[Camera], px: BarPixels, blur: np.ndarray, whole: bool = False):
+    def __init__(self, cameras: list[Camera], px: BarPixels, blur: np.ndarray, whole: bool = False,
+                 offset=(0.0, 0.0)):
         o, d, corners, self.parts = [], [], [], []
         base = 0
         for g in px.groups:
             m = cells_per_pixel(blur[g.view])
             H, W = g.shape
             u0, v0 = g.origin
-            gu, gv = np.meshgrid(u0 - 0.5 + np.arange(m * W + 1) / m, v0 - 0.5 + np.arange(m * H + 1) / m)
+            gu, gv = np.meshgrid(u0 - 0.5 + offset[0] + np.arange(m * W + 1) / m,
+                                 v0 - 0.5 + offset[1] + np.arange(m * H + 1) / m)
             ro, rd = cameras[g.view].rays(np.stack([gu.ravel(), gv.ravel()], axis=1))
             o.append(ro)
             d.append(rd)
@@ -304,40 +337,62 @@ class _Rasters:
 
 class OutlineEdges:
     """The outline stage's pixel model for every bar (module docstring): coverage, the
-    variable-projection residuals and their noise. `blur[v]`: view v's Gaussian blur (px). The
-    reflections of the cell corners depend on the sphere centre only and are cached for the last
-    few centres."""
+    variable-projection residuals and their noise. `blur[v]`: view v's Gaussian blur (px);
+    `sigma`: the pixels' noise (coverage units); `model_sigma`: the standard deviation (px) of
+    each (view, bar) group's shift nuisance, None for none. The reflections of the cell corners
+    depend on the sphere centre only and are cached for the last few centres."""
 
     def __init__(self, cameras: list[Camera], radius: float, pixels: list[BarPixels], blur: np.ndarray,
-                 sigma: float = 1.0, whole: bool = False):
+                 sigma: float = 1.0, whole: bool = False, model_sigma: float | None = None, shifts: bool = True):
         self.cameras = cameras
         self.radius = radius
         self.pixels = pixels
         self.blur = np.asarray(blur, dtype=np.float64)
         self.sigma = float(sigma)
+        self.model_sigma = model_sigma
         self.whole = whole  # every group's whole raster, even in sharp views (estimate_blur)
-        self.rasters = [_Rasters(cameras, px, self.blur, whole) for px in pixels]
-        self._cache: dict = {}
+        self.shifts = shifts  # the moved grids of the shift nuisance (estimate_blur needs none)
+        self.frozen = False  # reuse the last unfrozen evaluation's nuisance columns (LightModel.frozen)
+        self._columns: dict = {}
+        self.build()
 
-    def reflected(self, j: int, c: np.ndarray):
-        """(sphere points (N, 3), reflected directions (N, 3), met the sphere (N,)) of bar j's cell corners."""
-        key = (j, np.asarray(c, dtype=np.float64).tobytes())
+    @contextlib.contextmanager
+    def freeze(self):
+        self.frozen = True
+        try:
+            yield
+        finally:
+            self.frozen = False
+
+    def build(self) -> None:
+        """The cell grids: at the pixels, and moved by SHIFT_STEP_PX along u and along v (the
+        shift nuisance's columns)."""
+        offsets = ((0.0, 0.0), (SHIFT_STEP_PX, 0.0), (0.0, SHIFT_STEP_PX)) if self.shifts else ((0.0, 0.0),)
+        self.rasters = [[_Rasters(self.cameras, px, self.blur, self.whole, off) for off in offsets]
+                        for px in self.pixels]
+        self._cache: dict = {}
+        self._columns = {}
+
+    def reflected(self, j: int, c: np.ndarray, which: int = 0):
+        """(sphere points (N, 3), reflected directions (N, 3), met the sphere (N,)) of bar j's cell
+        corners (`which`: 0 at the pixels, 1 and 2 moved along u and v)."""
+        key = (j, which, np.asarray(c, dtype=np.float64).tobytes())
         hit = self._cache.get(key)
         if hit is None:
-            ras = self.rasters[j]
+            ras = self.rasters[j][which]
             t, on = ray_sphere(ras.o, ras.d, c, self.radius)
             p = ras.o + np.where(on, t, 0.0)[:, None] * ras.d
             hit = (p, reflect(ras.d, (p - c) / self.radius), on)
-            if len(self._cache) >= 8 * max(len(self.pixels), 1):
+            if len(self._cache) >= 24 * max(len(self.pixels), 1):
                 self._cache.pop(next(iter(self._cache)))
             self._cache[key] = hit
         return hit
 
-    def fine_rasters(self, j: int, rect, c, width: float, height: float) -> list[np.ndarray | None]:
-        """Each group's cell coverage before any blur: an (m H, m W) raster, or None for a sharp
-        group that evaluated only its measured pixels (then `cells` holds them)."""
-        ras = self.rasters[j]
-        cells = _cell_coverage(*self.reflected(j, c), ras.corners, rect, width, height)
+    def fine_rasters(self, j: int, rect, c, width: float, height: float, which: int = 0) -> list[np.ndarray]:
+        """Each group's cell coverage before any blur: an (m H, m W) raster, or for a sharp group
+        that evaluates only its measured pixels their cells (k,)."""
+        ras = self.rasters[j][which]
+        cells = _cell_coverage(*self.reflected(j, c, which), ras.corners, rect, width, height)
         out, start = [], 0
         for g, (m, full, n) in zip(self.pixels[j].groups, ras.parts):
             part = cells[start:start + n]
@@ -345,26 +400,67 @@ class OutlineEdges:
             out.append(part.reshape(m * g.shape[0], m * g.shape[1]) if full else part)
         return out
 
-    def coverage(self, j: int, rect, c, width: float, height: float) -> np.ndarray:
+    def coverage(self, j: int, rect, c, width: float, height: float, which: int = 0) -> np.ndarray:
         """Fraction of each measured pixel the bar's reflection covers, blur included (k,)."""
         out = []
-        for g, fine, (m, full, _) in zip(self.pixels[j].groups, self.fine_rasters(j, rect, c, width, height),
-                                         self.rasters[j].parts):
+        for g, fine, (m, full, _) in zip(self.pixels[j].groups, self.fine_rasters(j, rect, c, width, height, which),
+                                         self.rasters[j][which].parts):
             out.append(_pixels_of(g, fine, m, full, self.blur[g.view]))
         return np.concatenate(out) if out else np.zeros(0)
 
+    def projection(self, j: int, rect, c, width: float, height: float, model_sigma: float | None = None):
+        """(each measured pixel's unexplained part in coverage units (k,), the groups' nuisance
+        coefficients (G, 7) and their priors' lever arms): the pixels over the group's start L,
+        less what a per-group background, radiance and change of apparent width (free), and a
+        shift (du, dv px), a stretch and an in-plane turn of the reflection (Gaussian priors of
+        `model_sigma` px at its ends; None: free) explain (`NUISANCES`)."""
+        px = self.pixels[j]
+        t, R = rect
+        cov = self.coverage(j, rect, c, width, height)
+        if self.frozen and j in self._columns:
+            nuisance = self._columns[j]
+        else:
+            nuisance = [(self.coverage(j, rect, c, width * (1.0 + WIDTH_STEP), height) - cov) / WIDTH_STEP,
+                        (self.coverage(j, rect, c, width, height, 1) - cov) / SHIFT_STEP_PX,
+                        (self.coverage(j, rect, c, width, height, 2) - cov) / SHIFT_STEP_PX,
+                        (self.coverage(j, rect, c, width, height * (1.0 + STRETCH_STEP)) - cov) / STRETCH_STEP,
+                        (self.coverage(j, (t, _turned(R, TURN_STEP)), c, width, height) - cov) / TURN_STEP]
+            if not self.frozen:
+                self._columns[j] = nuisance
+        cols = [np.ones_like(cov), px.du, px.dv, cov] + nuisance
+        arm = np.stack([np.ones(len(px.groups))] * 2 + [px.half_length] * 2, axis=1)  # px per unit coefficient
+        ridge = None
+        if model_sigma is not None:
+            ridge = np.concatenate([np.zeros((len(px.groups), FREE_COLUMNS)), arm ** 2], axis=1) \
+                * (self.sigma / model_sigma) ** 2
+        r, beta = grouped_residuals(cols, px.y / px.scale[px.group], px.group, len(px.groups), ridge, coefficients=True)
+        return r, beta[:, FREE_COLUMNS:], arm
+
     def coverage_residuals(self, j: int, rect, c, width: float, height: float) -> np.ndarray:
-        """The unexplained part of each measured pixel, in coverage units (over the group's start
-        L): after the background, the radiance and a change of the reflection's apparent width
-        (`WIDTH_STEP`) are eliminated per group."""
+        """The solver's residuals of bar j in coverage units: each measured pixel's unexplained part
+        (`projection`), then each group's shift over its prior (scaled by sigma / model_sigma, so
+        that over `sigma` it is the shift in prior sigmas)."""
         px = self.pixels[j]
         if not px.enabled or px.y.size == 0:
             return np.zeros(0)
-        cov = self.coverage(j, rect, c, width, height)
-        wider = self.coverage(j, rect, c, width * (1.0 + WIDTH_STEP), height)
-        r = grouped_residuals([np.ones_like(cov), cov, (wider - cov) / WIDTH_STEP], px.y, px.group,
-                              len(px.groups))
-        return r / px.scale[px.group]
+        r, beta, arm = self.projection(j, rect, c, width, height, self.model_sigma)
+        if self.model_sigma is None:
+            return r
+        return np.concatenate([r, (beta * arm * (self.sigma / self.model_sigma)).ravel()])
+
+    def pixel_residuals(self, j: int, rect, c, width: float, height: float) -> np.ndarray:
+        """The measured pixels' part of `coverage_residuals` (k,)."""
+        px = self.pixels[j]
+        if not px.enabled or px.y.size == 0:
+            return np.zeros(0)
+        return self.projection(j, rect, c, width, height, self.model_sigma)[0]
+
+
+def _turned(R: np.ndarray, angle: float) -> np.ndarray:
+    """The bar's axes turned by `angle` about its normal."""
+    c, s = np.cos(angle), np.sin(angle)
+    w, h = R[:, 0], R[:, 1]
+    return np.column_stack([c * w + s * h, -s * w + c * h, R[:, 2]])
 
 
 def _pixels_of(g: Group, fine, m: int, full: bool, blur: float) -> np.ndarray:
@@ -383,6 +479,7 @@ class _BoundEdges:
 
     def __init__(self, edges: OutlineEdges, bars: list[BarData]):
         self.edges, self.bars = edges, bars
+        self.freeze = edges.freeze
 
     def residuals(self, j: int, rect, c) -> np.ndarray:
         b = self.bars[j]
@@ -390,7 +487,7 @@ class _BoundEdges:
 
     def coverage_rms(self, j: int, rect, c) -> float | None:
         b = self.bars[j]
-        r = self.edges.coverage_residuals(j, rect, c, b.width, b.height)
+        r = self.edges.pixel_residuals(j, rect, c, b.width, b.height)
         return float(np.sqrt(np.mean(r * r))) if r.size else None
 
 
@@ -398,8 +495,8 @@ def gather_pixels(cameras: list[Camera], images: dict, center, radius: float, re
                   names: list[str], opts: OutlineOptions, blur: np.ndarray) -> tuple[list[BarPixels], dict]:
     """Every bar's measured pixels (module docstring): those within `band_px` (plus twice the
     view's blur) of its predicted reflection, not within reach of another bar's; each (view, bar)
-    group's raster is their bounding box. Returns the pixels per bar and the per-(view, bar)
-    counts."""
+    group's raster is the predicted reflection's box with that reach. Returns the pixels per bar
+    and the per-(view, bar) counts."""
     groups = [[] for _ in rects]
     per_view = {}
     for ci, cam in enumerate(cameras):
@@ -443,11 +540,16 @@ def gather_pixels(cameras: list[Camera], images: dict, center, radius: float, re
             if keep.sum() < opts.min_pixels:
                 continue
             pix = pix[keep].astype(int)
-            lo, hi = pix.min(axis=0), pix.max(axis=0)
-            W, H = hi - lo + 1
-            index = (pix[:, 1] - lo[1]) * W + (pix[:, 0] - lo[0])
-            groups[s].append(Group(ci, (int(lo[0]), int(lo[1])), (int(H), int(W)), index,
-                                   Y[pix[:, 1], pix[:, 0]].astype(np.float64)))
+            # the raster holds the whole predicted reflection with its reach, not only the measured
+            # pixels: in a blurred view the light of a part left out (near another bar) still
+            # spreads into the measured ones
+            W, H = u1 - u0 + 1, v1 - v0 + 1
+            index = (pix[:, 1] - v0) * W + (pix[:, 0] - u0)
+            ends, _ = project_reflection(cam, center, radius, rects[s].center + np.outer(
+                [-0.5, 0.5], rects[s].height * rects[s].height_axis))
+            groups[s].append(Group(ci, (int(u0), int(v0)), (int(H), int(W)), index,
+                                   Y[pix[:, 1], pix[:, 0]].astype(np.float64),
+                                   half_length_px=max(0.5 * float(np.linalg.norm(ends[1] - ends[0])), 1.0)))
             per_view[(cam.name, names[s])] = int(len(pix))
     return [BarPixels(g) for g in groups], per_view
 
@@ -462,7 +564,7 @@ def _prepare_groups(edges: OutlineEdges, bars: list[BarData], c, opts: OutlineOp
         rect = (bar.t0, bar.R0)
         cov = edges.coverage(j, rect, c, bar.width, bar.height)
         _, _, on = edges.reflected(j, c)
-        ras = edges.rasters[j]
+        ras = edges.rasters[j][0]
         cell_on = on[ras.corners].all(axis=1)
         kept, start, pos = [], 0, 0
         for g, (m, full, n) in zip(px.groups, ras.parts):
@@ -476,21 +578,20 @@ def _prepare_groups(edges: OutlineEdges, bars: list[BarData], c, opts: OutlineOp
             pos += k
             L = _fit_radiance(cg[ok], yg[ok], np.zeros(int(ok.sum()), int), 1)[0] if ok.any() else 0.0
             if L > 0 and cg[ok].sum() >= opts.min_bar_pixels and ok.sum() >= opts.min_pixels:
-                kept.append(Group(g.view, g.origin, g.shape, g.index[ok], g.y[ok], float(L)))
+                kept.append(Group(g.view, g.origin, g.shape, g.index[ok], g.y[ok], float(L), g.half_length_px))
         edges.pixels[j] = BarPixels(kept)
-    edges.rasters = [_Rasters(edges.cameras, px, edges.blur, edges.whole) for px in edges.pixels]
-    edges._cache.clear()
+    edges.build()
 
 
 def estimate_edge_sigma(edges: OutlineEdges, bars: list[BarData], P: np.ndarray, c, floor: float) -> float:
     """The pixels' noise in coverage units: 1.4826 x the median absolute residual, corrected for
-    the fitted degrees of freedom (6 per bar, 3 per group), floored."""
+    the fitted degrees of freedom (6 per bar, 9 per group), floored."""
     r, dof = [], 0
     for j, bar in enumerate(bars):
-        res = edges.coverage_residuals(j, LightModel.rect(bar, P[j]), c, bar.width, bar.height)
+        res = edges.pixel_residuals(j, LightModel.rect(bar, P[j]), c, bar.width, bar.height)
         if res.size:
             r.append(res)
-            dof += 6 + 3 * len(edges.pixels[j].groups)
+            dof += 6 + 9 * len(edges.pixels[j].groups)
     if not r:
         return floor
     r = np.concatenate(r)
@@ -499,18 +600,39 @@ def estimate_edge_sigma(edges: OutlineEdges, bars: list[BarData], P: np.ndarray,
     return max(1.4826 * float(np.median(np.abs(r))) * np.sqrt(r.size / (r.size - dof)), floor)
 
 
+def estimate_model_sigma(edges: OutlineEdges, bars: list[BarData], P: np.ndarray, c, floor: float) -> float:
+    """How far, in px, each (view, bar) group's reflection sits from where the geometry puts it
+    when it may move, stretch and turn freely (the nuisances' coefficients times their lever arms
+    at the reflection's ends): 1.4826 x their median absolute value over every group, floored. It
+    is what the photos and the model disagree by per view and bar beyond pixel noise (render or
+    optics errors, calibration), and the nuisances' prior: a bar's pitch and yaw move its ends
+    between views by only ~0.002 px per degree (parallax over a few mm of sphere), so errors of
+    that size must not be taken for them."""
+    moves = []
+    for j, bar in enumerate(bars):
+        px = edges.pixels[j]
+        if px.enabled and px.y.size:
+            _, beta, arm = edges.projection(j, LightModel.rect(bar, P[j]), c, bar.width, bar.height)
+            moves.append((beta * arm).ravel())
+    if not moves:
+        return floor
+    return max(1.4826 * float(np.median(np.abs(np.concatenate(moves)))), floor)
+
+
 def estimate_blur(cameras, radius, pixels: list[BarPixels], bars: list[BarData], P: np.ndarray, c, views,
                   opts: OutlineOptions) -> np.ndarray:
     """Per view, the Gaussian blur (px) that best explains the view's pixels at the given geometry.
     Every group's whole raster at 4 cells per pixel is made once; each trial blur only filters
     and sums it. At a geometry off by a fraction of a pixel more blur would explain the
     misalignment too, so each group may shift by (du, dv), linearized (the blurred raster's
-    gradient) and eliminated with the radiance, background and width (grouped_residuals): what
-    is left to the blur is the edges' profile. A golden-section search over `blur_range`, every
-    view's at once (a view's cost depends on its own blur only)."""
+    gradient) and eliminated with the radiance, background (and its gradient) and width
+    (grouped_residuals): what is left to the blur is the edges' profile. A golden-section search
+    over `blur_range`, every view's at once (a view's cost, the median over its groups of their
+    mean squared residual, depends on its own blur only)."""
     views = np.asarray(list(views), dtype=int)
     fine_blur = np.full(len(cameras), 0.25)  # 4 cells per pixel in every view
-    est = OutlineEdges(cameras, radius, [BarPixels(list(px.groups)) for px in pixels], fine_blur, whole=True)
+    est = OutlineEdges(cameras, radius, [BarPixels(list(px.groups)) for px in pixels], fine_blur, whole=True,
+                       shifts=False)
     fine = []
     for j, bar in enumerate(bars):
         rect = LightModel.rect(bar, P[j])
@@ -520,12 +642,12 @@ def estimate_blur(cameras, radius, pixels: list[BarPixels], bars: list[BarData],
     def costs(values):
         blur = np.zeros(len(cameras))
         blur[views] = values
-        total = np.zeros(len(cameras))
+        per_group = [[] for _ in cameras]  # each group's mean squared residual, by view
         for j, (sharp, wide) in enumerate(fine):
             px = est.pixels[j]
             if not px.groups:
                 continue
-            cols = [[] for _ in range(5)]
+            cols = [[] for _ in range(4)]
             for g, f0, f1 in zip(px.groups, sharp, wide):
                 b = blur[g.view] * 4
                 f0b = gaussian_filter(f0, b, mode="constant", truncate=BLUR_TRUNCATE) if b > 0 else f0
@@ -534,12 +656,17 @@ def estimate_blur(cameras, radius, pixels: list[BarPixels], bars: list[BarData],
                 H, W = g.shape
                 to_px = lambda a: a.reshape(H, 4, W, 4).mean(axis=(1, 3)).ravel()[g.index]  # noqa: E731
                 cov = to_px(f0b)
-                for k, col in enumerate((np.ones_like(cov), cov, (to_px(f1b) - cov) / WIDTH_STEP, to_px(gu), to_px(gv))):
+                for k, col in enumerate((cov, (to_px(f1b) - cov) / WIDTH_STEP, to_px(gu), to_px(gv))):
                     cols[k].append(col)
-            res = grouped_residuals([np.concatenate(k) for k in cols], px.y, px.group, len(px.groups))
+            res = grouped_residuals([np.ones_like(px.y), px.du, px.dv] + [np.concatenate(k) for k in cols], px.y,
+                                    px.group, len(px.groups))
             res = res / px.scale[px.group]
-            total += np.bincount(px.cam, res * res, len(cameras))
-        return total[views]
+            ms = np.bincount(px.group, res * res, len(px.groups)) / np.bincount(px.group, minlength=len(px.groups))
+            for g, m in zip(px.groups, ms):
+                per_group[g.view].append(m)
+        # the median over a view's groups: one bar's reflection that the geometry misses (a
+        # mis-annotated bar, until the stage drops it) must not pass for blur
+        return np.array([np.median(per_group[v]) if per_group[v] else 0.0 for v in views])
 
     g = (np.sqrt(5.0) - 1.0) / 2.0
     a = np.full(views.size, float(opts.blur_range[0]))
@@ -607,6 +734,7 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
     for _ in range(1 if given else opts.blur_rounds):
         # every round from the stage-1 geometry: the pixels, their noise and the solve
         edges, per_view = measured(blur)
+        edges.model_sigma = opts.model_sigma or opts.model_sigma_floor  # aligned first, then measured
         edges.sigma = estimate_edge_sigma(edges, bars, P0, c0, opts.edge_sigma_floor)
         model = LightModel(cameras, radius, bars, circles if fopts.fit_sphere else {}, aim,
                            fopts.prior_sigma_rad if aim is not None else None,
@@ -633,7 +761,7 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
                                                                           solve_opts, evals, outer, messages,
                                                                           converged, opts)
     record.update({"blur_px": {cameras[v].name: float(blur[v]) for v in views},
-                   "edge_sigma": edges.sigma, "dropped": dropped})
+                   "edge_sigma": edges.sigma, "model_sigma_px": edges.model_sigma, "dropped": dropped})
     slot_of_bar = {index_of[n]: j for j, n in enumerate(names)}
     out = finish_fit(model, c, P, fopts.fit_sphere, solve_opts, first, obs, first.bar_names, slot_of_bar, evals,
                      outer, messages, t0, "outlines", first.image_radius_px, first.skipped_bars, converged,
@@ -644,13 +772,15 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
 
 
 def _adapt_edge_sigma(model, edges, bars, c, P, fit_sphere, solve_opts, evals, outer, messages, converged, opts):
-    """Re-weigh by the pixels' noise the fit's own residuals show, and solve again (joint, warm)
-    until the estimate settles within a factor 1.5 (as light_fit.adapt_corner_sigma)."""
-    for _ in range(4):
+    """Re-weigh by the pixels' noise and the groups' free shifts the fit's own residuals show, and
+    solve again (joint, warm) until both estimates settle within a factor 1.5 (as
+    light_fit.adapt_corner_sigma)."""
+    for _ in range(5):
         est = estimate_edge_sigma(edges, bars, P, c, opts.edge_sigma_floor)
-        if abs(np.log(est / edges.sigma)) < np.log(1.5):
+        shift = opts.model_sigma or estimate_model_sigma(edges, bars, P, c, opts.model_sigma_floor)
+        if abs(np.log(est / edges.sigma)) < np.log(1.5) and abs(np.log(shift / edges.model_sigma)) < np.log(1.5):
             break
-        edges.sigma = est
+        edges.sigma, edges.model_sigma = est, shift
         c, P, e2, it2, m2, converged = solve_joint(model, c, P, fit_sphere, solve_opts)
         evals, outer = evals + e2, outer + it2
         messages = [m for m in messages if not m.startswith("joint solve")] + m2

@@ -258,23 +258,29 @@ def mirror_photos(rig: Rig, photo_noise: float = 0.0, seed: int = 2, supersample
 
     from ..mirror_render import render_mirror_sphere
 
-    rng = np.random.default_rng(seed)
     env, background = _studio(rig)
     blur = rig.spec.blur_px
     k = BLUR_OVERSAMPLING if blur > 0 else 1
     out = {}
     for cam in rig.cameras:
         img = render_mirror_sphere(_finer(cam, k) if k > 1 else cam, rig.sphere_center, rig.sphere_radius, rig.rects,
-                                   rig.radiance, supersample=max(1, supersample // k),
-                                   edge_supersample=None if edge_supersample is None else max(2, edge_supersample // k),
+                                   rig.radiance, supersample=max(2, supersample // k),
+                                   edge_supersample=None if edge_supersample is None else max(4, edge_supersample // k),
                                    environment=env, background=background, dtype=np.float64)
         if k > 1:
             img = gaussian_filter(img, sigma=(blur * k, blur * k, 0.0), mode="nearest")
             img = img.reshape(cam.height, k, cam.width, k, -1).mean(axis=(1, 3))
-        if photo_noise > 0:
-            img = img + rng.normal(0.0, photo_noise * float(rig.radiance.mean()), img.shape)
         out[cam.name] = np.maximum(img, 0.0).astype(np.float32)
-    return out
+    return add_photo_noise(out, rig, photo_noise, seed) if photo_noise > 0 else out
+
+
+def add_photo_noise(photos: dict, rig: Rig, fraction: float, seed: int = 2) -> dict:
+    """The photos plus Gaussian noise of `fraction` of the mean bar radiance (seeded, per camera
+    in the rig's order), clipped at 0."""
+    rng = np.random.default_rng(seed)
+    sigma = fraction * float(rig.radiance.mean())
+    return {cam.name: np.maximum(photos[cam.name] + rng.normal(0.0, sigma, photos[cam.name].shape), 0.0)
+            .astype(np.float32) for cam in rig.cameras if cam.name in photos}
 
 
 def head_mesh():
