@@ -134,7 +134,11 @@ def _specular_summary(r: dict) -> str:
 
 
 def cmd_bench(args) -> int:
-    if args.what == "lights":
+    if args.what == "lights" and args.matrix:
+        from .bench_lights_matrix import run_matrix
+
+        record = run_matrix(args, progress=progress)
+    elif args.what == "lights":
         from .bench_lights import run_bench_lights
 
         record = run_bench_lights(args, progress=progress)
@@ -270,6 +274,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the table as JSON (and Markdown beside it)")
     p.add_argument("--quick", action="store_true", help="corners-only geometry (skip the outline stage)")
+    p.add_argument("--matrix", action="store_true",
+                   help="lights: the rig matrix (FaceLight's own analytic rigs, varying bar width, sphere size, aim, "
+                        "offset, blur, pair frames, a dark studio) instead of a capture")
+    p.add_argument("--rows", help="lights --matrix: only these rows (comma-separated names)")
+    p.add_argument("--no-detect", action="store_true", help="lights --matrix: skip the corner detector")
     p.add_argument("--models", default="baseline,positional,polarized", help="fit: model variants")
     p.add_argument("--resolutions", default="256,512,1024", help="fit: map resolutions")
     p.add_argument("--lights", default=None, help="fit: lights.json (default: CAPTURE/lights.json)")

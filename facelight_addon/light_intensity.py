@@ -1316,12 +1316,56 @@ def combine_calibrations(mirror: IntensityCalibration, mirror_sigma: np.ndarray,
     return out, choices, warnings
 
 
+def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: Sequence, frames: Sequence,
+                          face_views_of=None, mesh_of=None, polarizer_axes_of=None,
+                          points_per_bar: int = DEFAULT_POINTS, faces: bool = True,
+                          options: FaceFitOptions | None = None, reflectance=1.0,
+                          disagreement_limit: float = DISAGREEMENT_LIMIT) -> IntensityReport:
+    """Both calibrations and each bar's choice between them (combine_calibrations), from data in
+    memory: `mirror_views` [(camera, mirror photo)] for (a), `plain_views` the same for every
+    unpolarized view ((a)'s uncertainty), `frames` [(frame name, bars on or "all")] photographed by
+    the cross-polarized cameras, `face_views_of(frame names)` -> [FaceView] of those cameras,
+    `mesh_of()` -> the face mesh, `polarizer_axes_of(bar names)` -> each bar's polarizer axis
+    (world) or None (the callables are called only when calibration (b) runs)."""
+    names = [b.name for b in lights.bars]
+    rects = [b.rect for b in lights.bars]
+    mirror = calibrate_from_mirror([c for c, _ in mirror_views], [i for _, i in mirror_views], names, rects,
+                                   lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
+    sigma_a, per_view = mirror_uncertainty([c for c, _ in plain_views], [i for _, i in plain_views], names, rects,
+                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
+    mirror.diagnostics["bar_sigma_relative"] = sigma_a
+    mirror.diagnostics["per_view_totals"] = per_view
+    face, decisions = None, []
+    ident, used, left = identifiable_bars(frames, names)
+    if faces and face_views_of is not None and used:
+        keep = [n for n in names if n in ident]
+        if left:
+            decisions.append(f"face calibration (b) without frame(s) {', '.join(left)}: they light bars no other frame "
+                             f"separates ({len(names) - len(keep)} bars keep the mirror's intensities)")
+        opt = options or FaceFitOptions(points_per_bar=points_per_bar)
+        face = calibrate_from_faces(mesh_of(), face_views_of([f for f, _ in used]), used, keep,
+                                    [lights.bar(n).rect for n in keep], reference=_subset(mirror, keep), options=opt,
+                                    polarizer_axes=polarizer_axes_of(keep) if polarizer_axes_of else None)
+    elif faces and face_views_of is not None and frames:
+        decisions.append("face calibration (b) skipped: no face frame lights a subset of the bars")
+    final, choices, warnings = combine_calibrations(mirror, sigma_a, face, ident, disagreement_limit)
+    if face is not None:
+        unident = [n for n in names if choices[n]["reason"].startswith("not identifiable")]
+        if unident:
+            warnings.append(f"{len(unident)} bar(s) are lit only where every bar is lit, so the face frames cannot "
+                            f"calibrate them: they keep the mirror's intensities ({', '.join(unident[:8])}"
+                            + (", ..." if len(unident) > 8 else "") + ")")
+    disagreement = compare(_subset(mirror, face.names), face) if face is not None else {}
+    chosen = "per bar" if any(c["source"] != "mirror" for c in choices.values()) else "mirror"
+    return IntensityReport(mirror, face, disagreement, apply_to_lights(lights, final), chosen, choices, warnings,
+                           decisions)
+
+
 def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POINTS,
                       mirror_cameras="frontal", faces: bool = True, options: FaceFitOptions | None = None,
                       reflectance=1.0, disagreement_limit: float = DISAGREEMENT_LIMIT,
                       mirror_images: Mapping | None = None) -> IntensityReport:
-    """Both calibrations for a loaded capture (capture.load_capture) and reconstructed bars, and
-    each bar's choice between them (combine_calibrations).
+    """`calibrate_intensities` for a loaded capture (capture.load_capture) and reconstructed bars.
 
     mirror_cameras: "frontal" (the paper: the most frontal unpolarized camera), "all" (every
     unpolarized camera with a mirror photo, averaged) or a list of camera names; every
@@ -1334,8 +1378,6 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
     from .exr import read_exr
     from .mesh import load_obj
 
-    names = [b.name for b in lights.bars]
-    rects = [b.rect for b in lights.bars]
     ms = capture.mirror_sphere
     if ms is None or not ms.images:
         raise FaceLightError("the capture has no mirror-sphere photos", "capture.json: mirror_sphere")
@@ -1358,39 +1400,14 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
             cache[cam.name] = read_exr(capture.path(ms.images[cam.name]))
         return cache[cam.name]
 
-    mirror = calibrate_from_mirror(cams, [photo(c) for c in cams], names, rects, lights.sphere_center,
-                                   lights.sphere_radius, points_per_bar, reflectance)
-    sigma_a, per_view = mirror_uncertainty(with_photo, [photo(c) for c in with_photo], names, rects,
-                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
-    mirror.diagnostics["bar_sigma_relative"] = sigma_a
-    mirror.diagnostics["per_view_totals"] = per_view
-    face, decisions = None, []
     cross = [c for c in capture.cameras if c.cross_polarized]
     frames = [f for f in capture.frames if all(c.name in f.images for c in cross)] if cross else []
-    frame_list = [(f.name, f.bars_on(capture.bars)) for f in frames]
-    ident, used, left = identifiable_bars(frame_list, names)
-    if faces and cross and used:
-        keep = [n for n in names if n in ident]
-        if left:
-            decisions.append(f"face calibration (b) without frame(s) {', '.join(left)}: they light bars no other frame "
-                             f"separates ({len(names) - len(keep)} bars keep the mirror's intensities)")
-        mesh = load_obj(capture.path(capture.mesh))
-        views = [FaceView(c, {f: read_exr(capture.path(capture.frame(f).images[c.name])) for f, _ in used})
-                 for c in cross]
-        opt = options or FaceFitOptions(points_per_bar=points_per_bar)
-        sub = [lights.bar(n).rect for n in keep]
-        face = calibrate_from_faces(mesh, views, used, keep, sub, reference=_subset(mirror, keep), options=opt,
-                                    polarizer_axes=_polarizer_axes(capture, lights, keep))
-    elif faces and cross:
-        decisions.append("face calibration (b) skipped: no face frame lights a subset of the bars")
-    final, choices, warnings = combine_calibrations(mirror, sigma_a, face, ident, disagreement_limit)
-    if face is not None:
-        unident = [n for n in names if choices[n]["reason"].startswith("not identifiable")]
-        if unident:
-            warnings.append(f"{len(unident)} bar(s) are lit only where every bar is lit, so the face frames cannot "
-                            f"calibrate them: they keep the mirror's intensities ({', '.join(unident[:8])}"
-                            + (", ..." if len(unident) > 8 else "") + ")")
-    disagreement = compare(_subset(mirror, face.names), face) if face is not None else {}
-    chosen = "per bar" if any(c["source"] != "mirror" for c in choices.values()) else "mirror"
-    return IntensityReport(mirror, face, disagreement, apply_to_lights(lights, final), chosen, choices, warnings,
-                           decisions)
+    return calibrate_intensities(
+        lights, [(c, photo(c)) for c in cams], [(c, photo(c)) for c in with_photo],
+        [(f.name, f.bars_on(capture.bars)) for f in frames],
+        face_views_of=(lambda used: [FaceView(c, {f: read_exr(capture.path(capture.frame(f).images[c.name]))
+                                                  for f in used}) for c in cross]) if cross else None,
+        mesh_of=lambda: load_obj(capture.path(capture.mesh)),
+        polarizer_axes_of=lambda keep: _polarizer_axes(capture, lights, keep),
+        points_per_bar=points_per_bar, faces=faces, options=options, reflectance=reflectance,
+        disagreement_limit=disagreement_limit)
