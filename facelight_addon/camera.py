@@ -27,6 +27,9 @@ BLENDER_SENSOR_MM = 36.0
 _OPENCV_TO_BLENDER_AXES = np.diag([1.0, -1.0, -1.0, 1.0])
 #: Residual (normalized units, ~1e-5 px at f = 1000 px) above which undistortion has failed.
 _UNDISTORT_FAIL = 1e-8
+# A point whose depth is below this share of its distance lies on the camera plane: it has no
+# image (dividing by a round-off depth gives pixels of 1e78), so it projects to NaN like one behind.
+_PLANE_EPS = 1e-12
 
 
 def brown_conrady(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -170,8 +173,9 @@ class Camera:
         """World points (..., 3) -> pixels (..., 2). Points behind the camera give NaN."""
         Xc = self.world_to_camera_points(X)
         z = Xc[..., 2]
+        in_front = z > _PLANE_EPS * np.linalg.norm(Xc, axis=-1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            xy = Xc[..., :2] / np.where(z > 0, z, np.nan)[..., None]
+            xy = Xc[..., :2] / np.where(in_front, z, np.nan)[..., None]
         if distort and self.has_distortion:
             xy = self.distort_normalized(xy)
         return self.normalized_to_pixels(xy)
@@ -234,8 +238,9 @@ class CameraStack:
         """Pixels of world points X (N, 3), point i seen by camera index[i]; NaN behind."""
         Xc = np.einsum("nij,nj->ni", self.R[index], X) + self.t[index]
         z = Xc[:, 2]
+        in_front = z > _PLANE_EPS * np.linalg.norm(Xc, axis=-1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            xy = Xc[:, :2] / np.where(z > 0, z, np.nan)[:, None]
+            xy = Xc[:, :2] / np.where(in_front, z, np.nan)[:, None]
         if self.has_distortion[index].any():
             xy = brown_conrady(xy, self.distortion[index])
         K = self.K[index]
