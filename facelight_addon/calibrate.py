@@ -37,6 +37,7 @@ class CalibrateOptions:
     points_per_bar: int = 10
     outline: bool = True  # stage 2: refine against the reflections' outlines
     faces: bool = True  # intensity calibration (b) from cross-polarized face frames
+    disagreement_percent: float = 15.0  # a bar whose (a) and (b) differ by more keeps (a)
     envmap_directions: int = 450
     fit: LightFitOptions = field(default_factory=LightFitOptions)
     outline_options: OutlineOptions = field(default_factory=OutlineOptions)
@@ -208,14 +209,14 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         decisions.append("outline refinement switched off: geometry from corners only")
     lights = lights_from_fit(fit, capture, opts.points_per_bar)
 
-    from .light_intensity import DISAGREEMENT_LIMIT, calibrate_capture
+    from .light_intensity import calibrate_capture
 
     t = time.perf_counter()
     progress("calibrating point-light intensities")
     warnings: list[str] = []
     try:
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
-                                   mirror_images=images)
+                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0)
     except (FaceLightError, np.linalg.LinAlgError) as err:
         if not opts.faces:
             raise
@@ -277,7 +278,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         "outliers": [{"camera": c, "bar": b, "corner": k, "residual_px": r} for c, b, k, r in fit.outliers],
         "skipped_bars": fit.skipped_bars,
         "intensity": {"chosen": intensity["chosen"], "disagreement_percent": intensity["disagreement_percent"],
-                      "disagreement_limit_percent": 100.0 * DISAGREEMENT_LIMIT, "per_bar": intensity["per_bar"]},
+                      "disagreement_limit_percent": opts.disagreement_percent, "per_bar": intensity["per_bar"]},
         "frame_naming": frame_naming,
         "timings_s": timings,
         "decisions": decisions,

@@ -61,8 +61,10 @@ def cmd_synth(args) -> int:
 def cmd_calibrate(args) -> int:
     from .calibrate import CalibrateOptions, run_calibrate
 
+    if not (args.disagreement_limit > 0 and args.disagreement_limit < float("inf")):
+        raise FaceLightError(f"--disagreement-limit: a positive percentage (got {args.disagreement_limit})")
     opts = CalibrateOptions(detect=args.detect, points_per_bar=args.points, outline=not args.no_outline,
-                            faces=not args.no_faces)
+                            faces=not args.no_faces, disagreement_percent=args.disagreement_limit)
     opts.fit.normal_prior_deg = args.normal_prior_deg or None
     if args.aim_point:
         opts.fit.aim_point = tuple(parse_floats(args.aim_point, 3, "--aim-point"))
@@ -223,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="world point (metres) the bars are aimed at (default: where the cameras' optical axes meet)")
     p.add_argument("--no-outline", action="store_true", help="corners only: skip the outline refinement")
     p.add_argument("--no-faces", action="store_true", help="intensities from the mirror photo only")
+    p.add_argument("--disagreement-limit", type=float, default=15.0, metavar="PERCENT",
+                   help="a bar whose mirror and face calibrations differ by more keeps the mirror's (default 15)")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("fit", help="fit the appearance maps (diffuse, specular, normals) by inverse rendering",

@@ -198,6 +198,29 @@ def _bar_assignment(p, r, rects, margin):
     return np.where(best_miss <= margin, best, -1), best_miss
 
 
+#: the ring around a bar's assigned pixels whose median is its background: this many pixel
+#: footprints beyond the assignment margin
+RING_FOOTPRINTS = 3.0
+
+
+def _ring_background(p, r, omega, val, valid, rects, margin_rad) -> np.ndarray:
+    """(B, 3) the radiance the sphere shows around each bar: the median of the pixels whose reflected
+    ray passes that bar nearest, beyond the assignment margin (margin_rad + 1.5 footprints) but
+    within RING_FOOTPRINTS more; 0 where fewer than 8 such pixels (a black studio gives ~0 anyway).
+    A lit studio's reflection (3 % of a bar's radiance) over the margin around a 2 px wide
+    reflection made the totals 5-10 % high."""
+    iy, ix = np.nonzero(valid)
+    foot = np.sqrt(omega[iy, ix])
+    near, miss = _bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (1.5 + RING_FOOTPRINTS) * foot)
+    ring = (near >= 0) & (miss > margin_rad + 1.5 * foot)
+    out = np.zeros((len(rects), val.shape[-1]))
+    for k in range(len(rects)):
+        sel = ring & (near == k)
+        if np.count_nonzero(sel) >= 8:
+            out[k] = np.median(val[iy[sel], ix[sel]], axis=0)
+    return out
+
+
 def _cell_weights(lo, hi, rect: Rectangle, count: int) -> np.ndarray:
     """(M, L) share of each footprint's in-plane box [lo, hi] (M, 2) in each point's cell of
     `rect.sample_points(count)`; the edge cells extend outwards, so the shares sum to 1."""
@@ -319,6 +342,7 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         iy, ix = np.nonzero(bright)
         pv, rv, wv, Lv = p[iy, ix], r[iy, ix], omega[iy, ix], val[iy, ix]
         bar, _ = _bar_assignment(pv, rv, rects, margin_rad + 1.5 * np.sqrt(wv))
+        background = _ring_background(p, r, omega, val, valid, rects, margin_rad)
         corner_idx = ((iy, ix), (iy, ix + 1), (iy + 1, ix + 1), (iy + 1, ix))
         contrib = np.zeros((B, L, 3))
         used = fallback = 0
@@ -355,7 +379,11 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
                 weights = _cell_weights(lo, hi, rect, L)
                 good = good | ok
             e = area * good
-            contrib[k] = weights.T @ (e[:, None] * Lv[sel])
+            # the studio the sphere reflects around the bar is in every assigned pixel too, except
+            # where the bar hides it: sum (L - background) x area, plus the background over the
+            # bar's own area (each cell's share)
+            contrib[k] = weights.T @ (e[:, None] * (Lv[sel] - background[k])) \
+                + background[k][None, :] * (rect.width * rect.height / L)
             used += int(np.sum(good))
         seen = _cells_seen(cam, center, sphere_radius, rects, L) if B else np.zeros((0, L), bool)
         acc += np.where(seen[..., None], contrib, 0.0)
@@ -834,7 +862,7 @@ def _relative_weights(A, S, y, W, I, floor):
     return Wr * (W[kept].mean() / m) if m > 0 else W
 
 
-def _solve_channel(A, S, y, W, active, Q, B, L, opt: FaceFitOptions, prior=None):
+def _solve_channel(A, S, y, W, active, Q, B, L, opt: FaceFitOptions, prior=None, comp_of_bar=None):
     """One colour channel: the linear albedo-free solve, robust trimming of (sample, frame)
     residuals (re-solving each round), then a few polishing steps on the joint (albedo,
     intensities) problem (Gauss-Newton with 1/μ² weights by default) that remove the
@@ -848,11 +876,17 @@ def _solve_channel(A, S, y, W, active, Q, B, L, opt: FaceFitOptions, prior=None)
         pred = rho[:, None] * G
         ok = (W > 0) & (pred > 0)
         rel = np.where(ok, (y - pred) / np.where(ok, pred, 1.0), 0.0)
+        # only samples kept in two or more frames have a residual: in one frame the albedo fits it
+        # exactly, and those zeros (most rows when pair frames light disjoint regions) made the
+        # spread ~0 and trimmed every row that measures a ratio
+        ok = ok & (np.count_nonzero(W > 0, axis=1) >= 2)[:, None]
         vals = rel[ok]
         if rnd == opt.trim_rounds or vals.size == 0:
             break
         sigma = 1.4826 * np.median(np.abs(vals - np.median(vals)))
-        out = ok & (np.abs(rel) > max(opt.trim_sigma * sigma, 1e-6))
+        if sigma <= 1e-9:
+            break
+        out = ok & (np.abs(rel) > opt.trim_sigma * sigma)
         if not out.any():
             break
         trimmed += int(out.sum())
@@ -875,15 +909,35 @@ def _solve_channel(A, S, y, W, active, Q, B, L, opt: FaceFitOptions, prior=None)
     rel = np.where(ok, (y - pred) / np.where(ok, pred, 1.0), 0.0)
     return I, {"polish_iterations": its, "trimmed": trimmed,
                "rms_relative_residual": float(np.sqrt(np.mean(rel[ok] ** 2))) if ok.any() else 0.0,
-               "covariance": _intensity_covariance(A, S, y, Wp, I, active, Q, B, L, opt.smoothness, prior)}
+               "covariance": _intensity_covariance(A, S, y, Wp, I, active, Q, B, L, opt.smoothness, prior,
+                                                   comp_of_bar)}
 
 
-def _intensity_covariance(A, S, y, W, I, active, Q, B, L, smoothness, prior=None) -> np.ndarray:
-    """Covariance (P, P) of the intensities from the photos' noise: s^2 (H_s + R + k u u^T)^-1 over
-    the active points, H_s the Gauss-Newton matrix with the albedos eliminated (as in _gn_step), R
-    the regularization, k u u^T the ridge that pins the common scale (which only the reference
-    sets) and s^2 the weighted residuals' variance per degree of freedom. It is what the photos'
-    noise leaves of each intensity, not the model's own errors."""
+def _scale_components(M: np.ndarray, S_bar: np.ndarray, min_samples: int) -> tuple[np.ndarray, list]:
+    """Which bars share one scale in the face photos: frames are tied when `min_samples` samples
+    are usable in both (their ratio cancels the albedo) or when they light a common bar; the bars
+    of each connected group of frames are one component (B,), -1 for bars no frame lights. Each
+    component's scale is the albedo's, unknown: only the reference (a) can set it."""
+    from scipy.sparse.csgraph import connected_components
+
+    both = M.T.astype(np.int64) @ M.astype(np.int64)
+    shared = (S_bar.astype(np.int64) @ S_bar.T.astype(np.int64)) > 0
+    n, comp = connected_components((both >= min_samples) | shared, directed=False)
+    of_bar = np.full(S_bar.shape[1], -1)
+    for f in range(S_bar.shape[0]):
+        of_bar[S_bar[f]] = comp[f]
+    groups = [np.flatnonzero(of_bar == k) for k in range(n)]
+    return of_bar, [g for g in groups if g.size]
+
+
+def _intensity_covariance(A, S, y, W, I, active, Q, B, L, smoothness, prior=None, comp_of_bar=None) -> np.ndarray:
+    """Covariance (P, P) of the intensities from the photos' noise: s^2 (H_s + R + k sum_c u_c u_c^T)^-1
+    over the active points, H_s the Gauss-Newton matrix with the albedos eliminated (as in
+    _gn_step), R the regularization, k u_c u_c^T a ridge that pins each scale component's scale
+    (_scale_components: which only the reference sets) and s^2 the weighted residuals' variance per
+    degree of freedom over the samples usable in two or more frames (the others fit exactly and
+    tell nothing). Infinite where no such sample is left: then the photos measured nothing but
+    the albedo. It is what the photos' noise leaves of each intensity, not the model's own errors."""
     rho, G = _albedo(A, S, I, y, W)
     r = y - rho[:, None] * G
     P = A.shape[1]
@@ -893,15 +947,26 @@ def _intensity_covariance(A, S, y, W, I, active, Q, B, L, smoothness, prior=None
     C = rho[use, None] * A[use] * ((W[use] * G[use]) @ S.astype(float))
     Hs = H - C.T @ (C / D[use, None])
     M = 0.5 * (Hs + Hs.T) + (_regularized(H, Q, B, L, smoothness, prior) - H)
-    u = I / max(np.linalg.norm(I), 1e-300)
-    M = M + max(np.trace(Hs) / P, 1e-300) * np.outer(u, u)
+    kappa = max(np.trace(Hs) / P, 1e-300)
+    comp = np.zeros(B, int) if comp_of_bar is None else np.asarray(comp_of_bar)
+    point_comp = np.repeat(comp, L)
+    for k in np.unique(comp[comp >= 0]):
+        u = np.where(point_comp == k, I, 0.0)
+        if np.linalg.norm(u) > 0:
+            u = u / np.linalg.norm(u)
+            M = M + kappa * np.outer(u, u)
     a = np.flatnonzero(active)
-    rows = int(np.count_nonzero(W > 0))
-    dof = max(rows - int(np.count_nonzero(use)) - a.size, 1)
-    s2 = float(np.sum(W * r * r)) / dof
+    multi = np.count_nonzero(W > 0, axis=1) >= 2
+    rows = int(np.count_nonzero(W[multi] > 0))
+    dof = rows - int(np.count_nonzero(multi)) - a.size
     cov = np.zeros((P, P))
-    if a.size:
-        cov[np.ix_(a, a)] = s2 * np.linalg.pinv(M[np.ix_(a, a)], rcond=1e-12, hermitian=True)
+    if a.size == 0:
+        return cov
+    if dof < 10:
+        cov[np.ix_(a, a)] = np.inf
+        return cov
+    s2 = float(np.sum((W * r * r)[multi])) / dof
+    cov[np.ix_(a, a)] = s2 * np.linalg.pinv(M[np.ix_(a, a)], rcond=1e-12, hermitian=True)
     return cov
 
 
@@ -1059,6 +1124,7 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
             med = np.median(lum[sel, f]) if sel.any() else 0.0
             fw[vi, f] = 1.0 / med if med > 0 else 0.0
     W0 = M * fw[view_of]  # (N, F)
+    comp_of_bar, components = _scale_components(M, S_bar, opt.min_samples_per_point)
 
     # points constrained by the data
     rows_per_point = (M.astype(float) @ S.astype(float)) * (A > 0)
@@ -1071,7 +1137,7 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
     groups = tied_groups(S_bar)
     I = np.zeros((P, 3))
     info = {"polish_iterations": [], "trimmed": [], "rms_relative_residual": []}
-    bar_var = np.zeros((B, 3))
+    bar_cov = np.zeros((3, B, B))
     C_bar = np.repeat(np.eye(B), L, axis=0)  # (P, B): sums a bar's points
     for ch in range(3):
         prior = None
@@ -1079,9 +1145,12 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
             ref_tot = reference.totals()[:, ch]
             if np.all(ref_tot > 0):
                 prior = (_prior_matrix(ref_tot, groups, B, L), opt.reference_prior)
-        Ic, stats = _solve_channel(A, S, Y[:, :, ch], W0, active, Q, B, L, opt, prior)
+        Ic, stats = _solve_channel(A, S, Y[:, :, ch], W0, active, Q, B, L, opt, prior, comp_of_bar)
         I[:, ch] = Ic
-        bar_var[:, ch] = np.einsum("pb,pq,qb->b", C_bar, stats.pop("covariance"), C_bar)
+        cov = stats.pop("covariance")
+        finite = np.isfinite(cov)
+        bar_cov[ch] = C_bar.T @ np.where(finite, cov, 0.0) @ C_bar
+        bar_cov[ch][(C_bar.T @ (~finite).astype(float) @ C_bar) > 0] = np.inf
         for k in info:
             info[k].append(stats[k])
 
@@ -1091,18 +1160,28 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
     scale_note = "arbitrary (albedo scale): no reference calibration"
     if reference is not None:
         both = seen & reference.seen
-        ref_tot = np.where(both[..., None], reference.intensities, 0.0).sum(axis=(0, 1))
-        own_tot = np.where(both[..., None], inten, 0.0).sum(axis=(0, 1))
-        scale = np.where(own_tot > 0, ref_tot / np.where(own_tot > 0, own_tot, 1.0), 1.0)
-        scale_note = "per channel, total over all bars matched to the mirror calibration"
-        inten = inten * scale
+        scale = np.ones((B, 3))
+        for g in components:  # one scale per component: the faces tie nothing across them
+            ref_tot = np.where(both[g, :, None], reference.intensities[g], 0.0).sum(axis=(0, 1))
+            own_tot = np.where(both[g, :, None], inten[g], 0.0).sum(axis=(0, 1))
+            scale[g] = np.where(own_tot > 0, ref_tot / np.where(own_tot > 0, own_tot, 1.0), 1.0)
+        scale_note = ("per channel, total over all bars matched to the mirror calibration" if len(components) <= 1
+                      else f"per channel and per scale component ({len(components)}: bars the face frames do not tie "
+                           "together), its total matched to the mirror calibration")
+        inten = inten * scale[:, None, :]
+        scale = scale[0] if len(components) <= 1 else scale
         # points the faces cannot see keep the reference's value
         inten = np.where(seen[..., None], inten, reference.intensities)
     n_unseen = int(np.sum(~seen))
     raw_tot = I.reshape(B, L, 3).sum(axis=1)
-    rel_sigma = np.where(raw_tot > 0, np.sqrt(np.maximum(bar_var, 0.0)) / np.where(raw_tot > 0, raw_tot, 1.0), np.inf)
+    inv_tot = np.where(raw_tot > 0, 1.0 / np.where(raw_tot > 0, raw_tot, 1.0), 0.0)  # (B, 3)
+    with np.errstate(invalid="ignore"):
+        rel_cov = np.mean([bar_cov[ch] * np.outer(inv_tot[:, ch], inv_tot[:, ch]) for ch in range(3)], axis=0)
+    rel_cov = np.where(np.isnan(rel_cov), np.inf, rel_cov)
+    rel_sigma = np.where(raw_tot.min(axis=1) > 0, np.sqrt(np.maximum(np.diag(rel_cov), 0.0)), np.inf)
     diag = {"views": per_view, "frames": fnames, "samples": int(N), "rows": int(M.sum()),
-            "bar_sigma_relative": rel_sigma.mean(axis=1),
+            "bar_sigma_relative": rel_sigma, "bar_covariance_relative": rel_cov,
+            "scale_components": [[names[b] for b in g] for g in components],
             "tied_bars": [[names[b] for b in g] for g in groups],
             "tied_split": ("from the photos' shading, pulled towards the reference's ratios "
                            f"(reference_prior={opt.reference_prior})" if groups and reference is not None
@@ -1252,65 +1331,100 @@ def combine_calibrations(mirror: IntensityCalibration, mirror_sigma: np.ndarray,
                          identifiable: set, limit: float = DISAGREEMENT_LIMIT):
     """Each bar's intensities from the two calibrations (the decision is recorded per bar):
     - not identifiable from the face frames (identifiable_bars), or unseen by them: (a);
-    - (a) and (b) disagree by more than `limit` after (b)'s common scale: (a), with a warning.
-      The common scale (one per channel: the faces see intensities only up to the albedo's
-      scale) is refitted without such bars, twice, so a wild one cannot move the others;
-    - otherwise both, weighted by their uncertainties: the log totals' inverse-variance mean
-      with (a)'s spread over views (`mirror_sigma`) and (b)'s from the photos' noise
-      (diagnostics["bar_sigma_relative"]); the points keep (b)'s profile along the bar.
+    - (a) and (b) disagree by more than `limit` after (b)'s scale: (a), with a warning. The scale
+      (one per channel and per scale component of (b): the faces see intensities only up to the
+      albedo's scale, and nothing ties bars of different components) is refitted without such
+      bars, twice, so a wild one cannot move the others;
+    - otherwise both, weighted by their uncertainties, jointly over those bars: the log totals x
+      minimize (x - a)^T W_a (x - a) + (x - b)^T W_b (x - b), W_a = diag(1 / sigma_a^2) with (a)'s
+      spread over views (`mirror_sigma`), W_b the pseudo-inverse of (b)'s relative covariance
+      from the photos' noise (diagnostics["bar_covariance_relative"]) without each component's
+      scale direction (only the reference sets those). A pair lit only together is tied in (b): its
+      split is weakly seen, its sum well, and the joint weighting keeps the sum from (b) and the
+      split from (a). The points keep (b)'s profile along the bar.
     Returns (the combined calibration, per-bar records, warnings)."""
     names = list(mirror.names)
     inten = mirror.intensities.copy()
     choices, warnings = {}, []
     Ta = mirror.totals()
-    use = {}
+    use, keep, unmeasured = {}, [], {}
     if faces is not None:
         fi = {n: faces.index(n) for n in faces.names}
         Tb = {n: faces.totals()[fi[n]] for n in fi}
-        sig_b = np.asarray(faces.diagnostics.get("bar_sigma_relative", np.full(len(faces.names), np.inf)))
         cand = [n for n in names if n in fi and n in identifiable and faces.seen[fi[n]].all()
-                and mirror.seen[mirror.index(n)].all() and np.all(Ta[mirror.index(n)] > 0)]
-        scale = np.ones(3)
-        keep = list(cand)
-        for _ in range(3):  # the common scale from the bars that agree
-            if not keep:
-                break
-            scale = (np.sum([Ta[mirror.index(n)] for n in keep], axis=0)
-                     / np.maximum(np.sum([Tb[n] for n in keep], axis=0), 1e-300))
-            d = {n: float(np.mean(Tb[n] * scale) / np.mean(Ta[mirror.index(n)]) - 1.0) for n in cand}
-            keep = [n for n in cand if abs(d[n]) <= limit]
-        for n in cand:
-            use[n] = (d[n], scale)
+                and mirror.seen[mirror.index(n)].all() and np.all(Ta[mirror.index(n)] > 0) and np.all(Tb[n] > 0)]
+        sig_rel = np.asarray(faces.diagnostics.get("bar_sigma_relative", np.zeros(len(faces.names))), dtype=float)
+        unmeasured = {n: float(sig_rel[fi[n]]) for n in cand if not sig_rel[fi[n]] <= limit}
+        cand = [n for n in cand if n not in unmeasured]
+        groups = faces.diagnostics.get("scale_components") or [list(faces.names)]
+        comp = {n: k for k, g in enumerate(groups) for n in g}
+        for k in range(len(groups)):  # each scale component's own scale, from its bars that agree
+            members = [n for n in cand if comp.get(n) == k]
+            agree, d, scale = list(members), {}, np.ones(3)
+            for _ in range(3):
+                if not agree:
+                    break
+                scale = (np.sum([Ta[mirror.index(n)] for n in agree], axis=0)
+                         / np.maximum(np.sum([Tb[n] for n in agree], axis=0), 1e-300))
+                d = {n: float(np.mean(Tb[n] * scale) / np.mean(Ta[mirror.index(n)]) - 1.0) for n in members}
+                agree = [n for n in members if abs(d[n]) <= limit]
+            use.update({n: (d[n], scale) for n in members})
+            keep += agree
+    weights = {}
+    if keep:
+        ia = [mirror.index(n) for n in keep]
+        ib = [faces.index(n) for n in keep]
+        xa = np.log(Ta[ia].mean(axis=1))
+        xb = np.log(np.array([(Tb[n] * use[n][1]).mean() for n in keep]))
+        Wa = np.diag(1.0 / np.maximum(np.asarray(mirror_sigma, dtype=np.float64)[ia], 1e-6) ** 2)
+        cov_b = np.asarray(faces.diagnostics.get("bar_covariance_relative"), dtype=np.float64)
+        k = len(keep)
+        if cov_b.ndim == 2 and cov_b.shape[0] == len(faces.names) and np.all(np.isfinite(cov_b[np.ix_(ib, ib)])):
+            Pm = np.eye(k)  # without each component's scale (only the reference sets those)
+            for g in {comp.get(n) for n in keep}:
+                e = np.array([1.0 if comp.get(n) == g else 0.0 for n in keep])
+                Pm = Pm - np.outer(e, e) / e.sum()
+            Wb = Pm @ np.linalg.pinv(Pm @ cov_b[np.ix_(ib, ib)] @ Pm, rcond=1e-10, hermitian=True) @ Pm
+        else:  # the photos measured no ratio between these bars (no sample usable in two frames)
+            Wb = np.zeros((k, k))
+        M = Wa + Wb
+        x = np.linalg.solve(M, Wa @ xa + Wb @ xb)
+        share = 1.0 - np.diag(np.linalg.solve(M, Wa))  # how much of each bar's estimate is (b)'s
+        for n, xi, xbi, sh in zip(keep, x, xb, share):
+            weights[n] = (float(np.exp(xi - xbi)), float(np.clip(sh, 0.0, 1.0)))
     for b, n in enumerate(names):
         rec = {"mirror_total": float(Ta[b].mean()), "mirror_sigma_relative": float(mirror_sigma[b])}
         if n not in use:
             why = ("not identifiable from the face frames (lit only where every bar is lit)" if faces is not None
                    and n not in identifiable else "no face calibration" if faces is None
+                   else f"the face frames measure it only to ±{100 * unmeasured[n]:.0f} % (limit {100 * limit:g} %): "
+                        "too few samples lit in two or more frames" if n in unmeasured
                    else "the face frames see too little of it")
             rec.update({"source": "mirror", "reason": why})
             choices[n] = rec
             continue
         dis, scale = use[n]
         j = faces.index(n)
-        tb = Tb[n] * scale
-        rec.update({"faces_total": float(tb.mean()), "faces_sigma_relative": float(sig_b[j]),
-                    "disagreement_percent": 100.0 * dis})
-        if abs(dis) > limit:
+        sig_b = faces.diagnostics.get("bar_sigma_relative")
+        rec.update({"faces_total": float((Tb[n] * scale).mean()), "disagreement_percent": 100.0 * dis,
+                    "faces_sigma_relative": float(np.asarray(sig_b)[j]) if sig_b is not None else None})
+        if n not in weights:
             rec.update({"source": "mirror", "reason": f"the mirror and face calibrations disagree by {100 * dis:+.1f} % "
                                                       f"(limit {100 * limit:g} %)"})
             warnings.append(f"{n}: the mirror and face calibrations disagree by {100 * dis:+.1f} % (limit "
                             f"{100 * limit:g} %): it keeps the mirror's intensities; check its face frames and geometry")
             choices[n] = rec
             continue
-        wa = 1.0 / max(float(mirror_sigma[b]), 1e-6) ** 2
-        wb = 1.0 / max(float(sig_b[j]), 1e-6) ** 2 if np.isfinite(sig_b[j]) else 0.0
-        fb = wb / (wa + wb)
-        total = np.exp((1.0 - fb) * np.log(Ta[b]) + fb * np.log(np.maximum(tb, 1e-300)))
-        inten[b] = faces.intensities[j] * scale * (total / np.maximum(tb, 1e-300))
+        factor, fb = weights[n]
+        inten[b] = faces.intensities[j] * scale * factor
         rec.update({"source": "faces" if fb >= 0.99 else "mirror" if fb <= 0.01 else "combined",
-                    "faces_weight": fb, "total": float(total.mean()),
-                    "reason": f"both, by their uncertainties (faces weight {fb:.2f})"})
+                    "faces_weight": fb, "total": float(inten[b].sum(axis=0).mean()),
+                    "reason": f"both, by their uncertainties (the faces' share {fb:.2f})"})
         choices[n] = rec
+    if unmeasured:
+        warnings.append(f"{len(unmeasured)} bar(s) are measured by the face frames only to worse than "
+                        f"±{100 * limit:g} % (too few samples lit in two or more frames): they keep the mirror's "
+                        f"intensities ({', '.join(sorted(unmeasured))})")
     out = IntensityCalibration("combined", names, mirror.positions.copy(), inten, mirror.seen.copy(),
                                {"per_bar": choices}, True, "")
     return out, choices, warnings
