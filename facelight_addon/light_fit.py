@@ -609,7 +609,7 @@ def solve_fit(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: boo
     c, P, evals, outer, messages, converged = solve_blocks(model, c0, P0, fit_sphere, opts)
     if not opts.joint:
         return c, P, evals, outer, messages, converged
-    if not converged:  # expected at the cap: the joint solve takes over from here
+    if not converged and opts.outer_iterations > 0:  # expected at the cap: the joint solve takes over from here
         messages = [m for m in messages if "block sweeps" not in m]
         messages.append(f"{outer} block sweeps (cap {opts.outer_iterations}), then the joint solve")
     c, P, e2, it, m2, converged = solve_joint(model, c, P, fit_sphere, opts)
@@ -659,7 +659,8 @@ def adapt_corner_sigma(model: LightModel, c, P, fit_sphere: bool, opts: LightFit
         model.corner_sigma = est
         c, P, e2, it2, m2, converged = solve_joint(model, c, P, fit_sphere, opts)
         evaluations, outer = evaluations + e2, outer + it2
-        messages = [m for m in messages if not m.startswith("joint solve")] + m2
+        messages = [m for m in messages if not m.startswith("joint solve")] + m2 + (
+            [f"joint solve converged in {it2} iterations, re-weighted by the corners' noise"] if converged else [])
     return c, P, evaluations, outer, messages, converged, model.corner_sigma, "estimated from the corner residuals"
 
 

@@ -55,8 +55,9 @@ FREE_COLUMNS = 5
 SHIFT_STEP_PX = 0.25
 STRETCH_STEP = 0.005
 TURN_STEP = 0.002
-#: a view blurred by less than this (px) is taken as sharp: one cell per pixel, no blur
-BLUR_MIN_PX = 0.05
+#: a view blurred by less than this (px) is taken as sharp: one cell per pixel, no blur (the
+#: blur estimate of sharp renders comes out 0.04-0.06 px)
+BLUR_MIN_PX = 0.1
 #: a truncated Gaussian: this many sigmas
 BLUR_TRUNCATE = 4.0
 
@@ -84,7 +85,7 @@ class OutlineOptions:
     loss: str = "soft_l1"
     f_scale: float = 3.0  # noise sigmas
     max_nfev: int = 100  # per block solve
-    block_sweeps: int = 1  # block sweeps before the joint solve (all of them with joint=False: see LightFitOptions)
+    block_sweeps: int = 0  # block sweeps before the joint solve (the corners' fit is a close start; all with joint=False)
     boundary_samples: int = 24  # per edge, for the predicted outline polygon (pixel selection only)
 
 
@@ -204,7 +205,8 @@ def _cell_coverage(p, r, on, corners: np.ndarray, rect, width: float, height: fl
     """Coverage of cells (n,) whose four corners (n, 4) index grid points with sphere points
     p (N, 3), reflected directions r (N, 3) and whether they met the sphere on (N,): the quad where
     the corner rays meet the bar's plane, clipped to the rectangle, over the quad's area. Cells with
-    every corner inside are 1 and cells with every corner beyond one side are 0 without clipping."""
+    every corner inside are 1 and cells with every corner beyond one side are 0 without clipping
+    (one bit per side and point, and-ed over the corners)."""
     t, R = rect
     n = R[:, 2]
     denom = r @ n
@@ -213,17 +215,21 @@ def _cell_coverage(p, r, on, corners: np.ndarray, rect, width: float, height: fl
     front &= dist > 0
     q = p + dist[:, None] * r - t
     ga, gb = q @ R[:, 0], q @ R[:, 1]
-    a, b, ok = ga[corners], gb[corners], front[corners].all(axis=1)
     hw, hh = 0.5 * width, 0.5 * height
-    inside = ((np.abs(a) <= hw) & (np.abs(b) <= hh)).all(axis=1)
-    outside = (a > hw).all(axis=1) | (a < -hw).all(axis=1) | (b > hh).all(axis=1) | (b < -hh).all(axis=1)
-    out = np.where(inside, 1.0, 0.0)
-    cut = np.flatnonzero(ok & ~inside & ~outside)
+    bits = ((ga > hw) | ((ga < -hw) << 1) | ((gb > hh) << 2) | ((gb < -hh) << 3)).astype(np.uint8)
+    bits |= (~front).astype(np.uint8) << 4
+    cb = bits[corners]
+    any_bits = cb[:, 0] | cb[:, 1] | cb[:, 2] | cb[:, 3]
+    all_bits = cb[:, 0] & cb[:, 1] & cb[:, 2] & cb[:, 3]
+    out = np.where(any_bits == 0, 1.0, 0.0)  # every corner inside
+    cut = np.flatnonzero((any_bits != 0) & ((all_bits & 15) == 0) & ((any_bits & 16) == 0))
     if cut.size:
-        whole = np.abs(_polygon_area(a[cut], b[cut]))
-        part = quad_rectangle_overlap(a[cut], b[cut], hw, hh)
+        idx = corners[cut]
+        a, b = ga[idx], gb[idx]
+        whole = np.abs(_polygon_area(a, b))
+        part = quad_rectangle_overlap(a, b, hw, hh)
         out[cut] = np.where(whole > 0, part / np.where(whole > 0, whole, 1.0), 0.0)
-    return np.where(ok, out, 0.0)
+    return out
 
 
 def grouped_residuals(columns: list[np.ndarray], y: np.ndarray, group: np.ndarray, G: int,
@@ -754,7 +760,9 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
         record["blur_rounds"].append({"blur_px": {cameras[v].name: float(blur[v]) for v in views},
                                       "found_px": {cameras[v].name: float(found[v]) for v in views},
                                       "seconds": time.perf_counter() - tt})
-        if np.max(np.abs(found[views] - blur[views])) < 0.05:
+        if np.max(np.abs(found[views] - blur[views])) < 0.05 or any(
+                np.max(np.abs(found[views] - np.array(list(r["blur_px"].values())))) < 0.05
+                for r in record["blur_rounds"][:-1]):  # settled, or back to a blur already solved with
             break
         blur = found
     c, P, evals, outer, messages, converged, dropped = _drop_contradicted(model, edges, bars, c, P, first, fopts,
@@ -783,7 +791,8 @@ def _adapt_edge_sigma(model, edges, bars, c, P, fit_sphere, solve_opts, evals, o
         edges.sigma, edges.model_sigma = est, shift
         c, P, e2, it2, m2, converged = solve_joint(model, c, P, fit_sphere, solve_opts)
         evals, outer = evals + e2, outer + it2
-        messages = [m for m in messages if not m.startswith("joint solve")] + m2
+        messages = [m for m in messages if not m.startswith("joint solve")] + m2 + (
+            [f"joint solve converged in {it2} iterations, re-weighted by the pixels' noise"] if converged else [])
     return c, P, evals, outer, messages, converged
 
 
@@ -808,5 +817,6 @@ def _drop_contradicted(model, edges, bars, c, P, first, fopts, solve_opts, evals
     if dropped:
         c, P, e2, it2, m2, converged = solve_joint(model, c, P, fopts.fit_sphere, solve_opts)
         evals, outer = evals + e2, outer + it2
-        messages = [m for m in messages if not m.startswith("joint solve")] + m2
+        messages = [m for m in messages if not m.startswith("joint solve")] + m2 + (
+            [f"joint solve converged in {it2} iterations without the dropped bars' pixels"] if converged else [])
     return c, P, evals, outer, messages, converged, dropped
