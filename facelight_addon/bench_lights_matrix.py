@@ -12,8 +12,8 @@ nested over the rows' seeds, and 1 % photo noise on the mirror photos):
   (light_intensity.calibrate_intensities), per-bar totals against the truth after (b)'s own
   common scale;
 - detection (noiseless photos only, `--no-detect` skips it): corner_detect.detect_corners on the
-  photos, no hint; a bar counts as found when every view that sees it whole has its 4 corners
-  within 1.5 px of the truth.
+  photos, no hint; a bar counts as found when two or more views hold it with its 4 corners within
+  1.5 px of the truth (the share of the views that see it whole is reported beside).
 Targets (issue 12): noiseless <= 1 mm and <= 0.3°; sigma 0.25 px <= 5 mm; intensity <= 3 %;
 every bar detected. sigma/rho is reported per row (the corners' noise over the sphere's image
 radius, mrad).
@@ -74,7 +74,8 @@ class MatrixRecord:
                 f"| {_fmt(s2.get('normal_mean_deg'))} / {_fmt(s2.get('normal_max_deg'))} "
                 f"| {_fmt(s.get('sphere_mm'), '{:.3f}')} | {_fmt(it.get('mirror_max_pct'))} "
                 f"| {_fmt(it.get('faces_max_pct'))} ({it.get('faces_bars', 0)}) | {_fmt(it.get('chosen_max_pct'))} "
-                f"| {det.get('found', '–')}/{det.get('bars', '–')} | {_fmt(s.get('blur_px'))} "
+                f"| {det.get('found', '–')}/{det.get('bars', '–')} ({_fmt(100 * det['view_share'], '{:.0f}') if det.get('view_share') is not None else '–'} % views) "
+                f"| {_fmt(s.get('blur_px'))} "
                 f"| {_fmt(r.get('time_s'), '{:.0f}')} |")
         L += ["", "| target | rows passing | worst row (value) | verdict |", "|---|---|---|---|"]
         for t in self.targets:
@@ -135,9 +136,11 @@ def _intensities(fit, rig, photos, faces, mesh) -> dict:
 
 
 def _detect(rig, photos, ann) -> dict:
-    """Detection on the photos: which bars come out in every view that sees them whole, each
-    corner within FOUND_PX of the truth (names by position order may differ from the truth's:
-    each detected quad is matched to the nearest true bar in its view)."""
+    """Detection on the photos, no hint. Each detected quad is matched to the nearest true bar in
+    its view (names by position order may differ from the truth's); a bar is found when 2 or
+    more views (the detector's min_views) hold a quad of it with every corner within FOUND_PX of
+    the truth, and `view_share` is the share of (view, bar) pairs the truth sees whole that the
+    detector wrote correctly."""
     from .corner_detect import detect_corners
 
     t = time.perf_counter()
@@ -147,7 +150,7 @@ def _detect(rig, photos, ann) -> dict:
     det = res.annotations.get("corners") or {}
     good = {n: 0 for n in rig.names}
     seen = {n: sum(1 for cam in truth if n in truth[cam]) for n in rig.names}
-    errs = []
+    errs, wrong = [], 0
     for cam, quads in det.items():
         for _, quad in quads.items():
             q = np.asarray(quad, dtype=np.float64)
@@ -159,10 +162,15 @@ def _detect(rig, photos, ann) -> dict:
             if best is not None and err <= FOUND_PX:
                 good[best] += 1
                 errs.append(err)
-    found = sum(1 for n in rig.names if seen[n] and good[n] >= seen[n])
+            else:
+                wrong += 1
+    found = sum(1 for n in rig.names if seen[n] and good[n] >= 2)
+    pairs = sum(seen.values())
+    rejected = sum(len(v.get("rejected", [])) for v in (res.report.get("views") or {}).values())
     return {"found": found, "bars": sum(1 for n in rig.names if seen[n]), "seconds": seconds,
-            "corner_max_px_median": float(np.median(errs)) if errs else None,
-            "missing": [n for n in rig.names if seen[n] and good[n] < seen[n]]}
+            "view_share": sum(good.values()) / pairs if pairs else None, "wrong_quads": wrong,
+            "rejected_blobs": rejected, "corner_max_px_median": float(np.median(errs)) if errs else None,
+            "missing": [n for n in rig.names if seen[n] and good[n] < 2]}
 
 
 def run_row(spec, mesh, quick: bool, detect: bool, progress) -> dict:

@@ -376,6 +376,66 @@ class Quad:
     blob: int
 
 
+#: a blob whose light spreads across its centre line by more than this standard deviation (px)
+#: is not thin: a strip W px wide under a 1 px box filter has sd sqrt((W^2 + 1) / 12), so this
+#: is a strip ~3.3 px wide
+THIN_SD_PX = 1.0
+
+
+def _thin_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
+               state: dict | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Corners of a reflection too thin for `_fit_quad`'s contour sides (1-3 px wide: no plateau,
+    the half-level contour is mostly rounded corners), from the light's moments: the centre line
+    (a quadratic fitted through the light across the principal axis), the width from the light's
+    spread across it (W^2 = 12 sd^2 - 1 for a 1 px box filter), the length from the light's mass
+    over the cross-section's (its median per pixel of length over the middle half), centred on
+    the light's mean along the axis. Same return as `_fit_quad` (the side RMS is the centre
+    line's). Good to a fraction of a pixel: the outline stage of the light fit refines it."""
+    ring = ndimage.binary_dilation(member, iterations=3) & ~ndimage.binary_dilation(member, iterations=1)
+    B = float(np.median(patch[ring])) if ring.any() else 0.0
+    yy, xx = np.nonzero(ndimage.binary_dilation(member, iterations=1))
+    w = np.clip(patch[yy, xx] - B, 0.0, None)
+    if not w.sum() > 0:
+        raise _Reject("no light above the background")
+    pix = np.stack([xx, yy], axis=1).astype(np.float64)
+    m = (pix * w[:, None]).sum(0) / w.sum()
+    evals, evecs = np.linalg.eigh(np.cov((pix - m).T, aweights=w))
+    a = evecs[:, 1]
+    b = np.array([-a[1], a[0]])
+    s, t = (pix - m) @ a, (pix - m) @ b
+    bend = np.polyfit(s, t, 2, w=np.sqrt(w)) if np.ptp(s) > 6 else np.array([0.0, np.polyfit(s, t, 1, w=np.sqrt(w))[0], 0.0])
+    dt = t - np.polyval(bend, s)
+    sd = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
+    if sd > THIN_SD_PX:
+        raise _Reject(f"too wide for the thin-reflection moments (spread {sd:.2f} px > {THIN_SD_PX} px)")
+    width = float(np.sqrt(max(12.0 * sd * sd - 1.0, 0.04)))
+    lo = np.floor(s.min())
+    mass = np.bincount((s - lo).astype(int), w)
+    core = mass[len(mass) // 4 : max(3 * len(mass) // 4, len(mass) // 4 + 1)]
+    per_px = float(np.median(core)) if core.size else 0.0
+    if not per_px > 0:
+        raise _Reject("no cross-section in the middle of the reflection")
+    length = float(w.sum() / per_px)
+    if length < 3.0 * width:
+        raise _Reject(f"not elongated (length {length:.1f} px, width {width:.1f} px)")
+    if core.size >= 4 and np.std(core) > 0.35 * per_px:
+        raise _Reject("its cross-section varies along it (merged or occluded)")
+    sm = float((w * s).sum() / w.sum())
+    corners = []
+    for se, side in ((sm - 0.5 * length, -1), (sm + 0.5 * length, -1), (sm + 0.5 * length, 1),
+                     (sm - 0.5 * length, 1)):
+        tc = np.polyval(bend, se)
+        slope = 2 * bend[0] * se + bend[1]
+        nrm = np.array([-slope, 1.0]) / np.hypot(slope, 1.0)  # across the centre line, in (s, t)
+        st = np.array([se, tc]) + side * 0.5 * width * nrm
+        corners.append(m + st[0] * a + st[1] * b)
+    corners = np.array(corners)
+    rms = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
+    if state is not None:
+        state.update(B=B, P=B + per_px / max(width, 1e-6), outline=corners.copy())
+    return corners, np.full(4, rms), length * width
+
+
 def _fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
               valid: np.ndarray | None = None, state: dict | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Corners (4, 2) (patch pixel coordinates, cyclic), side RMS (4,), blob area of one component.
@@ -748,8 +808,12 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
         try:
             corners, rms, a_px = _fit_quad(patch, member, opts, valid, state)
         except _Reject as err:
-            rec["reason"] = str(err)
-            continue
+            try:  # a reflection too thin for the contour's sides: its corners from moments
+                corners, rms, a_px = _thin_quad(patch, member, opts, state)
+                rec["method"] = "moments (thin reflection: " + str(err).split(" (")[0] + ")"
+            except _Reject as thin_err:
+                rec["reason"] = f"{err}; {thin_err}"
+                continue
         except (np.linalg.LinAlgError, ValueError) as err:
             rec["reason"] = f"quad fit failed ({type(err).__name__})"
             continue

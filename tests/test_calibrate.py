@@ -161,7 +161,7 @@ def test_detect_on_tiny(capture):
     if proc.returncode != 0:
         assert_one_line_error(proc)
         assert lights.read_bytes() == before
-    if not det.bars:
+    if not any((det.annotations.get("corners") or {}).values()):  # clusters in < 2 views are not written
         pytest.skip("tiny mirror photos too small for the detector: no bar found in any view (rejected: "
                     + "; ".join(reasons) + "); calibrate --detect said: " + proc.stderr.strip().splitlines()[-1])
     assert proc.returncode == 0, proc.stderr
