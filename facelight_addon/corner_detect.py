@@ -764,6 +764,7 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
                                   "hint" if hint is None else hint[2])
     lab, n = ndimage.label(bright)
     lab, n = _split_merged(lum, lab, n, opts)
+    lab, n = _split_thin_pairs(lum, lab, n, opts)
     slices = ndimage.find_objects(lab)
     quads, blobs, states = [], [], {}
     cc, rr = np.asarray(circle["center"]), circle["radius"]
@@ -941,6 +942,74 @@ def _split_merged(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOptions)
     return out, nxt - 1
 
 
+#: a merged blob is split as two thin strips only when its light across the centre line spreads
+#: by no more than this (px): two 2.5 px strips 1 px apart
+PAIR_SD_PX = 2.5
+
+
+def _split_thin_pairs(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOptions) -> tuple[np.ndarray, int]:
+    """Split components that are two parallel thin reflections side by side (the two bars of a
+    pair, 1-2.5 px wide and < 1 px apart): no pixel reaches a plateau, so _split_merged's cores
+    never fall apart. A component is split when its light spreads across its centre line by more
+    than one thin strip can (THIN_SD_PX) and its cross-section dips between two modes (a
+    2-means split of the light's offsets across the line, the density midway < 80 % of that at
+    the modes: one wide strip is flat there); each pixel goes to the nearer mode."""
+    out = lab.copy()
+    nxt = n + 1
+    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+        if sl is None:
+            continue
+        sl = (slice(max(sl[0].start - 4, 0), sl[0].stop + 4), slice(max(sl[1].start - 4, 0), sl[1].stop + 4))
+        member = lab[sl] == k
+        if member.sum() < 2 * opts.min_area_px:
+            continue
+        ring = ndimage.binary_dilation(member, iterations=3) & ~ndimage.binary_dilation(member, iterations=1)
+        ring &= lab[sl] == 0
+        sub_lum = lum[sl]
+        yy, xx = np.nonzero(member)
+        B = float(np.median(sub_lum[ring])) if ring.any() else 0.0
+        w = np.clip(sub_lum[yy, xx] - B, 0.0, None)
+        if not w.sum() > 0:
+            continue
+        pix = np.stack([xx, yy], axis=1).astype(np.float64)
+        m = (pix * w[:, None]).sum(0) / w.sum()
+        _, evecs = np.linalg.eigh(np.cov((pix - m).T, aweights=w))
+        a = evecs[:, 1]
+        s_, t_ = (pix - m) @ a, (pix - m) @ np.array([-a[1], a[0]])
+        if np.ptp(s_) < 8:
+            continue
+        bend = np.polyfit(s_, t_, 2, w=np.sqrt(w))
+        dt = t_ - np.polyval(bend, s_)
+        sd = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
+        if not THIN_SD_PX < sd <= PAIR_SD_PX or np.ptp(s_) < 6 * sd:
+            continue
+        c = np.array([-sd, sd])
+        for _ in range(20):  # weighted 2-means on the offsets across the line
+            near = np.abs(dt[:, None] - c[None]).argmin(axis=1)
+            new = np.array([np.sum(w * dt * (near == j)) / max(np.sum(w * (near == j)), 1e-300) for j in (0, 1)])
+            if np.allclose(new, c, atol=1e-4):
+                break
+            c = new
+        mid, gap = 0.5 * (c[0] + c[1]), abs(c[1] - c[0])
+        if gap < 1.2:
+            continue
+        band = 0.2 * gap
+
+        def density(x0):
+            sel = np.abs(dt - x0) < band
+            return float(w[sel].mean()) if sel.sum() >= 3 else 0.0
+
+        if not density(mid) < 0.8 * min(density(c[0]), density(c[1])):
+            continue
+        side = dt > mid
+        if min(w[side].sum(), w[~side].sum()) < 0.3 * w.sum():
+            continue
+        sub = out[sl]
+        sub[yy[side], xx[side]] = nxt
+        nxt += 1
+    return out, nxt - 1
+
+
 # --- across views: clusters, corner order, names ------------------------------------------
 @dataclass
 class DetectedBar:
@@ -1093,18 +1162,51 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                 continue
             items.append((vname, qi, p, r, _unit(r.mean(axis=0))))
 
-    # clusters: views with the most quads first, Hungarian assignment of each view's quads
+    # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
+    # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
+    # where the bar's height subtends the quad's length): the same bar's mean reflected direction
+    # differs between views by the parallax over the sphere (~1.4° for a 5 cm sphere at 1 m),
+    # about half the angle between the two bars of a pair, so directions alone mixed up pairs
     gate = np.radians(opts.match_gate_deg)
-    clusters: list[dict] = []  # {"sum": (3,), "members": {view: item index}}
+    bar_height = float(np.median([max(w_, h_) for w_, h_ in bar_sizes])) if bar_sizes else None
+
+    def centre_ray(it):
+        p_, r_ = it[2], it[3]
+        e = np.linalg.norm(np.roll(r_, -1, axis=0) - r_, axis=1)
+        if e[0] + e[2] > e[1] + e[3]:
+            ang = _angle(_unit(r_[1] + r_[2]), _unit(r_[3] + r_[0]))
+        else:
+            ang = _angle(_unit(r_[2] + r_[3]), _unit(r_[0] + r_[1]))
+        depth = bar_height / max(float(ang), 1e-6) if bar_height else 1.0
+        return p_.mean(axis=0), it[4], depth
+
+    def cluster_point(cl):
+        rays = [centre_ray(items[i]) for i in cl["members"].values()]
+        if len(rays) == 1:
+            o, d, depth = rays[0]
+            return o + depth * d
+        # nearly parallel rays (the sphere is a short baseline) leave the depth loose: a weak pull
+        # towards the depths the bar's height gives holds it
+        prior = np.mean([o + depth * d for o, d, depth in rays], axis=0)
+        A = 0.05 * len(rays) * np.eye(3)
+        b = A @ prior
+        for o, d, _ in rays:
+            Pm = np.eye(3) - np.outer(d, d)
+            A += Pm
+            b += Pm @ o
+        return np.linalg.solve(A, b)
+
+    clusters: list[dict] = []  # {"sum": (3,), "members": {view: item index}, "point": (3,)}
     order_views = sorted(views, key=lambda v: -len(views[v].quads))
     for vname in order_views:
         idx = [i for i, it in enumerate(items) if it[0] == vname]
         if not idx:
             continue
         if clusters:
-            M = np.stack([_unit(c["sum"]) for c in clusters])
+            X = np.stack([c["point"] for c in clusters])
+            O = np.stack([items[i][2].mean(axis=0) for i in idx])
             D = np.stack([items[i][4] for i in idx])
-            cost = _angle(D[:, None, :], M[None, :, :])
+            cost = _angle(D[:, None, :], _unit(X[None, :, :] - O[:, None, :]))
             rows, cols = linear_sum_assignment(np.where(cost < gate, cost, 1e3))
             taken = {}
             for r_, c_ in zip(rows, cols):
@@ -1118,7 +1220,9 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                 cl["members"][vname] = i
                 cl["sum"] = cl["sum"] + items[i][4]
             else:
-                clusters.append({"sum": items[i][4].copy(), "members": {vname: i}})
+                cl = {"sum": items[i][4].copy(), "members": {vname: i}}
+                clusters.append(cl)
+            cl["point"] = cluster_point(cl)
 
     # frame and corner order per cluster
     aspect_range = None
@@ -1256,14 +1360,19 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
     cam_dir = _unit(np.mean([_unit(cams[v].center - c_sphere) for v in views], axis=0))
     rest = [bi for bi in live if bars[bi].name is None]
     free = [n for n in bar_names if n not in used]
+    surplus = []
+    if len(rest) > len(free):  # more bars than names: the ones seen in the fewest views are pieces
+        by_views = sorted(rest, key=lambda bi: -len(bars[bi].corners))
+        rest, surplus = sorted(by_views[: len(free)]), by_views[len(free):]
     if rest:
         order = _position_key(np.stack([_unit(bars[bi].directions.mean(axis=0)) for bi in rest]), cam_dir,
                               opts.row_gap_deg)
         for j, k in enumerate(order):
             if j < len(free):
                 bars[rest[k]].name, bars[rest[k]].naming = free[j], "position-order"
-        if len(rest) > len(free):
-            warnings.append(f"{len(rest) - len(free)} detected bars more than bar names left: left unnamed")
+    if surplus:
+        warnings.append(f"{len(surplus)} detected bars more than bar names left: those seen in the fewest views "
+                        f"({', '.join(str(len(bars[bi].corners)) for bi in surplus)}) are left unnamed")
     # position order check against the annotated bars
     if used and any(bars[b].naming == "annotation" for b in live):
         full = _position_key(np.stack([_unit(bars[bi].directions.mean(axis=0)) for bi in live]), cam_dir,
