@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .batched import solve_spd_batch
 from .errors import FaceLightError
 from .fit_terms import Terms
 
@@ -282,22 +283,6 @@ def _moment_system(Z, albedo, rho_s, ab, derivatives: bool = True):
     return cost, H, g
 
 
-def _solve_spd_batch(A, b):
-    """x = A^-1 b for symmetric positive definite A (T, n, n), b (T, n): Gaussian elimination
-    without pivoting, vectorized over the texels (np.linalg.solve is a LAPACK call per texel)."""
-    n = A.shape[-1]
-    G = np.empty((n, n + 1, len(A)))  # [A | b], texels last
-    G[:, :n] = A.transpose(1, 2, 0)
-    G[:, n] = b.T
-    for k in range(n):
-        G[k, k:] /= G[k, k].copy()
-        G[k + 1:, k + 1:] -= G[k + 1:, k:k + 1] * G[k, k + 1:]
-    x = np.empty((n, len(A)))
-    for k in range(n - 1, -1, -1):
-        x[k] = G[k, n] - (G[k, k + 1:n] * x[k + 1:]).sum(axis=0)
-    return x.T
-
-
 def neighbour_mean(normal, neighbours):
     """Mean of the neighbours' normals (neighbours: (T, 4) indices, -1 = none), unit; the texel's
     own normal where it has none."""
@@ -372,7 +357,7 @@ def rho_s_information(terms: Terms, state: SolverState, opts: SolverOptions, pri
     K = H[:, others][:, :, others]
     K[:, np.arange(5), np.arange(5)] += 1e-9 * np.maximum(np.einsum("tii->t", H), 1e-30)[:, None]
     h = H[:, others, 3]
-    schur = H[:, 3, 3] - np.einsum("ti,ti->t", h, _solve_spd_batch(K, h))
+    schur = H[:, 3, 3] - np.einsum("ti,ti->t", h, solve_spd_batch(K, h))
     return np.clip(np.nan_to_num(schur, nan=0.0, posinf=0.0), 0.0, None)
 
 
@@ -426,9 +411,9 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         A[:, idx, idx] += mu[:, None] * np.maximum(diag, floor) + floor
         if opts.normals_only:
             step = np.zeros((T, 6))
-            step[:, 4:] = -_solve_spd_batch(A[:, 4:, 4:], b[:, 4:])
+            step[:, 4:] = -solve_spd_batch(A[:, 4:, 4:], b[:, 4:])
         else:
-            step = -_solve_spd_batch(A, b)
+            step = -solve_spd_batch(A, b)
         dab = step[:, 4:]
         norm = np.linalg.norm(dab, axis=1)
         dab *= np.minimum(1.0, opts.max_normal_step / np.maximum(norm, 1e-300))[:, None]

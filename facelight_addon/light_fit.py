@@ -31,6 +31,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from .batched import inv_spd_batch
 from .camera import Camera, CameraStack
 from .errors import FaceLightError
 from .lights import CORNER_SIGNS, Rectangle
@@ -570,7 +571,7 @@ def solve_joint(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: b
         gc = sum(Jcj.T @ (wj * r) for Jcj, wj, r in zip(Jc, wb[:nb], blocks)) + Jt.T @ (wb[nb] * tail)
         while True:
             Ad = [a + lam * np.diag(np.diag(a) + 1e-12) for a in A]
-            Ainv = [np.linalg.inv(a) for a in Ad]
+            Ainv = list(inv_spd_batch(np.stack(Ad)))  # one LAPACK call per bar was slow under load
             if fit_sphere:
                 S = C + lam * np.diag(np.diag(C) + 1e-12) - sum(b.T @ ai @ b for b, ai in zip(B, Ainv))
                 rhs = -gc + sum(b.T @ ai @ gj for b, ai, gj in zip(B, Ainv, g))

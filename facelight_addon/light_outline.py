@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from .batched import solve_spd_batch
 from .camera import Camera
 from .errors import FaceLightError
 from .light_fit import (BarData, LightFitOptions, LightFitResult, LightModel, finish_fit, solve_fit, solve_joint)
@@ -251,7 +252,7 @@ def grouped_residuals(columns: list[np.ndarray], y: np.ndarray, group: np.ndarra
     if ridge is not None:  # (k,) or (G, k)
         r_ = np.broadcast_to(np.asarray(ridge, dtype=np.float64), (G, k))
         A[:, np.arange(k), np.arange(k)] += r_
-    beta = np.linalg.solve(A, b[..., None])[..., 0]  # (G, k)
+    beta = solve_spd_batch(A, b)  # (G, k); np.linalg.solve was 72 % of the stage under load
     r = y - np.einsum("kn,nk->n", X, beta[group])
     return (r, beta) if coefficients else r
 

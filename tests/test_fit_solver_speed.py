@@ -81,11 +81,14 @@ def test_inv_spd():
 
 
 def test_solve_spd_batch():
+    from facelight_addon.batched import inv_spd_batch, solve_spd_batch
+
     rng = np.random.default_rng(4)
     A = rng.standard_normal((50, 6, 6))
     A = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(6)
     b = rng.standard_normal((50, 6))
-    assert np.allclose(fs._solve_spd_batch(A, b), np.linalg.solve(A, b[..., None])[..., 0], rtol=1e-8, atol=1e-8)
+    assert np.allclose(solve_spd_batch(A, b), np.linalg.solve(A, b[..., None])[..., 0], rtol=1e-8, atol=1e-8)
+    assert np.allclose(inv_spd_batch(A), np.linalg.inv(A), rtol=1e-8, atol=1e-8)
 
 
 def test_two_level_cg_matches_direct_solve():
