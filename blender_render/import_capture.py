@@ -13,6 +13,11 @@ Everything goes into one collection tree, so a capture is one thing to hide, del
 Photos are file-backed images decoded on demand (images.py). The capture is validated (file
 headers included) before anything is created; if building fails half-way, what was created is
 removed again, so a refused import leaves the file as it was.
+
+A scene holds one capture: `import_capture(..., replace=True)` removes the scene's earlier capture
+trees (`remove_capture`: their collections, objects, photos and the lights and fitted material
+made for them) once the new capture has validated, before building it, so the new tree gets its
+plain names (no `.001`).
 """
 
 from __future__ import annotations
@@ -59,6 +64,8 @@ class ImportResult:
     bars: dict[str, "bpy.types.Object"] = field(default_factory=dict)
     photos: list["bpy.types.Image"] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    #: What `replace` removed: one `Removed` per earlier capture tree of the scene.
+    removed: list["Removed"] = field(default_factory=list)
 
     @property
     def n_polarized(self) -> int:
@@ -85,11 +92,14 @@ def capture_folder(path: str | Path) -> Path:
     return p.resolve()
 
 
-def import_capture(scene: "bpy.types.Scene", path: str | Path, *, load_photos: bool = True) -> ImportResult:
-    """Validate and load the capture at `path` (folder or capture.json) and build it in `scene`.
+def import_capture(scene: "bpy.types.Scene", path: str | Path, *, load_photos: bool = True,
+                   replace: bool = False) -> ImportResult:
+    """Validate and load the capture at `path` (folder or capture.json) and build it in `scene`;
+    with `replace`, the scene's earlier capture trees are removed first (once the new capture has
+    validated; `ImportResult.removed` says what went).
 
     Raises `CaptureInvalid` (with `.problems`) for a bad capture and `FaceLightError` for other
-    bad input; in both cases nothing is left in the file.
+    bad input; in both cases nothing in the file has changed.
     """
     t0 = time.perf_counter()
     folder = capture_folder(path)
@@ -101,6 +111,7 @@ def import_capture(scene: "bpy.types.Scene", path: str | Path, *, load_photos: b
             to_blender(cam)
         except FaceLightError as err:
             raise FaceLightError(err.message, f"{folder / CAPTURE_FILE}: cameras[{i}].K") from None
+    removed = [remove_capture(root) for root in capture_roots(scene)] if replace else []
     t_mesh = time.perf_counter()
     before = _datablocks()
     try:
@@ -109,6 +120,7 @@ def import_capture(scene: "bpy.types.Scene", path: str | Path, *, load_photos: b
         _remove_new(before)
         raise
     t_end = time.perf_counter()
+    result.removed = removed
     result.seconds.update(validate=t_load - t0, read_mesh=t_mesh - t_load, build=t_end - t_mesh, total=t_end - t0)
     return result
 
@@ -262,6 +274,71 @@ def capture_status(capture: Capture) -> dict:
     }
 
 
+# --- one capture per scene ------------------------------------------------------------------
+@dataclass
+class Removed:
+    """What `remove_capture` removed of one capture tree."""
+
+    name: str
+    capture: str
+    collections: int = 0
+    objects: int = 0
+    images: int = 0
+    materials: int = 0
+
+    def summary(self) -> str:
+        return (f"{self.name}: {self.objects} objects, {self.collections} collections, {self.images} images"
+                + (f", {self.materials} material{'s' * (self.materials != 1)}" if self.materials else ""))
+
+
+def capture_roots(scene) -> list["bpy.types.Collection"]:
+    """The root collections of the captures imported into `scene` (tagged, linked to the scene)."""
+    return [c for c in scene.collection.children if c.get(PROP_CAPTURE)]
+
+
+def _tree(root) -> list["bpy.types.Collection"]:
+    out, todo = [], [root]
+    while todo:
+        c = todo.pop()
+        if c not in out:
+            out.append(c)
+            todo.extend(c.children)
+    return out
+
+
+def remove_capture(root: "bpy.types.Collection") -> Removed:
+    """Remove a capture's collection tree: its collections and their objects (with the object data
+    nothing else uses: meshes, cameras, lights), the capture's photos, and the fitted material and
+    map images built for its mesh when nothing else uses them (`fit_material` tags them with the
+    mesh's name)."""
+    key = root.get(PROP_CAPTURE, "")
+    gone = Removed(root.name, key)
+    collections = _tree(root)
+    objects = {o for c in collections for o in c.objects}
+    meshes = {o.name for o in objects if o.type == "MESH" and o.get("facelight_mesh")}
+    for obj in objects:
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        gone.objects += 1
+        if data is not None and data.users == 0:
+            for kind, cls in (("meshes", bpy.types.Mesh), ("cameras", bpy.types.Camera), ("lights", bpy.types.Light)):
+                if isinstance(data, cls):
+                    getattr(bpy.data, kind).remove(data)
+    for c in collections:
+        bpy.data.collections.remove(c)
+        gone.collections += 1
+    for mat in [m for m in bpy.data.materials if m.get("facelight_map_mesh") in meshes and m.users == 0]:
+        bpy.data.materials.remove(mat)
+        gone.materials += 1
+    for img in list(bpy.data.images):
+        photo = key and img.get(PROP_CAPTURE) == key
+        fitted = img.get("facelight_map_mesh") in meshes and img.users == 0
+        if photo or fitted:
+            bpy.data.images.remove(img)
+            gone.images += 1
+    return gone
+
+
 # --- all-or-nothing -------------------------------------------------------------------------
 _KINDS = ("collections", "objects", "meshes", "cameras", "images")
 
@@ -278,5 +355,5 @@ def _remove_new(before: dict[str, set]) -> None:
             coll.remove(x)
 
 
-__all__ = ["CaptureInvalid", "FaceLightError", "ImportResult", "import_capture", "capture_folder",
-           "capture_status", "build_scene", "CHILDREN"]
+__all__ = ["CaptureInvalid", "FaceLightError", "ImportResult", "Removed", "import_capture", "capture_folder",
+           "capture_roots", "capture_status", "build_scene", "remove_capture", "CHILDREN"]

@@ -69,7 +69,7 @@ def check_area_light(obj, bar) -> None:
 def test_reconstruct_creates_area_lights(ext, tiny):
     state = _import(tiny)
     state.use_outline, state.use_faces = False, False
-    before = len(bpy.data.objects)
+    before = len(bpy.data.objects) - 4  # the 4 bars' placeholders become the lights
     assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
     lights = load_lights(tiny / "lights.json")
     assert not (tiny / ".lights.reconstructing.json").exists()
