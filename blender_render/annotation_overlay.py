@@ -24,7 +24,9 @@ Three parts, stated once here:
    mirror-sphere photo, every annotated quad of that camera with its bar name and corner indices,
    the sphere circle, and after a reconstruction the reprojected rectangles (the reflections of
    the fitted bars, `calibrate_preview.reprojected_outline`) in another colour (the paper's
-   Fig. 2).
+   Fig. 2). Labels avoid each other (`place_labels`): the active bar's name first, then the other
+   bars' names, then corner indices, each at the first free spot around its point; one that finds
+   none is left out (a small photo shows fewer corner indices, never a pile of text).
 
 The annotation state lives on the scene (`scene.facelight_lights.quads`, operators/lights.py):
 one item per (camera, bar) whose `data` is JSON of 4 entries, each `[u, v]` (float64, exact) or
@@ -502,6 +504,35 @@ def outlines_for(capture_path: str, lights_path: str) -> dict | None:
     return OUTLINES[capture_path]
 
 
+#: Candidate offsets (text box's lower-left corner from the point, in units of the box's width w and
+#: height h, plus pixels) of a bar's name (first: above-right of its top corner) and of a corner index.
+BAR_LABEL_SPOTS = ((0, 0, 6, 10), (-1, 0, -6, 10), (0, -1, 6, -8), (-1, -1, -6, -8), (0, 1, 6, 14),
+                   (-1, 1, -6, 14), (-0.5, 2, 0, 18), (-0.5, -2, 0, -12))
+CORNER_LABEL_SPOTS = ((0, 0, 4, 3), (-1, 0, -4, 3), (0, -1, 4, -3), (-1, -1, -4, -3))
+
+
+def place_labels(labels, gap: float = 1.0) -> list:
+    """Where to draw each label so that no two overlap.
+
+    `labels`: [(point (x, y), size (w, h), priority, spots)], `spots` as BAR_LABEL_SPOTS. In order
+    of priority (lower first; ties in the given order) each label takes the first spot whose box,
+    grown by `gap` pixels, overlaps no box taken before. Returns per label the lower-left corner
+    (x, y) of its text, or None where every spot is taken (the label is left out)."""
+    order = sorted(range(len(labels)), key=lambda i: labels[i][2])
+    taken: list[tuple[float, float, float, float]] = []
+    out: list = [None] * len(labels)
+    for i in order:
+        (px, py), (w, h), _, spots = labels[i]
+        for fw, fh, dx, dy in spots:
+            x, y = px + fw * w + dx, py + fh * h + dy
+            box = (x - gap, y - gap, x + w + gap, y + h + gap)
+            if all(box[2] <= t[0] or box[0] >= t[2] or box[3] <= t[1] or box[1] >= t[3] for t in taken):
+                taken.append(box)
+                out[i] = (x, y)
+                break
+    return out
+
+
 def _batch_lines(shader, segments, color, region, width=1.5):
     """Draw line segments [(p0, p1), ...] in region pixels."""
     if not segments:
@@ -617,11 +648,13 @@ def draw_overlay():
         for k, p in placed:
             hot = hl.get("hover_bar") == item.bar and hl.get("corner") == k
             _batch_lines(shader, _square(p, 4.0 if hot else 2.5), COLOR_HOVER if hot else color, region, 1.5)
-            labels.append(((p[0] + 4, p[1] + 3), str(k), color))
+            labels.append((p, str(k), color, 2, CORNER_LABEL_SPOTS))
         anchor = max(pts, key=lambda p: p[1])  # above the quad
-        labels.append(((anchor[0] + 6, anchor[1] + 10), item.bar, color))
-    for p, s, color in labels:
-        text(p, s, color)
+        labels.append((anchor, item.bar, color, 0 if item.bar == active else 1, BAR_LABEL_SPOTS))
+    spots = place_labels([(p, blf.dimensions(font, s), rank, cands) for p, s, _, rank, cands in labels])
+    for (_, s, color, _, _), at in zip(labels, spots):
+        if at is not None:
+            text(at, s, color)
     blf.disable(font, blf.SHADOW)
     gpu.state.blend_set("NONE")
 
