@@ -40,6 +40,7 @@ class Job:
         self.events: queue.Queue = queue.Queue()
         self.cancel = threading.Event()
         self.started = time.perf_counter()
+        self._last = None
         self.thread = threading.Thread(target=self.run, name=self.thread_name, daemon=True)
 
     def work(self) -> tuple:
@@ -55,6 +56,10 @@ class Job:
         """Main thread, once a cancelled worker has stopped: remove what it left behind."""
 
     def post(self, *payload) -> None:
+        """One progress report (the same as the one before is dropped)."""
+        if payload == self._last:
+            return
+        self._last = payload
         self.events.put(("progress", *payload))
         if self.echo:
             print(f"facelight: {self.describe(*payload)}", flush=True)
@@ -131,8 +136,12 @@ class JobOperator:
     def finish(self, context, job, *result) -> set:
         raise NotImplementedError
 
+    def start_text(self, job) -> str:
+        """The panel's progress text before the first progress report."""
+        return "starting"
+
     def status(self, state, elapsed: float) -> str:
-        return f"{state.progress_text} ({elapsed:.0f} s)"
+        return f"{state.progress_text} · {100 * state.progress:.0f} % ({elapsed:.0f} s)"
 
     @staticmethod
     def redraw(context) -> None:
@@ -158,7 +167,7 @@ class JobOperator:
         if job is None:
             return {"CANCELLED"}
         state = self._state(context)
-        state.running, state.progress, state.progress_text = True, 0.0, "starting"
+        state.running, state.progress, state.progress_text = True, 0.0, self.start_text(job)
         try:
             job.run()
         finally:
@@ -179,7 +188,7 @@ class JobOperator:
         if job is None:
             return {"CANCELLED"}
         state = self._state(context)
-        state.running, state.progress, state.progress_text = True, 0.0, "starting"
+        state.running, state.progress, state.progress_text = True, 0.0, self.start_text(job)
         self._job, self._shown_second = job, -1
         self.jobs.active = job
         wm = context.window_manager
@@ -187,7 +196,7 @@ class JobOperator:
         wm.progress_begin(0.0, 1.0)
         wm.modal_handler_add(self)
         job.thread.start()
-        self._status(context, "starting")
+        self._status(context, state.progress_text)
         return {"RUNNING_MODAL"}
 
     def _status(self, context, text):

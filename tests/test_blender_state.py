@@ -1,5 +1,6 @@
 """The Blender side's state and presentation (the PyPI bpy module).
 
+- progress lines an artist reads, from the core's wording;
 - the overlay's labels avoid each other.
 """
 
@@ -9,7 +10,53 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_extension import submodule as _sub  # noqa: E402
+from blender_extension import ext, submodule as _sub  # noqa: E402,F401  (ext: a fixture)
+
+
+# --- progress in words --------------------------------------------------------------------------------------
+def test_progress_reads_the_core_messages(ext):
+    """The core's progress messages, worded as run_fit and run_calibrate word them today (a real run's
+    lines are checked in test_reconstruct_twice_replaces_its_lights and tests/test_blender_fit.py)."""
+    from facelight_addon.calibrate import CalibrateOptions
+
+    progress = _sub("operators.progress")
+    fit = progress.FitProgress([256, 512])
+    seen = [fit.update(f, m) for f, m in (
+        (0.0, "level 256: bake"), (0.0, "level 256: specular pass on 8192 texels"),
+        (0.0, "roughness search on 8192 texels over 0.20..0.80"),
+        (0.02, "level 256: 256/0 iteration 5: cost 2.65468e+06"),  # the issue's example, before any tile
+        (0.25, "level 256: tile 2/2"), (0.30, "level 256: 256/1 iteration 3: cost 1.2e+06"),
+        (0.5, "level 512: bake"), (0.1, "level 512: tile 1/5"))]
+    assert [p.text for p in seen] == [
+        "Fitting 256² (level 1 of 2) · baking texels",
+        "Fitting 256² (level 1 of 2) · specular pass on 8192 texels",
+        "Fitting 256² (level 1 of 2) · searching the roughness 0.20-0.80",
+        "Fitting 256² (level 1 of 2) · solving, iteration 5",
+        "Fitting 256² (level 1 of 2) · tile 2 of 2 · lighting terms",
+        "Fitting 256² (level 1 of 2) · tile 2 of 2 · solving, pass 2 iteration 3",
+        "Fitting 512² (level 2 of 2) · baking texels",
+        "Fitting 512² (level 2 of 2) · tile 1 of 5 · lighting terms"]
+    assert [p.stage for p in seen] == ["bake_visibility", "specular_pass", "specular_pass", "solve", "terms", "solve",
+                                       "bake_visibility", "terms"]
+    assert [p.fraction for p in seen][-2:] == [0.5, 0.5]  # never back
+    assert seen[3].line() == "Fitting 256² (level 1 of 2) · solving, iteration 5 · 2 %"
+    assert all(p.stage in progress.STAGES for p in seen)
+
+    cal = progress.CalibrateProgress(CalibrateOptions(outline=True))
+    got = [cal.update(m) for m in ("geometry from 96 corners in 3 views", "  corners: 4 bars, rms 0.1 px",
+                                    "refining against the reflections' outlines", "warning: bar07 moved 2 mm",
+                                    "calibrating point-light intensities", "something new")]
+    assert [(p.text, round(100 * p.fraction)) for p in got] == [
+        ("Reconstructing lights (step 1 of 3) · bars from corners", 0),
+        ("Reconstructing lights (step 1 of 3) · bars from corners", 0),
+        ("Reconstructing lights (step 2 of 3) · outline refinement", 6),
+        ("Reconstructing lights (step 2 of 3) · outline refinement", 6),
+        ("Reconstructing lights (step 3 of 3) · intensities", 82),
+        ("Reconstructing lights · something new", 82)]  # unknown: said as it is, the bar stays
+    assert got[-1].stage is None
+    # the panels' stage times use the same words for the ids fit.json and lights.json write
+    assert progress.stage_label("geometry_outlines") == "outline refinement"
+    assert progress.stage_label("level 512") == "level 512²"
 
 
 def test_overlay_labels_avoid_each_other():
