@@ -26,9 +26,12 @@ def register():
     bpy.types.Scene.facelight_lights = bpy.props.PointerProperty(type=_lights.FACELIGHT_PG_lights)
     bpy.types.Scene.facelight_fit = bpy.props.PointerProperty(type=_fit.FACELIGHT_PG_fit)
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
+    bpy.app.handlers.load_post.append(operators.status.on_load_post)
 
 
 def unregister():
+    if operators.status.on_load_post in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(operators.status.on_load_post)
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
     del bpy.types.Scene.facelight_fit
     del bpy.types.Scene.facelight_lights

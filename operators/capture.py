@@ -9,10 +9,11 @@ from bpy_extras.io_utils import ImportHelper
 
 from ..blender_render import images as photos
 from ..blender_render.cameras import apply_render_settings, read_camera
-from ..blender_render.import_capture import capture_status, import_capture
+from ..blender_render.import_capture import import_capture
 from ..facelight_addon.camera import to_blender
 from ..facelight_addon.capture import CaptureInvalid, load_capture
 from ..facelight_addon.errors import FaceLightError
+from . import status
 from .properties import show_image
 
 #: At most this many problems become reports (the validator CLI prints them all).
@@ -47,20 +48,32 @@ def store_status(props, result) -> None:
     props.n_photos = len(result.photos)
     props.n_vertices = len(result.mesh.data.vertices) if result.mesh else 0
     props.import_seconds = result.seconds.get("total", 0.0)
-    for key, value in capture_status(c).items():
-        setattr(props, key, value)
     props.status = "Imported"
 
 
+def jobs_running() -> str | None:
+    """The running (or still stopping) reconstruction or fit, if any: what an import must wait for."""
+    from . import fit, lights
+
+    for jobs, noun in ((lights.JOBS, "reconstruction"), (fit.JOBS, "fit")):
+        if jobs.active is not None or jobs.stopping:
+            return noun
+    return None
+
+
 class FACELIGHT_OT_import_capture(bpy.types.Operator, ImportHelper):
-    """Import a FaceLight capture: cameras, mesh, LED-bar placeholders and photos"""
+    """Import a FaceLight capture (its capture.json, or the capture folder itself): cameras, mesh,
+    LED bars, photos, and what earlier steps left on disk (annotations, lights.json, fits).
+    Replaces the capture imported before"""
 
     bl_idname = "facelight.import_capture"
-    bl_label = "Import FaceLight Capture"
+    bl_label = "Import Capture"
     bl_options = {"REGISTER", "UNDO"}
 
     filename_ext = ".json"
-    filter_glob: StringProperty(default="capture.json", options={"HIDDEN"})
+    # Blender matches the glob against the whole path of each file (4.3), hence the leading "*";
+    # folders are always listed, and Import with no file selected takes the folder itself
+    filter_glob: StringProperty(default="*capture.json", options={"HIDDEN"})
     load_photos: BoolProperty(name="Load Photos", default=True,
                               description="Add the mirror-sphere and frame photos as images "
                                           "(decoded when first shown)")
@@ -73,6 +86,10 @@ class FACELIGHT_OT_import_capture(bpy.types.Operator, ImportHelper):
         if context.mode != "OBJECT":
             cls.poll_message_set("Switch to Object Mode to import a capture")
             return False
+        running = jobs_running()
+        if running:
+            cls.poll_message_set(f"A {running} is running: let it finish or cancel it (Esc) before importing")
+            return False
         return True
 
     def invoke(self, context, event):
@@ -80,24 +97,47 @@ class FACELIGHT_OT_import_capture(bpy.types.Operator, ImportHelper):
             return self.invoke_popup(context)  # dropped on the viewport (FACELIGHT_FH_capture)
         return super().invoke(context, event)
 
+    def draw(self, context):  # the file browser's side panel
+        layout = self.layout
+        layout.prop(self, "load_photos")
+        props, state = context.scene.facelight, context.scene.facelight_lights
+        if props.capture_path:
+            col = layout.column(align=True)
+            col.label(text=f"Replaces {props.capture_name}", icon="INFO")
+            if state.dirty and len(state.quads):
+                col.alert = True
+                col.label(text="Its unsaved annotations", icon="ERROR")
+                col.label(text="are dropped (Ctrl Z undoes)", icon="BLANK1")
+
     def execute(self, context):
         path = self.filepath
         if not path:
             self.report({"ERROR"}, "Choose a capture folder or its capture.json")
             return {"CANCELLED"}
+        scene = context.scene
+        previous = scene.facelight.capture_name
         try:
-            result = import_capture(context.scene, path, load_photos=self.load_photos)
+            result = import_capture(scene, path, load_photos=self.load_photos, replace=True)
         except CaptureInvalid as err:
             report_problems(self, err.problems, path)
             return {"CANCELLED"}
         except FaceLightError as err:
             self.report({"ERROR"}, f"Capture refused: {err}")
             return {"CANCELLED"}
-        store_status(context.scene.facelight, result)
+        cleared = status.clear_results(scene)
+        store_status(scene.facelight, result)
+        loaded, failed = status.load_from_disk(context)
         warnings = [p for p in result.capture.problems if p.severity != "error"]
         for p in warnings[:MAX_REPORTED]:
             self.report({"WARNING"}, str(p))
-        self.report({"INFO"}, result.summary())
+        for line in failed:
+            self.report({"WARNING"}, line)
+        if result.removed or previous:
+            what = "; ".join(r.summary() for r in result.removed) or previous
+            dropped = cleared.summary()
+            self.report({"WARNING"} if cleared.unsaved else {"INFO"},
+                        f"Replaced the previous capture ({what})" + (f"; cleared {dropped}" if dropped else ""))
+        self.report({"INFO"}, result.summary() + (f"; from disk: {', '.join(loaded)}" if loaded else ""))
         return {"FINISHED"}
 
 
@@ -135,13 +175,12 @@ class FACELIGHT_OT_refresh_status(_NeedsCapture, bpy.types.Operator):
     def execute(self, context):
         props = context.scene.facelight
         try:
-            capture = load_capture(props.capture_path)
+            load_capture(props.capture_path)
         except FaceLightError as err:
             props.status = "Capture changed on disk and is no longer valid"
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        for key, value in capture_status(capture).items():
-            setattr(props, key, value)
+        status.refresh(context.scene)
         props.status = "Imported"
         return {"FINISHED"}
 

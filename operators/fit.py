@@ -14,6 +14,7 @@ The result becomes images and a material through `blender_render.fit_material`.
 from __future__ import annotations
 
 import contextlib
+import json
 from pathlib import Path
 
 import bpy
@@ -21,7 +22,8 @@ from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatPrope
 
 from ..blender_render import fit_material
 from ..facelight_addon.errors import FaceLightError
-from . import worker
+from . import status, worker
+from .progress import FitProgress
 
 MODELS = (
     ("baseline", "Baseline", "Distant lights (the env map of lights.json), perfect polarization separation"),
@@ -44,6 +46,19 @@ REFUSED: dict[str, str | None] = {}
 class FACELIGHT_PG_fit_stage(bpy.types.PropertyGroup):
     seconds: FloatProperty(name="Seconds")
     depth: IntProperty(name="Depth", description="0: a stage of fit.json, 1: a part of the stage above")
+
+
+class FACELIGHT_PG_fit_record(bpy.types.PropertyGroup):
+    """The last fit of one model (`name`), from its fit.json."""
+
+    resolution: IntProperty(name="Resolution")
+    fit_error: FloatProperty(name="Fitted frames", precision=6, default=-1.0,
+                             description="fit_rel_rmse: relative RMSE of the re-rendered fitted frames")
+    holdout_error: FloatProperty(name="Held out", precision=6, default=-1.0,
+                                 description="holdout_rel_rmse: relative RMSE of the held-out frames (-1: none)")
+    holdout_frames: StringProperty(name="Held-out frames")
+    folder: StringProperty(name="Maps folder")
+    mtime: FloatProperty(name="Written", description="fit.json's modification time (s since the epoch)")
 
 
 class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
@@ -70,6 +85,9 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
                                  description="Build the material from the fitted maps on the face mesh")
     maps_dir: StringProperty(name="Maps", subtype="DIR_PATH",
                              description="Maps folder Load Maps reads (empty: the fit's output folder)")
+    holdout: StringProperty(name="Hold Out",
+                            description="Frames left out of the fit and only scored (names, comma separated): "
+                                        "their re-render error is the held-out error")
     # results (written by the operators, shown read-only in the panel)
     running: BoolProperty(name="Running")
     progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
@@ -86,14 +104,12 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
     peak_memory_mb: FloatProperty(name="Peak memory (MB)")
     loaded_maps: StringProperty(name="Loaded maps", description="Maps folder the material shows")
     material_summary: StringProperty(name="Material")
+    records: CollectionProperty(type=FACELIGHT_PG_fit_record, description="The last fit of each model")
 
 
 # --- helpers ----------------------------------------------------------------------------------------
-def _capture_or_poll(cls, context) -> bool:
-    if context.scene is None or not context.scene.facelight.capture_path:
-        cls.poll_message_set("Import a capture first")
-        return False
-    return True
+def holdout_frames(state) -> list[str]:
+    return [n for n in (x.strip() for x in state.holdout.replace(";", ",").split(",")) if n]
 
 
 def _resolve(path: str, capture: str, default: str) -> Path:
@@ -162,6 +178,58 @@ def results_from_report(state, report: dict | None) -> None:
     state.fitted_roughness = roughness_text(report)
 
 
+def record_fit(state, report: dict | None, folder, mtime: float = 0.0) -> None:
+    """Keep a fit.json's errors as the last fit of its model (the per-model table), unless a newer
+    fit of that model is already recorded."""
+    if not isinstance(report, dict) or not report.get("model"):
+        return
+    model = str(report["model"])
+    item = next((r for r in state.records if r.name == model), None)
+    if item is not None and mtime and item.mtime > mtime:
+        return
+    if item is None:
+        item = state.records.add()
+        item.name = model
+        order = [m for m, _, _ in MODELS]
+        items = sorted(state.records, key=lambda r: order.index(r.name) if r.name in order else len(order))
+        state.records.move(len(state.records) - 1, items.index(item))
+    with contextlib.suppress(TypeError, ValueError):
+        item.resolution = int(report.get("resolution") or 0)
+    for key, attr in (("fit_rel_rmse", "fit_error"), ("holdout_rel_rmse", "holdout_error")):
+        value = report.get(key)
+        setattr(item, attr, float(value) if isinstance(value, (int, float)) else -1.0)
+    frames = report.get("frames") if isinstance(report.get("frames"), dict) else {}  # name -> {"fit": bool, ...}
+    item.holdout_frames = ", ".join(str(n) for n, f in frames.items() if isinstance(f, dict) and f.get("fit") is False)
+    item.folder = str(folder)
+    item.mtime = float(mtime)
+
+
+def read_fit_report(folder: Path) -> tuple[dict | None, float]:
+    """(fit.json of a maps folder, its modification time), (None, 0) when there is none or it is unreadable."""
+    f = Path(folder) / "fit.json"
+    try:
+        return json.loads(f.read_text(encoding="utf-8")), f.stat().st_mtime
+    except (OSError, ValueError):
+        return None, 0.0
+
+
+def scan_fit_reports(state, root: Path, maps: Path) -> int:
+    """The fits found next to a capture (`root/*/fit.json`) into the per-model table, and the
+    capture's own maps folder's fit.json into the result box when it shows nothing yet. Returns
+    how many fit.json were read."""
+    n = 0
+    for f in sorted(Path(root).glob("*/fit.json"), key=lambda f: f.stat().st_mtime):
+        report, mtime = read_fit_report(f.parent)
+        if report is not None:
+            record_fit(state, report, f.parent, mtime)
+            n += 1
+    if not (state.fitted_model or state.loaded_maps):
+        report, _ = read_fit_report(maps)
+        if report is not None:
+            results_from_report(state, report)
+    return n
+
+
 def roughness_text(report: dict) -> str:
     """fit.json's roughness in words ("0.4521 +- 0.0031 (estimated)", "0.45 (fixed)", "" if none)."""
     r = report.get("roughness") if isinstance(report, dict) else None
@@ -190,10 +258,10 @@ def apply_maps(context, folder: Path) -> fit_material.MapsMaterial:
     obj = fit_material.face_mesh(scene, props.capture_path)
     built = fit_material.build_maps_material(obj, folder)
     results_from_report(state, built.report)
+    record_fit(state, built.report, Path(folder).resolve(), read_fit_report(folder)[1])
     state.loaded_maps = str(Path(folder).resolve())
     state.material_summary = built.summary(sep="\n")
-    if props.capture_path and Path(folder).resolve() == (Path(props.capture_path) / MAPS_DEFAULT).resolve():
-        props.has_maps = True
+    status.refresh(scene)
     redraw(context)
     return built
 
@@ -207,13 +275,16 @@ class _Job(worker.Job):
 
     def __init__(self, capture: str, lights: Path, options, out: Path, echo: bool = False):
         self.capture, self.lights, self.options, self.out = capture, lights, options, out
+        from ..facelight_addon.fit import levels_for
+
+        self.reader = FitProgress(levels_for(options.resolution, options.coarse_to_fine))
         super().__init__(echo)
 
     def progress(self, fraction: float, message: str) -> None:  # called by the core, worker thread
-        self.post(float(fraction), str(message))
+        self.post(self.reader.update(fraction, str(message)))
 
-    def describe(self, fraction, message) -> str:
-        return f"fit {100 * fraction:5.1f} % {message}"
+    def describe(self, progress) -> str:
+        return progress.line()
 
     def work(self) -> tuple:  # worker thread: no bpy here
         try:
@@ -227,15 +298,16 @@ class _Job(worker.Job):
             raise worker.Cancelled() from None
 
 
-def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p", roughness=None):
-    """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; raises
-    FaceLightError (or ImportError when the core has no fit)."""
+def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p", roughness=None,
+                 holdout=()):
+    """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; `holdout`:
+    frame names only scored; raises FaceLightError (or ImportError when the core has no fit)."""
     from ..facelight_addon.fit import FitOptions
 
     try:
         opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),
                           separation_fresnel=str(separation_fresnel),
-                          roughness=None if roughness is None else float(roughness))
+                          roughness=None if roughness is None else float(roughness), holdout=list(holdout))
     except (TypeError, ValueError) as err:
         raise FaceLightError(str(err).splitlines()[0] if str(err) else type(err).__name__) from None
     check = getattr(opts, "check", None)
@@ -255,6 +327,25 @@ def model_refusal(model: str) -> str | None:
         except ImportError:
             return None  # no core fit: the operator says so
     return REFUSED[model]
+
+
+def why_not_fit(scene) -> str | None:
+    """Why Fit Appearance cannot run with the panel's settings (None: it can): the model refused by the
+    core, no lights file, held-out frames the capture does not have or every frame held out."""
+    state, capture = scene.facelight_fit, scene.facelight.capture_path
+    why = model_refusal(state.model)
+    if why:
+        return f"Model '{state.model}' is refused: {why}"
+    why = status.why_no_lights_file(lights_file(state, capture))
+    if why:
+        return why
+    held, names = holdout_frames(state), status.frame_names(capture)
+    unknown = [n for n in held if names and n not in names]
+    if unknown:
+        return f"Hold Out names no frame {unknown[0]!r} (the capture has {', '.join(names)})"
+    if names and set(names) <= set(held):
+        return "Every frame is held out: leave at least one to fit"
+    return None
 
 
 #: The running fit, and the cancelled ones still stopping (the core stops at its next cancel check).
@@ -279,12 +370,12 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not (_capture_or_poll(cls, context) and cls.poll_idle(context)):
+        why = status.why_no_capture(context)
+        if why is None and not cls.poll_idle(context):
             return False
-        model = context.scene.facelight_fit.model
-        why = model_refusal(model)
+        why = why or why_not_fit(context.scene)
         if why:
-            cls.poll_message_set(f"Model '{model}' is refused: {why}"[:250])
+            cls.poll_message_set(why[:250])
             return False
         return True
 
@@ -299,7 +390,7 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
         out = output_folder(state, capture)
         try:
             opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel,
-                                None if state.estimate_roughness else state.roughness)
+                                None if state.estimate_roughness else state.roughness, holdout_frames(state))
         except ImportError as err:
             self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
             return None
@@ -308,12 +399,11 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
             return None
         return _Job(capture, lights, opts, out, echo=echo)
 
-    def on_progress(self, state, job, fraction, message) -> None:
-        state.progress = min(max(fraction, 0.0), 1.0)
-        state.progress_text = message.strip()[:90]
+    def start_text(self, job) -> str:
+        return job.reader.start().text
 
-    def status(self, state, elapsed: float) -> str:
-        return f"{100 * state.progress:.0f} % {state.progress_text} ({elapsed:.0f} s)"
+    def on_progress(self, state, job, progress) -> None:
+        state.progress, state.progress_text = progress.fraction, progress.text
 
     def finish(self, context, job, result) -> set:
         state = context.scene.facelight_fit
@@ -326,16 +416,20 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
                 built = apply_maps(context, out)
             except FaceLightError as err:
                 results_from_report(state, report)
+                record_fit(state, report, Path(out).resolve(), read_fit_report(out)[1])
+                status.refresh(context.scene)
                 self.report({"WARNING"}, f"Maps written to {out}, but the material could not be built: "
                                          f"{_one_line(err)}")
                 return {"FINISHED"}
             material = f"; material '{built.material.name}' ({built.seconds['total']:.2f} s)"
         else:
             results_from_report(state, report)
+            record_fit(state, report, Path(out).resolve(), read_fit_report(out)[1])
+            status.refresh(context.scene)
             material = ""
-            if Path(out).resolve() == (Path(job.capture) / MAPS_DEFAULT).resolve():
-                context.scene.facelight.has_maps = True
         err = f", {state.error_label} {state.final_error:.4g}" if state.error_label else ""
+        if state.holdout_error >= 0:
+            err += f", held-out error {state.holdout_error:.4g}"
         self.report({"INFO"}, f"Fitted {state.fitted_model or job.options.model} at {state.fitted_resolution or '?'}"
                               f" in {elapsed:.1f} s{err}: {out}{material}")
         return {"FINISHED"}
@@ -389,6 +483,17 @@ class FACELIGHT_OT_load_maps(bpy.types.Operator):
             return False
         return True
 
+    @classmethod
+    def description(cls, context, properties):
+        """The tooltip: why the panel's Load Maps is greyed out when its folder has no maps."""
+        scene = getattr(context, "scene", None)
+        if scene is not None and not properties.directory and (scene.facelight.capture_path or
+                                                                 scene.facelight_fit.maps_dir):
+            why = status.why_no_maps(maps_folder(scene.facelight_fit, scene.facelight.capture_path))
+            if why:
+                return why
+        return " ".join(cls.__doc__.split())
+
     def execute(self, context):
         scene = context.scene
         state, capture = scene.facelight_fit, scene.facelight.capture_path
@@ -408,5 +513,5 @@ class FACELIGHT_OT_load_maps(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance, FACELIGHT_OT_cancel_fit,
+classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance, FACELIGHT_OT_cancel_fit,
            FACELIGHT_OT_load_maps)

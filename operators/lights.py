@@ -27,7 +27,8 @@ from ..blender_render import lights_scene
 from ..facelight_addon.atomic import atomic_path
 from ..facelight_addon.capture import CAPTURE_FILE, load_capture, validate_annotations
 from ..facelight_addon.errors import FaceLightError
-from . import worker
+from . import status, worker
+from .progress import CalibrateProgress
 
 #: Where annotations go when the capture names no annotations file (design.md's usual place).
 DEFAULT_ANNOTATIONS = "mirror/annotations.json"
@@ -221,8 +222,7 @@ def apply_lights(context, lights, lights_path: str, outlines=None, outliers=None
     overlay.OUTLINES.pop(props.capture_path, None)
     if outlines is not None:
         overlay.OUTLINES[props.capture_path] = outlines
-    if Path(lights_path) == Path(props.capture_path) / "lights.json":
-        props.has_lights = True
+    status.refresh(scene)
     redraw_editors(context)
     return built
 
@@ -363,11 +363,6 @@ class FACELIGHT_OT_load_annotations(bpy.types.Operator):
 
 
 # --- reconstruction -----------------------------------------------------------------------------------
-#: Rough share of the run time per stage (sample capture: outlines dominate), for the progress bar.
-_STAGES = (("detecting", "detect", 0.05), ("geometry from", "corners", 0.06), ("refining", "outlines", 0.72),
-           ("calibrating point-light", "intensities", 0.17))
-
-
 class _Job(worker.Job):
     """A calibration in a worker thread (it stops at calibrate's next progress report once
     cancelled, and removes the lights.json it was writing)."""
@@ -376,12 +371,16 @@ class _Job(worker.Job):
 
     def __init__(self, capture_path: str, options, out: Path, echo: bool = False):
         self.capture_path, self.options, self.out = capture_path, options, out
+        self.reader = CalibrateProgress(options)
         super().__init__(echo)
 
     def progress(self, msg: str) -> None:
         if self.cancel.is_set():
             raise worker.Cancelled()
-        self.post(msg)
+        self.post(self.reader.update(msg))
+
+    def describe(self, progress) -> str:
+        return progress.line()
 
     def work(self) -> tuple:  # worker thread: no bpy here
         from ..facelight_addon.calibrate import run_calibrate
@@ -390,7 +389,7 @@ class _Job(worker.Job):
             record = run_calibrate(self.capture_path, out=self.out, options=self.options, progress=self.progress)
             if self.cancel.is_set():
                 raise worker.Cancelled()
-            self.post("reprojecting the bars for the overlay")
+            self.post(self.reader.overlay())
             return record, overlay.compute_outlines(load_capture(self.capture_path), record.lights)
         finally:
             if self.cancel.is_set():
@@ -399,18 +398,6 @@ class _Job(worker.Job):
     def stopped(self) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.out)
-
-
-def stage_fraction(msg: str, options) -> float | None:
-    """Progress at the start of the stage a calibrate progress message announces."""
-    enabled = [(k, n, w) for k, n, w in _STAGES if (n != "outlines" or options.outline) and (n != "detect" or options.detect)]
-    total = sum(w for _, _, w in enabled)
-    done = 0.0
-    for key, _, w in enabled:
-        if msg.startswith(key):
-            return done / total
-        done += w
-    return None
 
 
 #: The running reconstruction, and the cancelled ones still stopping (at calibrate's next stage).
@@ -435,7 +422,14 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _capture_or_poll(cls, context) and cls.poll_idle(context)
+        why = status.why_no_capture(context)
+        if why is None and not cls.poll_idle(context):
+            return False
+        why = why or status.why_not_reconstruct(context)
+        if why:
+            cls.poll_message_set(why)
+            return False
+        return True
 
     def make_job(self, context, echo: bool):
         """Save changed annotations, and the job's options; returns the job or None (reported)."""
@@ -464,12 +458,11 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
         opts = CalibrateOptions(points_per_bar=self.points_per_bar, outline=state.use_outline, faces=state.use_faces)
         return _Job(path, opts, Path(path) / PENDING_LIGHTS, echo=echo)
 
-    def on_progress(self, state, job, msg) -> None:
-        msg = msg.strip()
-        f = stage_fraction(msg, job.options)
-        if f is not None:
-            state.progress = f
-        state.progress_text = msg[:90]
+    def start_text(self, job) -> str:
+        return job.reader.start().text
+
+    def on_progress(self, state, job, progress) -> None:
+        state.progress, state.progress_text = progress.fraction, progress.text
 
     def finish(self, context, job, record, outlines) -> set:
         path = Path(job.capture_path)
@@ -504,6 +497,16 @@ class FACELIGHT_OT_load_lights(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         return _capture_or_poll(cls, context)
+
+    @classmethod
+    def description(cls, context, properties):
+        """The tooltip: why the panel's button is greyed out when the capture has no lights.json."""
+        scene = getattr(context, "scene", None)
+        if scene is not None and not properties.filepath and scene.facelight.capture_path:
+            why = status.why_no_lights_file(Path(scene.facelight.capture_path) / "lights.json")
+            if why:
+                return why
+        return " ".join(cls.__doc__.split())
 
     def execute(self, context):
         from ..facelight_addon.lights import load_lights

@@ -15,6 +15,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import re
 import shutil
 import threading
 from pathlib import Path
@@ -270,11 +271,25 @@ def _fit_state(tiny: Path, resolution="256", model="positional"):
     return state
 
 
+#: A fit's progress line as printed in background mode (operators/progress.py): every core message
+#: recognised, in words.
+FIT_PROGRESS = re.compile(r"facelight: Fitting 256² · (?:baking texels|specular pass on \d+ texels|"
+                          r"searching the roughness [0-9.]+-[0-9.]+|tile (\d+) of (\d+) · "
+                          r"(?:lighting terms|solving, (?:pass \d+ )?iteration \d+)) · (\d+) %")
+
+
 @needs_fit
-def test_fit_operator_background(ext, tiny):
+def test_fit_operator_background(ext, tiny, capfd):
     state = _fit_state(tiny)
+    state.holdout = "pair12"  # fitted on all_on and pair03, scored on pair12
     assert bpy.app.background
     assert bpy.ops.facelight.fit_appearance() == {"FINISHED"}
+    lines = [ln for ln in capfd.readouterr().out.splitlines() if ln.startswith("facelight: Fitting")]
+    matches = [FIT_PROGRESS.fullmatch(ln) for ln in lines]
+    assert lines and all(matches), [ln for ln, m in zip(lines, matches) if not m][:3]
+    pct = [int(m.group(3)) for m in matches]
+    assert pct == sorted(pct) and pct[-1] >= 90
+    assert any("solving" in ln for ln in lines) and any(m.group(1) == "1" for m in matches)
     maps = tiny / "maps"
     report = json.loads((maps / "fit.json").read_text())
     for role in ("diffuse", "specular", "normal", "normal_tangent", "mask"):
@@ -289,6 +304,12 @@ def test_fit_operator_background(ext, tiny):
     assert parts == [(k, pytest.approx(v)) for k, v in level.items() if k not in ("name", "seconds", "total")]
     assert state.progress == 1.0 and not state.running
     assert state.final_error == pytest.approx(report["fit_rel_rmse"])
+    # the held-out error: in the result box and as this model's row of the per-model table
+    assert [n for n, f in report["frames"].items() if not f["fit"]] == ["pair12"] and report["holdout_rel_rmse"] > 0
+    assert state.holdout_error == pytest.approx(report["holdout_rel_rmse"])
+    assert [(r.name, r.resolution, r.holdout_error) for r in state.records] == \
+        [("positional", 256, pytest.approx(report["holdout_rel_rmse"]))]
+    assert state.records[0].holdout_frames == "pair12"
     assert state.total_seconds == pytest.approx(report["total_seconds"])
     assert bpy.context.scene.facelight.has_maps
     assert state.loaded_maps == str(maps.resolve())

@@ -205,12 +205,18 @@ def test_image_from_array_round_trip(ext):
     np.testing.assert_array_equal(images.image_pixels(img)[..., :3], a)
 
 
-def test_import_twice_keeps_captures_apart(ext, capture_dir):
+def test_import_again_replaces_the_capture(ext, capture_dir):
+    """A scene holds one capture: importing again replaces the tree, with the same names (no .001)
+    and no second copy of anything (tests/test_blender_state.py: another capture, results cleared)."""
     assert bpy.ops.facelight.import_capture(filepath=str(capture_dir)) == {"FINISHED"}
+    once = _state()
     assert bpy.ops.facelight.import_capture(filepath=str(capture_dir)) == {"FINISHED"}
+    assert _state() == once
     roots = [c for c in bpy.data.collections if c.name.startswith("FaceLight subject01")]
-    assert len(roots) == 2
-    assert len(bpy.context.scene.facelight.collection.children) == 4
+    assert [r.name for r in roots] == ["FaceLight subject01"] == [bpy.context.scene.facelight.collection.name]
+    assert len(roots[0].children) == 4
+    for cam in roots[0].children["Cameras"].objects:  # the backgrounds show the new photos
+        assert cam.data.background_images[0].image == bpy.data.images[f"all_on/{cam.name}"]
 
 
 # --- refusals --------------------------------------------------------------------------------
@@ -292,7 +298,7 @@ def _facelight_classes() -> list[str]:
 def test_register_adds_ui_and_unregister_removes_everything(ext):
     assert hasattr(bpy.types, "FACELIGHT_PT_capture") and hasattr(bpy.types, "FACELIGHT_PT_photos")
     assert bpy.types.FACELIGHT_PT_capture.bl_category == "FaceLight"
-    assert bpy.ops.facelight.import_capture.get_rna_type().name == "Import FaceLight Capture"
+    assert bpy.ops.facelight.import_capture.get_rna_type().name == "Import Capture"
     assert _facelight_classes()
     assert ext.menu_import in _import_menu_entries()
     ext.unregister()

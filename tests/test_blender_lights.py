@@ -206,6 +206,7 @@ def test_detect_corners_loads_state(ext, tiny):
 # --- the annotation editor (the modal tool's logic) ----------------------------------------------------
 def test_editor_place_drag_remove_undo(ext, tiny):
     state = _import(tiny)
+    state.quads.clear()  # the import loaded the capture's own annotations: start from none
     ed = _sub("operators.annotate").AnnotationEditor(state, "cam00", ["bar06", "bar07"])
     pts = [(10.0, 11.0), (20.0, 11.5), (20.5, 40.0), (9.5, 41.0)]
     for k, p in enumerate(pts):

@@ -1,16 +1,261 @@
-"""The Blender side's state and presentation (the PyPI bpy module).
+"""One state model in Blender (the PyPI bpy module): what the panels show and which operators are
+enabled follow the capture in the scene plus its files on disk.
 
-- progress lines an artist reads, from the core's wording;
-- the overlay's labels avoid each other.
+- a second import replaces the first capture: its objects, collections, photos, lights and
+  material go, its annotation, lights and fit results are cleared, and the report says so;
+- the import reads what earlier steps left next to the capture (annotations, lights.json, fits);
+- Reconstruct Lights replaces its own lights (run twice: the same 4 lights, no placeholder left);
+- the polls, with the reason they give (the tooltip's text);
+- progress lines an artist reads (from a real reconstruction's callbacks, and the core's wording);
+- the file browser's filter shows capture.json; the overlay's labels avoid each other.
+
+The repository root is loaded as a package (as Blender loads the extension); Blender is reset to an
+empty factory file before every test. The capture is `synth --preset tiny` (3 cameras, 4 bars,
+3 frames; its ground-truth annotations file and gt/ folder), copied per test.
 """
 
 from __future__ import annotations
+
+import fnmatch
+import json
+import os
+import re
+import shutil
+from pathlib import Path
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_extension import ext, submodule as _sub  # noqa: E402,F401  (ext: a fixture)
+from facelight_addon.lights import load_lights  # noqa: E402
+
+from blender_extension import ext, submodule as _sub, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+
+BARS = {"bar06", "bar07", "bar24", "bar25"}
+
+
+def _import(path: Path, **kw) -> None:
+    assert bpy.ops.facelight.import_capture(filepath=str(path), **kw) == {"FINISHED"}
+
+
+def _quick() -> None:
+    """Reconstruct on the quick path: corners only, intensities from the mirror photos."""
+    state = bpy.context.scene.facelight_lights
+    state.use_outline, state.use_faces = False, False
+
+
+def _scene_lights() -> list[str]:
+    return sorted(o.name for o in bpy.context.scene.objects if o.type == "LIGHT")
+
+
+def _placeholders() -> list[str]:
+    return sorted(o.name for o in bpy.context.scene.objects if o.type == "EMPTY" and "facelight_bar" in o)
+
+
+def _refused(op) -> str:
+    """The text of a refused call: the poll's message (what the tooltip of the greyed button says)."""
+    assert not op.poll()
+    with pytest.raises(RuntimeError) as err:
+        op()
+    return str(err.value)
+
+
+def _suffixed() -> list[str]:
+    """Datablocks with Blender's clash suffix (.001): a second copy of something."""
+    return [x.name for kind in ("objects", "collections", "lights", "cameras", "meshes", "materials")
+            for x in getattr(bpy.data, kind) if re.search(r"\.\d{3}$", x.name)]
+
+
+def _annotation_count(path: Path) -> int:
+    return sum(len(v) for v in json.loads(path.read_text())["corners"].values())
+
+
+# --- Reconstruct replaces its own lights --------------------------------------------------------------
+PROGRESS = re.compile(r"facelight: Reconstructing lights(?: \(step (\d) of (\d)\))? · "
+                      r"(bars from corners|intensities|overlay outlines) · (\d+) %")
+
+
+def test_reconstruct_twice_replaces_its_lights(ext, tiny, capfd):
+    _import(tiny, load_photos=True)
+    _quick()
+    root = bpy.context.scene.facelight.collection
+    assert _placeholders() == sorted(BARS) and "Lights" in root.children
+    assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
+    names = sorted(f"{b} Area" for b in BARS)
+    assert _scene_lights() == names
+    assert _placeholders() == []  # the placeholders became the lights
+    assert sorted(c.name for c in root.children) == ["Cameras", "FaceLight Lights", "Mesh", "Mirror Sphere"]
+    first = {o.name: o.as_pointer() for o in bpy.context.scene.objects if o.type == "LIGHT"}
+    # the artist moves one light elsewhere: a rebuild still finds it (no second copy)
+    moved = bpy.data.objects["bar24 Area"]
+    bpy.data.collections["FaceLight Lights"].objects.unlink(moved)
+    bpy.context.scene.collection.objects.link(moved)
+
+    assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
+    assert _scene_lights() == names and len(bpy.data.lights) == 4
+    assert {o.name: o.as_pointer() for o in bpy.context.scene.objects if o.type == "LIGHT"} == first  # in place
+    assert _suffixed() == []
+    assert bpy.ops.facelight.load_lights() == {"FINISHED"}
+    assert _scene_lights() == names and _placeholders() == [] and _suffixed() == []
+
+    # the progress the background runs printed: readable words, steps in order, never going back
+    lines = [ln for ln in capfd.readouterr().out.splitlines() if ln.startswith("facelight: Reconstructing")]
+    assert lines, "no progress printed"
+    runs, run = [], []
+    for ln in lines:
+        m = PROGRESS.fullmatch(ln)
+        assert m, ln
+        if m.group(3) == "bars from corners" and run and run[-1][0] != "bars from corners":
+            runs.append(run)
+            run = []
+        run.append((m.group(3), m.group(1), int(m.group(4))))
+    runs.append(run)
+    assert len(runs) == 2
+    for run in runs:
+        assert [s for s, _, _ in run] == ["bars from corners", "intensities", "overlay outlines"]
+        assert [k for _, k, _ in run][:2] == ["1", "2"]
+        pct = [p for _, _, p in run]
+        assert pct == sorted(pct) and pct[0] == 0 and pct[-1] == 99
+
+
+# --- a second import replaces the first -----------------------------------------------------------------
+def test_second_import_clears_the_first(ext, tiny, tmp_path, capfd):
+    other = tmp_path / "other"
+    shutil.copytree(tiny, other)
+    (other / "mirror" / "annotations.json").unlink()  # a capture not annotated yet
+    doc = json.loads((other / "capture.json").read_text())
+    doc["mirror_sphere"]["annotations"] = None
+    (other / "capture.json").write_text(json.dumps(doc))
+    _import(tiny, load_photos=True)
+    old = bpy.context.scene.facelight.capture_path
+    _quick()
+    assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
+    assert bpy.ops.facelight.load_maps(directory=str(tiny / "gt")) == {"FINISHED"}
+    state, fit = bpy.context.scene.facelight_lights, bpy.context.scene.facelight_fit
+    ann = _sub("blender_render.annotation_overlay")
+    corners = ann.quad_corners(state.quads[0])
+    corners[0] = [corners[0][0] + 0.5, corners[0][1]]
+    ann.set_quad_corners(state.quads[0], corners)  # an edit, not saved
+    state.dirty = True
+    assert len(state.bars) == 4 and len(state.timings) and state.summary and fit.material_summary
+    capfd.readouterr()
+
+    _import(other, load_photos=True)
+    out = capfd.readouterr().out
+    # the first capture's objects, collections, photos, lights and material are gone
+    tagged = [x.name for kind in ("collections", "objects", "images", "lights", "materials")
+              for x in getattr(bpy.data, kind) if x.get("facelight_capture") == old]
+    assert tagged == []
+    assert _scene_lights() == [] and len(bpy.data.lights) == 0
+    assert "FaceLight face" not in bpy.data.materials
+    assert not [i.name for i in bpy.data.images if "facelight_map" in i]
+    root = bpy.context.scene.facelight.collection
+    assert [c.name for c in bpy.context.scene.collection.children] == ["FaceLight other"] == [root.name]
+    assert sorted(c.name for c in root.children) == ["Cameras", "Lights", "Mesh", "Mirror Sphere"]
+    assert sorted(o.name for o in root.children["Cameras"].objects) == ["cam00", "cam01", "cam02"]
+    assert _suffixed() == []
+    # its results are cleared: no quads (the new capture has no annotations file), no bars, no fit
+    assert len(state.quads) == 0 and not state.dirty and len(state.circles) == 0
+    assert len(state.bars) == 0 and len(state.timings) == 0 and state.summary == "" and state.lights_path == ""
+    assert fit.loaded_maps == "" and fit.material_summary == "" and len(fit.stages) == 0 and len(fit.records) == 0
+    assert state.progress_text == "" and fit.progress_text == ""
+    # and the report says so, as a warning since unsaved annotations went
+    assert re.search(r"Warning: Replaced the previous capture \(FaceLight tiny: \d+ objects, \d+ collections, "
+                     r"\d+ images, 1 material\); cleared 12 annotated quads \(unsaved\), 4 reconstructed bars, "
+                     r"1 fit result", out), out
+
+    # the new capture's reconstruction: its own 4 lights, one lights collection
+    shutil.copy2(tiny / "mirror" / "annotations.json", other / "mirror" / "annotations.json")
+    doc["mirror_sphere"]["annotations"] = "mirror/annotations.json"
+    (other / "capture.json").write_text(json.dumps(doc))
+    assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
+    assert _scene_lights() == sorted(f"{b} Area" for b in BARS)
+    assert [c.name for c in bpy.data.collections if c.name.startswith("FaceLight Lights")] == ["FaceLight Lights"]
+
+
+def test_import_reads_the_files_on_disk(ext, tiny):
+    """What earlier steps wrote next to the capture is what the panels show after the import."""
+    shutil.copy2(tiny / "gt" / "lights.json", tiny / "lights.json")
+    for folder, model, holdout, age in (("maps", "positional", 0.07, 0), ("maps_baseline", "baseline", 0.09, 60)):
+        shutil.copytree(tiny / "gt", tiny / folder, ignore=shutil.ignore_patterns("twin", "lights.json"))
+        f = tiny / folder / "fit.json"
+        f.write_text(json.dumps({"model": model, "resolution": 256, "fit_rel_rmse": 0.05,
+                                 "holdout_rel_rmse": holdout, "frames": {"all_on": {"fit": True}, "pair03": {"fit": True},
+                                                                         "pair12": {"fit": False}},
+                                 "stages": [{"name": "load", "seconds": 1.0}]}))
+        t = f.stat().st_mtime - age
+        os.utime(f, (t, t))
+    _import(tiny, load_photos=False)
+    scene = bpy.context.scene
+    props, state, fit = scene.facelight, scene.facelight_lights, scene.facelight_fit
+    assert props.has_annotations and props.has_lights and props.has_maps
+    # the annotations file in the annotation state, shown as that file's (the Capture panel agrees)
+    assert len(state.quads) == _annotation_count(tiny / "mirror" / "annotations.json") == 12 and not state.dirty
+    # lights.json as the area lights, the placeholders gone, its residuals in the panel
+    lights = load_lights(tiny / "lights.json")
+    assert _scene_lights() == sorted(f"{b.name} Area" for b in lights.bars) and _placeholders() == []
+    assert [b.name for b in state.bars] == [b.name for b in lights.bars]
+    assert state.lights_path == str(tiny / "lights.json")
+    # the fits: the capture's maps/ in the result box, the last fit of each model in the table
+    assert fit.fitted_model == "positional" and fit.holdout_error == pytest.approx(0.07)
+    assert [(r.name, round(r.holdout_error, 6)) for r in fit.records] == [("baseline", 0.09), ("positional", 0.07)]
+    assert [r.holdout_frames for r in fit.records] == ["pair12", "pair12"]
+    assert fit.material_summary == ""  # the maps are not loaded until Load Maps
+
+
+# --- polls and their reasons ------------------------------------------------------------------------------
+def test_polls_say_why(ext, tiny):
+    ops = bpy.ops.facelight
+    for op in (ops.fit_appearance, ops.reconstruct_lights, ops.load_lights, ops.view_camera, ops.refresh_status):
+        assert "Import a capture first" in _refused(op)
+    _import(tiny, load_photos=False)
+    scene = bpy.context.scene
+    fit, state = scene.facelight_fit, scene.facelight_lights
+    # no lights.json: Fit Appearance greyed, with the reason; Load lights.json's tooltip says why
+    assert "No lights file: lights.json is missing" in _refused(ops.fit_appearance)
+    wm = bpy.context.window_manager
+    load_lights = bpy.types.FACELIGHT_OT_load_lights
+    load_maps = bpy.types.FACELIGHT_OT_load_maps
+    lights_props = wm.operator_properties_last("facelight.load_lights")
+    maps_props = wm.operator_properties_last("facelight.load_maps")
+    assert load_lights.description(bpy.context, lights_props).startswith("No lights file")
+    assert load_maps.description(bpy.context, maps_props).startswith("No maps in maps/ yet")
+    assert ops.reconstruct_lights.poll()  # the capture's annotations file is there
+    fit.lights_path = str(tiny / "gt" / "lights.json")
+    assert ops.fit_appearance.poll()
+    fit.holdout = "pair99"
+    assert "Hold Out names no frame 'pair99' (the capture has all_on, pair03, pair12)" in _refused(ops.fit_appearance)
+    fit.holdout = "all_on, pair03,pair12"
+    assert "Every frame is held out" in _refused(ops.fit_appearance)
+    fit.holdout = "pair12"
+    assert ops.fit_appearance.poll()
+    shutil.copy2(tiny / "gt" / "lights.json", tiny / "lights.json")
+    assert load_lights.description(bpy.context, lights_props) == \
+        "Create the lights from an existing lights.json (no reconstruction) and show its residuals"
+    # no annotations anywhere: Reconstruct greyed; a capture.json naming no annotations file: its reason
+    (tiny / "mirror" / "annotations.json").unlink()
+    state.quads.clear()
+    assert "No annotations yet (mirror/annotations.json is missing)" in _refused(ops.reconstruct_lights)
+    doc = json.loads((tiny / "capture.json").read_text())
+    doc["mirror_sphere"]["annotations"] = None
+    (tiny / "capture.json").write_text(json.dumps(doc))
+    assert "names no annotations file" in _refused(ops.reconstruct_lights)
+    # while a fit runs, no import (its result would land on the next capture)
+    fit_ops = _sub("operators.fit")
+    job = fit_ops._Job(str(tiny), tiny / "lights.json", fit_ops.make_options("positional", 256, True), tiny / "maps")
+    fit_ops.JOBS.active = job  # as the modal operator registers it (the thread is not started)
+    try:
+        assert not ops.import_capture.poll()
+        assert "A fit is running" in _refused_call(lambda: ops.import_capture(filepath=str(tiny)))
+    finally:
+        fit_ops.JOBS.active = None
+    assert ops.import_capture.poll()
+
+
+def _refused_call(fn):
+    with pytest.raises(RuntimeError) as err:
+        fn()
+    return str(err.value)
 
 
 # --- progress in words --------------------------------------------------------------------------------------
@@ -57,6 +302,21 @@ def test_progress_reads_the_core_messages(ext):
     # the panels' stage times use the same words for the ids fit.json and lights.json write
     assert progress.stage_label("geometry_outlines") == "outline refinement"
     assert progress.stage_label("level 512") == "level 512²"
+
+
+# --- the file browser, labels, overlay ----------------------------------------------------------------------
+def test_file_browser_shows_capture_json(ext, tiny):
+    """Blender 4.3 matches each pattern of filter_glob against the file's whole path (fnmatch, case
+    folded, each pattern cut to 15 characters); folders are always listed."""
+    glob = bpy.ops.facelight.import_capture.get_rna_type().properties["filter_glob"].default
+    patterns = glob.split(";")
+    assert all(len(p) < 16 for p in patterns)
+    for path, shown in ((tiny / "capture.json", True), (tiny / "mirror" / "annotations.json", False),
+                        (tiny / "gt" / "lights.json", False)):
+        for name in (str(path), path.name):  # the whole path (4.3) or the name (later versions)
+            assert any(fnmatch.fnmatchcase(name.lower(), p.lower()) for p in patterns) == shown, (name, glob)
+    _import(tiny / "capture.json", load_photos=False)  # the file itself, or
+    _import(tiny, load_photos=False)  # the folder, with no file selected
 
 
 def test_overlay_labels_avoid_each_other():
