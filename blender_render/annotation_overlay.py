@@ -24,9 +24,10 @@ Three parts, stated once here:
    mirror-sphere photo, every annotated quad of that camera with its bar name and corner indices,
    the sphere circle, and after a reconstruction the reprojected rectangles (the reflections of
    the fitted bars, `calibrate_preview.reprojected_outline`) in another colour (the paper's
-   Fig. 2). Labels avoid each other (`place_labels`): the active bar's name first, then the other
-   bars' names, then corner indices, each at the first free spot around its point; one that finds
-   none is left out (a small photo shows fewer corner indices, never a pile of text).
+   Fig. 2). Labels avoid each other and the corner markers (`place_labels`): the active bar's name
+   first, then the other bars' names, then corner indices, each at the first free spot around its
+   point; one that finds none is left out (a small photo shows fewer corner indices, never a pile
+   of text).
 
 The annotation state lives on the scene (`scene.facelight_lights.quads`, operators/lights.py):
 one item per (camera, bar) whose `data` is JSON of 4 entries, each `[u, v]` (float64, exact) or
@@ -511,15 +512,16 @@ BAR_LABEL_SPOTS = ((0, 0, 6, 10), (-1, 0, -6, 10), (0, -1, 6, -8), (-1, -1, -6, 
 CORNER_LABEL_SPOTS = ((0, 0, 4, 3), (-1, 0, -4, 3), (0, -1, 4, -3), (-1, -1, -4, -3))
 
 
-def place_labels(labels, gap: float = 1.0) -> list:
-    """Where to draw each label so that no two overlap.
+def place_labels(labels, gap: float = 1.0, obstacles=()) -> list:
+    """Where to draw each label so that no two overlap, nor cover an obstacle.
 
-    `labels`: [(point (x, y), size (w, h), priority, spots)], `spots` as BAR_LABEL_SPOTS. In order
-    of priority (lower first; ties in the given order) each label takes the first spot whose box,
-    grown by `gap` pixels, overlaps no box taken before. Returns per label the lower-left corner
-    (x, y) of its text, or None where every spot is taken (the label is left out)."""
+    `labels`: [(point (x, y), size (w, h), priority, spots)], `spots` as BAR_LABEL_SPOTS;
+    `obstacles`: boxes (x0, y0, x1, y1) no label may cover (the corner markers). In order of
+    priority (lower first; ties in the given order) each label takes the first spot whose box,
+    grown by `gap` pixels, overlaps no obstacle and no box taken before. Returns per label the
+    lower-left corner (x, y) of its text, or None where every spot is taken (the label is left out)."""
     order = sorted(range(len(labels)), key=lambda i: labels[i][2])
-    taken: list[tuple[float, float, float, float]] = []
+    taken: list[tuple[float, float, float, float]] = [tuple(map(float, b)) for b in obstacles]
     out: list = [None] * len(labels)
     for i in order:
         (px, py), (w, h), _, spots = labels[i]
@@ -651,7 +653,9 @@ def draw_overlay():
             labels.append((p, str(k), color, 2, CORNER_LABEL_SPOTS))
         anchor = max(pts, key=lambda p: p[1])  # above the quad
         labels.append((anchor, item.bar, color, 0 if item.bar == active else 1, BAR_LABEL_SPOTS))
-    spots = place_labels([(p, blf.dimensions(font, s), rank, cands) for p, s, _, rank, cands in labels])
+    markers = [(p[0] - 3.0, p[1] - 3.0, p[0] + 3.0, p[1] + 3.0) for p, _, _, rank, _ in labels if rank == 2]
+    spots = place_labels([(p, blf.dimensions(font, s), rank, cands) for p, s, _, rank, cands in labels],
+                         obstacles=markers)
     for (_, s, color, _, _), at in zip(labels, spots):
         if at is not None:
             text(at, s, color)

@@ -338,14 +338,18 @@ def test_overlay_labels_avoid_each_other():
     def boxes(lab, at):
         return [(x, y, x + w, y + h) for ((_, (w, h), _, _), p) in zip(lab, at) if p is not None for x, y in [p]]
 
+    def apart(a, b):
+        return a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1]
+
     for spacing in (60.0, 12.0, 6.0, 2.0):
         lab = labels(spacing)
-        at = place_labels(lab)
+        markers = [(p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3) for p, _, rank, _ in lab if rank == 2]
+        at = place_labels(lab, obstacles=markers)
         b = boxes(lab, at)
         for i in range(len(b)):
+            assert all(apart(b[i], m) for m in markers), (spacing, i)  # no label covers a corner
             for j in range(i + 1, len(b)):
-                bi, bj = b[i], b[j]
-                assert bi[2] <= bj[0] or bj[2] <= bi[0] or bi[3] <= bj[1] or bj[3] <= bi[1], (spacing, i, j)
+                assert apart(b[i], b[j]), (spacing, i, j)
         assert at[5 * 3 + 4] is not None  # the active bar's name is always shown
         if spacing >= 12:  # room for every bar's name, the corner indices make way
             assert all(a is not None for (_, _, rank, _), a in zip(lab, at) if rank < 2)
