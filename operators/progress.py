@@ -6,7 +6,7 @@ messages such as "level 256: tile 2/4" or "level 256: 256/0 iteration 5: cost 2.
 Here each message becomes a `Progress`: the fraction done, the stage id and a line such as
 
     Fitting 256² (level 1 of 2) · tile 2 of 4 · solving, iteration 5 · 40 %
-    Reconstructing lights (step 3 of 4) · outline refinement · 11 %
+    Reconstructing (step 2 of 3) · outline refinement · 6 %
 
 Stage ids are the names the command line's outputs use for the same stages: fit.json's `stages`
 and a level's parts (`bake_visibility`, `specular_pass`, `terms`, `solve`, ...), lights.json's
@@ -136,7 +136,7 @@ class CalibrateProgress:
         self.fraction = 0.0
 
     def start(self) -> Progress:
-        return Progress(0.0, "load", "Reconstructing lights · loading the capture")
+        return Progress(0.0, "load", "Reconstructing · loading the capture")
 
     def _at(self, stage: str) -> Progress:
         ids = [s for s, _, _ in self.steps]
@@ -144,9 +144,9 @@ class CalibrateProgress:
             k = ids.index(stage)
             total = sum(w for _, _, w in self.steps)
             self.fraction = max(self.fraction, sum(w for _, _, w in self.steps[:k]) / total)
-            head = f"Reconstructing lights (step {k + 1} of {len(ids)})"
+            head = f"Reconstructing (step {k + 1} of {len(ids)})"
         else:
-            head = "Reconstructing lights"
+            head = "Reconstructing"
         return Progress(self.fraction, stage, f"{head} · {STAGES.get(stage, stage)}")
 
     def update(self, message: str) -> Progress:
@@ -160,9 +160,9 @@ class CalibrateProgress:
             return self._at("naming")
         if self.stage is not None and (message.startswith("  ") or text.startswith("warning:")):
             return self._at(self.stage)  # a stage's result or warning: the stage goes on
-        return Progress(self.fraction, None, f"Reconstructing lights · {text}")
+        return Progress(self.fraction, None, f"Reconstructing · {text}")
 
     def overlay(self) -> Progress:
         """The add-on's last step after the core's run."""
         self.fraction = max(self.fraction, 0.99)
-        return Progress(self.fraction, "overlay", f"Reconstructing lights · {STAGES['overlay']}")
+        return Progress(self.fraction, "overlay", f"Reconstructing · {STAGES['overlay']}")

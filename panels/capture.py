@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import bpy
 
 from ..blender_render import images as photos
+from ..operators import status
 from .common import ViewPanel
 
 #: Cameras listed with a "look through" button before the list is cut short.
@@ -12,9 +15,15 @@ MAX_CAMERAS_LISTED = 16
 
 
 def _yes_no(layout, label: str, value: bool, missing: str = "missing") -> None:
-    row = layout.row()
+    row = layout.split(factor=0.5)
     row.label(text=label)
     row.label(text="yes" if value else missing, icon="CHECKMARK" if value else "X")
+
+
+def short_path(path: str, parts: int = 2) -> str:
+    """The last `parts` components of a path ("…/captures/tiny"), for a label of the sidebar's width."""
+    pieces = Path(path).parts
+    return str(Path(*pieces[-parts:])) if len(pieces) <= parts else "…/" + "/".join(pieces[-parts:])
 
 
 class FACELIGHT_PT_capture(ViewPanel, bpy.types.Panel):
@@ -25,27 +34,31 @@ class FACELIGHT_PT_capture(ViewPanel, bpy.types.Panel):
         layout = self.layout
         props = context.scene.facelight
         layout.operator("facelight.import_capture", icon="IMPORT",
-                        text="Import Capture" if not props.capture_path else "Import Another Capture")
+                        text="Import Capture" if not props.capture_path else "Import Another")
         if not props.capture_path:
             layout.label(text=props.status, icon="INFO")
             return
 
         box = layout.box()
         box.label(text=props.capture_name, icon="OUTLINER_COLLECTION")
-        box.label(text=props.capture_path)
-        box.label(text=f"{props.status} in {props.import_seconds:.2f} s")
+        box.label(text=short_path(props.capture_path), icon="FILE_FOLDER")
+        box.label(text=f"{props.status} in {props.import_seconds:.2f} s", icon="BLANK1")
 
         col = layout.column(align=True)
-        col.label(text=f"Cameras: {props.n_cameras} ({props.n_polarized} cross-polarized)", icon="CAMERA_DATA")
+        col.label(text=f"Cameras: {props.n_cameras} ({props.n_polarized} X-pol)", icon="CAMERA_DATA")
         col.label(text=f"LED bars: {props.n_bars}", icon="LIGHT_AREA")
-        col.label(text=f"Frames: {props.n_frames}  ({props.n_photos} photos)", icon="IMAGE_DATA")
-        col.label(text=f"Mirror-sphere photos: {props.n_mirror_photos}", icon="SHADING_RENDERED")
+        col.label(text=f"Frames: {props.n_frames} ({props.n_photos} photos)", icon="IMAGE_DATA")
+        col.label(text=f"Mirror photos: {props.n_mirror_photos}", icon="SHADING_RENDERED")
         col.label(text=f"Mesh: {props.n_vertices} vertices", icon="MESH_DATA")
 
+        files = status.capture_files(props.capture_path)  # the disk, now (not the flags of the import)
         col = layout.column(align=True)
-        _yes_no(col, "Annotations", props.has_annotations)
-        _yes_no(col, "lights.json", props.has_lights, "not yet")
-        _yes_no(col, "Maps", props.has_maps, "not yet")
+        if files.annotations_named:
+            _yes_no(col, "Annotations", files.has_annotations)
+        else:
+            _yes_no(col, "Annotations", False, "not named")
+        _yes_no(col, "Lights", files.has_lights, "not yet")
+        _yes_no(col, "Maps", files.has_maps, "not yet")
         layout.operator("facelight.refresh_status", icon="FILE_REFRESH", text="Refresh Status")
 
         root = props.collection
@@ -94,7 +107,9 @@ class FACELIGHT_PT_photos(bpy.types.Panel):
             op.camera, op.frame = img[photos.PROP_CAMERA], frame
         if shown is not None and shown.get(photos.PROP_CAPTURE) == props.capture_path:
             w, h = shown.size
-            layout.label(text=f"{shown.name}: {w} x {h}, {shown[photos.PROP_RELPATH]}")
+            col = layout.column(align=True)
+            col.label(text=f"{shown.name}: {w} x {h}", icon="IMAGE_DATA")
+            col.label(text=shown[photos.PROP_RELPATH], icon="BLANK1")
 
 
 classes = (FACELIGHT_PT_capture, FACELIGHT_PT_photos)

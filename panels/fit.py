@@ -1,6 +1,7 @@
 """The "Appearance" panel in the 3D viewport's FaceLight tab: the fit's model, resolution, inputs and
-output, the Fit button (progress while it runs), the fitted result (per-stage times from fit.json,
-final error) and Load Maps for any existing maps folder."""
+output, the Fit button (progress while it runs), the fitted result (errors and per-stage times from
+fit.json), the held-out error of the last fit of each model, and Load Maps for any existing maps
+folder."""
 
 from __future__ import annotations
 
@@ -8,19 +9,43 @@ from pathlib import Path
 
 import bpy
 
-from ..operators.fit import JOBS, MODELS, lights_file, maps_folder, model_refusal, output_folder
-from .common import ViewPanel, draw_job
+from ..operators import status
+from ..operators.fit import JOBS, MODELS, lights_file, maps_folder, model_refusal, output_folder, why_not_fit
+from ..operators.progress import stage_label
+from .common import ViewPanel, draw_job, wrap, wrapped
+
+MODEL_NAMES = {value: name for value, name, _ in MODELS}
+#: Share of the result box's rows the label takes (the value, e.g. "0.4483 ± 0.00041", the rest).
+RESULT_SPLIT = 0.44
 
 
-def _wrap(text: str, width: int) -> list[str]:
-    lines, line = [], ""
-    for word in text.split():
-        if line and len(line) + 1 + len(word) > width:
-            lines.append(line)
-            line = word
-        else:
-            line = f"{line} {word}".strip()
-    return lines + ([line] if line else [])
+def _error(value: float) -> str:
+    return f"{value:.4f}" if value >= 0 else "-"
+
+
+def result_rows(state) -> list[tuple[str, str]]:
+    """(label, value) rows of the result box, from fit.json (what the panel shows)."""
+    rows = []
+    if state.fitted_model:
+        rows.append(("Fitted", f"{MODEL_NAMES.get(state.fitted_model, state.fitted_model)} "
+                               f"{state.fitted_resolution}²"))
+    if state.fitted_roughness:  # "0.4483 +- 0.00041 (estimated)" -> "0.4483 ± 0.00041", "0.45 (fixed)" -> "0.45 fixed"
+        text = state.fitted_roughness.replace(" +- ", " ± ").replace(" (estimated)", "").replace(" (fixed)", " fixed")
+        rows.append(("Roughness", text))
+    if state.error_label:
+        label = "Error, fitted" if state.error_label.startswith("relative RMSE") else state.error_label.capitalize()
+        rows.append((label, f"{state.final_error:.4f}" if state.final_error >= 1e-3 else f"{state.final_error:.3g}"))
+    if state.holdout_error >= 0:
+        rows.append(("Error, held out", _error(state.holdout_error)))
+    if state.peak_memory_mb:
+        rows.append(("Peak memory", f"{state.peak_memory_mb:.0f} MB"))
+    return rows
+
+
+def model_rows(state) -> list[tuple[str, str]]:
+    """(model and size, held-out error) of the last fit of each model (fit.json holdout_rel_rmse;
+    "-" when that fit held no frame out)."""
+    return [(f"{MODEL_NAMES.get(r.name, r.name)} {r.resolution}²", _error(r.holdout_error)) for r in state.records]
 
 
 class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
@@ -39,43 +64,43 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         box = layout.box()
         col = box.column(align=True)
         col.label(text="Model")
-        row = col.row(align=True)
+        grid = col.grid_flow(row_major=True, columns=2, even_columns=True, align=True)
         for value, name, _ in MODELS:  # a model the core refuses is drawn greyed out
-            sub = row.row(align=True)
+            sub = grid.row(align=True)
             sub.enabled = not model_refusal(value)
             sub.prop_enum(state, "model", value, text=name)
         why = model_refusal(state.model)
         if why:
-            sub = col.column(align=True)
-            sub.alert = True
-            sub.label(text=f"'{state.model}' is not available:", icon="ERROR")
-            for chunk in _wrap(why, 48):
-                sub.label(text=chunk, icon="BLANK1")
+            wrapped(col, f"'{state.model}' is not available: {why}", icon="ERROR", alert=True)
         col = box.column(align=True)
         col.prop(state, "resolution", text="Texels")
         if state.model in ("baseline", "positional"):  # the separation model's Fresnel curve
             col.prop(state, "separation_fresnel")
         col.prop(state, "sss")
-        row = col.row(align=True)
-        row.prop(state, "estimate_roughness")
-        sub = row.row(align=True)
-        sub.enabled = not state.estimate_roughness
-        sub.prop(state, "roughness", text="")
+        col.prop(state, "estimate_roughness")
+        if not state.estimate_roughness:
+            col.prop(state, "roughness")
         col.prop(state, "apply_material")
+        col = box.column(align=True)
+        col.prop(state, "holdout", text="Hold Out")
+        if not state.holdout:
+            wrapped(col, "none: frames " + ", ".join(status.frame_names(capture)), icon="BLANK1", scale=0.7)
         col = box.column(align=True)
         col.prop(state, "lights_path", text="Lights")
         lights = lights_file(state, capture)
         if not state.lights_path:
-            col.label(text=f"  {lights.name} of the capture" + ("" if lights.is_file() else " (missing)"),
+            col.label(text=f"{lights.name} (capture)" + ("" if lights.is_file() else ": missing"),
                       icon="CHECKMARK" if lights.is_file() else "ERROR")
         col.prop(state, "out_dir", text="Output")
         if not state.out_dir:
-            col.label(text=f"  {output_folder(state, capture).name}/ of the capture", icon="FILE_FOLDER")
+            col.label(text=f"{output_folder(state, capture).name}/ (capture)", icon="FILE_FOLDER")
 
         draw_job(box, state, JOBS, "facelight.fit_appearance", "SHADING_TEXTURE", "maps",
-                 cancel_operator="facelight.cancel_fit", stopping="Stopping the cancelled fit ...")
+                 cancel_operator="facelight.cancel_fit", stopping="Stopping the cancelled fit ...",
+                 why=why_not_fit(scene))
 
         self.draw_result(layout, state)
+        self.draw_models(layout, state)
         self.draw_load(layout, state, capture)
 
     @staticmethod
@@ -83,56 +108,61 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         if not (len(state.stages) or state.fitted_model or state.loaded_maps):
             return
         box = layout.box()
-        if state.fitted_model:
-            box.label(text=f"Fitted: {state.fitted_model}, {state.fitted_resolution} x {state.fitted_resolution}",
-                      icon="SHADING_TEXTURE")
-        if state.fitted_roughness:
-            row = box.split(factor=0.68)
-            row.label(text="Roughness")
-            row.label(text=state.fitted_roughness)
-        if state.error_label:
-            row = box.split(factor=0.68)
-            row.label(text=state.error_label[0].upper() + state.error_label[1:])
-            row.label(text=f"{state.final_error:.5g}")
-        if state.holdout_error >= 0:
-            row = box.split(factor=0.68)
-            row.label(text="Relative RMSE (held out)")
-            row.label(text=f"{state.holdout_error:.5g}")
-        if state.peak_memory_mb:
-            row = box.row()
-            row.label(text="Peak memory")
-            row.label(text=f"{state.peak_memory_mb:.0f} MB")
+        col = box.column(align=True)
+        for label, value in result_rows(state):
+            row = col.split(factor=RESULT_SPLIT)
+            row.label(text=label)
+            row.label(text=value)
         if len(state.stages):
             box.label(text=f"Stage times ({state.total_seconds:.1f} s)", icon="TIME")
             col = box.column(align=True)
             for st in state.stages:
-                row = col.row()
+                row = col.split(factor=0.65)
                 if st.depth:
                     row.scale_y = 0.8
-                row.label(text=("    " * st.depth) + st.name)
+                row.label(text=("   " * st.depth) + stage_label(st.name))
                 row.label(text=f"{st.seconds:.2f} s")
+        col = box.column(align=True)
+        col.scale_y = 0.8
         if state.material_summary:
-            col = box.column(align=True)
-            col.scale_y = 0.8
-            for i, line in enumerate(state.material_summary.split("\n")):
-                col.label(text=line[:110], icon="MATERIAL" if i == 0 else "BLANK1")
-            col.label(text=f"from {state.loaded_maps}"[-110:], icon="FILE_FOLDER")
+            for i, line in enumerate(l for text in state.material_summary.split("\n") for l in wrap(text)):
+                col.label(text=line, icon="MATERIAL" if i == 0 else "BLANK1")
+            col.label(text=f"from {Path(state.loaded_maps).name}/", icon="FILE_FOLDER")
+        else:
+            col.label(text="Material: not loaded (Load Maps)", icon="MATERIAL")
+
+    @staticmethod
+    def draw_models(layout, state):
+        rows = model_rows(state)
+        if not rows:
+            return
+        box = layout.box()
+        box.label(text="Held-out error per model", icon="SORTSIZE")
+        col = box.column(align=True)
+        for label, value in rows:
+            row = col.split(factor=0.6)
+            row.label(text=label)
+            row.label(text=value)
+        if any(v == "-" for _, v in rows):
+            wrapped(box, "-: no frame held out (Hold Out)", scale=0.7)
 
     @staticmethod
     def draw_load(layout, state, capture):
         box = layout.box()
         col = box.column(align=True)
         col.prop(state, "maps_dir", text="Maps")
+        folder = maps_folder(state, capture) if (capture or state.maps_dir) else None
         if capture and not state.maps_dir:
-            folder = maps_folder(state, capture)
             has = (folder / "diffuse.exr").is_file()
-            col.label(text=f"  {folder.name}/ of the capture" + ("" if has else " (none yet)"),
+            col.label(text=f"{folder.name}/ (capture)" + ("" if has else ": none yet"),
                       icon="CHECKMARK" if has else "BLANK1")
             gt = Path(capture) / "gt"
             if (gt / "diffuse.exr").is_file():
-                op = box.operator("facelight.load_maps", text="Load Ground Truth (gt/)", icon="IMPORT")
+                op = box.operator("facelight.load_maps", text="Load Ground Truth", icon="IMPORT")
                 op.directory = str(gt)
-        box.operator("facelight.load_maps", icon="IMPORT")
+        row = box.row()
+        row.enabled = folder is None or status.why_no_maps(folder) is None  # the tooltip says why not
+        row.operator("facelight.load_maps", icon="IMPORT")
 
 
 classes = (FACELIGHT_PT_fit,)

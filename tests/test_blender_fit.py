@@ -307,6 +307,9 @@ def test_fit_operator_background(ext, tiny, capfd):
     # the held-out error: in the result box and as this model's row of the per-model table
     assert [n for n, f in report["frames"].items() if not f["fit"]] == ["pair12"] and report["holdout_rel_rmse"] > 0
     assert state.holdout_error == pytest.approx(report["holdout_rel_rmse"])
+    panel = _sub("panels.fit")
+    assert ("Error, held out", f"{report['holdout_rel_rmse']:.4f}") in panel.result_rows(state)
+    assert panel.model_rows(state) == [("Positional 256²", f"{report['holdout_rel_rmse']:.4f}")]
     assert [(r.name, r.resolution, r.holdout_error) for r in state.records] == \
         [("positional", 256, pytest.approx(report["holdout_rel_rmse"]))]
     assert state.records[0].holdout_frames == "pair12"

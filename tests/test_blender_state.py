@@ -7,7 +7,8 @@ enabled follow the capture in the scene plus its files on disk.
 - Reconstruct Lights replaces its own lights (run twice: the same 4 lights, no placeholder left);
 - the polls, with the reason they give (the tooltip's text);
 - progress lines an artist reads (from a real reconstruction's callbacks, and the core's wording);
-- the file browser's filter shows capture.json; the overlay's labels avoid each other.
+- the file browser's filter shows capture.json; labels fit the default sidebar; the overlay's
+  labels avoid each other.
 
 The repository root is loaded as a package (as Blender loads the extension); Blender is reset to an
 empty factory file before every test. The capture is `synth --preset tiny` (3 cameras, 4 bars,
@@ -71,7 +72,7 @@ def _annotation_count(path: Path) -> int:
 
 
 # --- Reconstruct replaces its own lights --------------------------------------------------------------
-PROGRESS = re.compile(r"facelight: Reconstructing lights(?: \(step (\d) of (\d)\))? · "
+PROGRESS = re.compile(r"facelight: Reconstructing(?: \(step (\d) of (\d)\))? · "
                       r"(bars from corners|intensities|overlay outlines) · (\d+) %")
 
 
@@ -163,6 +164,9 @@ def test_second_import_clears_the_first(ext, tiny, tmp_path, capfd):
     assert re.search(r"Warning: Replaced the previous capture \(FaceLight tiny: \d+ objects, \d+ collections, "
                      r"\d+ images, 1 material\); cleared 12 annotated quads \(unsaved\), 4 reconstructed bars, "
                      r"1 fit result", out), out
+    panels = _sub("panels.lights")
+    files = _sub("operators.status").capture_files(bpy.context.scene.facelight.capture_path)
+    assert panels.annotation_summary(state, files) == ("No quads yet", "Detect, or annotate a photo", "INFO")
 
     # the new capture's reconstruction: its own 4 lights, one lights collection
     shutil.copy2(tiny / "mirror" / "annotations.json", other / "mirror" / "annotations.json")
@@ -191,13 +195,19 @@ def test_import_reads_the_files_on_disk(ext, tiny):
     assert props.has_annotations and props.has_lights and props.has_maps
     # the annotations file in the annotation state, shown as that file's (the Capture panel agrees)
     assert len(state.quads) == _annotation_count(tiny / "mirror" / "annotations.json") == 12 and not state.dirty
+    files = _sub("operators.status").capture_files(props.capture_path)
+    assert _sub("panels.lights").annotation_summary(state, files) == \
+        ("12 quads, 3 photos", "from mirror/annotations.json", "CHECKMARK")
     # lights.json as the area lights, the placeholders gone, its residuals in the panel
     lights = load_lights(tiny / "lights.json")
     assert _scene_lights() == sorted(f"{b.name} Area" for b in lights.bars) and _placeholders() == []
     assert [b.name for b in state.bars] == [b.name for b in lights.bars]
     assert state.lights_path == str(tiny / "lights.json")
     # the fits: the capture's maps/ in the result box, the last fit of each model in the table
+    panels = _sub("panels.fit")
     assert fit.fitted_model == "positional" and fit.holdout_error == pytest.approx(0.07)
+    assert ("Error, held out", "0.0700") in panels.result_rows(fit)
+    assert panels.model_rows(fit) == [("Baseline 256²", "0.0900"), ("Positional 256²", "0.0700")]
     assert [(r.name, round(r.holdout_error, 6)) for r in fit.records] == [("baseline", 0.09), ("positional", 0.07)]
     assert [r.holdout_frames for r in fit.records] == ["pair12", "pair12"]
     assert fit.material_summary == ""  # the maps are not loaded until Load Maps
@@ -292,12 +302,12 @@ def test_progress_reads_the_core_messages(ext):
                                     "refining against the reflections' outlines", "warning: bar07 moved 2 mm",
                                     "calibrating point-light intensities", "something new")]
     assert [(p.text, round(100 * p.fraction)) for p in got] == [
-        ("Reconstructing lights (step 1 of 3) · bars from corners", 0),
-        ("Reconstructing lights (step 1 of 3) · bars from corners", 0),
-        ("Reconstructing lights (step 2 of 3) · outline refinement", 6),
-        ("Reconstructing lights (step 2 of 3) · outline refinement", 6),
-        ("Reconstructing lights (step 3 of 3) · intensities", 82),
-        ("Reconstructing lights · something new", 82)]  # unknown: said as it is, the bar stays
+        ("Reconstructing (step 1 of 3) · bars from corners", 0),
+        ("Reconstructing (step 1 of 3) · bars from corners", 0),
+        ("Reconstructing (step 2 of 3) · outline refinement", 6),
+        ("Reconstructing (step 2 of 3) · outline refinement", 6),
+        ("Reconstructing (step 3 of 3) · intensities", 82),
+        ("Reconstructing · something new", 82)]  # unknown: said as it is, the bar stays
     assert got[-1].stage is None
     # the panels' stage times use the same words for the ids fit.json and lights.json write
     assert progress.stage_label("geometry_outlines") == "outline refinement"
@@ -319,9 +329,55 @@ def test_file_browser_shows_capture_json(ext, tiny):
     _import(tiny, load_photos=False)  # the folder, with no file selected
 
 
+def test_labels_fit_the_sidebar(ext):
+    """Buttons and fixed labels, measured with Blender's UI font at 11 px (UI scale 1), fit their place
+    at the default sidebar width (220 px: about 190 px inside a panel, 160 px in a box with an icon)."""
+    import blf
+
+    from facelight_addon.calibrate import CalibrateOptions
+
+    blf.size(0, 11)
+
+    def width(text):
+        return blf.dimensions(0, text)[0]
+
+    common = _sub("panels.common")
+    assert common.SIDEBAR_PX == 220
+    ops = [getattr(bpy.types, n) for n in dir(bpy.types) if n.startswith("FACELIGHT_OT_")]
+    assert len(ops) >= 10
+    for op in ops:  # a button with the operator's own label and an icon
+        assert width(op.bl_label) <= 150, op.bl_label
+    # the file browser's Import button is about 5 UI units (100 px) wide
+    assert width(bpy.types.FACELIGHT_OT_import_capture.bl_label) <= 90
+    for _, name, _ in _sub("operators.fit").MODELS:  # two model buttons a row
+        assert width(name) <= 75, name
+    progress = _sub("operators.progress")
+    for sid in progress.STAGES:  # the stage-time rows: a label beside the seconds
+        assert width(progress.stage_label(sid)) <= 105, sid
+    fit_ops, fit_panel = _sub("operators.fit"), _sub("panels.fit")
+    state = bpy.context.scene.facelight_fit
+    fit_ops.results_from_report(state, {"model": "positional", "resolution": 1024, "fit_rel_rmse": 0.04312,
+                                        "holdout_rel_rmse": 0.07119, "peak_memory_bytes": 5.8e9,
+                                        "roughness": {"value": 0.4483, "estimated": True, "sigma": 0.00041}})
+    rows = fit_panel.result_rows(state)
+    assert [label for label, _ in rows] == ["Fitted", "Roughness", "Error, fitted", "Error, held out", "Peak memory"]
+    inner = 196  # the result box's rows inside the panel (read off Blender 4.3 at the default width)
+    for label, value in rows:  # the label's share of the row, and the value's
+        assert width(label) <= fit_panel.RESULT_SPLIT * inner - 4, label
+        assert width(value) <= (1 - fit_panel.RESULT_SPLIT) * inner - 4, value
+    reader = progress.FitProgress([256, 512, 1024])
+    p = reader.update(0.42, "level 1024: tile 12/40")
+    p = reader.update(0.43, "level 1024: 1024/2 iteration 17: cost 1.23456e+07")
+    lines = common.wrap(p.text)  # the running job's text under its progress bar: a line a part
+    assert lines == ["Fitting 1024² (level 3 of 3)", "tile 12 of 40", "solving, pass 3 iteration 17"]
+    for line in lines + common.wrap(progress.CalibrateProgress(CalibrateOptions()).update(
+            "refining against the reflections' outlines").text):
+        assert width(line) <= 170, line
+
+
 def test_overlay_labels_avoid_each_other():
     """place_labels: spread-out quads keep the usual spots; crowded ones (a small photo) get labels
-    that do not overlap, bar names before corner indices."""
+    that neither overlap nor cover a corner marker, bar names before corner indices."""
     overlay = _sub("blender_render.annotation_overlay")
     BAR_LABEL_SPOTS, CORNER_LABEL_SPOTS, place_labels = (overlay.BAR_LABEL_SPOTS, overlay.CORNER_LABEL_SPOTS,
                                                          overlay.place_labels)
