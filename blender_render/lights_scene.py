@@ -91,7 +91,8 @@ def remove_placeholders(scene, bars, capture: str = "") -> int:
     n = 0
     homes = set()
     for obj in list(scene.objects):
-        if obj.type == "EMPTY" and obj.get("facelight_bar") in bars and (not capture or obj.get(PROP_CAPTURE) == capture):
+        mine = not capture or obj.get(PROP_CAPTURE) == capture
+        if obj.type == "EMPTY" and obj.get("facelight_bar") in bars and mine:
             homes.update(c for c in obj.users_collection)
             bpy.data.objects.remove(obj)
             n += 1

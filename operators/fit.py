@@ -513,5 +513,5 @@ class FACELIGHT_OT_load_maps(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance, FACELIGHT_OT_cancel_fit,
-           FACELIGHT_OT_load_maps)
+classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance,
+           FACELIGHT_OT_cancel_fit, FACELIGHT_OT_load_maps)

@@ -183,10 +183,9 @@ def test_import_reads_the_files_on_disk(ext, tiny):
     for folder, model, holdout, age in (("maps", "positional", 0.07, 0), ("maps_baseline", "baseline", 0.09, 60)):
         shutil.copytree(tiny / "gt", tiny / folder, ignore=shutil.ignore_patterns("twin", "lights.json"))
         f = tiny / folder / "fit.json"
-        f.write_text(json.dumps({"model": model, "resolution": 256, "fit_rel_rmse": 0.05,
-                                 "holdout_rel_rmse": holdout, "frames": {"all_on": {"fit": True}, "pair03": {"fit": True},
-                                                                         "pair12": {"fit": False}},
-                                 "stages": [{"name": "load", "seconds": 1.0}]}))
+        frames = {"all_on": {"fit": True}, "pair03": {"fit": True}, "pair12": {"fit": False}}  # as fit.json has them
+        f.write_text(json.dumps({"model": model, "resolution": 256, "fit_rel_rmse": 0.05, "holdout_rel_rmse": holdout,
+                                 "frames": frames, "stages": [{"name": "load", "seconds": 1.0}]}))
         t = f.stat().st_mtime - age
         os.utime(f, (t, t))
     _import(tiny, load_photos=False)
