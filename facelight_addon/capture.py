@@ -7,6 +7,7 @@ one line (file, JSON path, what is wrong, what was expected); it never raises on
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 from dataclasses import dataclass, field
@@ -28,6 +29,9 @@ TOP_LEVEL_KEYS = ("format", "version", "cameras", "bars", "mirror_sphere", "mesh
 #: matrices with 9 significant digits stay below 1e-8).
 ROTATION_TOLERANCE = 1e-6
 POLARIZER_AXES = ("width", "height", None)
+#: An unknown field this similar to a known field that is absent (difflib ratio, case ignored) is
+#: taken for a misspelling of it: an error with a suggestion, not an ignored extra.
+MISSPELLING_RATIO = 0.75
 
 
 # --- typed capture -------------------------------------------------------------------------
@@ -123,12 +127,40 @@ class Problem:
     message: str
     expected: str | None = None
     severity: str = "error"  # or "warning"
+    #: a field missing, misspelt or unknown, or a value that is not the object it must be: the
+    #: problems to fix first (reported first)
+    structural: bool = False
+    #: set when this error only follows from another one ("cameras[0] is invalid"): reported after
+    #: the errors it follows from, with "(because ...)"
+    cause: str | None = None
 
     def __str__(self) -> str:
         where = f"{self.file}: {self.json_path}" if self.json_path else self.file
         tail = f" (expected {self.expected})" if self.expected else ""
         tag = "warning: " if self.severity == "warning" else ""
-        return f"{where}: {tag}{self.message}{tail}"
+        because = f" ({self.cause})" if self.cause else ""
+        return f"{where}: {tag}{self.message}{tail}{because}"
+
+
+def order_problems(problems: list[Problem]) -> list[Problem]:
+    """Structural errors first, then the other errors, then the errors that follow from others,
+    then warnings; document order within each group."""
+    def rank(p: Problem) -> int:
+        if p.severity != "error":
+            return 3
+        return 2 if p.cause else (0 if p.structural else 1)
+
+    return sorted(problems, key=rank)
+
+
+def count_errors(problems: list[Problem]) -> str:
+    """"3 problems", or "1 problem (and 5 that follow from it)" when some errors are consequences."""
+    errors = [p for p in problems if p.severity == "error"]
+    own = sum(1 for p in errors if not p.cause)
+    text = f"{own} problem{'' if own == 1 else 's'}"
+    if len(errors) > own:
+        text += f" (and {len(errors) - own} that follow from {'it' if own == 1 else 'them'})"
+    return text
 
 
 class CaptureInvalid(FaceLightError):
@@ -161,30 +193,124 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _misspelling(key: str, candidates: list[str]) -> str | None:
+    """The candidate field `key` is most likely a misspelling of (case ignored), or None."""
+    lower = {c.lower(): c for c in candidates}
+    match = difflib.get_close_matches(key.lower(), list(lower), n=1, cutoff=MISSPELLING_RATIO)
+    return lower[match[0]] if match else None
+
+
+def _sub(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+class References:
+    """What a reference by name (to a camera, bar or frame: the `kind`) can find, and why a name
+    may be unknown only because of another error.
+
+    `names[kind]`: names the capture's entries carry (valid entries or not: a reference to an
+    invalid camera is not itself wrong). `broken[kind]`: {probable name: entry path} of entries
+    whose name field is misspelt (the misspelt field's value). `nameless[kind]`: entries with no
+    usable name. `lists[kind]`: what is wrong with the list itself ("cameras is missing") when it
+    is missing or not a list."""
+
+    def __init__(self):
+        self.names: dict[str, set[str]] = {}
+        self.broken: dict[str, dict[str, str]] = {}
+        self.nameless: dict[str, list[str]] = {}
+        self.lists: dict[str, str] = {}
+
+    @classmethod
+    def of(cls, **names) -> "References":
+        """From plain name sets, e.g. References.of(camera={"cam00"}, bar={"bar00"})."""
+        refs = cls()
+        for kind, values in names.items():
+            refs.names[kind] = set(values)
+        return refs
+
+    def known(self, kind: str, name: Any) -> bool:
+        return isinstance(name, str) and name in self.names.get(kind, ())
+
+    def cause(self, kind: str, name: Any) -> str | None:
+        """Why a reference to `name` may fail only because of another error, or None."""
+        if isinstance(name, str) and name in self.broken.get(kind, {}):
+            return f"because {self.broken[kind][name]} is invalid"
+        if kind in self.lists:
+            return f"because {self.lists[kind]}"
+        if self.nameless.get(kind):
+            return f"perhaps because {self.nameless[kind][0]} has no name"
+        return None
+
+
 class _Checker:
     """Collects problems for one JSON file while walking it."""
 
-    def __init__(self, file: str):
+    def __init__(self, file: str, refs: References | None = None):
         self.file = file
         self.problems: list[Problem] = []
+        self.refs = refs if refs is not None else References()
+        self.absent: set[str] = set()  # paths of fields reported missing or misspelt
+        self.misspelt: dict[str, str] = {}  # path of the field meant -> the misspelt key found instead
 
-    def error(self, path: str, message: str, expected: str | None = None) -> None:
-        self.problems.append(Problem(self.file, path, message, expected))
+    def error(self, path: str, message: str, expected: str | None = None, structural: bool = False,
+              cause: str | None = None) -> None:
+        if path in self.absent:  # already reported as missing or misspelt: no "is null" after it
+            return
+        self.problems.append(Problem(self.file, path, message, expected, structural=structural, cause=cause))
 
     def warn(self, path: str, message: str, expected: str | None = None) -> None:
         self.problems.append(Problem(self.file, path, message, expected, "warning"))
 
     def obj(self, path: str, value: Any, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> bool:
+        """An object with these fields. A missing required field is an error; an unknown field is
+        a warning, unless it looks like a misspelling of an absent known field: then it is the
+        error (with the suggestion), and the missing field is not reported again."""
         if not isinstance(value, dict):
-            self.error(path, f"is {_describe(value)}", "an object")
+            self.error(path, f"is {_describe(value)}", "an object", structural=True)
             return False
-        for key in required:
-            if key not in value:
-                self.error(f"{path}.{key}" if path else key, "is missing", "a value")
+        known = required + optional
+        absent = [k for k in known if k not in value]
+        meant: dict[str, str] = {}  # unknown key -> the absent field it misspells
         for key in value:
-            if key not in required and key not in optional:
-                self.warn(f"{path}.{key}" if path else key, "unknown field, ignored")
+            if key not in known:
+                guess = _misspelling(key, [k for k in absent if k not in meant.values()])
+                if guess is not None:
+                    meant[key] = guess
+        for key in required:
+            if key not in value and key not in meant.values():
+                self.error(_sub(path, key), "is missing", "a value", structural=True)
+        for key in value:
+            if key in meant:
+                field_ = meant[key]
+                kind = "required" if field_ in required else "optional"
+                self.error(_sub(path, key), f"unknown field, did you mean {field_!r}?",
+                           f"the {kind} field {field_!r}", structural=True)
+                self.misspelt[_sub(path, field_)] = key
+            elif key not in known:
+                self.warn(_sub(path, key), "unknown field, ignored")
+        self.absent.update(_sub(path, k) for k in absent)
         return True
+
+    def refer(self, path: str, name: Any, kind: str, expected: str) -> bool:
+        """A reference to a camera, bar or frame by name: an error if the capture has none of that
+        name, marked as a consequence when another error explains it."""
+        if self.refs.known(kind, name):
+            return True
+        self.error(path, f"names no {kind} ({name!r})", expected, cause=self.refs.cause(kind, name))
+        return False
+
+    def entry_name(self, kind: str, path: str, entry: Any) -> None:
+        """Record a list entry's name (or why it has none) for the references to it."""
+        name = entry.get("name") if isinstance(entry, dict) else None
+        if isinstance(name, str) and name.strip():
+            self.refs.names.setdefault(kind, set()).add(name)
+            return
+        typo = self.misspelt.get(f"{path}.name")
+        probable = entry.get(typo) if typo else None
+        if isinstance(probable, str) and probable.strip():
+            self.refs.broken.setdefault(kind, {}).setdefault(probable, path)
+        else:
+            self.refs.nameless.setdefault(kind, []).append(path)
 
     def string(self, path: str, value: Any, nonempty: bool = True) -> bool:
         if not isinstance(value, str) or (nonempty and not value.strip()):
@@ -266,11 +392,14 @@ def _check_cameras(ck: _Checker, cams: Any) -> dict[str, dict]:
     good: dict[str, dict] = {}
     if not isinstance(cams, list) or not cams:
         ck.error("cameras", f"is {_describe(cams)}", "a non-empty list of cameras")
+        ck.refs.lists["camera"] = "cameras is " + ("missing" if "cameras" in ck.absent else "invalid")
         return good
     seen: set[str] = set()
     for i, c in enumerate(cams):
         p = f"cameras[{i}]"
-        if not ck.obj(p, c, ("name", "width", "height", "K", "world_to_camera"), ("distortion", "polarizer")):
+        valid = ck.obj(p, c, ("name", "width", "height", "K", "world_to_camera"), ("distortion", "polarizer"))
+        ck.entry_name("camera", p, c)
+        if not valid:
             continue
         name = c.get("name")
         ok = ck.unique_name(f"{p}.name", name, seen, "camera")
@@ -325,10 +454,13 @@ def _check_bars(ck: _Checker, bars: Any) -> set[str]:
     names: set[str] = set()
     if not isinstance(bars, list) or not bars:
         ck.error("bars", f"is {_describe(bars)}", "a non-empty list of LED bars")
+        ck.refs.lists["bar"] = "bars is " + ("missing" if "bars" in ck.absent else "invalid")
         return names
     for i, b in enumerate(bars):
         p = f"bars[{i}]"
-        if not ck.obj(p, b, ("name", "width", "height"), ("polarizer_axis",)):
+        valid = ck.obj(p, b, ("name", "width", "height"), ("polarizer_axis",))
+        ck.entry_name("bar", p, b)
+        if not valid:
             continue
         ck.unique_name(f"{p}.name", b.get("name"), names, "bar")
         ck.number(f"{p}.width", b.get("width"), 0, 100, lo_open=True, what="a width in metres")
@@ -339,20 +471,21 @@ def _check_bars(ck: _Checker, bars: Any) -> set[str]:
     return names
 
 
-def _check_image_map(ck: _Checker, path: str, images: Any, cameras: dict[str, dict], all_camera_names: set[str],
+def _check_image_map(ck: _Checker, path: str, images: Any, cameras: dict[str, dict],
                      files: list[tuple[str, str, dict | None]]) -> None:
+    """An image per camera; `cameras`: the valid ones (an invalid camera's images are not size-checked)."""
     if not isinstance(images, dict):
         ck.error(path, f"is {_describe(images)}", "an object mapping camera names to image paths")
         return
     for cam, rel in images.items():
-        if cam not in all_camera_names:
-            ck.error(f"{path}.{cam}", f"names no camera ({cam!r})", f"one of {sorted(all_camera_names)[:6]}")
+        names = sorted(ck.refs.names.get("camera", ()))
+        if not ck.refer(f"{path}.{cam}", cam, "camera", f"one of {names[:6]}" if names else "a camera of the capture"):
             continue
         if ck.relpath(f"{path}.{cam}", rel):
             files.append((f"{path}.{cam}", rel, cameras.get(cam)))
 
 
-def _check_lights_on(ck: _Checker, path: str, value: Any, bar_names: set[str]) -> None:
+def _check_lights_on(ck: _Checker, path: str, value: Any) -> None:
     if value == "all":
         return
     if not isinstance(value, list) or not value:
@@ -362,8 +495,8 @@ def _check_lights_on(ck: _Checker, path: str, value: Any, bar_names: set[str]) -
     for j, name in enumerate(value):
         if not isinstance(name, str):
             ck.error(f"{path}[{j}]", f"is {_describe(name)}", "a bar name")
-        elif name not in bar_names:
-            ck.error(f"{path}[{j}]", f"names no bar ({name!r})", "a name from bars[]")
+        elif not ck.refer(f"{path}[{j}]", name, "bar", "a name from bars[]"):
+            pass
         elif name in seen:
             ck.error(f"{path}[{j}]", f"repeats {name!r}", "each bar once")
         seen.add(name)
@@ -382,21 +515,25 @@ def _load_json(path: Path, label: str) -> tuple[Any, list[Problem]]:
         return None, [Problem(label, f"line {err.lineno} column {err.colno}", f"invalid JSON: {err.msg}")]
 
 
-def validate_annotations(path: Path, cameras: dict[str, dict], bar_names: set[str], label: str | None = None) -> list[Problem]:
-    """Checks mirror/annotations.json: known cameras and bars, 4 corners of 2 finite numbers."""
+def validate_annotations(path: Path, cameras: dict[str, dict], bar_names: set[str], label: str | None = None,
+                         refs: References | None = None) -> list[Problem]:
+    """Checks mirror/annotations.json: known cameras and bars, 4 corners of 2 finite numbers.
+
+    `cameras`: the capture's valid cameras by name (corners are checked against their image
+    size); `refs`: the names the capture carries and why some may be missing (from
+    `validate_document`; default: exactly `cameras` and `bar_names`)."""
     label = label or str(path)
     doc, problems = _load_json(path, label)
     if doc is None:
         return problems
-    ck = _Checker(label)
+    ck = _Checker(label, refs if refs is not None else References.of(camera=set(cameras), bar=set(bar_names)))
     if not ck.obj("", doc, ("version",), ("sphere", "corners")):
         return ck.problems
     if doc.get("version") != ANNOTATIONS_VERSION:
         ck.error("version", f"is {_describe(doc.get('version'))}", f"{ANNOTATIONS_VERSION}")
     for cam, s in (doc.get("sphere") or {}).items():
         p = f"sphere.{cam}"
-        if cam not in cameras:
-            ck.error(p, f"names no camera ({cam!r})", "a camera of the capture")
+        if not ck.refer(p, cam, "camera", "a camera of the capture"):
             continue
         if ck.obj(p, s, ("center", "radius")):
             c = s.get("center")
@@ -405,26 +542,27 @@ def validate_annotations(path: Path, cameras: dict[str, dict], bar_names: set[st
             ck.number(f"{p}.radius", s.get("radius"), 0, lo_open=True, what="a radius in pixels")
     for cam, per_bar in (doc.get("corners") or {}).items():
         p = f"corners.{cam}"
-        if cam not in cameras:
-            ck.error(p, f"names no camera ({cam!r})", "a camera of the capture")
+        if not ck.refer(p, cam, "camera", "a camera of the capture"):
             continue
         if not isinstance(per_bar, dict):
             ck.error(p, f"is {_describe(per_bar)}", "an object mapping bar names to 4 corners")
             continue
-        w, h = cameras[cam]["width"], cameras[cam]["height"]
+        size = (cameras[cam]["width"], cameras[cam]["height"]) if cam in cameras else None
         for bar, quad in per_bar.items():
             q = f"{p}.{bar}"
-            if bar not in bar_names:
-                ck.error(q, f"names no bar ({bar!r})", "a name from bars[]")
+            if not ck.refer(q, bar, "bar", "a name from bars[]"):
                 continue
             if not (isinstance(quad, list) and len(quad) == 4 and all(
                     isinstance(c, list) and len(c) == 2 and all(_is_number(x) for x in c) for c in quad)):
                 ck.error(q, f"is {_describe(quad)}", "4 corners [[u0, v0], ..., [u3, v3]] of finite numbers")
                 continue
+            if size is None:  # an invalid camera: its own error says why
+                continue
+            w, h = size
             outside = [k for k, (u, v) in enumerate(quad) if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5)]
             if outside:
                 ck.warn(q, f"corner {outside[0]} lies outside the {w}x{h} image")
-    return ck.problems
+    return order_problems(ck.problems)
 
 
 def _check_file(root: Path, label: str, json_path: str, rel: str, camera: dict | None, deep: bool,
@@ -463,7 +601,6 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
     if version != FORMAT_VERSION:
         ck.error("version", f"is {_describe(version)}", f"{FORMAT_VERSION}")
     cameras = _check_cameras(ck, doc.get("cameras"))
-    all_cams = {c.get("name") for c in doc.get("cameras") or [] if isinstance(c, dict) and isinstance(c.get("name"), str)}
     bar_names = _check_bars(ck, doc.get("bars"))
     files: list[tuple[str, str, dict | None]] = []  # (json path, relpath, camera) of images
     other_files: list[tuple[str, str]] = []
@@ -473,7 +610,7 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
     if ms is not None and ck.obj("mirror_sphere", ms, ("radius", "images"), ("annotations",)):
         ck.number("mirror_sphere.radius", ms.get("radius"), 0, 10, lo_open=True, what="a radius in metres")
         if "images" in ms:
-            _check_image_map(ck, "mirror_sphere.images", ms["images"], cameras, all_cams, files)
+            _check_image_map(ck, "mirror_sphere.images", ms["images"], cameras, files)
         ann = ms.get("annotations")
         if ann is not None and ck.relpath("mirror_sphere.annotations", ann):
             annotations_rel = ann
@@ -484,17 +621,20 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
     frames = doc.get("frames")
     if not isinstance(frames, list) or not frames:
         ck.error("frames", f"is {_describe(frames)}", "a non-empty list of frames")
+        ck.refs.lists["frame"] = "frames is " + ("missing" if "frames" in ck.absent else "invalid")
     else:
         seen: set[str] = set()
         for i, f in enumerate(frames):
             p = f"frames[{i}]"
-            if not ck.obj(p, f, ("name", "lights_on", "images")):
+            valid = ck.obj(p, f, ("name", "lights_on", "images"))
+            ck.entry_name("frame", p, f)
+            if not valid:
                 continue
             ck.unique_name(f"{p}.name", f.get("name"), seen, "frame")
             if "lights_on" in f:
-                _check_lights_on(ck, f"{p}.lights_on", f["lights_on"], bar_names)
+                _check_lights_on(ck, f"{p}.lights_on", f["lights_on"])
             if "images" in f:
-                _check_image_map(ck, f"{p}.images", f["images"], cameras, all_cams, files)
+                _check_image_map(ck, f"{p}.images", f["images"], cameras, files)
 
     gt = doc.get("ground_truth")
     if gt is not None and ck.obj("ground_truth", gt, ("lights", "maps"), ("params", "noise_twin")):
@@ -512,21 +652,18 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
         twin = gt.get("noise_twin")  # the pair photos rendered again with another seed (facelight_addon.synth)
         if twin is not None and ck.obj("ground_truth.noise_twin", twin, ("images",), ("seed", "samples")):
             if isinstance(twin.get("images"), dict):
-                fl = doc.get("frames")
-                frame_names = {f.get("name") for f in (fl if isinstance(fl, list) else []) if isinstance(f, dict)}
                 for name, imgs in twin["images"].items():
                     p = f"ground_truth.noise_twin.images.{name}"
-                    if name not in frame_names:
-                        ck.error(p, f"names no frame ({name!r})", "a frame of the capture")
+                    if not ck.refer(p, name, "frame", "a frame of the capture"):
                         continue
-                    _check_image_map(ck, p, imgs, cameras, all_cams, files)
+                    _check_image_map(ck, p, imgs, cameras, files)
             elif "images" in twin:
                 ck.error("ground_truth.noise_twin.images", f"is {_describe(twin['images'])}",
                          "an object mapping frame names to camera image maps")
 
     problems = ck.problems
     if not check_files:
-        return problems
+        return order_problems(problems)
     for json_path, rel, cam in files:
         problems += _check_file(root, label, json_path, rel, cam, deep, "image")
     for json_path, rel in other_files:
@@ -546,11 +683,11 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
     if annotations_rel is not None:
         ap = root / annotations_rel
         if ap.is_file():
-            problems += validate_annotations(ap, cameras, bar_names, label=str(ap))
+            problems += validate_annotations(ap, cameras, bar_names, label=str(ap), refs=ck.refs)
         else:
             problems.append(Problem(label, "mirror_sphere.annotations", f"file {annotations_rel!r} not found",
                                     "an existing annotations file, or null"))
-    return problems
+    return order_problems(problems)
 
 
 def capture_file(path: str | Path) -> Path:

@@ -33,16 +33,16 @@ def parse_floats(text: str, count: int, what: str) -> list[float]:
 
 # --- commands --------------------------------------------------------------------------------
 def cmd_validate(args) -> int:
-    from .capture import validate_capture
+    from .capture import count_errors, validate_capture
 
     t0 = time.perf_counter()
     problems = validate_capture(args.capture, deep=not args.quick)
     errors = [p for p in problems if p.severity == "error"]
-    for p in problems:
+    for p in problems:  # structural errors first, consequences after the rest, warnings last
         print(p)
     dt = time.perf_counter() - t0
     if errors:
-        progress(f"{len(errors)} problem{'' if len(errors) == 1 else 's'} in {args.capture} ({dt:.1f} s)")
+        progress(f"{count_errors(problems)} in {args.capture} ({dt:.1f} s)")
         return 1
     progress(f"{args.capture} is a valid capture ({len(problems)} warnings, {dt:.1f} s)")
     return 0

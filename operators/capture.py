@@ -11,7 +11,7 @@ from ..blender_render import images as photos
 from ..blender_render.cameras import apply_render_settings, read_camera
 from ..blender_render.import_capture import capture_status, import_capture
 from ..facelight_addon.camera import to_blender
-from ..facelight_addon.capture import CaptureInvalid, load_capture
+from ..facelight_addon.capture import CaptureInvalid, count_errors, load_capture
 from ..facelight_addon.errors import FaceLightError
 from .properties import show_image
 
@@ -21,10 +21,9 @@ MAX_REPORTED = 12
 
 def report_problems(op: bpy.types.Operator, problems, path: str) -> None:
     """Summary first, then one ERROR (or WARNING) report per problem, capped."""
-    errors = [p for p in problems if p.severity == "error"]
+    errors = [p for p in problems if p.severity == "error"]  # in the validator's order: structural first
     warnings = [p for p in problems if p.severity != "error"]
-    n = len(errors)
-    op.report({"ERROR"}, f"Capture refused: {n} problem{'' if n == 1 else 's'} in {path}")
+    op.report({"ERROR"}, f"Capture refused: {count_errors(problems)} in {path}")
     shown = (errors + warnings)[:MAX_REPORTED]
     for p in shown:
         op.report({"ERROR"} if p.severity == "error" else {"WARNING"}, str(p))

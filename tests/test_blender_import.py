@@ -280,6 +280,37 @@ def test_skewed_camera_is_refused_and_nothing_is_created(ext, capture_dir, tmp_p
     assert "skew" in msg and "cameras[1].K" in msg
 
 
+def test_a_misspelt_field_is_reported_first_and_alone(ext, tmp_path):
+    """The artist's typo (`world_to_camra` in a camera of capture.json): the summary, then one
+    line with the suggestion; not the annotations file's "names no camera" lines that followed
+    from it. A misspelt camera name: its line first, the references to that camera after it,
+    each saying why."""
+    from capture_fixtures import make_capture
+
+    cap = make_capture(tmp_path / "typo")
+    doc = _doc(cap)
+    doc["cameras"][0]["world_to_camra"] = doc["cameras"][0].pop("world_to_camera")
+    (cap / "capture.json").write_text(json.dumps(doc))
+    lines = _refused(cap).splitlines()
+    assert lines == [f"Error: Capture refused: 1 problem in {cap}",
+                     f"Error: {cap / 'capture.json'}: cameras[0].world_to_camra: unknown field, did you mean "
+                     "'world_to_camera'? (expected the required field 'world_to_camera')"], lines
+
+    doc["cameras"][0]["world_to_camera"] = doc["cameras"][0].pop("world_to_camra")
+    doc["cameras"][0]["nmae"] = doc["cameras"][0].pop("name")
+    (cap / "capture.json").write_text(json.dumps(doc))
+    lines = _refused(cap).splitlines()
+    assert lines[0] == f"Error: Capture refused: 1 problem (and 5 that follow from it) in {cap}"
+    assert lines[1].endswith("cameras[0].nmae: unknown field, did you mean 'name'? (expected the required field "
+                             "'name')")
+    consequences = [(Path(line.split(": ")[1]).name, line.split(": ")[2]) for line in lines[2:]]
+    assert consequences == [("capture.json", "mirror_sphere.images.camA"), ("capture.json", "frames[0].images.camA"),
+                            ("capture.json", "frames[1].images.camA"), ("annotations.json", "sphere.camA"),
+                            ("annotations.json", "corners.camA")], lines
+    assert all("names no camera ('camA')" in line and line.endswith(" (because cameras[0] is invalid)")
+               for line in lines[2:]), lines
+
+
 # --- registration ----------------------------------------------------------------------------
 def _facelight_classes() -> list[str]:
     names = []

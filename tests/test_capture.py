@@ -172,6 +172,70 @@ def test_unknown_field_is_a_warning_only(capture):
     assert load_capture(capture).problems  # loads, warning kept
 
 
+def _rename_field(obj: dict, old: str, new: str) -> None:
+    obj[new] = obj.pop(old)
+
+
+def test_a_misspelt_field_is_one_error_with_a_suggestion(capture):
+    """A one-letter typo in a camera's field: one structural error with the suggestion, and none of
+    the errors that used to follow (cam "names no camera" in annotations.json although it is in
+    the file)."""
+    _edit(capture, lambda d: _rename_field(d["cameras"][0], "world_to_camera", "world_to_camra"))
+    expected = (f"{capture / 'capture.json'}: cameras[0].world_to_camra: unknown field, did you mean "
+                "'world_to_camera'? (expected the required field 'world_to_camera')")
+    assert [str(p) for p in validate_capture(capture)] == [expected]
+    with pytest.raises(CaptureInvalid) as err:
+        load_capture(capture)
+    assert str(err.value) == expected
+    cli = subprocess.run([sys.executable, "-m", "facelight_addon", "validate", str(capture)], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert cli.returncode == 1 and cli.stdout.splitlines() == [expected]
+    assert "facelight: 1 problem in" in cli.stderr
+
+
+def test_errors_that_follow_from_another_come_after_it_and_say_so(capture):
+    """A misspelt camera name: its error first, then every reference to the camera it names,
+    marked as consequences, in the validator's order (capture.json, then annotations.json)."""
+    _edit(capture, lambda d: _rename_field(d["cameras"][0], "name", "nmae"))
+    problems = validate_capture(capture)
+    first, *rest = problems
+    assert str(first) == (f"{capture / 'capture.json'}: cameras[0].nmae: unknown field, did you mean 'name'? "
+                          "(expected the required field 'name')")
+    assert first.structural and first.cause is None
+    assert [(Path(p.file).name, p.json_path) for p in rest] == [
+        ("capture.json", "mirror_sphere.images.camA"), ("capture.json", "frames[0].images.camA"),
+        ("capture.json", "frames[1].images.camA"), ("annotations.json", "sphere.camA"),
+        ("annotations.json", "corners.camA")]
+    for p in rest:
+        assert p.severity == "error" and str(p).endswith("names no camera ('camA') (expected "
+                                                         + p.expected + ") (because cameras[0] is invalid)")
+    cli = subprocess.run([sys.executable, "-m", "facelight_addon", "validate", str(capture)], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert cli.stdout.splitlines() == [str(p) for p in problems]
+    assert "facelight: 1 problem (and 5 that follow from it) in" in cli.stderr
+
+
+def test_structural_errors_come_before_value_errors(capture):
+    def mutate(d):
+        d["bars"][1]["width"] = -1.0  # value errors, earlier in the file than...
+        d["frames"][0]["lights_on"] = ["bar00", "bar99"]
+        d["frames"][1].pop("lights_on")  # ...a missing field
+        _rename_field(d, "mirror_sphere", "mirror_spere")  # and a misspelt optional section
+    _edit(capture, mutate)
+    errs = errors(capture)
+    assert [e.split(": ")[1] for e in errs] == ["mirror_spere", "frames[1].lights_on", "bars[1].width",
+                                                "frames[0].lights_on[1]"], errs
+    assert "did you mean 'mirror_sphere'? (expected the optional field 'mirror_sphere')" in errs[0]
+
+
+def test_a_misspelt_optional_field_is_an_error_not_an_ignored_extra(capture):
+    """`distorsion` would otherwise leave the camera silently undistorted."""
+    _edit(capture, lambda d: _rename_field(d["cameras"][1], "distortion", "Distorsion"))
+    (err,) = errors(capture)
+    assert err.endswith("cameras[1].Distorsion: unknown field, did you mean 'distortion'? "
+                        "(expected the optional field 'distortion')")
+
+
 def test_cli_validate_exit_codes_and_no_traceback(capture):
     env_cmd = [sys.executable, "-m", "facelight_addon", "validate"]
     ok = subprocess.run(env_cmd + [str(capture)], cwd=ROOT, capture_output=True, text=True)
