@@ -428,6 +428,49 @@ def state_to_document(state) -> tuple[dict, int]:
     return doc, partial
 
 
+def incomplete_quads(state) -> set[tuple[str, str]]:
+    """(camera, bar) of the state's quads with a corner not placed (yet, or again)."""
+    return {(q.camera, q.bar) for q in state.quads if any(c is None for c in quad_corners(q))}
+
+
+def set_circle(state, camera: str, circle: dict) -> None:
+    """The sphere circle of one camera in the state (added or replaced)."""
+    item = next((c for c in state.circles if c.camera == camera), None)
+    if item is None:
+        item = state.circles.add()
+        item.camera = camera
+    item.data = json.dumps(circle)
+
+
+def sync_state(state, doc: dict, keep: set[tuple[str, str]], source: str = "file") -> None:
+    """Make the state's quads and circles the document's (what a save wrote), except the quads in
+    `keep` (incomplete ones, left as they are). Quads whose corners are already the document's
+    keep their item and its source; the others get `source`."""
+    want: dict[tuple[str, str], list] = {}
+    for cam, per_bar in (doc.get("corners") or {}).items():
+        for bar, quad in (per_bar or {}).items():
+            want[(cam, bar)] = quad
+    for k in reversed(range(len(state.quads))):
+        item = state.quads[k]
+        key = (item.camera, item.bar)
+        if key in keep:
+            continue
+        if key not in want:
+            state.quads.remove(k)
+        elif quad_corners(item) != want[key]:
+            set_quad_corners(item, want[key])
+            item.source = source
+    have = {(q.camera, q.bar) for q in state.quads}
+    for (cam, bar), quad in want.items():
+        if (cam, bar) not in have:
+            item = state.quads.add()
+            item.camera, item.bar, item.source = cam, bar, source
+            set_quad_corners(item, quad)
+    state.circles.clear()
+    for cam, circle in (doc.get("sphere") or {}).items():
+        set_circle(state, cam, circle)
+
+
 def document_to_state(state, doc: dict, source: str) -> int:
     """Replace the state's quads and circles by the document's; returns the number of quads."""
     state.quads.clear()

@@ -2,8 +2,10 @@
 saving and loading the capture's annotations file, and reconstructing the LED bars as lights.
 
 Thin: each operator converts between the scene state and the core's documents and calls one
-core function (`corner_detect.detect_corners`, `calibrate.run_calibrate`) or one blender_render
-function (`lights_scene.build_lights`). The reconstruction runs in a worker thread that never
+core function (`corner_detect.detect_corners`, `annotation_file.save_annotations`,
+`calibrate.run_calibrate`) or one blender_render function (`lights_scene.build_lights`). The
+state remembers the file it was loaded from (`base`), so a save merges the state's changes into
+the file and never drops what the state does not hold. The reconstruction runs in a worker thread that never
 touches bpy (`worker.JobOperator`): a modal timer drains its queue on the main thread (progress in
 the status bar and the panel, Esc cancels and keeps the earlier lights). In background mode it runs
 in execute().
@@ -24,7 +26,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
 from ..blender_render import lights_scene
-from ..facelight_addon.atomic import atomic_path
+from ..facelight_addon import annotation_file
 from ..facelight_addon.capture import CAPTURE_FILE, load_capture, validate_annotations
 from ..facelight_addon.errors import FaceLightError
 from . import worker
@@ -131,6 +133,9 @@ class FACELIGHT_PG_lights(bpy.types.PropertyGroup):
                                     description="Draw the reconstructed bars' reflections (reprojected)")
     dirty: BoolProperty(name="Unsaved Changes")
     annotations_source: StringProperty(name="Annotations", default="- none yet")
+    base: StringProperty(name="Base", description="JSON of the annotations file as last loaded or saved: what a "
+                         "save merges the state's changes against (empty: the state started empty)")
+    base_file: StringProperty(name="Base File", description="The annotations file `base` was read from")
     point_lights: BoolProperty(name="Point Lights", default=False,
                                description="Also create each bar's point lights as POINT light objects")
     use_outline: BoolProperty(name="Refine on Outlines", default=True,
@@ -161,21 +166,40 @@ def annotations_target(capture_path: str) -> tuple[Path, bool]:
     return Path(capture_path) / (rel or DEFAULT_ANNOTATIONS), bool(rel)
 
 
-def save_state(state, capture_path: str) -> tuple[Path, int, int, bool, list]:
-    """Write the complete quads atomically, validated first; returns (path, quads, partial left
-    out, named by capture.json, warnings). Raises FaceLightError and leaves the file as it was."""
+def state_base(state, target: Path) -> dict | None:
+    """The document the state's changes are relative to (None: none, or another file's)."""
+    if not state.base or state.base_file != str(target):
+        return None
+    try:
+        return json.loads(state.base)
+    except ValueError:
+        return None
+
+
+def load_into_state(state, doc: dict, target: Path, source: str = "file") -> int:
+    """Replace the state by a file's document, which becomes the base of the next save."""
+    n = overlay.document_to_state(state, doc, source)
+    state.base, state.base_file = json.dumps(doc), str(target)
+    state.dirty = False
+    return n
+
+
+def save_state(state, capture_path: str) -> tuple[annotation_file.AnnotationsSave, int, bool]:
+    """Merge the state's changes into the capture's annotations file (annotation_file: nothing
+    the state did not change is dropped; the previous file becomes annotations.json.bak; atomic,
+    validated first). The state then holds the file's document, plus the incomplete quads, which
+    the file keeps at their previous corners. Returns (the save, incomplete quads, named by
+    capture.json). Raises FaceLightError and leaves the file as it was."""
     info = capture_info(capture_path)
-    doc, partial = overlay.state_to_document(state)
-    path, named = annotations_target(capture_path)
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-        problems = validate_annotations(tmp, info["cameras"], set(info["bars"]), label=str(path))
-        errors = [p for p in problems if p.severity == "error"]
-        if errors:
-            raise FaceLightError(f"annotations not saved: {errors[0]}"
-                                 + (f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""))
-    n = sum(len(v) for v in doc["corners"].values())
-    return path, n, partial, named, [p for p in problems if p.severity != "error"]
+    edited, partial = overlay.state_to_document(state)
+    keep = overlay.incomplete_quads(state)
+    target, named = annotations_target(capture_path)
+    saved = annotation_file.save_annotations(target, edited, state_base(state, target), info["cameras"],
+                                             set(info["bars"]), keep=keep, label=str(target))
+    overlay.sync_state(state, saved.document, keep)
+    state.base, state.base_file = json.dumps(saved.document), str(target)
+    state.dirty = False
+    return saved, partial, named
 
 
 def results_from_lights(state, lights, outliers=None) -> None:
@@ -229,8 +253,9 @@ def apply_lights(context, lights, lights_path: str, outlines=None, outliers=None
 
 # --- annotations: detect, save, load ----------------------------------------------------------------
 class FACELIGHT_OT_detect_corners(bpy.types.Operator):
-    """Detect every LED bar's corners in all mirror-sphere photos and load them into the annotation
-    state (clicked quads name the bars they cover; review, then Save Annotations)"""
+    """Detect the LED bars' corners in all mirror-sphere photos and put the quads found into the
+    annotation state (annotated quads name the bars they cover and are otherwise kept; review, then
+    Save Annotations). A detection that finds nothing changes nothing"""
 
     bl_idname = "facelight.detect_corners"
     bl_label = "Detect Corners"
@@ -246,7 +271,9 @@ class FACELIGHT_OT_detect_corners(bpy.types.Operator):
 
         scene = context.scene
         path, state = scene.facelight.capture_path, scene.facelight_lights
+        target, _ = annotations_target(path)
         t0 = time.perf_counter()
+        fresh = not len(state.quads) and not len(state.circles)  # nothing annotated or loaded yet
         try:
             capture = load_capture(path)
             ms = capture.mirror_sphere
@@ -256,27 +283,46 @@ class FACELIGHT_OT_detect_corners(bpy.types.Operator):
             for cam, rel in ms.images.items():
                 img = photos.find_photo(path, cam, photos.MIRROR_FRAME)
                 images[cam] = photos.image_pixels(img)[..., :3] if img is not None else read_exr(capture.path(rel))
-            given, _ = overlay.state_to_document(state)
-            if not given["corners"] and ms.annotations and capture.path(ms.annotations).is_file():
-                given = json.loads(capture.path(ms.annotations).read_text(encoding="utf-8"))
+            # the state's annotations (or, before any, the file's) name the bars they cover, and their
+            # sphere circles help where a photo shows no outline (a black synthetic sphere)
+            file_doc = annotation_file.read_annotations(target) if fresh else None
+            given = file_doc if fresh else overlay.state_to_document(state)[0]
+            hint = annotation_file.circles(given) or None
             result = detect_corners(images, capture.cameras, ms.radius, [b.name for b in capture.bars],
-                                    bar_sizes=[(b.width, b.height) for b in capture.bars],
-                                    annotations=given if given.get("corners") else None)
+                                    bar_sizes=[(b.width, b.height) for b in capture.bars], sphere_hint=hint,
+                                    annotations=given if annotation_file.quads(given) else None)
         except FaceLightError as err:
             self.report({"ERROR"}, f"Corner detection failed: {err}")
             return {"CANCELLED"}
-        n = overlay.document_to_state(state, result.annotations, "detected")
+        found = annotation_file.detected_quads(result)
+        seconds = time.perf_counter() - t0
+        if not found:  # say so, and change nothing: not the state, not the file
+            self.report({"WARNING"}, f"Detection found no bars in {len(images)} mirror photos: "
+                                     f"{annotation_file.rejections(result)}; annotations unchanged")
+            return {"CANCELLED"}
+        if fresh and file_doc is not None:  # the file's quads stay as they are, as the file's
+            load_into_state(state, file_doc, target)
+        for (cam, bar), corners in found.items():
+            item = overlay.ensure_quad(state.quads, cam, bar)
+            overlay.set_quad_corners(item, corners)
+            item.source = "detected"
+        for cam, circle in annotation_file.outline_circles(result).items():
+            overlay.set_circle(state, cam, circle)
         state.dirty = True
-        state.annotations_source = "detected"
+        bars = sorted({bar for _, bar in found})
+        others = sum(1 for q in state.quads if q.source != "detected")
+        state.annotations_source = f"detected: {len(found)} quads" + (f", {others} others kept" if others else "")
         sources: dict = {}
         for bar in result.bars:
-            sources[bar.naming or "unnamed"] = sources.get(bar.naming or "unnamed", 0) + 1
-        named = sum(1 for b in result.bars if b.name)
-        views = len(result.annotations.get("corners") or {})
+            if bar.name in bars:
+                sources[bar.naming] = sources.get(bar.naming, 0) + 1
+        views = len({cam for cam, _ in found})
         text = ", ".join(f"{k} {v}" for k, v in sorted(sources.items()))
-        self.report({"INFO"}, f"Detected {n} quads of {named} bars in {views} of {len(images)} mirror photos "
-                              f"in {time.perf_counter() - t0:.1f} s; names: {text}")
-        unnamed = sources.get("unnamed", 0)
+        self.report({"INFO"}, f"Detected {len(found)} quads of {len(bars)} bars in {views} of {len(images)} mirror "
+                              f"photos in {seconds:.1f} s (names: {text})"
+                              + (f"; {others} other quads kept as they were" if others else "")
+                              + "; review, then Save Annotations")
+        unnamed = sum(1 for b in result.bars if not b.name and len(b.corners) > 0)
         if unnamed:
             self.report({"WARNING"}, f"{unnamed} reflections could not be named (left out): annotate one view of "
                                      "them by hand and detect again")
@@ -285,7 +331,9 @@ class FACELIGHT_OT_detect_corners(bpy.types.Operator):
 
 
 class FACELIGHT_OT_save_annotations(bpy.types.Operator):
-    """Save the annotated quads to the capture's annotations file (atomic, validated first)"""
+    """Save the changed quads into the capture's annotations file: a merge that keeps everything
+    else in it (sphere circles, other cameras and bars); the previous file becomes
+    annotations.json.bak (validated first, atomic)"""
 
     bl_idname = "facelight.save_annotations"
     bl_label = "Save Annotations"
@@ -299,23 +347,23 @@ class FACELIGHT_OT_save_annotations(bpy.types.Operator):
         scene = context.scene
         state, path = scene.facelight_lights, scene.facelight.capture_path
         try:
-            target, n, partial, named, warnings = save_state(state, path)
+            saved, partial, named = save_state(state, path)
         except (FaceLightError, OSError) as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        rel = os.path.relpath(target, path)
-        state.dirty = False
-        state.annotations_source = f"saved: {rel}"
-        for w in warnings[:5]:
+        rel = os.path.relpath(saved.path, path)
+        state.annotations_source = f"saved: {rel}" if saved.written else f"from {rel}"
+        for w in saved.warnings[:5]:
             self.report({"WARNING"}, str(w))
         if partial:
-            self.report({"WARNING"}, f"{partial} incomplete quads (fewer than 4 corners) were not saved")
+            self.report({"WARNING"}, f"{partial} incomplete quads (fewer than 4 corners) were not saved: the file "
+                                     "keeps their previous corners, if it had any")
         if named:
             scene.facelight.has_annotations = True
-            self.report({"INFO"}, f"Saved {n} quads to {target}")
+            self.report({"INFO"}, f"Saved {saved.summary()}" if saved.written else saved.summary())
         else:
-            self.report({"WARNING"}, f"The capture names no annotations file: wrote {n} quads to {rel}. Add "
-                                     f'"annotations": "{DEFAULT_ANNOTATIONS}" to mirror_sphere in capture.json '
+            self.report({"WARNING"}, f"The capture names no annotations file: wrote {saved.n_quads} quads to {rel}. "
+                                     f'Add "annotations": "{DEFAULT_ANNOTATIONS}" to mirror_sphere in capture.json '
                                      "so that calibration reads it")
         return {"FINISHED"}
 
@@ -352,8 +400,7 @@ class FACELIGHT_OT_load_annotations(bpy.types.Operator):
         for p in problems[:5]:
             self.report({"WARNING"}, str(p))
         doc = json.loads(target.read_text(encoding="utf-8"))
-        n = overlay.document_to_state(state, doc, "file")
-        state.dirty = False
+        n = load_into_state(state, doc, target)
         with contextlib.suppress(ValueError):
             state.annotations_source = f"from {os.path.relpath(target, path)}"
         cams = len(doc.get("corners") or {})
@@ -450,14 +497,14 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
                                    "writes it there), then reconstruct")
             return None
         if state.dirty and len(state.quads):
-            try:
-                saved, n, partial, _, _ = save_state(state, path)
+            try:  # a merge: the file's sphere circles, other cameras and bars stay
+                saved, _, _ = save_state(state, path)
             except (FaceLightError, OSError) as err:
                 self.report({"ERROR"}, str(err))
                 return None
-            state.dirty = False
-            state.annotations_source = f"saved: {os.path.relpath(saved, path)}"
-            self.report({"INFO"}, f"Saved {n} quads to {saved} before reconstructing")
+            if saved.written:
+                state.annotations_source = f"saved: {os.path.relpath(saved.path, path)}"
+                self.report({"INFO"}, f"Saved {saved.summary()} before reconstructing")
         elif not target.is_file():
             self.report({"ERROR"}, f"No annotations yet ({target} is missing): annotate or detect corners first")
             return None

@@ -61,3 +61,55 @@ def make_capture(folder: Path) -> Path:
     }
     (folder / "capture.json").write_text(json.dumps(doc, indent=1))
     return folder
+
+
+def finer_capture(src: Path, dst: Path, k: int, hidden_bars: tuple[str, ...] = ()) -> Path:
+    """A copy of a synthetic capture (one with gt/lights.json, e.g. `synth --preset tiny`) with
+    k x k pixels per pixel: the cameras' K and sizes scaled (pixel centres at integers:
+    c' = (c + 1/2) k - 1/2), the mirror photos rendered again analytically (`mirror_render`, a
+    dim studio so the sphere's outline shows; the bars of `hidden_bars` left out), every other
+    photo repeated k x k, the annotations' corners and circles scaled. Bar reflections a few
+    pixels wide: what the corner detector needs, and the tiny capture's 1 px reflections lack."""
+    import shutil
+
+    from facelight_addon.capture import load_capture
+    from facelight_addon.exr import read_exr
+    from facelight_addon.lights import load_lights
+    from facelight_addon.mirror_render import render_mirror_sphere
+
+    dst = Path(dst)
+    shutil.copytree(src, dst)
+    doc = json.loads((dst / "capture.json").read_text())
+    cap = load_capture(dst)
+    gt = load_lights(cap.path(cap.ground_truth["lights"]))
+
+    def px(p):
+        return [(float(x) + 0.5) * k - 0.5 for x in p]
+
+    cams = []
+    for c in cap.cameras:
+        K = c.K.copy()
+        K[0, 0] *= k
+        K[1, 1] *= k
+        K[0, 2], K[1, 2] = px(K[:2, 2])
+        cams.append(Camera(c.name, c.width * k, c.height * k, K, c.world_to_camera, c.distortion,
+                           c.polarizer_angle_deg))
+    doc["cameras"] = [c.to_dict() for c in cams]
+    rects = [b.rect for b in gt.bars if b.name not in hidden_bars]
+    for cam in cams:
+        img = render_mirror_sphere(cam, gt.sphere_center, gt.sphere_radius, rects, 1.0,
+                                   environment=lambda d: 0.03 + 0.02 * d[:, 2])
+        write_exr(dst / doc["mirror_sphere"]["images"][cam.name], img)
+    photos = [rel for f in doc["frames"] for rel in f["images"].values()]
+    twin = (doc.get("ground_truth") or {}).get("noise_twin") or {}
+    photos += [rel for per in (twin.get("images") or {}).values() for rel in per.values()]
+    for rel in photos:
+        write_exr(dst / rel, np.repeat(np.repeat(read_exr(dst / rel), k, axis=0), k, axis=1))
+    ann_path = dst / doc["mirror_sphere"]["annotations"]
+    ann = json.loads(ann_path.read_text())
+    ann["sphere"] = {cam: {"center": px(c["center"]), "radius": c["radius"] * k} for cam, c in ann["sphere"].items()}
+    ann["corners"] = {cam: {bar: [px(p) for p in quad] for bar, quad in per.items()}
+                      for cam, per in ann["corners"].items()}
+    ann_path.write_text(json.dumps(ann, indent=1))
+    (dst / "capture.json").write_text(json.dumps(doc, indent=1))
+    return dst

@@ -157,11 +157,13 @@ def test_annotations_round_trip(ext, tiny):
     doc, partial = ann.state_to_document(state)
     assert doc == edited and partial == 0
 
-    # an incomplete quad is left out of the file; an unknown bar is refused and the file kept
+    # an incomplete quad is not saved: the file keeps its previous corners until it is complete
+    # again; an unknown bar is refused and the file kept
     ed.camera = "cam00"
     assert ed.remove_nearest(*edited["corners"]["cam00"]["bar06"][0], max_px=0.01) == ("bar06", 0)
     assert bpy.ops.facelight.save_annotations() == {"FINISHED"}
-    assert "bar06" not in json.loads(path.read_text())["corners"]["cam00"]
+    assert json.loads(path.read_text())["corners"]["cam00"]["bar06"] == edited["corners"]["cam00"]["bar06"]
+    assert ann.find_quad(state.quads, "cam00", "bar06") is not None  # still being edited in the state
     kept = path.read_text()
     bad = ann.ensure_quad(state.quads, "cam00", "no_such_bar")
     ann.set_quad_corners(bad, [[1.0, 2.0]] * 4)
@@ -187,20 +189,159 @@ def test_save_annotations_when_capture_names_none(ext, tiny):
         bpy.ops.facelight.reconstruct_lights()
 
 
-def test_detect_corners_loads_state(ext, tiny):
+def _state_snapshot(state) -> tuple:
+    return ([(q.camera, q.bar, q.data, q.source) for q in state.quads], [(c.camera, c.data) for c in state.circles],
+            state.dirty, state.annotations_source, state.base, state.base_file)
+
+
+def _add_unknown_section(path: Path) -> dict:
+    """The file as another tool may leave it: an extra top-level key FaceLight does not know."""
+    doc = json.loads(path.read_text())
+    doc = {"version": doc["version"], "notes": {"by": "studio tool", "take": 3}, **doc}
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
+def test_annotations_every_section_survives_an_edit(ext, tiny):
+    """load -> edit one corner -> save: that corner changes; the sphere circles, the other cameras
+    and bars and an unknown top-level key stay exactly (the file is byte for byte the old one but
+    for that corner), and the old file is annotations.json.bak."""
     state = _import(tiny)
-    gt = json.loads((tiny / "mirror" / "annotations.json").read_text())
+    path = tiny / "mirror" / "annotations.json"
+    original = _add_unknown_section(path)
+    old_bytes = path.read_bytes()
+    assert bpy.ops.facelight.load_annotations() == {"FINISHED"}
+    ed = _sub("operators.annotate").AnnotationEditor(state, "cam02", ["bar06", "bar07", "bar24", "bar25"])
+    c = ed.corners("bar24")[1]
+    ed.begin_drag("bar24", 1)
+    ed.end_drag(c[0] + 0.25, c[1] + 1 / 7, snap=False)
+    assert bpy.ops.facelight.save_annotations() == {"FINISHED"}
+    now = json.loads(path.read_text())
+    assert now["corners"]["cam02"]["bar24"][1] == [c[0] + 0.25, c[1] + 1 / 7]
+    now["corners"]["cam02"]["bar24"][1] = original["corners"]["cam02"]["bar24"][1]
+    assert now == original and list(now) == list(original)
+    assert json.dumps(now, indent=1).encode() + b"\n" == old_bytes  # every other byte as it was
+    backup = path.with_name("annotations.json.bak")
+    assert backup.read_bytes() == old_bytes
+    assert not state.dirty and len(state.circles) == 3  # the state is the file again
+    # saving again without a change writes nothing, and the backup stays the previous generation
+    saved = path.read_bytes()
+    assert bpy.ops.facelight.save_annotations() == {"FINISHED"}
+    assert path.read_bytes() == saved and backup.read_bytes() == old_bytes
+
+
+def test_annotations_saved_from_a_state_that_never_loaded_them(ext, tiny):
+    """The state after import holds no quads and no circles; one clicked quad is saved into the
+    file beside everything it already held (the old save wrote the state alone: no "sphere")."""
+    state = _import(tiny)
+    path = tiny / "mirror" / "annotations.json"
+    original = _add_unknown_section(path)
+    ed = _sub("operators.annotate").AnnotationEditor(state, "cam01", ["bar06"])
+    pts = [(60.5, 70.25), (61.5, 70.25), (62.0, 80.5), (61.0, 80.5)]
+    for u, v in pts:
+        ed.place("bar06", u, v, snap=False)
+    assert len(state.quads) == 1 and len(state.circles) == 0 and state.dirty
+    assert bpy.ops.facelight.save_annotations() == {"FINISHED"}
+    now = json.loads(path.read_text())
+    assert now["corners"]["cam01"]["bar06"] == [list(p) for p in pts]
+    now["corners"]["cam01"]["bar06"] = original["corners"]["cam01"]["bar06"]
+    assert now == original
+    assert len(state.quads) == 12 and len(state.circles) == 3  # the state now shows the whole file
+
+
+def test_detect_that_finds_nothing_changes_nothing(ext, tiny, capfd):
+    """The tiny capture's reflections are 1 px wide and every blob is rejected as merged. Detect
+    says so in one line and leaves the file byte for byte and the state as they were: before
+    anything is loaded (it used to put the file's own 12 quads in the state as "detected", unsaved,
+    without the sphere circles) and after Load."""
+    state = _import(tiny)
+    path = tiny / "mirror" / "annotations.json"
+    old_bytes = path.read_bytes()
+    for step in ("after import", "after load"):
+        if step == "after load":
+            assert bpy.ops.facelight.load_annotations() == {"FINISHED"}
+        before = _state_snapshot(state)
+        capfd.readouterr()
+        assert bpy.ops.facelight.detect_corners() == {"CANCELLED"}, step
+        out = capfd.readouterr().out
+        assert "Warning: Detection found no bars in 3 mirror photos: 6 blobs rejected (" in out, out
+        assert "not a quadrilateral" in out and out.rstrip().endswith("; annotations unchanged"), out
+        assert _state_snapshot(state) == before, step
+        assert path.read_bytes() == old_bytes and not path.with_name("annotations.json.bak").exists()
+    assert not list(path.parent.glob(".annotations.json.*"))
+
+
+@pytest.fixture(scope="module")
+def fine_master(tiny_master, tmp_path_factory) -> Path:
+    """The tiny capture at 3 x 3 pixels per pixel, its mirror photos rendered analytically with
+    bar25 left out: reflections the detector finds (bar06, bar07, bar24 in all 3 views), and
+    annotations (the tiny capture's, scaled) that hold bar25 besides."""
+    from capture_fixtures import finer_capture
+
+    return finer_capture(tiny_master, tmp_path_factory.mktemp("fine") / "fine", 3, hidden_bars=("bar25",))
+
+
+def test_detect_marks_only_what_it_found_and_save_keeps_the_rest(ext, fine_master, tmp_path):
+    import shutil
+
+    cap = tmp_path / "fine"
+    shutil.copytree(fine_master, cap)
+    state = _import(cap)
+    path = cap / "mirror" / "annotations.json"
+    old_bytes = path.read_bytes()
+    original = json.loads(old_bytes)
     assert bpy.ops.facelight.detect_corners() == {"FINISHED"}
-    assert state.dirty and state.annotations_source.startswith("detected")
     ann = _sub("blender_render.annotation_overlay")
-    doc, _ = ann.state_to_document(state)
-    n = 0
-    for cam, per in gt["corners"].items():
-        for bar, quad in per.items():
-            if bar in doc["corners"].get(cam, {}):
-                n += 1
-                assert np.abs(np.array(doc["corners"][cam][bar]) - quad).max() < 0.5, (cam, bar)
-    assert n >= 0.75 * sum(len(v) for v in gt["corners"].values())
+    by_source: dict = {}
+    for q in state.quads:
+        by_source.setdefault(q.source, set()).add((q.camera, q.bar))
+    cams = ("cam00", "cam01", "cam02")
+    assert by_source == {"detected": {(c, b) for c in cams for b in ("bar06", "bar07", "bar24")},
+                         "file": {(c, "bar25") for c in cams}}
+    for q in state.quads:
+        corners = np.array(ann.quad_corners(q))
+        if q.source == "detected":  # the detector's own corners, close to the generator's
+            assert np.abs(corners - original["corners"][q.camera][q.bar]).max() < 0.5, (q.camera, q.bar)
+        else:  # the file's bar25, exactly as it was
+            assert corners.tolist() == original["corners"][q.camera][q.bar]
+    assert sorted(c.camera for c in state.circles) == list(cams)  # the sphere's outline in every view
+    assert state.dirty and state.annotations_source == "detected: 9 quads, 3 others kept"
+    assert path.read_bytes() == old_bytes  # nothing saved yet
+
+    assert bpy.ops.facelight.save_annotations() == {"FINISHED"}
+    now = json.loads(path.read_text())
+    assert path.with_name("annotations.json.bak").read_bytes() == old_bytes
+    assert sorted(now["sphere"]) == list(cams) and sorted(now) == sorted(original)
+    for cam in cams:
+        assert now["corners"][cam]["bar25"] == original["corners"][cam]["bar25"]
+        for bar in ("bar06", "bar07", "bar24"):
+            assert now["corners"][cam][bar] == ann.quad_corners(ann.find_quad(state.quads, cam, bar))
+    assert not state.dirty
+
+
+def test_reconstruct_keeps_the_sphere_circles(ext, tiny):
+    """The old bug: Reconstruct saved the state before reconstructing, the saved file had lost the
+    "sphere" circles, and every reconstruction failed ("the sphere's outline is annotated in no
+    view"). After a detection that found nothing (nothing to save) and after Load + an edit (a
+    merge), the file keeps its circles and the reconstruction runs."""
+    state = _import(tiny)
+    state.use_outline, state.use_faces = False, False
+    path = tiny / "mirror" / "annotations.json"
+    sphere = json.loads(path.read_text())["sphere"]
+    assert bpy.ops.facelight.detect_corners() == {"CANCELLED"}
+    assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
+    assert json.loads(path.read_text())["sphere"] == sphere
+    assert bpy.ops.facelight.load_annotations() == {"FINISHED"}
+    ed = _sub("operators.annotate").AnnotationEditor(state, "cam00", ["bar06", "bar07", "bar24", "bar25"])
+    c = ed.corners("bar07")[0]
+    ed.begin_drag("bar07", 0)
+    ed.end_drag(c[0] + 0.05, c[1], snap=False)
+    state.circles.clear()  # whatever the state lost, a save merges: the file keeps its circles
+    assert state.dirty
+    assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
+    doc = json.loads(path.read_text())
+    assert doc["sphere"] == sphere and doc["corners"]["cam00"]["bar07"][0] == [c[0] + 0.05, c[1]]
+    assert len(load_lights(tiny / "lights.json").bars) == 4 and not state.dirty
 
 
 # --- the annotation editor (the modal tool's logic) ----------------------------------------------------
