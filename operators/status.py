@@ -109,7 +109,7 @@ def refresh(scene) -> CaptureFiles | None:
 #: Result properties of the panel states, reset to their defaults by `clear_results` (the options an
 #: artist set, such as the model or Refine on Outlines, are kept).
 LIGHTS_RESULTS = ("dirty", "annotations_source", "running", "progress", "progress_text", "lights_path", "summary",
-                  "median_residual")
+                  "median_residual", "base", "base_file")  # base: the file as last loaded (annotation merges)
 LIGHTS_COLLECTIONS = ("quads", "circles", "bars", "timings")
 FIT_RESULTS = ("running", "progress", "progress_text", "total_seconds", "final_error", "error_label", "holdout_error",
                "fitted_model", "fitted_resolution", "fitted_roughness", "peak_memory_mb", "loaded_maps",
