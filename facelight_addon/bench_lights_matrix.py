@@ -288,7 +288,18 @@ def run_matrix(args, progress=lambda m: None) -> MatrixRecord:
     quick = bool(getattr(args, "quick", False))
     detect = not bool(getattr(args, "no_detect", False))
     specs = matrix_specs(seed)
-    wanted = [s.strip() for s in (getattr(args, "rows", None) or "").split(",") if s.strip()]
+    raw = getattr(args, "rows", None) or ""
+    # row names hold commas ("aim face, tilt 5"): ';' separates when given, else ',' with the
+    # pieces of a name joined back
+    wanted = [s.strip() for s in raw.split(";" if ";" in raw else ",") if s.strip()]
+    if ";" not in raw:
+        known, out, cur = {s.name for s in specs}, [], ""
+        for piece in wanted:
+            cur = f"{cur}, {piece}" if cur else piece
+            if cur in known or not any(k.startswith(cur) for k in known):
+                out.append(cur)
+                cur = ""
+        wanted = out + ([cur] if cur else [])
     if wanted:
         names = {s.name for s in specs}
         unknown = [w for w in wanted if w not in names]

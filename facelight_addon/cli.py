@@ -281,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--matrix", action="store_true",
                    help="lights: the rig matrix (FaceLight's own analytic rigs, varying bar width, sphere size, aim, "
                         "offset, blur, pair frames, a dark studio) instead of a capture")
-    p.add_argument("--rows", help="lights --matrix: only these rows (comma-separated names)")
+    p.add_argument("--rows", help="lights --matrix: only these rows (names separated by ';' or ',')")
     p.add_argument("--no-detect", action="store_true", help="lights --matrix: skip the corner detector")
     p.add_argument("--models", default="baseline,positional,polarized", help="fit: model variants")
     p.add_argument("--resolutions", default="256,512,1024", help="fit: map resolutions")

@@ -371,3 +371,30 @@ def test_cycles_sample_capture_corners():
           f"{np.sqrt(np.mean(err ** 2)):.3f} px, {(err > 0.5).sum()} corners > 0.5 px")
     assert total == 384 and found == total
     assert err.max() < 0.5 and np.sqrt(np.mean(err ** 2)) < 0.045
+
+
+def test_thin_reflections_of_a_pair_are_each_found():
+    """The rig matrix's base rig (facelight_addon.testing.rigs: 5 cm bars at 0.9-1.2 m, the
+    sphere imaged at 85 px): reflections 1.5-2 px wide with no plateau, the two bars of a pair
+    3-4 px apart. Before the moments fallback the contour fit rejected them (15 of 32 bars on
+    the whole rig); before the clusters were points in space, the two bars of pair 15 were mixed
+    up across views (the sphere's parallax is half their angle) and a piece seen in fewer views
+    took bar30's name. Every bar of the whole rig (12 views, 32 bars; a subset shows neither
+    failure) is found in 2+ views with its corners within 1.5 px."""
+    from facelight_addon.testing.rigs import RigSpec, annotations, make_rig, mirror_photos
+
+    rig = make_rig(RigSpec())
+    photos = mirror_photos(rig)
+    truth = annotations(rig, 0.0, seed=1)["corners"]
+    res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
+    found = {n: 0 for n in rig.names}
+    for cam, quads in (res.annotations.get("corners") or {}).items():
+        for quad in quads.values():
+            q = np.asarray(quad)
+            errs = {n: min(np.max(np.linalg.norm(np.roll(q, k, 0)[::s] - np.asarray(t), axis=1))
+                           for k in range(4) for s in (1, -1))
+                    for n, t in truth[cam].items()}
+            best = min(errs, key=errs.get)
+            if errs[best] <= 1.5:
+                found[best] += 1
+    assert all(v >= 2 for v in found.values()), found
