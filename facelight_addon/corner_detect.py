@@ -60,7 +60,7 @@ _COS30 = np.cos(np.radians(30.0))
 class DetectOptions:
     detect_fraction: float = 0.25  # blob mask: pixels above this fraction of the robust maximum
     iso_fraction: float = 0.5  # contour level between a blob's background and plateau
-    min_area_px: int = 12  # components smaller than this are noise or specks
+    min_area_px: int = 8  # components smaller than this are noise or specks (a 0.9 x 12 px reflection has ~10)
     upsample: int = 4  # contour sampling density (per pixel) on the bilinear surface
     corner_margin_px: float = 1.25  # contour points this close to a corner are not fitted (rounding)
     long_degree: int = 3  # polynomial degree of the long sides (curved on the sphere)
@@ -942,8 +942,11 @@ def _split_merged(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOptions)
     return out, nxt - 1
 
 
-#: a merged blob is split as two thin strips only when its light across the centre line spreads
-#: by no more than this (px): two 2.5 px strips 1 px apart
+#: a merged blob is split as two thin strips only when its light spreads across its centre line
+#: by more than PAIR_MIN_SD_PX (one 2 px strip spreads by 0.65 px; two 0.9 px strips 1.7 px apart,
+#: a pair on a 40 px sphere, by 0.95 px) and no more than PAIR_SD_PX (two 2.5 px strips 1 px
+#: apart); the dip between the two modes tells a pair from one wide strip
+PAIR_MIN_SD_PX = 0.75
 PAIR_SD_PX = 2.5
 
 
@@ -951,7 +954,7 @@ def _split_thin_pairs(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOpti
     """Split components that are two parallel thin reflections side by side (the two bars of a
     pair, 1-2.5 px wide and < 1 px apart): no pixel reaches a plateau, so _split_merged's cores
     never fall apart. A component is split when its light spreads across its centre line by more
-    than one thin strip can (THIN_SD_PX) and its cross-section dips between two modes (a
+    than one thin strip does (PAIR_MIN_SD_PX) and its cross-section dips between two modes (a
     2-means split of the light's offsets across the line, the density midway < 80 % of that at
     the modes: one wide strip is flat there); each pixel goes to the nearer mode."""
     out = lab.copy()
@@ -981,7 +984,7 @@ def _split_thin_pairs(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOpti
         bend = np.polyfit(s_, t_, 2, w=np.sqrt(w))
         dt = t_ - np.polyval(bend, s_)
         sd = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
-        if not THIN_SD_PX < sd <= PAIR_SD_PX or np.ptp(s_) < 6 * sd:
+        if not PAIR_MIN_SD_PX < sd <= PAIR_SD_PX or np.ptp(s_) < 6 * sd:
             continue
         c = np.array([-sd, sd])
         for _ in range(20):  # weighted 2-means on the offsets across the line
