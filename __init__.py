@@ -7,11 +7,11 @@ science in facelight_addon/ (no bpy) and the scene building in blender_render/.
 import bpy
 
 from . import operators, panels
-from .operators import annotate as _annotate, fit as _fit, lights as _lights
+from .operators import annotate as _annotate, compare as _compare, fit as _fit, lights as _lights
 from .panels import fit as _fit_panels, lights as _lights_panels
 
 classes = (*operators.classes, *panels.classes, *_lights.classes, *_annotate.classes, *_lights_panels.classes,
-           *_fit.classes, *_fit_panels.classes)
+           *_fit.classes, *_compare.classes, *_fit_panels.classes)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 
@@ -25,6 +25,7 @@ def register():
     bpy.types.Scene.facelight = bpy.props.PointerProperty(type=operators.properties.FACELIGHT_PG_capture)
     bpy.types.Scene.facelight_lights = bpy.props.PointerProperty(type=_lights.FACELIGHT_PG_lights)
     bpy.types.Scene.facelight_fit = bpy.props.PointerProperty(type=_fit.FACELIGHT_PG_fit)
+    bpy.types.Scene.facelight_compare = bpy.props.PointerProperty(type=_compare.FACELIGHT_PG_compare)
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
     bpy.app.handlers.load_post.append(operators.status.on_load_post)
 
@@ -33,6 +34,7 @@ def unregister():
     if operators.status.on_load_post in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(operators.status.on_load_post)
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    del bpy.types.Scene.facelight_compare
     del bpy.types.Scene.facelight_fit
     del bpy.types.Scene.facelight_lights
     del bpy.types.Scene.facelight

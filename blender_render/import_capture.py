@@ -310,7 +310,7 @@ def remove_capture(root: "bpy.types.Collection") -> Removed:
     """Remove a capture's collection tree: its collections and their objects (with the object data
     nothing else uses: meshes, cameras, lights), the capture's photos, and the fitted material and
     map images built for its mesh when nothing else uses them (`fit_material` tags them with the
-    mesh's name)."""
+    mesh's name), and the comparison images loaded for it (`facelight_compare`)."""
     key = root.get(PROP_CAPTURE, "")
     gone = Removed(root.name, key)
     collections = _tree(root)
@@ -331,7 +331,7 @@ def remove_capture(root: "bpy.types.Collection") -> Removed:
         bpy.data.materials.remove(mat)
         gone.materials += 1
     for img in list(bpy.data.images):
-        photo = key and img.get(PROP_CAPTURE) == key
+        photo = key and (img.get(PROP_CAPTURE) == key or img.get("facelight_compare") == key)  # compare images too
         fitted = img.get("facelight_map_mesh") in meshes and img.users == 0
         if photo or fitted:
             bpy.data.images.remove(img)

@@ -3,6 +3,8 @@
 The core reports progress as text: `fit.run_fit(progress=f)` calls f(fraction, message) with
 messages such as "level 256: tile 2/4" or "level 256: 256/0 iteration 5: cost 2.65468e+06";
 `calibrate.run_calibrate(progress=f)` calls f(message) ("geometry from 96 corners in 3 views").
+`compare_render.run_compare(progress=f)` (the `compare` command's stderr, "facelight: " cut off)
+says "compare: render cam00 diffuse (120x160, 32 spp)".
 Here each message becomes a `Progress`: the fraction done, the stage id and a line such as
 
     Fitting 256² (level 1 of 2) · tile 2 of 4 · solving, iteration 5 · 40 %
@@ -45,6 +47,12 @@ STAGES = {
     "envmap": "env map",
     "preview": "previews",
     "overlay": "overlay outlines",  # the add-on's own last step: the reprojected bars for the overlay
+    # the comparison (compare.json "seconds" keys)
+    "start": "starting Blender",
+    "scene": "building the scene",
+    "render_diffuse": "diffuse render",
+    "render_specular": "specular render",
+    "compose": "composing",
 }
 
 
@@ -166,3 +174,37 @@ class CalibrateProgress:
         """The add-on's last step after the core's run."""
         self.fraction = max(self.fraction, 0.99)
         return Progress(self.fraction, "overlay", f"Reconstructing · {STAGES['overlay']}")
+
+
+class CompareProgress:
+    """Reads the `compare` command's progress messages (run_compare's, one camera)."""
+
+    _RENDER = re.compile(r"compare: render (\S+) (diffuse|specular) \((\d+x\d+), (\d+) spp\)")
+    _RESULT = re.compile(r"compare: (\S+): RMSE ([0-9.]+) % of the photo mean, bias ([-+0-9.]+) %.*")
+    #: Share of the run done when each stage starts (the two renders take nearly all of it).
+    _AT = {"start": 0.0, "scene": 0.05, "render_diffuse": 0.1, "render_specular": 0.5, "compose": 0.9}
+
+    def __init__(self):
+        self.fraction = 0.0
+
+    def _at(self, stage: str, detail: str, fraction: float | None = None) -> Progress:
+        self.fraction = max(self.fraction, self._AT.get(stage, 0.0) if fraction is None else fraction)
+        return Progress(self.fraction, stage, f"Comparing · {detail}")
+
+    def start(self) -> Progress:
+        return self._at("start", STAGES["start"])
+
+    def update(self, message: str) -> Progress:
+        text = message.strip()
+        if text.startswith("compare: building the scene"):
+            return self._at("scene", STAGES["scene"])
+        m = self._RENDER.fullmatch(text)
+        if m:
+            stage = f"render_{m.group(2)}"
+            return self._at(stage, f"{m.group(1)} {STAGES[stage]} ({m.group(3)}, {m.group(4)} samples)")
+        m = self._RESULT.fullmatch(text)
+        if m:
+            return self._at("compose", f"{m.group(1)}: RMSE {m.group(2)} %, bias {m.group(3)} %", 0.95)
+        if text.startswith("compared "):
+            return self._at("compose", "done", 1.0)
+        return Progress(self.fraction, None, f"Comparing · {text}")

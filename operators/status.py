@@ -139,11 +139,14 @@ class Cleared:
 
 def clear_results(scene) -> Cleared:
     """Reset the Lights and Appearance panel states to "nothing yet" (their options are kept)."""
+    from .compare import RESULTS as COMPARE_RESULTS
+
     lights, fit = scene.facelight_lights, scene.facelight_fit
     gone = Cleared(len(lights.quads), bool(lights.dirty and len(lights.quads)), len(lights.bars),
                    max(len(fit.records), 1 if (fit.fitted_model or fit.loaded_maps) else 0))
     for state, names, collections in ((lights, LIGHTS_RESULTS, LIGHTS_COLLECTIONS),
-                                      (fit, FIT_RESULTS, FIT_COLLECTIONS)):
+                                      (fit, FIT_RESULTS, FIT_COLLECTIONS),
+                                      (scene.facelight_compare, COMPARE_RESULTS, ())):
         for name in collections:
             getattr(state, name).clear()
         for name in names:
@@ -246,7 +249,7 @@ def on_load_post(*_args) -> None:
         props = getattr(scene, "facelight", None)
         if props is None:
             continue
-        for state in (scene.facelight_lights, scene.facelight_fit):  # no job survives a reload
+        for state in (scene.facelight_lights, scene.facelight_fit, scene.facelight_compare):  # no job survives
             if state.running:
                 state.running = False
         if props.capture_path:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import bpy
 
+from ..operators import compare as compare_ops
 from ..operators import status
 from ..operators.fit import JOBS, MODELS, lights_file, maps_folder, model_refusal, output_folder, why_not_fit
 from ..operators.progress import stage_label
@@ -46,6 +47,12 @@ def model_rows(state) -> list[tuple[str, str]]:
     """(model and size, held-out error) of the last fit of each model (fit.json holdout_rel_rmse;
     "-" when that fit held no frame out)."""
     return [(f"{MODEL_NAMES.get(r.name, r.name)} {r.resolution}²", _error(r.holdout_error)) for r in state.records]
+
+
+def compare_rows(state) -> list[tuple[str, str]]:
+    """(label, value) rows of the last comparison (compare.json's relative errors)."""
+    return [("Compared", f"{state.compared_frame}/{state.camera}"),
+            ("RMSE", f"{100 * state.rmse_rel:.1f} %"), ("Bias", f"{100 * state.bias_rel:+.1f} %")]
 
 
 class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
@@ -102,6 +109,28 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         self.draw_result(layout, state)
         self.draw_models(layout, state)
         self.draw_load(layout, state, capture)
+        self.draw_compare(layout, context)
+
+    @staticmethod
+    def draw_compare(layout, context):
+        """Render Comparison: the active camera, the frame and samples, the button (progress while it
+        runs) and the last comparison's error."""
+        scene = context.scene
+        state = scene.facelight_compare
+        box = layout.box()
+        box.label(text="Comparison (Cycles)", icon="RENDER_STILL")
+        col = box.column(align=True)
+        camera = compare_ops.active_camera(scene)
+        col.label(text=f"Camera: {camera}" if camera else "Camera: none active", icon="CAMERA_DATA")
+        col.prop(state, "frame")
+        col.prop(state, "samples")
+        draw_job(box, state, compare_ops.JOBS, "facelight.render_comparison", "RENDER_RESULT", "renders",
+                 stopping="Stopping the cancelled comparison ...", why=compare_ops.why_not_compare(context))
+        if state.rmse_rel >= 0 and not state.running:
+            for label, value in compare_rows(state):
+                row = box.split(factor=RESULT_SPLIT)
+                row.label(text=label)
+                row.label(text=value)
 
     @staticmethod
     def draw_result(layout, state):
