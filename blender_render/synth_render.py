@@ -107,7 +107,8 @@ def deterministic_cycles(scene, samples: int, seed: int, max_bounces=4, diffuse_
     vs.exposure = 0.0
     vs.gamma = 1.0
     im = scene.render.image_settings
-    im.media_type = "MULTI_LAYER_IMAGE"
+    if hasattr(im, "media_type"):  # Blender 5.0+; 4.x lists OPEN_EXR_MULTILAYER among the file formats
+        im.media_type = "MULTI_LAYER_IMAGE"
     im.file_format = "OPEN_EXR_MULTILAYER"
     im.color_depth = "32"
     im.exr_codec = "ZIP"
@@ -282,9 +283,11 @@ def area_light(name: str, width: float, height: float, radiance_rgb, matrix_worl
     data.size, data.size_y = float(width), float(height)
     data.energy = float(np.pi * width * height * ref)
     data.color = tuple((L / ref).tolist())
-    data.normalize = True
+    if hasattr(data, "normalize"):  # Blender 4.4+; before it, power is always normalized by the area
+        data.normalize = True
     data.spread = np.pi
-    data.exposure = 0.0
+    if hasattr(data, "exposure"):  # Blender 4.4+
+        data.exposure = 0.0
     if hasattr(data, "use_temperature"):
         data.use_temperature = False
     data.use_shadow = True

@@ -327,24 +327,33 @@ class _PrincipledPhotos(_ComponentPhotos):
 
 
 def _read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict[str, np.ndarray]:
-    """Private shim: several parts of one of Blender's multi-part EXRs in one decode
+    """Private shim: several layers of one of Blender's multilayer EXRs in one decode
     (exr.read_exr decodes the whole file for each part it returns; the raw renders have one
-    part per light group). Replace by an exr.py multi-part reader once it exists."""
+    part per light group). Blender 5.0 writes each layer as its own part; Blender 4.x writes one
+    part that holds every layer's channels ("ViewLayer.Combined_lg00.R"): both are read.
+    Replace by an exr.py multi-part reader once it exists."""
     try:
         import OpenEXR
     except ImportError:  # pragma: no cover - without the binding, fall back part by part
         OpenEXR = None
-    from ..exr import read_exr
+    from ..exr import exr_info, read_exr
 
     if OpenEXR is None:
-        return {name: read_exr(path, list(channels), part=name, layer=name) for name in layers}
+        single = exr_info(path).parts == 1
+        out = {name: read_exr(path, list(channels), part=0 if single else name, layer=name) for name in layers}
+        return {name: a[..., None] if a.ndim == 2 else a for name, a in out.items()}  # one channel: (H, W, 1)
     f = OpenEXR.File(str(path), separate_channels=True)
     parts = {part.name(): part for part in f.parts}
     out = {}
     for name in layers:
-        if name not in parts:
+        if name in parts:
+            ch = parts[name].channels
+        elif len(f.parts) == 1:  # Blender 4.x: one part, every layer's channels
+            ch = f.parts[0].channels
+        else:
+            ch = {}
+        if any(f"{name}.{c}" not in ch for c in channels):
             raise FaceLightError(f"{path}: Cycles render has no pass {name!r}")
-        ch = parts[name].channels
         out[name] = np.stack([np.asarray(ch[f"{name}.{c}"].pixels, dtype=np.float32) for c in channels], axis=-1)
     return out
 
