@@ -51,10 +51,11 @@ def store_status(props, result) -> None:
 
 
 def jobs_running() -> str | None:
-    """The running (or still stopping) reconstruction or fit, if any: what an import must wait for."""
-    from . import fit, lights
+    """The running (or still stopping) reconstruction, fit or comparison, if any: what an import must
+    wait for."""
+    from . import compare, fit, lights
 
-    for jobs, noun in ((lights.JOBS, "reconstruction"), (fit.JOBS, "fit")):
+    for jobs, noun in ((lights.JOBS, "reconstruction"), (fit.JOBS, "fit"), (compare.JOBS, "comparison")):
         if jobs.active is not None or jobs.stopping:
             return noun
     return None

@@ -16,6 +16,7 @@ Image Editor; the result (RMSE, bias) goes into `scene.facelight_compare`.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -163,7 +164,7 @@ class _Job(worker.Job):
         errors, summary, other = [], "", ""
         for line in self.proc.stderr:
             line = line.rstrip("\n")
-            if line.strip() and not line.startswith("facelight: "):
+            if re.match(r"[A-Za-z_.]*(Error|Exception): ", line):
                 other = line.strip()  # a traceback's last line says what went wrong
             if line.startswith("facelight: error: "):
                 errors.append(line[len("facelight: error: "):])
