@@ -3,6 +3,7 @@
 
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -562,3 +563,24 @@ def test_principled_sss_blurs_a_shadow_edge():
     assert max(widths["facelight"]) < 0.03  # a step: far below the 0.25 mm pixel
     assert widths["principled-sss"][0] > max(0.15, 10 * widths["facelight"][0])
     assert widths["principled-sss"][0] > widths["principled-sss"][2]
+
+
+@pytest.mark.parametrize("binding", [True, False], ids=["OpenEXR", "builtin"])
+def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding):
+    """Blender 4.x writes a multilayer render as one part holding every layer's channels
+    ("ViewLayer.Combined_lg00.R"); _read_layers reads it, with or without the OpenEXR binding, and a
+    one-channel layer keeps its channel axis (the coverage alpha)."""
+    from facelight_addon.exr import write_exr
+    from facelight_addon.synth import _read_layers
+
+    if not binding:
+        monkeypatch.setitem(sys.modules, "OpenEXR", None)  # as inside a Blender without the binding
+    rng = np.random.default_rng(3)
+    lg = rng.random((5, 7, 3), dtype=np.float32)
+    alpha = rng.random((5, 7), dtype=np.float32)
+    names = [f"ViewLayer.Combined_lg00.{c}" for c in "RGB"] + ["ViewLayer.Combined.A"]
+    path = write_exr(tmp_path / "render.exr", np.concatenate([lg, alpha[..., None]], axis=-1), channels=names)
+    got = _read_layers(path, ["ViewLayer.Combined_lg00"])
+    assert np.array_equal(got["ViewLayer.Combined_lg00"], lg)
+    a = _read_layers(path, ["ViewLayer.Combined"], ("A",))["ViewLayer.Combined"]
+    assert a.shape == (5, 7, 1) and np.array_equal(a[..., 0], alpha)
