@@ -15,7 +15,7 @@ annotation tool, the modal jobs with their progress bars and Esc are the real on
  3. detect    Detect Corners on every mirror photo (the tiny capture's 1 px reflections: finds
               nothing and says so, changing nothing)
  4. annotate  cam00's mirror photo in an Image Editor, zoomed on one corner of a bar; the tool:
-              X removes that corner, a click places it again (snapped), Return finishes
+              X removes that corner, a click (Snap off) places it again, Return finishes
  5. lights    Reconstruct Lights (saves the changed corner first, merged into the file)
  6. fit       Fit Appearance, polarized, 256²
  7. compare   Render Comparison for cam00, all_on: photo | render | error in an Image Editor
@@ -245,13 +245,16 @@ def step_annotate():
     xdo("key", "x")  # removes the corner nearest the mouse
     yield 1.0
     removed = overlay.quad_corners(quad)[k] is None
-    xdo("mousemove", x + 6, y - 6)  # a click beside the corner: snapped onto it
-    yield 0.3
+    # a click on the corner with the panel's Snap off: placed where clicked (the tiny capture's
+    # reflections are 1 px wide, too thin to snap to), so within a screen pixel (1/24 px) of the file's
+    # (Shift + click does the same, but xdotool's Shift did not reach Blender under Xvfb)
+    state.snap = False
     xdo("click", "1")
     yield 1.5
     name = shot("05_annotate")
     xdo("key", "Return")
     yield 1.0
+    state.snap = True
     placed = overlay.quad_corners(quad)[k]
     area.type = "VIEW_3D"
     yield 1.0
@@ -259,6 +262,15 @@ def step_annotate():
     return {"shot": name, "bar": bar, "corner": k, "was": [u, v], "removed": removed, "placed": placed,
             "moved_px": None if placed is None else float(((placed[0] - u) ** 2 + (placed[1] - v) ** 2) ** 0.5),
             "dirty": state.dirty, "source": quad.source}
+
+
+def scroll_sidebar(area, clicks: int) -> None:
+    """Mouse wheel over the area's sidebar (down for clicks > 0): the Appearance panel sits below the
+    Capture and Lights panels."""
+    ui = region_of(area, "UI")
+    x, y = to_screen(main_window(), ui, ui.width / 2, ui.height / 2)
+    xdo("mousemove", x, y)
+    xdo("click", "--repeat", abs(clicks), "--delay", "30", "5" if clicks > 0 else "4")
 
 
 def wait_job(state, prefix: str, running_after: float, limit: float):
@@ -292,6 +304,8 @@ def step_fit():
     view = area_of("VIEW_3D")
     state = bpy.context.scene.facelight_fit
     state.model, state.resolution = "polarized", "256"
+    scroll_sidebar(view, 26)  # down to the Appearance panel's Fit button
+    yield 1.0
     with override(view):
         assert bpy.ops.facelight.fit_appearance("INVOKE_DEFAULT") == {"RUNNING_MODAL"}
     running_shot, seconds = yield from wait_job(state, "07_fit", 8.0, 900)
@@ -306,12 +320,20 @@ def step_compare():
     scene = bpy.context.scene
     state = scene.facelight_compare
     state.frame, state.samples = "all_on", 32
+    scroll_sidebar(view, 40)  # down to the Comparison box at the end of the Appearance panel
+    yield 1.0
     with override(view):
         assert bpy.ops.facelight.render_comparison("INVOKE_DEFAULT") == {"RUNNING_MODAL"}
     running_shot, seconds = yield from wait_job(state, "08_compare", 3.0, 600)
     yield 3.0
     shown = [a.spaces.active.image.name for w in bpy.context.window_manager.windows for a in w.screen.areas
              if a.type == "IMAGE_EDITOR" and a.spaces.active.image is not None]
+    try:  # the render view window is as small as the render: make room for the three panels
+        subprocess.run(["xdotool", "search", "--name", "Blender Render", "windowmove", "%@", "120", "140",
+                        "windowsize", "%@", "1000", "420"], check=True, timeout=10)
+    except (subprocess.SubprocessError, OSError) as err:
+        say(f"render window not resized: {err}")
+    yield 1.5
     for w in bpy.context.window_manager.windows:
         for a in w.screen.areas:
             if a.type == "IMAGE_EDITOR":
@@ -334,8 +356,9 @@ def checks(name: str, found: dict) -> list[str]:
         bad.append("not enabled")
     if name == "browser" and found["capture"] != str(CAPTURE):
         bad.append(f"imported {found['capture']!r}")
-    if name == "annotate" and not (found["removed"] and found["placed"] is not None and found["dirty"]):
-        bad.append("the corner was not removed and placed again")
+    if name == "annotate" and not (found["removed"] and found["placed"] is not None and found["dirty"]
+                                   and found["moved_px"] < 0.1):
+        bad.append("the corner was not removed and placed again where clicked")
     if name == "lights" and not (found["lights_json"] and found["lights"] and not found["dirty_after"]):
         bad.append("no lights.json, no lights, or the annotations were not saved")
     if name == "fit" and not found["maps"]:

@@ -5,8 +5,8 @@
 #   tools/gui_walk.sh [--zip dist/facelight-X.zip] [--work build/gui_walk] [--update-docs]
 #
 # Makes the tiny capture (synth --preset tiny --seed 0) in WORK, starts Blender's GUI under Xvfb
-# with a fresh user folder (WORK/user) and tools/gui_walk.py, which installs the zip (default: the
-# newest dist/facelight-*.zip, else `make extension`), imports the capture through the file
+# with a fresh user folder (WORK/user) and tools/gui_walk.py, which installs the zip (default: built
+# from the checkout into WORK.dist, as `make extension` does; wheels from wheels/), imports the capture through the file
 # browser, detects, annotates one corner, reconstructs the lights, fits 256² and renders the
 # comparison, taking a screenshot of each step (WORK/shots). WORK/walk.json says what each step
 # found; the exit status is 0 only when every step passed. --update-docs writes the screenshots,
@@ -40,14 +40,13 @@ done
 shared=${FACELIGHT_SHARED:-$(dirname "$root")/shared}
 blender_real=$shared/tools/blender-real
 [[ $work == "$root"/* ]] || { echo "gui_walk: error: --work must be inside $root (blender-real sees only it)" >&2; exit 2; }
-if [[ -z $zip ]]; then
-  zip=$(ls -t dist/facelight-*.zip 2>/dev/null | head -1 || true)
-  [[ -n $zip ]] || { make extension; zip=$(ls -t dist/facelight-*.zip | head -1); }
-  zip=$root/$zip
-fi
 py=$(./tools/venv.sh)
-rm -rf "$work"
+rm -rf "$work" "$work.dist"
 mkdir -p "$work"
+if [[ -z $zip ]]; then  # the checkout as it is (an older zip in dist/ would walk older code)
+  "$py" tools/build_extension.py --out "$work.dist" | tail -1
+  zip=$(ls -t "$work.dist"/facelight-*.zip | head -1)
+fi
 "$py" -m facelight_addon synth "$work/tiny" --preset tiny --seed 0 2>&1 | tail -1
 rc=0
 bash "$blender_real" shell bash tools/gui_walk.sh --inside "$zip" "$work/tiny" "$work" || rc=$?
@@ -55,7 +54,7 @@ echo "gui_walk: $work/walk.json, screenshots in $work/shots, Blender's output in
 if [[ $update_docs == 1 ]]; then
   for f in "$work"/shots/0*.png; do
     out=docs/images/gui_walk_$(basename "$f")
-    bash "$blender_real" shell convert "$f" -resize 1000x -colors 192 "PNG8:$root/$out"
+    bash "$blender_real" shell convert "$f" -resize 1000x +dither -colors 256 "PNG8:$root/$out"
     echo "gui_walk: wrote $out ($(du -k "$out" | cut -f1) KB)"
   done
 fi
