@@ -287,10 +287,15 @@ class FACELIGHT_OT_render_comparison(worker.JobOperator, bpy.types.Operator):
 
     def finish(self, context, job, summary) -> set:
         state = context.scene.facelight_compare
-        entry = compare_entry(job.out, job.frame, job.camera)
         key = f"{job.frame}/{job.camera}"
-        render = load_image(f"render {key}", job.out / entry["render"], job.capture)
-        png = load_image(f"compare {key}", job.out / entry["compare_png"], job.capture)
+        try:
+            entry = compare_entry(job.out, job.frame, job.camera)
+            render = load_image(f"render {key}", job.out / entry["render"], job.capture)
+            png = load_image(f"compare {key}", job.out / entry["compare_png"], job.capture)
+        except (FaceLightError, RuntimeError) as err:  # RuntimeError: Blender could not load the file
+            state.progress_text = "failed"
+            self.report({"ERROR"}, f"Comparison written to {job.out}, but not loaded: {worker.one_line(err)}")
+            return {"CANCELLED"}
         state.camera, state.compared_frame = job.camera, job.frame
         state.rmse_rel, state.bias_rel = float(entry["rmse_rel"]), float(entry["bias_rel"])
         state.seconds, state.image = job.elapsed, png.name

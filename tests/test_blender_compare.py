@@ -94,7 +94,7 @@ def test_compare_after_fit(ext, tiny, capfd):
     record = json.loads((out / "compare.json").read_text())
     entry = next(r for r in record["results"] if (r["frame"], r["camera"]) == ("all_on", "cam00"))
     assert entry["settings"]["samples"] == 8
-    assert entry["settings"]["maps"] == f"given: maps" and entry["settings"]["lights"] == "given: lights.json"
+    assert entry["settings"]["maps"] == "given: maps" and entry["settings"]["lights"] == "given: lights.json"
     # the fitted maps explain the photo (8-spp photo noise is about 5 %)
     assert 0.0 < entry["rmse_rel"] < 0.15 and abs(entry["bias_rel"]) < 0.05
     assert (state.camera, state.compared_frame) == ("cam00", "all_on")

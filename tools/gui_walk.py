@@ -163,7 +163,6 @@ def step_browser():
     win, area = browsers[0]
     area.spaces.active.params.directory = str(CAPTURE).encode()  # as typed into its path field
     yield 1.5
-    listed = sorted(f.relative_path for f in area.spaces.active.files) if hasattr(area.spaces.active, "files") else []
     region = region_of(area)
     x, y = to_screen(win, region, region.width / 2, region.height / 2)
     xdo("mousemove", x + win.x, y)
@@ -186,8 +185,8 @@ def step_browser():
     yield from sidebar_tab(view)
     yield 1.0
     props = bpy.context.scene.facelight
-    return {"shot": name, "shot_after": shot("03_imported"), "filename": picked, "listed": listed,
-            "capture": props.capture_path, "status": props.status, "quads": len(bpy.context.scene.facelight_lights.quads)}
+    return {"shot": name, "shot_after": shot("03_imported"), "filename": picked, "capture": props.capture_path,
+            "status": props.status, "quads": len(bpy.context.scene.facelight_lights.quads)}
 
 
 def step_detect():
@@ -354,8 +353,8 @@ def checks(name: str, found: dict) -> list[str]:
     bad = []
     if name == "install" and not found["enabled"]:
         bad.append("not enabled")
-    if name == "browser" and found["capture"] != str(CAPTURE):
-        bad.append(f"imported {found['capture']!r}")
+    if name == "browser" and (found["capture"] != str(CAPTURE) or found["filename"] != "capture.json"):
+        bad.append(f"imported {found['capture']!r} with the file name {found['filename']!r}")
     if name == "annotate" and not (found["removed"] and found["placed"] is not None and found["dirty"]
                                    and found["moved_px"] < 0.1):
         bad.append("the corner was not removed and placed again where clicked")
