@@ -10,6 +10,7 @@ made once per session; ground-truth annotations), reconstructed by the operator 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 from pathlib import Path
@@ -252,8 +253,29 @@ def test_annotations_saved_from_a_state_that_never_loaded_them(ext, tiny):
     assert len(state.quads) == 12 and len(state.circles) == 3  # the state now shows the whole file
 
 
+@contextlib.contextmanager
+def _mirror_photos_without_bars(capture: Path):
+    """The capture's mirror photos blurred by 4 px while the block runs: every reflection becomes
+    a round smudge the detector rejects (the tiny capture's own 1 px reflections are found now,
+    one bar of four), so Detect finds nothing. The files are restored byte for byte after."""
+    from scipy.ndimage import gaussian_filter
+
+    from facelight_addon.exr import read_exr, write_exr
+
+    saved = {}
+    for f in sorted((capture / "mirror").glob("*.exr")):
+        saved[f] = f.read_bytes()
+        img = read_exr(f)
+        write_exr(f, gaussian_filter(img, sigma=(4, 4, 0) if img.ndim == 3 else 4))
+    try:
+        yield
+    finally:
+        for f, data in saved.items():
+            f.write_bytes(data)
+
+
 def test_detect_that_finds_nothing_changes_nothing(ext, tiny, capfd):
-    """The tiny capture's reflections are 1 px wide and every blob is rejected as merged. Detect
+    """Mirror photos in which every blob is rejected (_mirror_photos_without_bars). Detect
     says so in one line and leaves the file byte for byte and the state as they were: before
     anything is loaded (it used to put the file's own 12 quads in the state as "detected", unsaved,
     without the sphere circles) and after Load."""
@@ -265,10 +287,11 @@ def test_detect_that_finds_nothing_changes_nothing(ext, tiny, capfd):
             assert bpy.ops.facelight.load_annotations() == {"FINISHED"}
         before = _state_snapshot(state)
         capfd.readouterr()
-        assert bpy.ops.facelight.detect_corners() == {"CANCELLED"}, step
+        with _mirror_photos_without_bars(tiny):
+            assert bpy.ops.facelight.detect_corners() == {"CANCELLED"}, step
         out = capfd.readouterr().out
         assert re.search(r"Warning: Detection found no bars in 3 mirror photos: \d+ blobs? rejected \(", out), out
-        assert "not a quadrilateral" in out and out.rstrip().endswith("; annotations unchanged"), out
+        assert out.rstrip().endswith("; annotations unchanged"), out
         assert _state_snapshot(state) == before, step
         assert path.read_bytes() == old_bytes and not path.with_name("annotations.json.bak").exists()
     assert not list(path.parent.glob(".annotations.json.*"))
@@ -331,7 +354,8 @@ def test_reconstruct_keeps_the_sphere_circles(ext, tiny):
     state.use_outline, state.use_faces = False, False
     path = tiny / "mirror" / "annotations.json"
     sphere = json.loads(path.read_text())["sphere"]
-    assert bpy.ops.facelight.detect_corners() == {"CANCELLED"}
+    with _mirror_photos_without_bars(tiny):
+        assert bpy.ops.facelight.detect_corners() == {"CANCELLED"}
     assert bpy.ops.facelight.reconstruct_lights() == {"FINISHED"}
     assert json.loads(path.read_text())["sphere"] == sphere
     assert bpy.ops.facelight.load_annotations() == {"FINISHED"}

@@ -12,8 +12,10 @@ annotation tool, the modal jobs with their progress bars and Esc are the real on
               browser), into the fresh user folder; the Preferences window shows it enabled
  2. browser   Import Capture opens the file browser; it is pointed at CAPTURE, the Down key
               walks to capture.json, Return imports it
- 3. detect    Detect Corners on every mirror photo (the tiny capture's 1 px reflections: finds
-              nothing and says so, changing nothing)
+ 3. detect    Detect Corners on every mirror photo (the tiny capture's 1 px reflections: the
+              screenshots show it finding nothing and saying so; since the detector splits thin
+              pairs it finds one bar of four in two views, marks only those quads detected, and
+              leaves the file as it was until a save)
  4. annotate  cam00's mirror photo in an Image Editor, zoomed on one corner of a bar; the tool:
               X removes that corner, a click (Snap off) places it again, Return finishes
  5. lights    Reconstruct Lights (saves the changed corner first, merged into the file)
