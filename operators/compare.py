@@ -260,14 +260,7 @@ class FACELIGHT_OT_render_comparison(worker.JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        why = status.why_no_capture(context)
-        if why is None and not cls.poll_idle(context):
-            return False
-        why = why or why_not_compare(context)
-        if why:
-            cls.poll_message_set(why[:250])
-            return False
-        return True
+        return cls.poll_inputs(context, status.why_no_capture, why_not_compare)
 
     def make_job(self, context, echo: bool):
         why = why_not_compare(context)

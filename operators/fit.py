@@ -370,14 +370,7 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        why = status.why_no_capture(context)
-        if why is None and not cls.poll_idle(context):
-            return False
-        why = why or why_not_fit(context.scene)
-        if why:
-            cls.poll_message_set(why[:250])
-            return False
-        return True
+        return cls.poll_inputs(context, status.why_no_capture, lambda c: why_not_fit(c.scene))
 
     def make_job(self, context, echo: bool):
         scene = context.scene

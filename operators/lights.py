@@ -469,14 +469,7 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        why = status.why_no_capture(context)
-        if why is None and not cls.poll_idle(context):
-            return False
-        why = why or status.why_not_reconstruct(context)
-        if why:
-            cls.poll_message_set(why)
-            return False
-        return True
+        return cls.poll_inputs(context, status.why_no_capture, status.why_not_reconstruct)
 
     def make_job(self, context, echo: bool):
         """Save changed annotations, and the job's options; returns the job or None (reported)."""

@@ -159,6 +159,19 @@ class JobOperator:
             return False
         return True
 
+    @classmethod
+    def poll_inputs(cls, context, why_no_capture, why_not) -> bool:
+        """The job operators' poll: no capture (`why_no_capture(context)`), a job of this operator
+        running, or its inputs missing (`why_not(context)`) disable it, the reason in the tooltip."""
+        why = why_no_capture(context)
+        if why is None and not cls.poll_idle(context):
+            return False
+        why = why or why_not(context)
+        if why:
+            cls.poll_message_set(why[:250])
+            return False
+        return True
+
     def _state(self, context):
         return getattr(context.scene, self.state_name)
 
