@@ -382,6 +382,21 @@ class Quad:
 THIN_SD_PX = 1.0
 
 
+def _centre_line(pix: np.ndarray, w: np.ndarray):
+    """A thin blob's light (pixel centres (n, 2), weights (n,)) about its centre line: the light's
+    mean m, principal axis a and its normal b, each pixel's offset s along a and dt across the line
+    (a quadratic in s through the light, a line for blobs under 6 px long), the line's
+    coefficients and the light's spread sd across it."""
+    m = (pix * w[:, None]).sum(0) / w.sum()
+    _, evecs = np.linalg.eigh(np.cov((pix - m).T, aweights=w))
+    a = evecs[:, 1]
+    b = np.array([-a[1], a[0]])
+    s, t = (pix - m) @ a, (pix - m) @ b
+    bend = np.polyfit(s, t, 2, w=np.sqrt(w)) if np.ptp(s) > 6 else np.array([0.0, np.polyfit(s, t, 1, w=np.sqrt(w))[0], 0.0])
+    dt = t - np.polyval(bend, s)
+    return m, a, b, s, dt, bend, float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
+
+
 def _thin_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
                state: dict | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Corners of a reflection too thin for `_fit_quad`'s contour sides (1-3 px wide: no plateau,
@@ -398,14 +413,7 @@ def _thin_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
     if not w.sum() > 0:
         raise _Reject("no light above the background")
     pix = np.stack([xx, yy], axis=1).astype(np.float64)
-    m = (pix * w[:, None]).sum(0) / w.sum()
-    evals, evecs = np.linalg.eigh(np.cov((pix - m).T, aweights=w))
-    a = evecs[:, 1]
-    b = np.array([-a[1], a[0]])
-    s, t = (pix - m) @ a, (pix - m) @ b
-    bend = np.polyfit(s, t, 2, w=np.sqrt(w)) if np.ptp(s) > 6 else np.array([0.0, np.polyfit(s, t, 1, w=np.sqrt(w))[0], 0.0])
-    dt = t - np.polyval(bend, s)
-    sd = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
+    m, a, b, s, dt, bend, sd = _centre_line(pix, w)
     if sd > THIN_SD_PX:
         raise _Reject(f"too wide for the thin-reflection moments (spread {sd:.2f} px > {THIN_SD_PX} px)")
     width = float(np.sqrt(max(12.0 * sd * sd - 1.0, 0.04)))
@@ -430,7 +438,7 @@ def _thin_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
         st = np.array([se, tc]) + side * 0.5 * width * nrm
         corners.append(m + st[0] * a + st[1] * b)
     corners = np.array(corners)
-    rms = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
+    rms = sd  # the centre line's fit RMS is the light's spread about it
     if state is not None:
         state.update(B=B, P=B + per_px / max(width, 1e-6), outline=corners.copy())
     return corners, np.full(4, rms), length * width
@@ -975,15 +983,9 @@ def _split_thin_pairs(lum: np.ndarray, lab: np.ndarray, n: int, opts: DetectOpti
         if not w.sum() > 0:
             continue
         pix = np.stack([xx, yy], axis=1).astype(np.float64)
-        m = (pix * w[:, None]).sum(0) / w.sum()
-        _, evecs = np.linalg.eigh(np.cov((pix - m).T, aweights=w))
-        a = evecs[:, 1]
-        s_, t_ = (pix - m) @ a, (pix - m) @ np.array([-a[1], a[0]])
+        _, _, _, s_, dt, _, sd = _centre_line(pix, w)
         if np.ptp(s_) < 8:
             continue
-        bend = np.polyfit(s_, t_, 2, w=np.sqrt(w))
-        dt = t_ - np.polyval(bend, s_)
-        sd = float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
         if not PAIR_MIN_SD_PX < sd <= PAIR_SD_PX or np.ptp(s_) < 6 * sd:
             continue
         c = np.array([-sd, sd])
