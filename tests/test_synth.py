@@ -334,26 +334,55 @@ def test_without_the_noise_twin_all_on_is_the_sum_of_the_pairs(tmp_path):
 
 
 # --- the facelight route is unchanged; the options ---------------------------------------------
-GOLDEN = Path(__file__).parent / "data" / "synth_tiny_seed0.sha256"
+GOLDEN = Path(__file__).parent / "data" / "synth_tiny_seed0.json"
+#: Cycles' own photos (path traced) are compared as 20 px block means; every other file byte for byte.
+RENDERED = ("frames/", "gt/twin/")
+BLOCK_PX = 20
+#: A Cycles photo's file mean and each of its block means may move this much (relative) between
+#: CPUs: Cycles' float results differ by kernel (SSE / AVX2), and a rare sample takes another
+#: path. A reseed of the same scene moves block means by 0.7-1 % (median), 4-19 % (max), so these
+#: bounds still see a changed route, material or seed.
+FILE_MEAN_RTOL, BLOCK_RTOL, BLOCK_ATOL = 0.005, 0.03, 2e-4
 
 
-def test_the_default_route_is_byte_identical_to_its_golden_hashes(tmp_path):
-    """`synth --preset tiny --seed 0` writes exactly the files it wrote before the principled-sss
-    route and --roughness existed (SHA-256 of every file, recorded with bpy 5.0.1 at commit 367418b:
-    tests/data/synth_tiny_seed0.sha256). Another bpy may render other bits: skipped there."""
+def _fingerprint(folder: Path) -> dict:
+    """What the golden test holds of a synth output: SHA-256 of each file Cycles does not draw,
+    block means of each one it does."""
+    from facelight_addon.exr import read_exr
+
+    exact, rendered = {}, {}
+    for name, digest in _hashes(folder).items():
+        if not name.startswith(RENDERED):
+            exact[name] = digest
+            continue
+        a = read_exr(folder / name).astype(np.float64)
+        h, w = (a.shape[0] // BLOCK_PX) * BLOCK_PX, (a.shape[1] // BLOCK_PX) * BLOCK_PX
+        blocks = a[:h, :w].reshape(h // BLOCK_PX, BLOCK_PX, w // BLOCK_PX, BLOCK_PX, -1).mean((1, 3))
+        rendered[name] = {"mean": float(a.mean()), "blocks": np.round(blocks, 7).tolist()}
+    return {"exact": exact, "rendered": rendered}
+
+
+def test_the_default_route_matches_its_golden_output(tmp_path):
+    """`synth --preset tiny --seed 0` writes what it wrote before the principled-sss route and
+    --roughness existed (recorded with bpy 5.0.1 at commit 367418b's output; regenerate with
+    `python tests/test_synth.py --golden` only for a deliberate change). Byte identity of Cycles'
+    photos does not hold across CPUs (the first recording, on another machine, differed in 13 of
+    its 27 files here and in CI), so those are held to block means. Another bpy: skipped."""
     bpy = pytest.importorskip("bpy")
     if bpy.app.version_string != "5.0.1":
-        pytest.skip(f"golden hashes are of bpy 5.0.1 (this is {bpy.app.version_string})")
+        pytest.skip(f"golden output is of bpy 5.0.1 (this is {bpy.app.version_string})")
     from facelight_addon.synth import run_synth
 
-    want = {}
-    for line in GOLDEN.read_text().splitlines():
-        if line and not line.startswith("#"):
-            digest, name = line.split(maxsplit=1)
-            want[name] = digest
+    want = json.loads(GOLDEN.read_text())
     out = tmp_path / "tiny0"
     run_synth(out, "tiny", seed=0)
-    assert _hashes(out) == want
+    got = _fingerprint(out)
+    assert got["exact"] == want["exact"]
+    assert got["rendered"].keys() == want["rendered"].keys()
+    for name, ref in want["rendered"].items():
+        g = got["rendered"][name]
+        assert g["mean"] == pytest.approx(ref["mean"], rel=FILE_MEAN_RTOL), name
+        np.testing.assert_allclose(g["blocks"], ref["blocks"], rtol=BLOCK_RTOL, atol=BLOCK_ATOL, err_msg=name)
 
 
 def test_bad_skin_and_roughness_are_named():
@@ -584,3 +613,14 @@ def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding)
     assert np.array_equal(got["ViewLayer.Combined_lg00"], lg)
     a = _read_layers(path, ["ViewLayer.Combined"], ("A",))["ViewLayer.Combined"]
     assert a.shape == (5, 7, 1) and np.array_equal(a[..., 0], alpha)
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--golden"]:  # regenerate tests/data/synth_tiny_seed0.json
+    import tempfile
+
+    from facelight_addon.synth import run_synth
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run_synth(Path(tmp) / "tiny0", "tiny", seed=0)
+        GOLDEN.write_text(json.dumps(_fingerprint(Path(tmp) / "tiny0"), indent=1, sort_keys=True) + "\n")
+    print("wrote", GOLDEN)
