@@ -26,7 +26,7 @@ import numpy as np
 from .atomic import write_json_atomic
 from .capture import Capture, load_capture
 from .errors import FaceLightError
-from .light_fit import CornerObservations, LightFitOptions, LightFitResult, fit_lights
+from .light_fit import PRIOR_HELD_SHARE, CornerObservations, LightFitOptions, LightFitResult, fit_lights
 from .light_outline import OutlineOptions, refine_with_outlines
 from .lights import BarLight, Lights, save_lights
 
@@ -119,11 +119,22 @@ def geometry_decisions(fit: LightFitResult, opts: CalibrateOptions) -> list[str]
         if held:
             out.append(f"the prior holds {len(held)} bar(s) the data alone leave free (they would move more than "
                        f"10 cm or 10° without it): {', '.join(held)}")
+    tilted = prior_tilted_bars(fit)
+    if tilted:
+        out.append(f"the normal prior sets most of the tilt of {len(tilted)} bar(s) (over "
+                   f"{100 * PRIOR_HELD_SHARE:.0f} % of its information; their reflections are too thin or too "
+                   f"few to tilt them): {', '.join(tilted)}. Their normals are the prior's aim within "
+                   f"{opts.fit.normal_prior_deg:g}°; lights.json `uncertainty` gives each bar's predicted error")
     dropped = (fit.outline or {}).get("dropped") or {}
     if dropped:
         out.append(f"outline stage dropped for {len(dropped)} bar(s) whose corners it contradicted, corners-only "
                    f"geometry there: {', '.join(dropped)}")
     return out
+
+
+def prior_tilted_bars(fit: LightFitResult) -> list[str]:
+    """Bars whose normal takes more than PRIOR_HELD_SHARE of its information from the prior."""
+    return [n for n, u in fit.uncertainty.items() if u.get("normal_prior_share", 0.0) > PRIOR_HELD_SHARE]
 
 
 def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) -> Lights:
@@ -135,6 +146,8 @@ def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) 
             continue
         pos = rect.sample_points(points_per_bar)
         extra = {"condition": fit.bar_condition.get(b.name)}
+        if b.name in fit.uncertainty:  # null: not fixed by the data
+            extra["uncertainty"] = {k: (v if np.isfinite(v) else None) for k, v in fit.uncertainty[b.name].items()}
         if b.name in fit.edge_rms_px:
             extra["edge_residual"] = fit.edge_rms_px[b.name]
         bars.append(BarLight(b.name, rect, pos, np.zeros((len(pos), 3)), fit.bar_rms_px.get(b.name, 0.0), extra))
@@ -230,6 +243,11 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     lights = report.lights
     decisions += report.decisions
     warnings += report.warnings
+    tilted = prior_tilted_bars(fit)
+    if tilted:
+        warnings.append(f"the normals of {len(tilted)} of {len(fit.rectangles)} bars are mostly the normal prior's "
+                        f"(aimed at the subject, {opts.fit.normal_prior_deg:g}°): their reflections do not tilt "
+                        "them; give --aim-point or more views if the rig's bars are aimed elsewhere")
     dropped = (fit.outline or {}).get("dropped") or {}
     if dropped:
         warnings.insert(0, f"the outline stage contradicted the corners of {', '.join(dropped)}: those bars keep "

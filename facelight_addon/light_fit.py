@@ -149,6 +149,7 @@ class LightFitResult:
     aim_source: str = ""
     prior: dict = field(default_factory=dict)  # bar -> what the normal prior did to it (prior_effects)
     outline: dict = field(default_factory=dict)  # the outline stage's record (light_outline)
+    uncertainty: dict = field(default_factory=dict)  # bar -> its predicted 1-sigma errors (bar_uncertainty)
 
     def summary(self) -> str:
         rms = float(np.sqrt(np.mean(self.residuals_px ** 2))) if len(self.residuals_px) else 0.0
@@ -619,6 +620,65 @@ def solve_fit(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: boo
     return c, P, evals + e2, outer + it, messages + m2, converged
 
 
+#: a bar whose normal takes more than this share of its information from the normal prior has
+#: its tilt set by the prior, not by its reflections (thin reflections: their width is eliminated
+#: as a nuisance, light_outline.WIDTH_STEP, so a turn about the bar's long axis is not seen)
+PRIOR_HELD_SHARE = 0.5
+
+
+def _pose_covariance(J: np.ndarray) -> np.ndarray | None:
+    H = J.T @ J
+    if not np.all(np.isfinite(H)) or _scaled_condition(J) > 1e12:
+        return None
+    cov = np.linalg.inv(H)
+    return cov if np.all(np.isfinite(cov)) and np.all(np.diag(cov) >= 0) else None
+
+
+def bar_uncertainty(model: "LightModel", j: int, p: np.ndarray, c: np.ndarray, Jb: np.ndarray) -> dict:
+    """What bar j's own data predict of its errors (lights.json `uncertainty`, 1 sigma): the
+    covariance (Jb^T Jb)^-1 of its 6 pose parameters (Jb: the Jacobian of its whitened residuals,
+    corners, outline pixels, then the prior's 3 rows, so the Gauss-Newton posterior with the sphere
+    held) carried to its corners (RMS, mm), its centre along the line from the sphere (depth, mm)
+    and across it (per axis, mm), and its normal (the RMS of its two tilts, degrees). The same
+    without the prior's rows gives the normal from the data alone and so the prior's share of the
+    normal's information. Infinite where the data do not fix the pose."""
+    bar = model.bars[j]
+    inf = float("inf")
+    cov = _pose_covariance(Jb)
+    if cov is None:
+        return {"corner_mm": inf, "depth_mm": inf, "lateral_mm": inf, "normal_deg": inf,
+                "normal_data_only_deg": inf, "normal_prior_share": 1.0 if model.prior_sigma else 0.0}
+    local = np.column_stack([CORNER_SIGNS * [bar.width, bar.height], np.zeros(4)])
+
+    def pose(q):
+        t, R = model.rect(bar, q)
+        return np.concatenate([(t + local @ R.T).ravel(), R[:, 2]])
+
+    f0 = pose(p)
+    G = np.empty((f0.size, 6))
+    for k in range(6):
+        q = p.copy()
+        q[k] += 1e-6
+        G[:, k] = (pose(q) - f0) / 1e-6
+    axis = (p[:3] - c) / max(float(np.linalg.norm(p[:3] - c)), 1e-12)
+    ct = cov[:3, :3]
+    depth = float(axis @ ct @ axis)
+
+    def normal_var(cv):
+        return max(float(np.trace(G[12:] @ cv @ G[12:].T)) / 2.0, 0.0)
+
+    nv = normal_var(cov)
+    n_prior = 3 if model.prior_sigma else 0
+    data_cov = _pose_covariance(Jb[: Jb.shape[0] - n_prior]) if n_prior else cov
+    nv_data = normal_var(data_cov) if data_cov is not None else inf
+    return {"corner_mm": 1e3 * float(np.sqrt(max(np.trace(G[:12] @ cov @ G[:12].T), 0.0) / 4.0)),
+            "depth_mm": 1e3 * float(np.sqrt(max(depth, 0.0))),
+            "lateral_mm": 1e3 * float(np.sqrt(max(np.trace(ct) - depth, 0.0) / 2.0)),
+            "normal_deg": float(np.degrees(np.sqrt(nv))),
+            "normal_data_only_deg": float(np.degrees(np.sqrt(nv_data))),
+            "normal_prior_share": float(np.clip(1.0 - nv / nv_data, 0.0, 1.0)) if nv_data > 0 else 0.0}
+
+
 def _scaled_condition(J: np.ndarray) -> float:
     norms = np.linalg.norm(J, axis=0)
     if J.size == 0 or np.any(norms == 0):
@@ -704,10 +764,11 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(c))):
         raise FaceLightError("the light fit diverged (non-finite parameters); check the annotations")
     # condition: the whole problem's Jacobian, scaled by column (block structure, one bar at a time)
-    blocks, bar_cond, edge_rms = [], {}, {}
+    blocks, bar_cond, edge_rms, uncertainty = [], {}, {}, {}
     for j, bar in enumerate(model.bars):
         Jb, _ = _dense_fd(lambda p: model.bar_residuals(j, p, c), P[j], FD_STEP_BAR, model)
         bar_cond[bar.name] = _scaled_condition(Jb)
+        uncertainty[bar.name] = bar_uncertainty(model, j, P[j], c, Jb)
         blocks.append(Jb)
         if model.edges is not None:
             rms = model.edges.coverage_rms(j, model.rect(bar, P[j]), c)
@@ -773,7 +834,7 @@ def finish_fit(model: LightModel, c: np.ndarray, P: np.ndarray, fit_sphere: bool
         sphere_residual_px=sphere_res, image_radius_px=rho, bar_names=list(bar_names), edge_rms_px=edge_rms,
         stages=stages, corner_sigma_px=float(model.corner_sigma), corner_sigma_source=sigma_source,
         aim_point=None if model.prior_sigma is None else model.aim_point.copy(), aim_source=aim_source,
-        prior=prior_effects(model, P, c),
+        prior=prior_effects(model, P, c), uncertainty=uncertainty,
     )
 
 

@@ -100,6 +100,16 @@ def test_calibrate_end_to_end_with_previews(capture):
         g = gt_bars[b["name"]]
         assert np.linalg.norm(np.subtract(b["center"], g["center"])) < 0.05
         assert np.degrees(np.arccos(np.clip(np.dot(b["normal"], g["normal"]), -1, 1))) < 10.0
+    # each bar's predicted errors; the bars whose tilt is mostly the prior's are named in a decision
+    decisions = " ".join(lights["calibration"]["decisions"])
+    for b in lights["bars"]:
+        u = b["uncertainty"]
+        assert set(u) == {"corner_mm", "depth_mm", "lateral_mm", "normal_deg", "normal_data_only_deg",
+                          "normal_prior_share"}
+        assert all(v is None or v >= 0 for v in u.values()) and 0 <= u["normal_prior_share"] <= 1
+        assert u["normal_deg"] <= 5.0 * 1.02  # never less sure than the prior alone
+        if u["normal_prior_share"] > 0.5:
+            assert "sets most of the tilt" in decisions and b["name"] in decisions
     # previews, one PNG per camera
     previews = sorted(p.name for p in (capture / "preview").glob("*.png"))
     assert previews == sorted(f"{c['name']}.png" for c in doc_cap["cameras"])
