@@ -58,7 +58,7 @@ class MatrixRecord:
         L = [f"Rig matrix (facelight_addon.testing.rigs), seed {self.seed}"
              f"{', --quick (corners only)' if self.quick else ''}; total {self.time_s:.0f} s.", "",
              "| row | ρ px | reflection px | σ/ρ mrad | noiseless corners mm (1 → 1+2) | noiseless normal ° max | "
-             "σ 0.25: corners mm (1 → 1+2) | σ 0.25: predicted corners mm | σ 0.25: centres mm | "
+             "σ 0.25: corners mm (1 → 1+2) | σ 0.25: predicted corners mm / normals | σ 0.25: centres mm | "
              "σ 0.25: normal ° mean/max | prior-tilted bars | sphere mm | (a) max % | (b) max % (bars) | "
              "chosen max % | detect | blur px | s |", "|" + "---|" * 18]
         for r in self.rows:
@@ -72,7 +72,8 @@ class MatrixRecord:
                 f"| {_fmt(n1.get('corner_rms_mm'))} → {_fmt(n2.get('corner_rms_mm'))} (max {_fmt(n2.get('corner_max_mm'))}) "
                 f"| {_fmt(n2.get('normal_max_deg'))} "
                 f"| {_fmt(s1.get('corner_rms_mm'))} → {_fmt(s2.get('corner_rms_mm'))} (max {_fmt(s2.get('corner_max_mm'))}) "
-                f"| {_fmt(s2.get('predicted_corner_rms_mm'))} | {_fmt(s2.get('centre_rms_mm'))} "
+                f"| {_fmt(s2.get('predicted_corner_rms_mm'))} / {_fmt(s2.get('predicted_normal_deg'))}° "
+                f"| {_fmt(s2.get('centre_rms_mm'))} "
                 f"| {_fmt(s2.get('normal_mean_deg'))} / {_fmt(s2.get('normal_max_deg'))} "
                 f"| {s2.get('prior_tilted_bars', '–')}/{s2.get('bars', '–')} "
                 f"| {_fmt(s.get('sphere_mm'), '{:.3f}')} | {_fmt(it.get('mirror_max_pct'))} "
@@ -102,9 +103,10 @@ def _geometry(fit, rig) -> dict:
     g["centre_rms_mm"] = 1e3 * float(np.sqrt(np.mean([v["center_m"] ** 2 for v in per_bar.values()])))
     u = [fit.uncertainty[n] for n in per_bar if n in fit.uncertainty]
     if u:  # what the fit predicts of its own errors (light_fit.bar_uncertainty), beside the truth's
-        g["predicted_corner_rms_mm"] = float(np.sqrt(np.mean([v["corner_mm"] ** 2 for v in u])))
-        g["predicted_normal_deg"] = float(np.sqrt(np.mean([v["normal_deg"] ** 2 for v in u])))
-        g["prior_tilted_bars"] = sum(v["normal_prior_share"] > PRIOR_HELD_SHARE for v in u)
+        for key, name in (("corner_mm", "predicted_corner_rms_mm"), ("normal_deg", "predicted_normal_deg")):
+            vals = [v[key] for v in u if v[key] is not None]
+            g[name] = float(np.sqrt(np.mean(np.square(vals)))) if len(vals) == len(u) else None
+        g["prior_tilted_bars"] = sum((v["normal_prior_share"] or 0.0) > PRIOR_HELD_SHARE for v in u)
     return g
 
 

@@ -134,7 +134,7 @@ def geometry_decisions(fit: LightFitResult, opts: CalibrateOptions) -> list[str]
 
 def prior_tilted_bars(fit: LightFitResult) -> list[str]:
     """Bars whose normal takes more than PRIOR_HELD_SHARE of its information from the prior."""
-    return [n for n, u in fit.uncertainty.items() if u.get("normal_prior_share", 0.0) > PRIOR_HELD_SHARE]
+    return [n for n, u in fit.uncertainty.items() if (u.get("normal_prior_share") or 0.0) > PRIOR_HELD_SHARE]
 
 
 def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) -> Lights:
@@ -147,7 +147,7 @@ def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) 
         pos = rect.sample_points(points_per_bar)
         extra = {"condition": fit.bar_condition.get(b.name)}
         if b.name in fit.uncertainty:  # null: not fixed by the data
-            extra["uncertainty"] = {k: (v if np.isfinite(v) else None) for k, v in fit.uncertainty[b.name].items()}
+            extra["uncertainty"] = dict(fit.uncertainty[b.name])
         if b.name in fit.edge_rms_px:
             extra["edge_residual"] = fit.edge_rms_px[b.name]
         bars.append(BarLight(b.name, rect, pos, np.zeros((len(pos), 3)), fit.bar_rms_px.get(b.name, 0.0), extra))
@@ -246,8 +246,8 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     tilted = prior_tilted_bars(fit)
     if tilted:
         warnings.append(f"the normals of {len(tilted)} of {len(fit.rectangles)} bars are mostly the normal prior's "
-                        f"(aimed at the subject, {opts.fit.normal_prior_deg:g}°): their reflections do not tilt "
-                        "them; give --aim-point or more views if the rig's bars are aimed elsewhere")
+                        f"({opts.fit.normal_prior_deg:g}° about the aim point, {fit.aim_source}): their reflections "
+                        "do not tilt them; set the aim point to where the rig's bars point, or add views")
     dropped = (fit.outline or {}).get("dropped") or {}
     if dropped:
         warnings.insert(0, f"the outline stage contradicted the corners of {', '.join(dropped)}: those bars keep "

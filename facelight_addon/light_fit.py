@@ -620,34 +620,47 @@ def solve_fit(model: LightModel, c0: np.ndarray, P0: np.ndarray, fit_sphere: boo
     return c, P, evals + e2, outer + it, messages + m2, converged
 
 
-#: a bar whose normal takes more than this share of its information from the normal prior has
-#: its tilt set by the prior, not by its reflections (thin reflections: their width is eliminated
+#: a bar whose least determined tilt takes more than this share of its information from the normal
+#: prior has that tilt set by the prior, not by its reflections (thin reflections: their width is eliminated
 #: as a nuisance, light_outline.WIDTH_STEP, so a turn about the bar's long axis is not seen)
 PRIOR_HELD_SHARE = 0.5
 
 
+#: singular values of a column-scaled Jacobian below this fraction of the largest leave their
+#: direction undetermined: its variance is taken at that floor (a huge but finite number), so
+#: (J^T J)^-1 never goes indefinite on a nearly singular bar (inv(J^T J) squares the condition)
+COVARIANCE_RCOND = 1e-8
+
+
 def _pose_covariance(J: np.ndarray) -> np.ndarray | None:
-    H = J.T @ J
-    if not np.all(np.isfinite(H)) or _scaled_condition(J) > 1e12:
+    """(J^T J)^-1 by the SVD of J scaled by column; None when J holds no information."""
+    if J.size == 0 or not np.all(np.isfinite(J)):
         return None
-    cov = np.linalg.inv(H)
-    return cov if np.all(np.isfinite(cov)) and np.all(np.diag(cov) >= 0) else None
+    norms = np.linalg.norm(J, axis=0)
+    if not np.all(norms > 0):
+        return None
+    _, sv, Vt = np.linalg.svd(J / norms, full_matrices=False)
+    sv = np.maximum(sv, COVARIANCE_RCOND * sv[0])
+    cov_scaled = (Vt.T / sv ** 2) @ Vt
+    return cov_scaled / np.outer(norms, norms)
 
 
 def bar_uncertainty(model: "LightModel", j: int, p: np.ndarray, c: np.ndarray, Jb: np.ndarray) -> dict:
     """What bar j's own data predict of its errors (lights.json `uncertainty`, 1 sigma): the
     covariance (Jb^T Jb)^-1 of its 6 pose parameters (Jb: the Jacobian of its whitened residuals,
-    corners, outline pixels, then the prior's 3 rows, so the Gauss-Newton posterior with the sphere
-    held) carried to its corners (RMS, mm), its centre along the line from the sphere (depth, mm)
-    and across it (per axis, mm), and its normal (the RMS of its two tilts, degrees). The same
-    without the prior's rows gives the normal from the data alone and so the prior's share of the
-    normal's information. Infinite where the data do not fix the pose."""
+    corners, outline pixels, then the prior's 3 rows; the Gauss-Newton posterior with the sphere
+    held, whose own error is a micrometre on the matrix) carried to its corners (RMS, mm), its
+    centre along the line from the sphere (depth, mm) and across it (per axis, mm), and its normal
+    (the RMS of its two tilts, degrees). The same without the prior's rows gives the normal from
+    the data alone, and the prior's share of the information of the bar's least determined tilt
+    (`normal_prior_share`: 1 - var_with_prior / var_data_only along that tilt)."""
     bar = model.bars[j]
-    inf = float("inf")
+    n_prior = 3 if model.prior_sigma else 0
     cov = _pose_covariance(Jb)
+    data_cov = _pose_covariance(Jb[: Jb.shape[0] - n_prior]) if n_prior else cov
     if cov is None:
-        return {"corner_mm": inf, "depth_mm": inf, "lateral_mm": inf, "normal_deg": inf,
-                "normal_data_only_deg": inf, "normal_prior_share": 1.0 if model.prior_sigma else 0.0}
+        return {"corner_mm": None, "depth_mm": None, "lateral_mm": None, "normal_deg": None,
+                "normal_data_only_deg": None, "normal_prior_share": None}
     local = np.column_stack([CORNER_SIGNS * [bar.width, bar.height], np.zeros(4)])
 
     def pose(q):
@@ -660,23 +673,36 @@ def bar_uncertainty(model: "LightModel", j: int, p: np.ndarray, c: np.ndarray, J
         q = p.copy()
         q[k] += 1e-6
         G[:, k] = (pose(q) - f0) / 1e-6
+    _, R = model.rect(bar, p)
+    Gn = R[:, :2].T @ G[12:]  # the normal's two tilts (towards the width and the height axes)
+    tilt = Gn @ cov @ Gn.T
     axis = (p[:3] - c) / max(float(np.linalg.norm(p[:3] - c)), 1e-12)
     ct = cov[:3, :3]
     depth = float(axis @ ct @ axis)
+    out = {"corner_mm": 1e3 * float(np.sqrt(max(np.trace(G[:12] @ cov @ G[:12].T), 0.0) / 4.0)),
+           "depth_mm": 1e3 * float(np.sqrt(max(depth, 0.0))),
+           "lateral_mm": 1e3 * float(np.sqrt(max(np.trace(ct) - depth, 0.0) / 2.0)),
+           "normal_deg": float(np.degrees(np.sqrt(max(np.trace(tilt), 0.0) / 2.0)))}
+    if not n_prior:
+        out.update(normal_data_only_deg=out["normal_deg"], normal_prior_share=0.0)
+        return {k: _determined(k, v) for k, v in out.items()}
+    if data_cov is None:
+        out.update(normal_data_only_deg=None, normal_prior_share=1.0)
+        return {k: _determined(k, v) for k, v in out.items()}
+    tilt_data = Gn @ data_cov @ Gn.T
+    out["normal_data_only_deg"] = float(np.degrees(np.sqrt(max(np.trace(tilt_data), 0.0) / 2.0)))
+    w, V = np.linalg.eigh(tilt)
+    v = V[:, -1]  # the least determined tilt (with the prior)
+    var_data = float(v @ tilt_data @ v)
+    out["normal_prior_share"] = float(np.clip(1.0 - w[-1] / var_data, 0.0, 1.0)) if var_data > 0 else 0.0
+    return {k: _determined(k, v) for k, v in out.items()}
 
-    def normal_var(cv):
-        return max(float(np.trace(G[12:] @ cv @ G[12:].T)) / 2.0, 0.0)
 
-    nv = normal_var(cov)
-    n_prior = 3 if model.prior_sigma else 0
-    data_cov = _pose_covariance(Jb[: Jb.shape[0] - n_prior]) if n_prior else cov
-    nv_data = normal_var(data_cov) if data_cov is not None else inf
-    return {"corner_mm": 1e3 * float(np.sqrt(max(np.trace(G[:12] @ cov @ G[:12].T), 0.0) / 4.0)),
-            "depth_mm": 1e3 * float(np.sqrt(max(depth, 0.0))),
-            "lateral_mm": 1e3 * float(np.sqrt(max(np.trace(ct) - depth, 0.0) / 2.0)),
-            "normal_deg": float(np.degrees(np.sqrt(nv))),
-            "normal_data_only_deg": float(np.degrees(np.sqrt(nv_data))),
-            "normal_prior_share": float(np.clip(1.0 - nv / nv_data, 0.0, 1.0)) if nv_data > 0 else 0.0}
+def _determined(key: str, value):
+    """None for a figure the data leave open (beyond a kilometre or a right angle, or not finite)."""
+    if value is None or not np.isfinite(value):
+        return None
+    return None if value > (90.0 if key.endswith("_deg") else 1e6) else value
 
 
 def _scaled_condition(J: np.ndarray) -> float:

@@ -106,9 +106,9 @@ def test_calibrate_end_to_end_with_previews(capture):
         u = b["uncertainty"]
         assert set(u) == {"corner_mm", "depth_mm", "lateral_mm", "normal_deg", "normal_data_only_deg",
                           "normal_prior_share"}
-        assert all(v is None or v >= 0 for v in u.values()) and 0 <= u["normal_prior_share"] <= 1
-        assert u["normal_deg"] <= 5.0 * 1.02  # never less sure than the prior alone
-        if u["normal_prior_share"] > 0.5:
+        assert all(v is None or v >= 0 for v in u.values()) and 0 <= (u["normal_prior_share"] or 0) <= 1
+        assert u["normal_deg"] is not None and u["normal_deg"] <= 5.0 * 1.02  # never less sure than the prior alone
+        if (u["normal_prior_share"] or 0) > 0.5:
             assert "sets most of the tilt" in decisions and b["name"] in decisions
     # previews, one PNG per camera
     previews = sorted(p.name for p in (capture / "preview").glob("*.png"))
