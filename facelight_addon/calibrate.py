@@ -222,19 +222,14 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         decisions.append("outline refinement switched off: geometry from corners only")
     lights = lights_from_fit(fit, capture, opts.points_per_bar)
 
-    from .light_intensity import BLUR_SPREAD, calibrate_capture
+    from .light_intensity import calibrate_capture
 
     t = time.perf_counter()
     progress("calibrating point-light intensities")
-    blur = (fit.outline or {}).get("blur_px") or {}  # the mirror photos' blur, as the outline stage found it
-    if any(v > 0 for v in blur.values()):
-        decisions.append(f"mirror calibration (a) reaches {BLUR_SPREAD:g} x each view's blur further "
-                         f"(up to {max(blur.values()):.2f} px): a blurred reflection spreads its energy")
     warnings: list[str] = []
     try:
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
-                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0,
-                                   blur_px=blur)
+                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0)
     except (FaceLightError, np.linalg.LinAlgError) as err:
         if not opts.faces:
             raise
@@ -243,7 +238,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         decisions.append(f"face calibration failed ({str(err)[:120]}); intensities from the mirror photo")
         warnings.append(f"the face calibration failed ({str(err)[:120]}): every bar keeps the mirror's intensities")
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
-                                   mirror_images=images, blur_px=blur)
+                                   mirror_images=images)
     timings["intensity_s"] = time.perf_counter() - t
     lights = report.lights
     decisions += report.decisions

@@ -201,22 +201,18 @@ def _bar_assignment(p, r, rects, margin):
 #: the ring around a bar's assigned pixels whose median is its background: this many pixel
 #: footprints beyond the assignment margin
 RING_FOOTPRINTS = 3.0
-#: a view blurred by a Gaussian of b px (light_outline's estimate) spreads a bar's energy this
-#: many b beyond its reflection: the assignment margin and the ring move out by it (at 1 px of blur
-#: on 1.9 px reflections the fixed margin lost 4 % of the bars' energy and counted it as background)
-BLUR_SPREAD = 3.0
 
 
-def _ring_background(p, r, omega, val, valid, rects, margin_rad, reach: float = 1.5) -> np.ndarray:
+def _ring_background(p, r, omega, val, valid, rects, margin_rad) -> np.ndarray:
     """(B, 3) the radiance the sphere shows around each bar: the median of the pixels whose reflected
-    ray passes that bar nearest, beyond the assignment margin (margin_rad + `reach` footprints) but
+    ray passes that bar nearest, beyond the assignment margin (margin_rad + 1.5 footprints) but
     within RING_FOOTPRINTS more; 0 where fewer than 8 such pixels (a black studio gives ~0 anyway).
     A lit studio's reflection (3 % of a bar's radiance) over the margin around a 2 px wide
     reflection made the totals 5-10 % high."""
     iy, ix = np.nonzero(valid)
     foot = np.sqrt(omega[iy, ix])
-    near, miss = _bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (reach + RING_FOOTPRINTS) * foot)
-    ring = (near >= 0) & (miss > margin_rad + reach * foot)
+    near, miss = _bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (1.5 + RING_FOOTPRINTS) * foot)
+    ring = (near >= 0) & (miss > margin_rad + 1.5 * foot)
     out = np.zeros((len(rects), val.shape[-1]))
     for k in range(len(rects)):
         sel = ring & (near == k)
@@ -287,7 +283,7 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
                           rects: Sequence[Rectangle], sphere_center, sphere_radius: float,
                           points_per_bar: int = DEFAULT_POINTS, reflectance=1.0,
                           threshold: float | None = None, margin_rad: float = DEFAULT_MARGIN_RAD,
-                          footprint: str = "exact", blur_px: Mapping[str, float] | None = None) -> IntensityCalibration:
+                          footprint: str = "exact") -> IntensityCalibration:
     """Calibration (a) from HDR mirror-sphere photos (module docstring).
 
     `images[i]` is the photo of `cameras[i]`, (H, W) or (H, W, 3) linear; `reflectance` the
@@ -295,8 +291,7 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
     pixels are background, default `DEFAULT_THRESHOLD_FRACTION` of the 99.9th percentile of the
     sphere's pixels. A pixel belongs to the rectangle its reflected ray passes nearest, if within
     `margin_rad` plus 1.5 pixel footprints (sqrt dω: edge pixels of a thin bar's reflection are
-    only partly covered, their centre ray misses), plus BLUR_SPREAD x the view's blur (`blur_px`,
-    camera name -> Gaussian sigma in px, as light_outline estimates it; 0 where not given).
+    only partly covered, their centre ray misses).
 
     footprint:
       "point": the textbook sum  L · dω · d² / cos θ_emit  with d, θ_emit measured from the
@@ -346,9 +341,8 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         bright = valid & (lum > thr)
         iy, ix = np.nonzero(bright)
         pv, rv, wv, Lv = p[iy, ix], r[iy, ix], omega[iy, ix], val[iy, ix]
-        reach = 1.5 + BLUR_SPREAD * max(float((blur_px or {}).get(cam.name, 0.0)), 0.0)
-        bar, _ = _bar_assignment(pv, rv, rects, margin_rad + reach * np.sqrt(wv))
-        background = _ring_background(p, r, omega, val, valid, rects, margin_rad, reach)
+        bar, _ = _bar_assignment(pv, rv, rects, margin_rad + 1.5 * np.sqrt(wv))
+        background = _ring_background(p, r, omega, val, valid, rects, margin_rad)
         corner_idx = ((iy, ix), (iy, ix + 1), (iy + 1, ix + 1), (iy + 1, ix))
         contrib = np.zeros((B, L, 3))
         used = fallback = 0
@@ -1272,16 +1266,14 @@ def identifiable_bars(frames: Sequence[tuple[str, object]], names: Sequence[str]
 
 
 def mirror_uncertainty(cameras: Sequence[Camera], images: Sequence, names: Sequence[str], rects, center, radius,
-                       points_per_bar: int, reflectance=1.0,
-                       blur_px: Mapping[str, float] | None = None) -> tuple[np.ndarray, dict]:
+                       points_per_bar: int, reflectance=1.0) -> tuple[np.ndarray, dict]:
     """(a)'s relative uncertainty per bar (B,): the spread (standard deviation over views) of the
     per-bar totals that each unpolarized camera's mirror photo gives alone, over the views that
     see all of the bar's cells, floored (MIRROR_SIGMA_FLOOR; MIRROR_SIGMA_ONE_VIEW for a bar one
     view sees). Returns it with each view's totals."""
     per_view, totals, seen = {}, [], []
     for cam, img in zip(cameras, images):
-        c = calibrate_from_mirror([cam], [img], names, rects, center, radius, points_per_bar, reflectance,
-                                  blur_px=blur_px)
+        c = calibrate_from_mirror([cam], [img], names, rects, center, radius, points_per_bar, reflectance)
         t = c.totals().mean(axis=1)
         totals.append(t)
         seen.append(c.seen.all(axis=1))
@@ -1442,23 +1434,19 @@ def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: S
                           face_views_of=None, mesh_of=None, polarizer_axes_of=None,
                           points_per_bar: int = DEFAULT_POINTS, faces: bool = True,
                           options: FaceFitOptions | None = None, reflectance=1.0,
-                          disagreement_limit: float = DISAGREEMENT_LIMIT,
-                          blur_px: Mapping[str, float] | None = None) -> IntensityReport:
+                          disagreement_limit: float = DISAGREEMENT_LIMIT) -> IntensityReport:
     """Both calibrations and each bar's choice between them (combine_calibrations), from data in
     memory: `mirror_views` [(camera, mirror photo)] for (a), `plain_views` the same for every
     unpolarized view ((a)'s uncertainty), `frames` [(frame name, bars on or "all")] photographed by
     the cross-polarized cameras, `face_views_of(frame names)` -> [FaceView] of those cameras,
     `mesh_of()` -> the face mesh, `polarizer_axes_of(bar names)` -> each bar's polarizer axis
-    (world) or None (the callables are called only when calibration (b) runs); `blur_px` the mirror
-    photos' blur per camera (calibrate_from_mirror)."""
+    (world) or None (the callables are called only when calibration (b) runs)."""
     names = [b.name for b in lights.bars]
     rects = [b.rect for b in lights.bars]
     mirror = calibrate_from_mirror([c for c, _ in mirror_views], [i for _, i in mirror_views], names, rects,
-                                   lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance,
-                                   blur_px=blur_px)
+                                   lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
     sigma_a, per_view = mirror_uncertainty([c for c, _ in plain_views], [i for _, i in plain_views], names, rects,
-                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance,
-                                           blur_px=blur_px)
+                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
     mirror.diagnostics["bar_sigma_relative"] = sigma_a
     mirror.diagnostics["per_view_totals"] = per_view
     face, decisions = None, []
@@ -1490,8 +1478,7 @@ def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: S
 def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POINTS,
                       mirror_cameras="frontal", faces: bool = True, options: FaceFitOptions | None = None,
                       reflectance=1.0, disagreement_limit: float = DISAGREEMENT_LIMIT,
-                      mirror_images: Mapping | None = None,
-                      blur_px: Mapping[str, float] | None = None) -> IntensityReport:
+                      mirror_images: Mapping | None = None) -> IntensityReport:
     """`calibrate_intensities` for a loaded capture (capture.load_capture) and reconstructed bars.
 
     mirror_cameras: "frontal" (the paper: the most frontal unpolarized camera), "all" (every
@@ -1499,8 +1486,7 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
     unpolarized camera's photo measures (a)'s uncertainty. The face calibration uses the
     cross-polarized cameras and the frames that light only identifiable bars
     (identifiable_bars), for those bars only; it is skipped when there are none.
-    `mirror_images`: camera name -> mirror photo already read (else read from the capture);
-    `blur_px`: camera name -> the mirror photos' blur (the outline stage's estimate).
+    `mirror_images`: camera name -> mirror photo already read (else read from the capture).
     """
     from .envmap import default_camera
     from .exr import read_exr
@@ -1538,4 +1524,4 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
         mesh_of=lambda: load_obj(capture.path(capture.mesh)),
         polarizer_axes_of=lambda keep: _polarizer_axes(capture, lights, keep),
         points_per_bar=points_per_bar, faces=faces, options=options, reflectance=reflectance,
-        disagreement_limit=disagreement_limit, blur_px=blur_px)
+        disagreement_limit=disagreement_limit)

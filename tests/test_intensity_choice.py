@@ -72,28 +72,6 @@ def test_mirror_calibration_removes_the_studio_around_thin_reflections(world):
     assert np.all(sigma >= 0.01) and np.all(sigma < 0.05)  # the views agree to within their floor
 
 
-def test_mirror_calibration_reaches_as_far_as_the_blur_spreads():
-    """(a) on mirror photos blurred by 1 px (2 px reflections): the fixed margin of 1.5 pixel
-    footprints lost 0.3 % of the bars' energy on average and counted it as the studio; reaching
-    3 x the blur further (the outline stage's estimate, passed as blur_px) keeps it (mean within
-    0.15 %). What is left, up to 4 % per bar, is the pair's blurred energy shared between its
-    two bars by nearest ray; it changes sign between views, and the views' spread is (a)'s
-    uncertainty."""
-    from facelight_addon.light_intensity import calibrate_from_mirror
-
-    rig = make_rig(RigSpec(blur_px=1.0)).subset(None, BARS)
-    photos = mirror_photos(rig)
-    front = default_camera([c for c in rig.cameras if not c.cross_polarized], rig.sphere_center)
-    truth = rig.bar_totals()
-    mean = {}
-    for given in (None, {front.name: 1.0}):
-        c = calibrate_from_mirror([front], [photos[front.name]], rig.names, rig.rects, rig.sphere_center,
-                                  rig.sphere_radius, 10, blur_px=given)
-        mean[given is not None] = float(np.mean([100.0 * (t / truth[n] - 1.0)
-                                                 for n, t in zip(rig.names, c.totals().mean(axis=1))]))
-    assert abs(mean[True]) < 0.15 and mean[False] < -0.2, mean
-
-
 def test_four_of_sixteen_pairs_in_frames_every_bar_within_3_percent(world):
     """All-on plus single-pair frames for 2 of the 4 pairs (issue 12: 4 of 16): calibration (b)
     solves the 4 bars those frames separate, the other 4 keep (a) and are named in a warning;
