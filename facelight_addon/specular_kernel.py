@@ -201,7 +201,25 @@ else:  # pragma: no cover
 
 def expand_range(t_lo, t_hi, arrays) -> None:
     """Run the compiled kernel over texels t_lo..t_hi-1; `arrays` as fit_terms prepares them."""
-    _expand_range_compiled(t_lo, t_hi, *arrays)
+    try:
+        _expand_range_compiled(t_lo, t_hi, *arrays)
+    except ModuleNotFoundError as err:
+        # numba's disk cache (in __pycache__, keyed by this file) holds an overload pickled under
+        # another package name the same files were imported as (the Blender extension tests load
+        # the repository as `facelight_under_test`): compile afresh without the disk cache
+        if _expand_range_compiled.overloads or not _drop_disk_cache(err):
+            raise
+        _expand_range_compiled(t_lo, t_hi, *arrays)
+
+
+def _drop_disk_cache(err: Exception) -> bool:
+    """Stop every kernel dispatcher of this module from reading or writing numba's disk cache."""
+    from numba.core.caching import NullCache
+
+    dispatchers = [d for d in (_distribution, _smith, _pairs, _expand_range_compiled) if hasattr(d, "_cache")]
+    for d in dispatchers:
+        d._cache = NullCache()
+    return bool(dispatchers)
 
 
 def self_check(seed: int = 0) -> float:
@@ -229,9 +247,12 @@ def self_check(seed: int = 0) -> float:
     args = [start, L, E, gain, np.arange(J, dtype=np.int64), rng.uniform(0.5, 1.0, (J, 3)), cls, cs, cf, n, t1, t2,
             v, np.array([0, 1], np.int64), np.array([0.2, 0.35]), np.array([0.7, 0.3])]
     out = []
-    for fn in (_expand_range_compiled, _expand_range_compiled.py_func):
+    for compiled in (True, False):
         S0, SG = np.zeros((O, F, 3), np.float32), np.zeros((O, F, 3, 2), np.float32)
-        fn(0, T, *args, S0, SG)
+        if compiled:
+            expand_range(0, T, [*args, S0, SG])
+        else:
+            _expand_range_compiled.py_func(0, T, *args, S0, SG)
         out.append((S0, SG))
     scale = float(np.abs(out[1][0]).max())
     if not scale > 0:
