@@ -692,8 +692,8 @@ def bar_uncertainty(model: "LightModel", j: int, p: np.ndarray, c: np.ndarray, J
     tilt_data = Gn @ data_cov @ Gn.T
     out["normal_data_only_deg"] = float(np.degrees(np.sqrt(max(np.trace(tilt_data), 0.0) / 2.0)))
     w, V = np.linalg.eigh(tilt)
-    v = V[:, -1]  # the least determined tilt (with the prior)
-    var_data = float(v @ tilt_data @ v)
+    weakest = V[:, -1]  # the least determined tilt (with the prior)
+    var_data = float(weakest @ tilt_data @ weakest)
     out["normal_prior_share"] = float(np.clip(1.0 - w[-1] / var_data, 0.0, 1.0)) if var_data > 0 else 0.0
     return {k: _determined(k, v) for k, v in out.items()}
 

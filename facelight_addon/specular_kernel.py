@@ -203,16 +203,16 @@ def expand_range(t_lo, t_hi, arrays) -> None:
     """Run the compiled kernel over texels t_lo..t_hi-1; `arrays` as fit_terms prepares them."""
     try:
         _expand_range_compiled(t_lo, t_hi, *arrays)
-    except ModuleNotFoundError as err:
+    except ModuleNotFoundError:
         # numba's disk cache (in __pycache__, keyed by this file) holds an overload pickled under
         # another package name the same files were imported as (the Blender extension tests load
         # the repository as `facelight_under_test`): compile afresh without the disk cache
-        if _expand_range_compiled.overloads or not _drop_disk_cache(err):
+        if _expand_range_compiled.overloads or not _drop_disk_cache():
             raise
         _expand_range_compiled(t_lo, t_hi, *arrays)
 
 
-def _drop_disk_cache(err: Exception) -> bool:
+def _drop_disk_cache() -> bool:
     """Stop every kernel dispatcher of this module from reading or writing numba's disk cache."""
     from numba.core.caching import NullCache
 
