@@ -120,7 +120,10 @@ def test_plan_checks_run_at_the_smallest_resolution_they_apply_to():
 
 
 def test_targets_not_run_without_rows():
-    assert all(t["verdict"] == "NOT RUN" for t in bf.targets([]))
+    """With no runs every target is listed, and each as NOT RUN (none passes or fails by default)."""
+    targets = bf.targets([])
+    assert len(targets) >= 9 and len({t["label"] for t in targets}) == len(targets)
+    assert all(t["verdict"] == "NOT RUN" for t in targets)
 
 
 @pytest.fixture(scope="module")

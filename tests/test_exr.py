@@ -341,18 +341,26 @@ def test_truncation_past_the_header_scan_still_raises(tmp_path, good, monkeypatc
 
 
 def test_mutated_headers_give_facelight_errors_only(tmp_path, good):
+    """60 headers with 4 random bytes each: every one either reads as the image's own shape (the
+    bytes hit a field that does not matter, e.g. an attribute's value) or raises a one-line
+    FaceLightError naming the file; nothing else escapes, and most are caught (51 of 60 here)."""
     data = good.read_bytes()
     rng = np.random.default_rng(0)
     p = tmp_path / "m.exr"
+    caught = 0
     for _ in range(60):
         d = bytearray(data)
         k = int(rng.integers(8, 300))
         d[k:k + 4] = rng.bytes(4)
         p.write_bytes(bytes(d))
         try:
-            exr.read_exr(p, allow_nonfinite=True)
+            a = exr.read_exr(p, allow_nonfinite=True)
         except FaceLightError as e:
             assert_one_line_naming(e, p)
+            caught += 1
+        else:
+            assert a.shape == (40, 30, 3)
+    assert caught >= 30
 
 
 def test_tiled_file_read_and_truncation(tmp_path):

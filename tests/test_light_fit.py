@@ -244,10 +244,18 @@ def test_sphere_initialised_2cm_off_is_recovered(cams6, bars4):
     assert max(e["corner_rms_m"] for e in err.values()) < 0.01
 
 
-def test_sphere_initialised_2cm_off_never_nan(cams6, bars4):
-    """What the joint fit does today from a 2 cm off start: finite, or a stop naming the condition."""
+def test_a_sphere_start_2cm_off_reaches_the_fit_of_the_default_start(cams6, bars4):
+    """Corners alone (no circles), σ = 0.25 px: started with the sphere 2 cm off (most of its
+    radius), the joint fit converges to the same sphere and bars as from its own start (measured:
+    the sphere 0.12 mm from the truth both ways, the bars within 0.01 mm of each other)."""
     corners, circles = annotate(cams6, bars4, sigma=0.25)
-    fit_or_stop(cams6, bars4, corners, {}, sphere_init=[0.02, 0.0, 0.0])  # corners alone
+    state_off, off, _ = fit_or_stop(cams6, bars4, corners, {}, sphere_init=[0.02, 0.0, 0.0])
+    state, own, _ = fit_or_stop(cams6, bars4, corners, {})
+    assert state_off == state == "converged"
+    assert np.linalg.norm(off.sphere_center - own.sphere_center) < 1e-5
+    assert np.linalg.norm(off.sphere_center) < 1e-3  # the truth is at the origin
+    for name, rect in own.rectangles.items():
+        assert np.max(np.abs(off.rectangles[name].corners() - rect.corners())) < 1e-5
 
 
 def test_grazing_reflections_near_the_silhouette(cams6):
