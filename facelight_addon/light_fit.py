@@ -657,15 +657,14 @@ def bar_uncertainty(model: "LightModel", j: int, p: np.ndarray, c: np.ndarray, J
     bar = model.bars[j]
     n_prior = 3 if model.prior_sigma else 0
     cov = _pose_covariance(Jb)
-    data_cov = _pose_covariance(Jb[: Jb.shape[0] - n_prior]) if n_prior else cov
     if cov is None:
         return {"corner_mm": None, "depth_mm": None, "lateral_mm": None, "normal_deg": None,
                 "normal_data_only_deg": None, "normal_prior_share": None}
-    local = np.column_stack([CORNER_SIGNS * [bar.width, bar.height], np.zeros(4)])
+    local = CORNER_SIGNS * [bar.width, bar.height]
 
     def pose(q):
         t, R = model.rect(bar, q)
-        return np.concatenate([(t + local @ R.T).ravel(), R[:, 2]])
+        return np.concatenate([(t + local @ R[:, :2].T).ravel(), R[:, 2]])
 
     f0 = pose(p)
     G = np.empty((f0.size, 6))
@@ -686,6 +685,7 @@ def bar_uncertainty(model: "LightModel", j: int, p: np.ndarray, c: np.ndarray, J
     if not n_prior:
         out.update(normal_data_only_deg=out["normal_deg"], normal_prior_share=0.0)
         return {k: _determined(k, v) for k, v in out.items()}
+    data_cov = _pose_covariance(Jb[: Jb.shape[0] - n_prior])
     if data_cov is None:
         out.update(normal_data_only_deg=None, normal_prior_share=1.0)
         return {k: _determined(k, v) for k, v in out.items()}
