@@ -417,13 +417,14 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
     def intensities(row, fit, with_faces):
         lights = lights_from_fit(fit, capture, 10)
         t = time.perf_counter()
-        rep = calibrate_capture(capture, lights, points_per_bar=10, faces=False)
+        blur = (fit.outline or {}).get("blur_px")  # as calibrate passes it: the outline stage's estimate
+        rep = calibrate_capture(capture, lights, points_per_bar=10, faces=False, blur_px=blur)
         row["time_s"]["mirror"] = time.perf_counter() - t
         row["mirror"] = intensity_errors(calibration_totals(rep.mirror), gt_totals)
         if with_faces:
             t = time.perf_counter()
             try:
-                rep = calibrate_capture(capture, lights, points_per_bar=10, faces=True)
+                rep = calibrate_capture(capture, lights, points_per_bar=10, faces=True, blur_px=blur)
             except Exception as err:  # a benchmark reports a crash and goes on; the error is kept verbatim
                 rec.failures.append({"views": row["views"], "sigma_px": row["sigma_px"], "stage": "intensity (b)",
                                      "error": f"{type(err).__name__}: {err}"})

@@ -130,7 +130,8 @@ def _intensities(fit, rig, photos, faces, mesh) -> dict:
     rep = calibrate_intensities(
         lights, [(front, photos[front.name])], [(c, photos[c.name]) for c in plain], rig.frames,
         face_views_of=lambda used: [FaceView(face_cams[n], {f: faces[n][f] for f in used}) for n in face_cams],
-        mesh_of=lambda: mesh, polarizer_axes_of=lambda keep: [lights.bar(n).rect.width_axis for n in keep])
+        mesh_of=lambda: mesh, polarizer_axes_of=lambda keep: [lights.bar(n).rect.width_axis for n in keep],
+        blur_px=(fit.outline or {}).get("blur_px"))
     truth = rig.bar_totals()
 
     def errs(calib_totals):

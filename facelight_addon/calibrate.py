@@ -27,7 +27,8 @@ from .atomic import write_json_atomic
 from .capture import Capture, load_capture
 from .errors import FaceLightError
 from .light_fit import PRIOR_HELD_SHARE, CornerObservations, LightFitOptions, LightFitResult, fit_lights
-from .light_outline import OutlineOptions, refine_with_outlines
+from .light_intensity import BLUR_SPREAD, calibrate_capture
+from .light_outline import BLUR_MIN_PX, OutlineOptions, refine_with_outlines
 from .lights import BarLight, Lights, save_lights
 
 
@@ -222,14 +223,20 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         decisions.append("outline refinement switched off: geometry from corners only")
     lights = lights_from_fit(fit, capture, opts.points_per_bar)
 
-    from .light_intensity import calibrate_capture
-
     t = time.perf_counter()
     progress("calibrating point-light intensities")
+    blur = (fit.outline or {}).get("blur_px") or {}  # the mirror photos' blur, as the outline stage found it
+    blurred = sorted(n for n, v in blur.items() if v >= BLUR_MIN_PX)
+    if blurred:
+        decisions.append(f"mirror calibration (a) shares each pixel among the bars by their blurred coverage in "
+                         f"{len(blurred)} blurred view(s) (up to {max(blur[n] for n in blurred):.2f} px), reaching "
+                         f"{BLUR_SPREAD:g} x the blur further: by nearest ray a pair's blurred light was split "
+                         f"up to 4-6 % wrong")
     warnings: list[str] = []
     try:
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
-                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0)
+                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0,
+                                   blur_px=blur)
     except (FaceLightError, np.linalg.LinAlgError) as err:
         if not opts.faces:
             raise
@@ -238,7 +245,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         decisions.append(f"face calibration failed ({str(err)[:120]}); intensities from the mirror photo")
         warnings.append(f"the face calibration failed ({str(err)[:120]}): every bar keeps the mirror's intensities")
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
-                                   mirror_images=images)
+                                   mirror_images=images, blur_px=blur)
     timings["intensity_s"] = time.perf_counter() - t
     lights = report.lights
     decisions += report.decisions

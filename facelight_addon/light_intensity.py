@@ -31,10 +31,12 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import nnls
+from scipy.ndimage import gaussian_filter
+from scipy.optimize import minimize_scalar, nnls
 
 from .camera import Camera
 from .errors import FaceLightError
+from .light_outline import BLUR_MIN_PX, BLUR_TRUNCATE, cell_coverage, cells_per_pixel
 from .lights import BarLight, Lights, Rectangle, grid_columns
 from .mesh import Mesh
 from .mirror_sphere import mirror_points, outline_pixels, reflected_rays
@@ -201,24 +203,119 @@ def _bar_assignment(p, r, rects, margin):
 #: the ring around a bar's assigned pixels whose median is its background: this many pixel
 #: footprints beyond the assignment margin
 RING_FOOTPRINTS = 3.0
+#: a view blurred by a Gaussian of b px (light_outline's estimate) spreads a bar's energy about
+#: this many b beyond its reflection: the assignment and the ring reach that much further
+BLUR_SPREAD = 3.0
+#: a pixel is a candidate of a bar whose blurred coverage of it is above this (the Gaussian's
+#: tail beyond ~3.7 sigma, which holds < 0.01 % of the energy, is not looked at)
+COVERAGE_FLOOR = 1e-4
+#: (a) fits each blurred view's blur within this fraction of the outline stage's estimate
+BLUR_SEARCH = 0.5
 
 
-def _ring_background(p, r, omega, val, valid, rects, margin_rad) -> np.ndarray:
+def _ring_background(p, r, omega, val, valid, rects, margin_rad, reach: float = 1.5) -> np.ndarray:
     """(B, 3) the radiance the sphere shows around each bar: the median of the pixels whose reflected
-    ray passes that bar nearest, beyond the assignment margin (margin_rad + 1.5 footprints) but
+    ray passes that bar nearest, beyond the assignment margin (margin_rad + `reach` footprints) but
     within RING_FOOTPRINTS more; 0 where fewer than 8 such pixels (a black studio gives ~0 anyway).
     A lit studio's reflection (3 % of a bar's radiance) over the margin around a 2 px wide
     reflection made the totals 5-10 % high."""
     iy, ix = np.nonzero(valid)
     foot = np.sqrt(omega[iy, ix])
-    near, miss = _bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (1.5 + RING_FOOTPRINTS) * foot)
-    ring = (near >= 0) & (miss > margin_rad + 1.5 * foot)
+    near, miss = _bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (reach + RING_FOOTPRINTS) * foot)
+    ring = (near >= 0) & (miss > margin_rad + reach * foot)
     out = np.zeros((len(rects), val.shape[-1]))
     for k in range(len(rects)):
         sel = ring & (near == k)
         if np.count_nonzero(sel) >= 8:
             out[k] = np.median(val[iy[sel], ix[sel]], axis=0)
     return out
+
+
+def fine_coverage(cam: Camera, box, center, radius: float, rects: Sequence[Rectangle], cells: int) -> np.ndarray:
+    """(B, cells h, cells w): the share of each cell (`cells` x `cells` per pixel of a sphere box)
+    that each rectangle's reflection covers, from the reflected rays at the cells' corners."""
+    x0, y0, x1, y1 = box
+    hh, ww = y1 - y0, x1 - x0
+    m = cells
+    stride = m * ww + 1
+    gv, gu = np.mgrid[0:m * hh + 1, 0:m * ww + 1].astype(np.float64)
+    P, _, R, on = reflected_rays(cam, np.stack([x0 - 0.5 + gu / m, y0 - 0.5 + gv / m], -1).reshape(-1, 2),
+                                 center, radius)
+    on &= np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=1)
+    P, R = np.where(on[:, None], P, 0.0), np.where(on[:, None], R, 0.0)
+    k = (np.arange(m * hh)[:, None] * stride + np.arange(m * ww)[None, :]).ravel()
+    corners = np.stack([k, k + 1, k + 1 + stride, k + stride], axis=1)
+    return np.stack([cell_coverage(P, R, on, corners, (r.center, r.rotation), r.width, r.height)
+                     .reshape(m * hh, m * ww) for r in rects]) if rects else np.zeros((0, m * hh, m * ww))
+
+
+def blurred_coverage(fine: np.ndarray, valid: np.ndarray, blur_px: float) -> np.ndarray:
+    """(B, h, w): `fine_coverage` blurred by the view's Gaussian of `blur_px` (sigma, pixels) and
+    binned to pixels: what a bar of unit radiance adds to each pixel of a blurred photo. Optics
+    blur before the pixels integrate, so the blur acts on the finer cells (on the pixel grid
+    itself a 0.5 px blur left the pair's studio fit 3 % off)."""
+    B, mh, mw = fine.shape
+    hh, ww = valid.shape
+    m = mh // hh
+    out = fine
+    if blur_px >= BLUR_MIN_PX:
+        out = gaussian_filter(fine, (0.0, blur_px * m, blur_px * m), mode="constant", truncate=BLUR_TRUNCATE)
+    return np.where(valid[None], out.reshape(B, hh, m, ww, m).mean(axis=(2, 4)), 0.0)
+
+
+def blurred_radiances(coverage: np.ndarray, val: np.ndarray, valid: np.ndarray):
+    """Each bar's radiance over the studio it hides (B, 3) and that studio (B, 3), by least
+    squares on a blurred photo's sphere box `val` (h, w, 3): y = S_near + sum_k A_k c_k, with c_k
+    the bars' blurred coverage (B, h, w), over the pixels some bar's blurred reflection reaches;
+    each pixel's studio S is that of the bar whose blurred reflection is strongest there
+    (returned per pixel, -1 where none reaches), and the fit's RMS residual. A ring median of the studio was 0.5-1 % of a
+    bar's radiance off beside blurred reflections, and an energy sum over the blur's reach
+    multiplies that by the reach's area (+-2.5 % per bar at 1 px)."""
+    B = coverage.shape[0]
+    reach = valid & (coverage.max(axis=0, initial=0.0) > COVERAGE_FLOOR)
+    near = np.where(reach, np.argmax(coverage, axis=0), -1) if B else np.full(valid.shape, -1)
+    iy, ix = np.nonzero(reach)
+    if iy.size == 0:
+        return np.zeros((B, 3)), np.zeros((B, 3)), near, 0.0
+    X = np.concatenate([coverage[:, iy, ix].T, (near[iy, ix][:, None] == np.arange(B)[None]).astype(np.float64)],
+                       axis=1)
+    sol, *_ = np.linalg.lstsq(X, val[iy, ix], rcond=None)
+    rms = float(np.sqrt(np.mean((val[iy, ix] - X @ sol) ** 2)))
+    return sol[:B], sol[B:], near, rms
+
+
+def fit_blur(fine: np.ndarray, val: np.ndarray, valid: np.ndarray, guess: float):
+    """The view's blur (sigma, px) that best explains its photo by `blurred_radiances`, by a
+    bounded 1-D search within BLUR_SEARCH of `guess` (the outline stage's estimate), with the
+    blurred coverage and that fit. With the blur 20 % off, the least-squares studio took up the
+    profile's misfit and the totals moved 7-9 %; the residual has one sharp minimum at the true
+    blur (0.31 against 0.99 at 0.8x, 1 px on 1.9 px reflections)."""
+    lo, hi = max(BLUR_MIN_PX, guess * (1.0 - BLUR_SEARCH)), guess * (1.0 + BLUR_SEARCH)
+
+    def rms(sigma):
+        return blurred_radiances(blurred_coverage(fine, valid, sigma), val, valid)[3]
+
+    best = minimize_scalar(rms, bounds=(lo, hi), method="bounded", options={"xatol": 0.005}).x
+    coverage = blurred_coverage(fine, valid, float(best))
+    return float(best), coverage, blurred_radiances(coverage, val, valid)
+
+
+def pixel_shares(hard: np.ndarray, B: int, coverage: np.ndarray | None = None,
+                 radiance: np.ndarray | None = None) -> np.ndarray:
+    """(M, B, 3) the share of each pixel's light, per channel, that each bar gave. Sharp
+    (`coverage` None): all of it to the bar its ray passes nearest (`hard`, -1: none). Blurred:
+    in proportion to each bar's radiance (B, 3) times its blurred coverage (M, B); a pixel no
+    bar's blurred reflection reaches keeps the nearest bar."""
+    M = len(hard)
+    onehot = np.zeros((M, B, 1))
+    ok = hard >= 0
+    onehot[np.flatnonzero(ok), hard[ok], 0] = 1.0
+    if coverage is None:
+        return np.broadcast_to(onehot, (M, B, 3))
+    num = coverage[:, :, None] * np.maximum(radiance, 0.0)[None]
+    tot = num.sum(axis=1, keepdims=True)
+    reached = tot > 1e-6 * max(float(tot.max(initial=0.0)), 1e-300)
+    return np.where(reached, num / np.where(reached, tot, 1.0), onehot)
 
 
 def _cell_weights(lo, hi, rect: Rectangle, count: int) -> np.ndarray:
@@ -279,11 +376,45 @@ def _cells_seen(cam: Camera, center, radius, rects, count, max_normal_deg=80.0) 
     return ok.reshape(corners.shape[:3]).all(axis=2)
 
 
+def _footprint_terms(pv, rv, wv, pc, rc, at, rect: Rectangle, points: np.ndarray, footprint: str):
+    """For pixels (sphere points pv, reflected rays rv, solid angles wv; `at` their (row, column)
+    in the box) given wholly or partly to `rect`: each one's share of each point's cell (n, L),
+    its footprint's area on the bar's plane (n,; 0 where untrusted: MIN_EMIT_COS), and how many
+    fell back from the exact footprint to the point one (calibrate_from_mirror's `footprint`)."""
+    L = len(points)
+    ab, _, front = _plane_coords(pv, rv, rect)
+    cell = _cell_index(ab, rect, L)
+    to_sphere = pv - points[cell]
+    d2 = np.einsum("ij,ij->i", to_sphere, to_sphere)
+    cos_e = (to_sphere @ rect.normal) / np.sqrt(d2)
+    good = cos_e > MIN_EMIT_COS
+    area_pt = np.where(good, wv * d2 / np.where(good, cos_e, 1.0), 0.0)
+    if footprint == "point":
+        weights = np.zeros((len(pv), L))
+        weights[np.arange(len(pv)), cell] = 1.0
+        return weights, area_pt * good, 0
+    iy, ix = at
+    cab, cfront = [], []
+    for (cy, cx) in ((iy, ix), (iy, ix + 1), (iy + 1, ix + 1), (iy + 1, ix)):
+        q, _, f_ = _plane_coords(pc[cy, cx], rc[cy, cx], rect)
+        cab.append(q)
+        cfront.append(f_)
+    cab = np.stack(cab)  # (4, n, 2)
+    ok = np.all(np.stack(cfront), axis=0)
+    x_, y_ = cab[..., 0], cab[..., 1]
+    shoelace = 0.5 * np.abs(np.sum(x_ * np.roll(y_, -1, axis=0) - np.roll(x_, -1, axis=0) * y_, axis=0))
+    ok &= np.isfinite(shoelace) & (shoelace > 0)
+    area = np.where(ok, shoelace, area_pt)
+    lo = np.where(ok[:, None], cab.min(axis=0), ab)
+    hi = np.where(ok[:, None], cab.max(axis=0), ab)
+    return _cell_weights(lo, hi, rect, L), area * (good | ok), int(np.sum(~ok))
+
+
 def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Sequence[str],
                           rects: Sequence[Rectangle], sphere_center, sphere_radius: float,
                           points_per_bar: int = DEFAULT_POINTS, reflectance=1.0,
                           threshold: float | None = None, margin_rad: float = DEFAULT_MARGIN_RAD,
-                          footprint: str = "exact") -> IntensityCalibration:
+                          footprint: str = "exact", blur_px: Mapping[str, float] | None = None) -> IntensityCalibration:
     """Calibration (a) from HDR mirror-sphere photos (module docstring).
 
     `images[i]` is the photo of `cameras[i]`, (H, W) or (H, W, 3) linear; `reflectance` the
@@ -292,6 +423,15 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
     sphere's pixels. A pixel belongs to the rectangle its reflected ray passes nearest, if within
     `margin_rad` plus 1.5 pixel footprints (sqrt dω: edge pixels of a thin bar's reflection are
     only partly covered, their centre ray misses).
+
+    `blur_px` (camera name -> Gaussian sigma in px, light_outline's estimate; sharp where not
+    given or below BLUR_MIN_PX): a blurred view's pixels near a pair hold both bars' light. There
+    the reach grows by BLUR_SPREAD x the blur, the bars' radiances and the studio come from a
+    least-squares fit of their blurred coverage (blurred_radiances, with the blur itself refined
+    by fit_blur), and each pixel's light is
+    shared among the bars in proportion to radiance x blurred coverage (pixel_shares). At 1 px
+    on 1.9 px reflections the nearest-ray split was off by up to 4-6 % per bar, opposite within
+    a pair; shared, 1.1 % (docs/lights.md).
 
     footprint:
       "point": the textbook sum  L · dω · d² / cos θ_emit  with d, θ_emit measured from the
@@ -341,58 +481,46 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         bright = valid & (lum > thr)
         iy, ix = np.nonzero(bright)
         pv, rv, wv, Lv = p[iy, ix], r[iy, ix], omega[iy, ix], val[iy, ix]
-        bar, _ = _bar_assignment(pv, rv, rects, margin_rad + 1.5 * np.sqrt(wv))
-        background = _ring_background(p, r, omega, val, valid, rects, margin_rad)
-        corner_idx = ((iy, ix), (iy, ix + 1), (iy + 1, ix + 1), (iy + 1, ix))
-        contrib = np.zeros((B, L, 3))
-        used = fallback = 0
+        blur = max(float((blur_px or {}).get(cam.name, 0.0)), 0.0)
+        reach = 1.5 + BLUR_SPREAD * blur
+        bar, _ = _bar_assignment(pv, rv, rects, margin_rad + reach * np.sqrt(wv))
+        background = _ring_background(p, r, omega, val, valid, rects, margin_rad, reach)
+        cover, radiance, studio = None, None, background  # sharp: nearest ray, ring-median studio
+        pixel_studio = background[np.maximum(bar, 0)] if B else np.zeros((len(wv), 3))
+        fitted = None
+        if blur >= BLUR_MIN_PX:  # blurred: shares by the bars' blurred coverage, the studio fitted with them
+            fine = fine_coverage(cam, box, center, sphere_radius, rects, cells_per_pixel(blur))
+            fitted, coverage, (radiance, studio, near, _) = fit_blur(fine, val, valid, blur)
+            cover = coverage[:, iy, ix].T  # (M, B)
+            pixel_studio = np.where((near[iy, ix] >= 0)[:, None], studio[np.maximum(near[iy, ix], 0)], pixel_studio)
+        terms, fallback = {}, 0
         for k, rect in enumerate(rects):
-            sel = np.flatnonzero(bar == k)
-            if sel.size == 0:
-                continue
-            ab, _, front = _plane_coords(pv[sel], rv[sel], rect)
-            cell = _cell_index(ab, rect, L)
-            to_sphere = pv[sel] - pos[k, cell]
-            d2 = np.einsum("ij,ij->i", to_sphere, to_sphere)
-            cos_e = (to_sphere @ rect.normal) / np.sqrt(d2)
-            good = cos_e > MIN_EMIT_COS
-            area_pt = np.where(good, wv[sel] * d2 / np.where(good, cos_e, 1.0), 0.0)
-            if footprint == "point":
-                weights = np.zeros((sel.size, L))
-                weights[np.arange(sel.size), cell] = 1.0
-                area = area_pt
-            else:
-                cab, cfront = [], []
-                for (cy, cx) in corner_idx:
-                    q, _, f_ = _plane_coords(pc[cy[sel], cx[sel]], rc[cy[sel], cx[sel]], rect)
-                    cab.append(q)
-                    cfront.append(f_)
-                cab = np.stack(cab)  # (4, M, 2)
-                ok = np.all(np.stack(cfront), axis=0)
-                x_, y_ = cab[..., 0], cab[..., 1]
-                shoelace = 0.5 * np.abs(np.sum(x_ * np.roll(y_, -1, axis=0) - np.roll(x_, -1, axis=0) * y_, axis=0))
-                ok &= np.isfinite(shoelace) & (shoelace > 0)
-                area = np.where(ok, shoelace, area_pt)
-                fallback += int(np.sum(~ok))
-                lo = np.where(ok[:, None], cab.min(axis=0), ab)
-                hi = np.where(ok[:, None], cab.max(axis=0), ab)
-                weights = _cell_weights(lo, hi, rect, L)
-                good = good | ok
-            e = area * good
+            near_k = (bar == k) if cover is None else ((bar == k) | (cover[:, k] > COVERAGE_FLOOR))
+            sel = np.flatnonzero(near_k)
+            if sel.size:
+                weights, e, missed = _footprint_terms(pv[sel], rv[sel], wv[sel], pc, rc, (iy[sel], ix[sel]),
+                                                      rect, pos[k], footprint)
+                terms[k] = (sel, weights, e)
+                fallback += missed
+        share = pixel_shares(bar, B, cover, radiance)
+        contrib = np.zeros((B, L, 3))
+        for k, (sel, weights, e) in terms.items():
             # the studio the sphere reflects around the bar is in every assigned pixel too, except
-            # where the bar hides it: sum (L - background) x area, plus the background over the
-            # bar's own area (each cell's share)
-            contrib[k] = weights.T @ (e[:, None] * (Lv[sel] - background[k])) \
-                + background[k][None, :] * (rect.width * rect.height / L)
-            used += int(np.sum(good))
+            # where the bar hides it: sum (L - studio) x area, plus the bar's studio over its own
+            # area (each cell's share)
+            excess = (e[:, None] * share[sel, k]) * (Lv[sel] - pixel_studio[sel])
+            contrib[k] = weights.T @ excess + studio[k][None, :] * (rects[k].width * rects[k].height / L)
+        used = int(sum(np.count_nonzero(e * share[sel, k, 0]) for k, (sel, _, e) in terms.items()))
         seen = _cells_seen(cam, center, sphere_radius, rects, L) if B else np.zeros((0, L), bool)
         acc += np.where(seen[..., None], contrib, 0.0)
         views += seen
         energy_all = float((Lv.mean(axis=1) * wv).sum())
-        energy_used = float((Lv[bar >= 0].mean(axis=1) * wv[bar >= 0]).sum())
+        given = share[:, :, 0].sum(axis=1) if B else np.zeros(len(wv))
+        energy_used = float((Lv.mean(axis=1) * wv * given).sum())
         per_cam[cam.name] = {"pixels": used, "bright_pixels": int(bright.sum()), "threshold": float(thr),
                              "unassigned_energy_fraction": 1.0 - energy_used / energy_all if energy_all > 0 else 0.0,
-                             "footprint_fallback_pixels": fallback, "cells_seen": int(seen.sum())}
+                             "footprint_fallback_pixels": fallback, "cells_seen": int(seen.sum()),
+                             "blur_px": blur, "blur_fitted_px": fitted, "shared_by": "blurred coverage" if cover is not None else "nearest ray"}
     seen_any = views > 0
     inten = np.where(seen_any[..., None], acc / np.maximum(views, 1)[..., None], 0.0)
     n_unseen = int(np.sum(~seen_any))
@@ -1266,14 +1394,16 @@ def identifiable_bars(frames: Sequence[tuple[str, object]], names: Sequence[str]
 
 
 def mirror_uncertainty(cameras: Sequence[Camera], images: Sequence, names: Sequence[str], rects, center, radius,
-                       points_per_bar: int, reflectance=1.0) -> tuple[np.ndarray, dict]:
+                       points_per_bar: int, reflectance=1.0,
+                       blur_px: Mapping[str, float] | None = None) -> tuple[np.ndarray, dict]:
     """(a)'s relative uncertainty per bar (B,): the spread (standard deviation over views) of the
     per-bar totals that each unpolarized camera's mirror photo gives alone, over the views that
     see all of the bar's cells, floored (MIRROR_SIGMA_FLOOR; MIRROR_SIGMA_ONE_VIEW for a bar one
     view sees). Returns it with each view's totals."""
     per_view, totals, seen = {}, [], []
     for cam, img in zip(cameras, images):
-        c = calibrate_from_mirror([cam], [img], names, rects, center, radius, points_per_bar, reflectance)
+        c = calibrate_from_mirror([cam], [img], names, rects, center, radius, points_per_bar, reflectance,
+                                  blur_px=blur_px)
         t = c.totals().mean(axis=1)
         totals.append(t)
         seen.append(c.seen.all(axis=1))
@@ -1434,19 +1564,23 @@ def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: S
                           face_views_of=None, mesh_of=None, polarizer_axes_of=None,
                           points_per_bar: int = DEFAULT_POINTS, faces: bool = True,
                           options: FaceFitOptions | None = None, reflectance=1.0,
-                          disagreement_limit: float = DISAGREEMENT_LIMIT) -> IntensityReport:
+                          disagreement_limit: float = DISAGREEMENT_LIMIT,
+                          blur_px: Mapping[str, float] | None = None) -> IntensityReport:
     """Both calibrations and each bar's choice between them (combine_calibrations), from data in
     memory: `mirror_views` [(camera, mirror photo)] for (a), `plain_views` the same for every
     unpolarized view ((a)'s uncertainty), `frames` [(frame name, bars on or "all")] photographed by
     the cross-polarized cameras, `face_views_of(frame names)` -> [FaceView] of those cameras,
     `mesh_of()` -> the face mesh, `polarizer_axes_of(bar names)` -> each bar's polarizer axis
-    (world) or None (the callables are called only when calibration (b) runs)."""
+    (world) or None (the callables are called only when calibration (b) runs); `blur_px` the mirror
+    photos' blur per camera (calibrate_from_mirror)."""
     names = [b.name for b in lights.bars]
     rects = [b.rect for b in lights.bars]
     mirror = calibrate_from_mirror([c for c, _ in mirror_views], [i for _, i in mirror_views], names, rects,
-                                   lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
+                                   lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance,
+                                   blur_px=blur_px)
     sigma_a, per_view = mirror_uncertainty([c for c, _ in plain_views], [i for _, i in plain_views], names, rects,
-                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance)
+                                           lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance,
+                                           blur_px=blur_px)
     mirror.diagnostics["bar_sigma_relative"] = sigma_a
     mirror.diagnostics["per_view_totals"] = per_view
     face, decisions = None, []
@@ -1478,7 +1612,8 @@ def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: S
 def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POINTS,
                       mirror_cameras="frontal", faces: bool = True, options: FaceFitOptions | None = None,
                       reflectance=1.0, disagreement_limit: float = DISAGREEMENT_LIMIT,
-                      mirror_images: Mapping | None = None) -> IntensityReport:
+                      mirror_images: Mapping | None = None,
+                      blur_px: Mapping[str, float] | None = None) -> IntensityReport:
     """`calibrate_intensities` for a loaded capture (capture.load_capture) and reconstructed bars.
 
     mirror_cameras: "frontal" (the paper: the most frontal unpolarized camera), "all" (every
@@ -1486,7 +1621,8 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
     unpolarized camera's photo measures (a)'s uncertainty. The face calibration uses the
     cross-polarized cameras and the frames that light only identifiable bars
     (identifiable_bars), for those bars only; it is skipped when there are none.
-    `mirror_images`: camera name -> mirror photo already read (else read from the capture).
+    `mirror_images`: camera name -> mirror photo already read (else read from the capture);
+    `blur_px`: camera name -> the mirror photos' blur (the outline stage's estimate).
     """
     from .envmap import default_camera
     from .exr import read_exr
@@ -1524,4 +1660,4 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
         mesh_of=lambda: load_obj(capture.path(capture.mesh)),
         polarizer_axes_of=lambda keep: _polarizer_axes(capture, lights, keep),
         points_per_bar=points_per_bar, faces=faces, options=options, reflectance=reflectance,
-        disagreement_limit=disagreement_limit)
+        disagreement_limit=disagreement_limit, blur_px=blur_px)

@@ -173,36 +173,7 @@ def _signed_distance(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return np.where(_inside_polygon(pts, poly), -d, d)
 
 
-def _boundary_3d(rect: Rectangle, n: int) -> np.ndarray:
-    c = rect.corners()
-    t = np.linspace(0.0, 1.0, n, endpoint=False)[:, None]
-    return np.concatenate([c[k] + t * (c[(k + 1) % 4] - c[k]) for k in range(4)])
-
-
-def _polyline_distance(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Distance from points (K, 2) to a closed polyline (N, 2)."""
-    ab = np.roll(poly, -1, axis=0) - poly
-    t = np.einsum("knj,nj->kn", pts[:, None, :] - poly[None], ab) / np.maximum(np.einsum("nj,nj->n", ab, ab), 1e-30)
-    proj = poly[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.min(np.linalg.norm(pts[:, None, :] - proj, axis=2), axis=1)
-
-
-def _inside_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Even-odd rule, vectorized over points."""
-    x, y = pts[:, 0:1], pts[:, 1:2]
-    nxt = np.roll(poly, -1, axis=0)
-    x0, y0, x1, y1 = poly[None, :, 0], poly[None, :, 1], nxt[None, :, 0], nxt[None, :, 1]
-    dy = np.where(y1 != y0, y1 - y0, 1e-30)
-    crosses = ((y0 > y) != (y1 > y)) & (x < (x1 - x0) * (y - y0) / dy + x0)
-    return (np.count_nonzero(crosses, axis=1) % 2) == 1
-
-
-def _signed_distance(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    d = _polyline_distance(pts, poly)
-    return np.where(_inside_polygon(pts, poly), -d, d)
-
-
-def _cell_coverage(p, r, on, corners: np.ndarray, rect, width: float, height: float) -> np.ndarray:
+def cell_coverage(p, r, on, corners: np.ndarray, rect, width: float, height: float) -> np.ndarray:
     """Coverage of cells (n,) whose four corners (n, 4) index grid points with sphere points
     p (N, 3), reflected directions r (N, 3) and whether they met the sphere on (N,): the quad where
     the corner rays meet the bar's plane, clipped to the rectangle, over the quad's area. Cells with
@@ -399,7 +370,7 @@ class OutlineEdges:
         """Each group's cell coverage before any blur: an (m H, m W) raster, or for a sharp group
         that evaluates only its measured pixels their cells (k,)."""
         ras = self.rasters[j][which]
-        cells = _cell_coverage(*self.reflected(j, c, which), ras.corners, rect, width, height)
+        cells = cell_coverage(*self.reflected(j, c, which), ras.corners, rect, width, height)
         out, start = [], 0
         for g, (m, full, n) in zip(self.pixels[j].groups, ras.parts):
             part = cells[start:start + n]

@@ -72,6 +72,34 @@ def test_mirror_calibration_removes_the_studio_around_thin_reflections(world):
     assert np.all(sigma >= 0.01) and np.all(sigma < 0.05)  # the views agree to within their floor
 
 
+def test_mirror_calibration_splits_a_blurred_pair_by_its_blurred_coverage():
+    """(a) on mirror photos blurred by 1 px (1.9 px reflections, 1 % noise, a lit studio). By
+    nearest ray each pixel between a pair's reflections went wholly to one bar: the split was
+    up to 3-5 % wrong per bar, opposite within the pair. Given the blur, each pixel is shared by
+    the bars' blurred coverage and the studio fitted with them: every bar within 1.5 %, also
+    when the given blur is 30 % off (the view's blur is refined from the photo)."""
+    from facelight_addon.light_intensity import calibrate_from_mirror
+
+    full = make_rig(RigSpec(blur_px=1.0))
+    plain = [i for i, c in enumerate(full.cameras) if not c.cross_polarized][:3]
+    rig = full.subset(plain, BARS)
+    photos = mirror_photos(rig, photo_noise=0.01)
+    truth = np.array([rig.bar_totals()[n] for n in rig.names])
+    worst = {}
+    for cam in rig.cameras:
+        for label, given in (("nearest", None), ("shared", 1.0), ("shared, blur 0.7x", 0.7), ("shared, blur 1.3x", 1.3)):
+            c = calibrate_from_mirror([cam], [photos[cam.name]], rig.names, rig.rects, rig.sphere_center,
+                                      rig.sphere_radius, 10, blur_px=None if given is None else {cam.name: given})
+            assert c.seen.all()
+            err = np.abs(100.0 * (c.totals().mean(axis=1) / truth - 1.0)).max()
+            worst[label] = max(worst.get(label, 0.0), float(err))
+            if given is not None:
+                fitted = c.diagnostics["cameras"][cam.name]["blur_fitted_px"]
+                assert abs(fitted - 1.0) < 0.05, (cam.name, given, fitted)
+    assert worst["nearest"] > 2.5, worst  # the split this fixes
+    assert max(v for k, v in worst.items() if k != "nearest") < 1.5, worst
+
+
 def test_four_of_sixteen_pairs_in_frames_every_bar_within_3_percent(world):
     """All-on plus single-pair frames for 2 of the 4 pairs (issue 12: 4 of 16): calibration (b)
     solves the 4 bars those frames separate, the other 4 keep (a) and are named in a warning;
