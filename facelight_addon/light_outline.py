@@ -709,6 +709,8 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
     blur = np.full(len(cameras), float(opts.blur or 0.0))
     record = {"blur_source": "given" if given else "estimated per view", "blur_rounds": []}
     evals = outer = 0
+    sharp = None  # the first round's solve (blur 0), kept in case the rounds do not settle
+    settled = given
     for _ in range(1 if given else opts.blur_rounds):
         # every round from the stage-1 geometry: the pixels, their noise and the solve
         edges, per_view = measured(blur)
@@ -732,11 +734,26 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
         record["blur_rounds"].append({"blur_px": {cameras[v].name: float(blur[v]) for v in views},
                                       "found_px": {cameras[v].name: float(found[v]) for v in views},
                                       "seconds": time.perf_counter() - tt})
+        if sharp is None:
+            sharp = (blur.copy(), edges, model, c, P, messages, converged)
         if np.max(np.abs(found[views] - blur[views])) < 0.05 or any(
                 np.max(np.abs(found[views] - np.array(list(r["blur_px"].values())))) < 0.05
                 for r in record["blur_rounds"][:-1]):  # settled, or back to a blur already solved with
+            settled = True
             break
         blur = found
+    if not settled and sharp is not None:
+        # the blur chased the geometry's error round after round (on 36 px spheres with 30 mm
+        # stage-1 corners: 0.17 -> 0.16 -> 0.42 -> 0 px, and the last-bit differences between
+        # two CPUs' BLAS turned that into a sphere 1.5 or 6.8 mm off): these pixels cannot tell
+        # blur from misalignment, so the stage keeps its first, sharp solve
+        blur, edges, model, c, P, messages, converged = sharp
+        record["blur_settled"] = False
+        record["blur_decision"] = (f"the blur did not settle in {len(record['blur_rounds'])} rounds: the pixels "
+                                   "cannot tell blur from the geometry's error; solved as sharp")
+        messages = messages + [record["blur_decision"]]
+    else:
+        record["blur_settled"] = True
     c, P, evals, outer, messages, converged, dropped = _drop_contradicted(model, edges, bars, c, P, first, fopts,
                                                                           solve_opts, evals, outer, messages,
                                                                           converged, opts)

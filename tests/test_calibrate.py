@@ -208,3 +208,35 @@ def test_bench_lights_on_tiny(capture, tmp_path, capsys):
     assert "2 rows" in rec.summary()
     with pytest.raises(Exception, match="4 views asked for"):
         run_bench_lights(Namespace(capture=str(capture), sigmas="0", views="4", seed=0, out=None, quick=True))
+
+
+def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_apart(tiny_capture):
+    """On the tiny capture at σ 0.5 px (36 px sphere, 3 views, stage-1 corners ~30 mm off) the
+    blur rounds chase the geometry's error (0.17 -> 0.16 -> 0.42 -> 0 px) and never settle.
+    Taking the last round made the stage chaotic: corners 1e-7 px apart gave spheres 6.8 and
+    5.6 mm off (and two CPUs' BLAS gave 1.5 and 6.8 mm). Unsettled, the stage keeps its sharp
+    first solve and says so: the answers then agree to a micrometre."""
+    from facelight_addon import bench_lights as bl
+    from facelight_addon.capture import load_capture
+    from facelight_addon.exr import read_exr
+    from facelight_addon.light_fit import CornerObservations, LightFitOptions, fit_lights
+    from facelight_addon.light_outline import OutlineOptions, refine_with_outlines
+
+    cap = load_capture(tiny_capture / "capture.json")
+    ann = json.loads(cap.path(cap.mirror_sphere.annotations).read_text())
+    cams, names = cap.cameras, [b.name for b in cap.bars]
+    sizes = [(b.width, b.height) for b in cap.bars]
+    images = {c: read_exr(cap.path(r)) for c, r in cap.mirror_sphere.images.items()}
+    noise = bl.unit_noise(ann, 0)
+    centres = []
+    for sigma in (0.5, 0.5 + 1e-7):
+        obs = CornerObservations.from_annotations(bl.noisy_corners(ann, sigma, noise, [c.name for c in cams]), cams,
+                                                  names)
+        fit1 = fit_lights(cams, names, sizes, cap.mirror_sphere.radius, obs, ann["sphere"], LightFitOptions())
+        fit2 = refine_with_outlines(fit1, cams, images, cap.mirror_sphere.radius, ann["sphere"], OutlineOptions(),
+                                    LightFitOptions())
+        centres.append(fit2.sphere_center)
+        if not fit2.outline["blur_settled"]:
+            assert "solved as sharp" in fit2.outline["blur_decision"] and fit2.outline["blur_decision"] in fit2.message
+            assert all(v == 0.0 for v in fit2.outline["blur_px"].values())
+    assert 1e3 * np.linalg.norm(centres[0] - centres[1]) < 0.001
