@@ -335,8 +335,12 @@ def test_without_the_noise_twin_all_on_is_the_sum_of_the_pairs(tmp_path):
 
 # --- the facelight route is unchanged; the options ---------------------------------------------
 GOLDEN = Path(__file__).parent / "data" / "synth_tiny_seed0.json"
-#: Cycles' own photos (path traced) are compared as 20 px block means; every other file byte for byte.
+#: Cycles' own photos (path traced) are compared as 20 px block means, JSON files by value (to
+#: JSON_ATOL: OpenBLAS picks its kernels by CPU, and the last bits of the cameras, corners and
+#: points differ, by at most 5e-14, between an AVX-512 Zen and a Skylake-X machine); every other
+#: file byte for byte.
 RENDERED = ("frames/", "gt/twin/")
+JSON_ATOL = 1e-9
 BLOCK_PX = 20
 #: A Cycles photo's file mean and each of its block means may move this much (relative) between
 #: CPUs: Cycles' float results differ by kernel (SSE / AVX2), and a rare sample takes another
@@ -350,8 +354,11 @@ def _fingerprint(folder: Path) -> dict:
     block means of each one it does."""
     from facelight_addon.exr import read_exr
 
-    exact, rendered = {}, {}
+    exact, rendered, values = {}, {}, {}
     for name, digest in _hashes(folder).items():
+        if name.endswith(".json"):
+            values[name] = json.loads((folder / name).read_text())
+            continue
         if not name.startswith(RENDERED):
             exact[name] = digest
             continue
@@ -359,7 +366,24 @@ def _fingerprint(folder: Path) -> dict:
         h, w = (a.shape[0] // BLOCK_PX) * BLOCK_PX, (a.shape[1] // BLOCK_PX) * BLOCK_PX
         blocks = a[:h, :w].reshape(h // BLOCK_PX, BLOCK_PX, w // BLOCK_PX, BLOCK_PX, -1).mean((1, 3))
         rendered[name] = {"mean": float(a.mean()), "blocks": np.round(blocks, 7).tolist()}
-    return {"exact": exact, "rendered": rendered}
+    return {"exact": exact, "json": values, "rendered": rendered}
+
+
+def _assert_same_json(got, want, where: str) -> None:
+    """The same structure and text, and numbers within JSON_ATOL."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for k in want:
+            _assert_same_json(got[k], want[k], f"{where}/{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            _assert_same_json(g, w, f"{where}[{i}]")
+    elif isinstance(want, float) or (isinstance(want, int) and not isinstance(want, bool)):
+        assert isinstance(got, (int, float)) and not isinstance(got, bool) and abs(got - want) <= JSON_ATOL, \
+            (where, got, want)
+    else:
+        assert got == want, (where, got, want)
 
 
 def test_the_default_route_matches_its_golden_output(tmp_path):
@@ -367,7 +391,8 @@ def test_the_default_route_matches_its_golden_output(tmp_path):
     --roughness existed (recorded with bpy 5.0.1 at commit 367418b's output; regenerate with
     `python tests/test_synth.py --golden` only for a deliberate change). Byte identity of Cycles'
     photos does not hold across CPUs (the first recording, on another machine, differed in 13 of
-    its 27 files here and in CI), so those are held to block means. Another bpy: skipped."""
+    its 27 files here and in CI), so those are held to block means; nor that of the JSON files'
+    floats (OpenBLAS's kernels differ by CPU), held to JSON_ATOL. Another bpy: skipped."""
     bpy = pytest.importorskip("bpy")
     if bpy.app.version_string != "5.0.1":
         pytest.skip(f"golden output is of bpy 5.0.1 (this is {bpy.app.version_string})")
@@ -378,6 +403,9 @@ def test_the_default_route_matches_its_golden_output(tmp_path):
     run_synth(out, "tiny", seed=0)
     got = _fingerprint(out)
     assert got["exact"] == want["exact"]
+    assert got["json"].keys() == want["json"].keys()
+    for name, ref in want["json"].items():
+        _assert_same_json(got["json"][name], ref, name)
     assert got["rendered"].keys() == want["rendered"].keys()
     for name, ref in want["rendered"].items():
         g = got["rendered"][name]
