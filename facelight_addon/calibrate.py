@@ -138,6 +138,25 @@ def prior_tilted_bars(fit: LightFitResult) -> list[str]:
     return [n for n, u in fit.uncertainty.items() if (u.get("normal_prior_share") or 0.0) > PRIOR_HELD_SHARE]
 
 
+#: a bar is flagged when its corner residual is this many times the bars' median
+RESIDUAL_OUTLIER_FACTOR = 2.0
+#: ... and above this many pixels: below a tenth of a pixel a residual is the corners' own noise
+#: (exact or sub-pixel-refined corners), not a misplaced bar. Without it, exact annotations
+#: (median residual ~1e-5 px) flagged bars at a few hundredths of a pixel as "46043x the median"
+RESIDUAL_OUTLIER_FLOOR_PX = 0.1
+
+
+def residual_outliers(residuals_px: dict[str, float], factor: float = RESIDUAL_OUTLIER_FACTOR,
+                      floor_px: float = RESIDUAL_OUTLIER_FLOOR_PX) -> tuple[float, dict[str, str]]:
+    """The bars' median corner residual, and {bar: why} for each bar whose residual is above
+    `factor` x that median and above `floor_px`."""
+    vals = np.array([float(v) for v in residuals_px.values()], dtype=np.float64)
+    med = float(np.median(vals)) if vals.size else 0.0
+    limit = max(factor * med, floor_px)
+    return med, {n: (f"{v / med:.1f}x the median residual" if med > 0 else f"{v:.2f} px residual")
+                 for n, v in residuals_px.items() if float(v) > limit}
+
+
 def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) -> Lights:
     """Bars with L point lights each (intensities zero until calibrated), in capture order."""
     bars = []

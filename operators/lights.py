@@ -34,8 +34,6 @@ from .progress import CalibrateProgress
 
 #: Where annotations go when the capture names no annotations file (design.md's usual place).
 DEFAULT_ANNOTATIONS = "mirror/annotations.json"
-#: A bar is flagged when its residual exceeds this multiple of the median bar residual.
-OUTLIER_FACTOR = 2.0
 #: The reconstruction's lights.json is written here first, and moved over lights.json on success.
 PENDING_LIGHTS = ".lights.reconstructing.json"
 
@@ -204,24 +202,24 @@ def save_state(state, capture_path: str) -> tuple[annotation_file.AnnotationsSav
 
 
 def results_from_lights(state, lights, outliers=None) -> None:
-    """Per-bar residuals and outlier flags, and per-stage times, into the panel state."""
-    import numpy as np
+    """Per-bar residuals and outlier flags (calibrate.residual_outliers), and per-stage times, into
+    the panel state."""
+    from ..facelight_addon.calibrate import residual_outliers  # scipy and the light fit: not at registration
 
     cal = lights.extra.get("calibration") or {}
     flagged = {}
     for o in (outliers if outliers is not None else cal.get("outliers") or []):
         cam, bar, corner, px = (o["camera"], o["bar"], o["corner"], o["residual_px"]) if isinstance(o, dict) else o
         flagged.setdefault(bar, []).append(f"{cam} corner {corner}: {px:.2f} px")
-    res = [float(b.residual_px) for b in lights.bars]
-    med = float(np.median(res)) if res else 0.0
+    med, high = residual_outliers({b.name: float(b.residual_px) for b in lights.bars})
     state.bars.clear()
     for b in lights.bars:
         item = state.bars.add()
         item.name = b.name
         item.residual_px = float(b.residual_px)
         reasons = []
-        if med > 0 and b.residual_px > OUTLIER_FACTOR * med:
-            reasons.append(f"{b.residual_px / med:.1f}x the median residual")
+        if b.name in high:
+            reasons.append(high[b.name])
         if b.name in flagged:
             reasons.append("outlier corners: " + "; ".join(flagged[b.name][:3]))
         item.outlier = bool(reasons)

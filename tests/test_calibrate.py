@@ -240,3 +240,15 @@ def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_a
             assert "solved as sharp" in fit2.outline["blur_decision"] and fit2.outline["blur_decision"] in fit2.message
             assert all(v == 0.0 for v in fit2.outline["blur_px"].values())
     assert 1e3 * np.linalg.norm(centres[0] - centres[1]) < 0.001
+
+
+def test_a_bar_is_an_outlier_only_above_the_corners_own_noise():
+    """Twice the median and above 0.1 px: on exact annotations (median ~1e-5 px) a bar at 0.04 px
+    was flagged as thousands of times the median; a bar 3 px off among 0.3 px ones still is."""
+    from facelight_addon.calibrate import residual_outliers
+
+    med, high = residual_outliers({"a": 1e-5, "b": 2e-5, "c": 1.5e-5, "d": 0.04})
+    assert med == pytest.approx(1.75e-5) and high == {}
+    med, high = residual_outliers({"a": 0.3, "b": 0.25, "c": 0.35, "d": 3.0})
+    assert list(high) == ["d"] and high["d"].startswith("9.2x the median")
+    assert residual_outliers({}) == (0.0, {})
