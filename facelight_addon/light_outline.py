@@ -61,6 +61,10 @@ TURN_STEP = 0.002
 BLUR_MIN_PX = 0.1
 #: a truncated Gaussian: this many sigmas
 BLUR_TRUNCATE = 4.0
+#: the drop rule judges corners against at least this noise (px): no photo places a corner better
+#: than ~1/50 px. On exact annotations the fit's own estimate is its floor, 1e-4 px, and on the
+#: Cycles sample the stage moving four bars' corners by ~5e-4 px (chi^2 21-38) dropped them
+DROP_SIGMA_FLOOR_PX = 0.02
 
 
 def cells_per_pixel(blur: float) -> int:
@@ -789,7 +793,7 @@ def _drop_contradicted(model, edges, bars, c, P, first, fopts, solve_opts, evals
     """Bars whose corners the outline stage contradicts (module docstring) keep their corners-only
     fit; the rest is solved again with those bars' pixels left out. Returns the solver's tuple
     and {bar: why}."""
-    sigma = first.corner_sigma_px or fopts.corner_sigma_start_px
+    sigma = max(first.corner_sigma_px or fopts.corner_sigma_start_px, DROP_SIGMA_FLOOR_PX)
     c1 = first.sphere_center
     dropped = {}
     for j, bar in enumerate(bars):
