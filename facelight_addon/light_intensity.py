@@ -268,9 +268,9 @@ def blurred_radiances(coverage: np.ndarray, val: np.ndarray, valid: np.ndarray):
     squares on a blurred photo's sphere box `val` (h, w, 3): y = S_near + sum_k A_k c_k, with c_k
     the bars' blurred coverage (B, h, w), over the pixels some bar's blurred reflection reaches;
     each pixel's studio S is that of the bar whose blurred reflection is strongest there
-    (returned per pixel, -1 where none reaches), and the fit's RMS residual. A ring median of the studio was 0.5-1 % of a
-    bar's radiance off beside blurred reflections, and an energy sum over the blur's reach
-    multiplies that by the reach's area (+-2.5 % per bar at 1 px)."""
+    (returned per pixel, -1 where none reaches), and the fit's RMS residual. A ring median of
+    the studio was 0.5-1 % of a bar's radiance off beside blurred reflections, and an energy sum
+    over the blur's reach multiplies that by the reach's area (+-2.5 % per bar at 1 px)."""
     B = coverage.shape[0]
     reach = valid & (coverage.max(axis=0, initial=0.0) > COVERAGE_FLOOR)
     near = np.where(reach, np.argmax(coverage, axis=0), -1) if B else np.full(valid.shape, -1)
@@ -428,10 +428,9 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
     given or below BLUR_MIN_PX): a blurred view's pixels near a pair hold both bars' light. There
     the reach grows by BLUR_SPREAD x the blur, the bars' radiances and the studio come from a
     least-squares fit of their blurred coverage (blurred_radiances, with the blur itself refined
-    by fit_blur), and each pixel's light is
-    shared among the bars in proportion to radiance x blurred coverage (pixel_shares). At 1 px
-    on 1.9 px reflections the nearest-ray split was off by up to 4-6 % per bar, opposite within
-    a pair; shared, 1.1 % (docs/lights.md).
+    by fit_blur), and each pixel's light is shared among the bars in proportion to radiance x
+    blurred coverage (pixel_shares). At 1 px on 1.9 px reflections the nearest-ray split was off
+    by up to 4-6 % per bar, opposite within a pair; shared, 1.1 % (docs/lights.md).
 
     footprint:
       "point": the textbook sum  L · dω · d² / cos θ_emit  with d, θ_emit measured from the
@@ -482,13 +481,14 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         iy, ix = np.nonzero(bright)
         pv, rv, wv, Lv = p[iy, ix], r[iy, ix], omega[iy, ix], val[iy, ix]
         blur = max(float((blur_px or {}).get(cam.name, 0.0)), 0.0)
+        blur = blur if blur >= BLUR_MIN_PX else 0.0  # as the outline stage: below it a view is sharp
         reach = 1.5 + BLUR_SPREAD * blur
         bar, _ = _bar_assignment(pv, rv, rects, margin_rad + reach * np.sqrt(wv))
         background = _ring_background(p, r, omega, val, valid, rects, margin_rad, reach)
         cover, radiance, studio = None, None, background  # sharp: nearest ray, ring-median studio
         pixel_studio = background[np.maximum(bar, 0)] if B else np.zeros((len(wv), 3))
         fitted = None
-        if blur >= BLUR_MIN_PX:  # blurred: shares by the bars' blurred coverage, the studio fitted with them
+        if blur > 0:  # blurred: shares by the bars' blurred coverage, the studio fitted with them
             fine = fine_coverage(cam, box, center, sphere_radius, rects, cells_per_pixel(blur))
             fitted, coverage, (radiance, studio, near, _) = fit_blur(fine, val, valid, blur)
             cover = coverage[:, iy, ix].T  # (M, B)
@@ -520,7 +520,8 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         per_cam[cam.name] = {"pixels": used, "bright_pixels": int(bright.sum()), "threshold": float(thr),
                              "unassigned_energy_fraction": 1.0 - energy_used / energy_all if energy_all > 0 else 0.0,
                              "footprint_fallback_pixels": fallback, "cells_seen": int(seen.sum()),
-                             "blur_px": blur, "blur_fitted_px": fitted, "shared_by": "blurred coverage" if cover is not None else "nearest ray"}
+                             "blur_px": blur, "blur_fitted_px": fitted,
+                             "shared_by": "blurred coverage" if cover is not None else "nearest ray"}
     seen_any = views > 0
     inten = np.where(seen_any[..., None], acc / np.maximum(views, 1)[..., None], 0.0)
     n_unseen = int(np.sum(~seen_any))
