@@ -28,7 +28,7 @@ from .capture import Capture, load_capture
 from .errors import FaceLightError
 from .light_fit import PRIOR_HELD_SHARE, CornerObservations, LightFitOptions, LightFitResult, fit_lights
 from .light_intensity import BLUR_SPREAD, calibrate_capture
-from .light_outline import BLUR_MIN_PX, OutlineOptions, refine_with_outlines
+from .light_outline import OutlineOptions, refine_with_outlines
 from .lights import BarLight, Lights, save_lights
 
 
@@ -157,6 +157,20 @@ def residual_outliers(residuals_px: dict[str, float], factor: float = RESIDUAL_O
                  for n, v in residuals_px.items() if float(v) > limit}
 
 
+def mirror_blur_decisions(mirror) -> list[str]:
+    """What calibration (a) did with each blurred view it used (its per-camera record)."""
+    cams = (mirror.diagnostics or {}).get("cameras") or {}
+    shared = sorted(n for n, d in cams.items() if d.get("shared_by") == "blurred coverage")
+    out = []
+    if shared:
+        top = max(float(cams[n].get("blur_fitted_px") or 0.0) for n in shared)
+        out.append(f"mirror calibration (a) shared each pixel among the bars by their blurred coverage in "
+                   f"{', '.join(shared)} (blur up to {top:.2f} px, reaching {BLUR_SPREAD:g} x it further): by "
+                   "nearest ray a pair's blurred light was split up to 4-6 % wrong")
+    out += [f"mirror calibration (a), {n}: {d['blur_note']}" for n, d in sorted(cams.items()) if d.get("blur_note")]
+    return out
+
+
 def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) -> Lights:
     """Bars with L point lights each (intensities zero until calibrated), in capture order."""
     bars = []
@@ -245,12 +259,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     t = time.perf_counter()
     progress("calibrating point-light intensities")
     blur = (fit.outline or {}).get("blur_px") or {}  # the mirror photos' blur, as the outline stage found it
-    blurred = sorted(n for n, v in blur.items() if v >= BLUR_MIN_PX)
-    if blurred:
-        decisions.append(f"mirror calibration (a) shares each pixel among the bars by their blurred coverage in "
-                         f"{len(blurred)} blurred view(s) (up to {max(blur[n] for n in blurred):.2f} px), reaching "
-                         f"{BLUR_SPREAD:g} x the blur further: by nearest ray a pair's blurred light was split "
-                         f"up to 4-6 % wrong")
     warnings: list[str] = []
     try:
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
@@ -266,6 +274,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
                                    mirror_images=images, blur_px=blur)
     timings["intensity_s"] = time.perf_counter() - t
+    decisions += mirror_blur_decisions(report.mirror)
     lights = report.lights
     decisions += report.decisions
     warnings += report.warnings

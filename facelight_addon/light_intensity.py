@@ -209,8 +209,10 @@ BLUR_SPREAD = 3.0
 #: a pixel is a candidate of a bar whose blurred coverage of it is above this (the Gaussian's
 #: tail beyond ~3.7 sigma, which holds < 0.01 % of the energy, is not looked at)
 COVERAGE_FLOOR = 1e-4
-#: (a) fits each blurred view's blur within this fraction of the outline stage's estimate
+#: (a) fits each blurred view's blur within this fraction of the outline stage's estimate; a fit
+#: within BLUR_BOUND_MARGIN of the search's width from either end means the estimate was far off
 BLUR_SEARCH = 0.5
+BLUR_BOUND_MARGIN = 0.02
 
 
 def _ring_background(p, r, omega, val, valid, rects, margin_rad, reach: float = 1.5) -> np.ndarray:
@@ -487,12 +489,21 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         background = _ring_background(p, r, omega, val, valid, rects, margin_rad, reach)
         cover, radiance, studio = None, None, background  # sharp: nearest ray, ring-median studio
         pixel_studio = background[np.maximum(bar, 0)] if B else np.zeros((len(wv), 3))
-        fitted = None
-        if blur > 0:  # blurred: shares by the bars' blurred coverage, the studio fitted with them
+        fitted, note = None, ""
+        if blur > 0 and B:  # blurred: shares by the bars' blurred coverage, the studio fitted with them
             fine = fine_coverage(cam, box, center, sphere_radius, rects, cells_per_pixel(blur))
-            fitted, coverage, (radiance, studio, near, _) = fit_blur(fine, val, valid, blur)
-            cover = coverage[:, iy, ix].T  # (M, B)
-            pixel_studio = np.where((near[iy, ix] >= 0)[:, None], studio[np.maximum(near[iy, ix], 0)], pixel_studio)
+            fitted, coverage, (radiance_b, studio_b, near, _) = fit_blur(fine, val, valid, blur)
+            lo, hi = max(BLUR_MIN_PX, blur * (1.0 - BLUR_SEARCH)), blur * (1.0 + BLUR_SEARCH)
+            if min(fitted - lo, hi - fitted) < BLUR_BOUND_MARGIN * (hi - lo):
+                # the photo's blur is outside the search: the given one is far off (a sharp view
+                # given 0.4 px was 6 % off shared, 0.4 % by nearest ray), so nearest ray it is
+                note = (f"blur fit at its bound ({fitted:.3f} px of {lo:.3f}-{hi:.3f}): the given {blur:.3f} px is "
+                        "far off, shared by nearest ray")
+            else:
+                radiance, studio = radiance_b, studio_b
+                cover = coverage[:, iy, ix].T  # (M, B)
+                pixel_studio = np.where((near[iy, ix] >= 0)[:, None], studio[np.maximum(near[iy, ix], 0)],
+                                        pixel_studio)
         terms, fallback = {}, 0
         for k, rect in enumerate(rects):
             near_k = (bar == k) if cover is None else ((bar == k) | (cover[:, k] > COVERAGE_FLOOR))
@@ -504,24 +515,26 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
                 fallback += missed
         share = pixel_shares(bar, B, cover, radiance)
         contrib = np.zeros((B, L, 3))
+        given = np.zeros(len(wv))  # the share of each pixel's light that reaches some bar's total
         for k, (sel, weights, e) in terms.items():
+            given[sel] += np.where(e > 0, share[sel, k].mean(axis=1), 0.0)
             # the studio the sphere reflects around the bar is in every assigned pixel too, except
             # where the bar hides it: sum (L - studio) x area, plus the bar's studio over its own
             # area (each cell's share)
             excess = (e[:, None] * share[sel, k]) * (Lv[sel] - pixel_studio[sel])
             contrib[k] = weights.T @ excess + studio[k][None, :] * (rects[k].width * rects[k].height / L)
-        used = int(sum(np.count_nonzero(e * share[sel, k, 0]) for k, (sel, _, e) in terms.items()))
+        used = int(np.count_nonzero(given > 0))
         seen = _cells_seen(cam, center, sphere_radius, rects, L) if B else np.zeros((0, L), bool)
         acc += np.where(seen[..., None], contrib, 0.0)
         views += seen
         energy_all = float((Lv.mean(axis=1) * wv).sum())
-        given = share[:, :, 0].sum(axis=1) if B else np.zeros(len(wv))
         energy_used = float((Lv.mean(axis=1) * wv * given).sum())
         per_cam[cam.name] = {"pixels": used, "bright_pixels": int(bright.sum()), "threshold": float(thr),
                              "unassigned_energy_fraction": 1.0 - energy_used / energy_all if energy_all > 0 else 0.0,
                              "footprint_fallback_pixels": fallback, "cells_seen": int(seen.sum()),
                              "blur_px": blur, "blur_fitted_px": fitted,
-                             "shared_by": "blurred coverage" if cover is not None else "nearest ray"}
+                             "shared_by": "blurred coverage" if cover is not None else "nearest ray",
+                             **({"blur_note": note} if note else {})}
     seen_any = views > 0
     inten = np.where(seen_any[..., None], acc / np.maximum(views, 1)[..., None], 0.0)
     n_unseen = int(np.sum(~seen_any))

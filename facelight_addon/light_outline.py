@@ -739,7 +739,7 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
                                       "found_px": {cameras[v].name: float(found[v]) for v in views},
                                       "seconds": time.perf_counter() - tt})
         if sharp is None:
-            sharp = (blur.copy(), edges, model, c, P, messages, converged)
+            sharp = (blur.copy(), edges, per_view, model, c, P, messages, converged)
         if np.max(np.abs(found[views] - blur[views])) < 0.05 or any(
                 np.max(np.abs(found[views] - np.array(list(r["blur_px"].values())))) < 0.05
                 for r in record["blur_rounds"][:-1]):  # settled, or back to a blur already solved with
@@ -751,7 +751,7 @@ def refine_with_outlines(first: LightFitResult, cameras: list[Camera], images: d
         # stage-1 corners: 0.17 -> 0.16 -> 0.42 -> 0 px, and the last-bit differences between
         # two CPUs' BLAS turned that into a sphere 1.5 or 6.8 mm off): these pixels cannot tell
         # blur from misalignment, so the stage keeps its first, sharp solve
-        blur, edges, model, c, P, messages, converged = sharp
+        blur, edges, per_view, model, c, P, messages, converged = sharp
         record["blur_settled"] = False
         record["blur_decision"] = (f"the blur did not settle in {len(record['blur_rounds'])} rounds: the pixels "
                                    "cannot tell blur from the geometry's error; solved as sharp")

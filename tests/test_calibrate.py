@@ -236,9 +236,9 @@ def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_a
         fit2 = refine_with_outlines(fit1, cams, images, cap.mirror_sphere.radius, ann["sphere"], OutlineOptions(),
                                     LightFitOptions())
         centres.append(fit2.sphere_center)
-        if not fit2.outline["blur_settled"]:
-            assert "solved as sharp" in fit2.outline["blur_decision"] and fit2.outline["blur_decision"] in fit2.message
-            assert all(v == 0.0 for v in fit2.outline["blur_px"].values())
+        assert fit2.outline["blur_settled"] is False, fit2.outline["blur_rounds"]
+        assert "solved as sharp" in fit2.outline["blur_decision"] and fit2.outline["blur_decision"] in fit2.message
+        assert all(v == 0.0 for v in fit2.outline["blur_px"].values())
     assert 1e3 * np.linalg.norm(centres[0] - centres[1]) < 0.001
 
 

@@ -138,3 +138,24 @@ def test_a_disagreeing_pair_takes_the_mirror_with_a_warning(world):
         assert any(n in w and "disagree" in w for w in rep.warnings)
     err = _errors(rep, rig)
     assert max(abs(v) for v in err.values()) < 3.0, err
+
+
+def test_mirror_calibration_keeps_nearest_ray_where_the_given_blur_is_far_off():
+    """A sharp view given 0.4 px of blur: the blur fit runs into its bound (0.2 px), where
+    shared pixels were 6 % off against 0.4 % by nearest ray. (a) then keeps nearest ray and
+    says why; with no bars and a blur given it runs as without one."""
+    from facelight_addon.light_intensity import calibrate_from_mirror
+
+    full = make_rig(RigSpec())
+    rig = full.subset([i for i, c in enumerate(full.cameras) if not c.cross_polarized][:1], BARS)
+    cam = rig.cameras[0]
+    photos = mirror_photos(rig)
+    truth = np.array([rig.bar_totals()[n] for n in rig.names])
+    c = calibrate_from_mirror([cam], [photos[cam.name]], rig.names, rig.rects, rig.sphere_center, rig.sphere_radius,
+                              10, blur_px={cam.name: 0.4})
+    d = c.diagnostics["cameras"][cam.name]
+    assert d["shared_by"] == "nearest ray" and "far off" in d["blur_note"], d
+    assert np.abs(100.0 * (c.totals().mean(axis=1) / truth - 1.0)).max() < 1.0
+    none = calibrate_from_mirror([cam], [photos[cam.name]], [], [], rig.sphere_center, rig.sphere_radius, 10,
+                                 blur_px={cam.name: 1.0})
+    assert none.intensities.shape[0] == 0
