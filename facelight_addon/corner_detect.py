@@ -1105,6 +1105,50 @@ def _sphere_hint_check(sphere_hint, cameras):
             raise FaceLightError(f"sphere_hint names camera {unknown[0]!r}, which the capture lacks")
 
 
+#: the sphere placed from the reflections alone is moved in steps of these sizes (m) along the
+#: world axes while more views' quads agree (see _search_sphere)
+SPHERE_SEARCH_STEPS_M = (0.016, 0.008, 0.004, 0.002, 0.001, 0.0005)
+
+
+def _agreeing_quads(bars: list[DetectedBar], min_views: int) -> int:
+    """The (view, bar) quads of the bars that enough views agree on, each bar counted by its
+    views squared: one bar split into two clusters of 5 views scores 50, whole 100."""
+    return sum(len(b.corners) ** 2 for b in bars if len(b.corners) >= min_views)
+
+
+def _search_sphere(c0: np.ndarray, assemble: Callable, opts: DetectOptions):
+    """The sphere centre near `c0` at which the most views' quads agree across views, by a
+    compass search along the world axes (SPHERE_SEARCH_STEPS_M, each step kept while it gains
+    quads). With no outline the circles around the reflections place the sphere several mm off
+    (on the rig matrix's dark studio 7 mm, and 5 mm of error already cost 5 of 32 bars): the
+    reflected quads then miss each other across views. The count of agreeing quads is the
+    measure (_agreeing_quads, which also prefers one cluster per bar to two), as the quads'
+    corners themselves are good to a tenth of a pixel. On the dark studio the sphere lands
+    0.35 mm from the truth and every bar is found (23 of 32 before), in 49 trials, +13 s. Returns
+    the centre, its bars and a line for the report."""
+    c = np.asarray(c0, dtype=np.float64).copy()
+    bars = assemble(c, record=False)
+    best = start = _agreeing_quads(bars, opts.min_views)
+    evaluations = 1
+    for step in SPHERE_SEARCH_STEPS_M:
+        moved = True
+        while moved:
+            moved = False
+            for axis in range(3):
+                for sign in (1.0, -1.0):
+                    trial = c.copy()
+                    trial[axis] += sign * step
+                    b = assemble(trial, record=False)
+                    evaluations += 1
+                    score = _agreeing_quads(b, opts.min_views)
+                    if score > best:
+                        c, bars, best, moved = trial, b, score, True
+    bars = assemble(c)
+    shift = 1e3 * float(np.linalg.norm(c - c0))
+    return c, bars, (f"the sphere was then moved {shift:.1f} mm to where the most views' quads agree across views "
+                     f"(agreement {start} -> {best}, the sum over bars of their views squared; {evaluations} trials)")
+
+
 def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, bar_names: list[str], *,
                    bar_sizes: list[tuple[float, float]] | None = None, sphere_hint=None, annotations: dict | None = None,
                    identify: Callable[[np.ndarray], str | None] | None = None,
@@ -1145,6 +1189,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
     circles = {n: {"center": v.circle["center"], "radius": v.circle["radius"]} for n, v in views.items()
                if v.circle["source"] in ("outline", "hint")}
     warnings = []
+    placed_from_reflections = False
     if not circles and isinstance(sphere_hint, dict) and "center" in sphere_hint:
         c_sphere = np.asarray(sphere_hint["center"], dtype=np.float64)
         warnings.append("no view shows the sphere's outline: the sphere_hint centre is used, and the annotations "
@@ -1154,140 +1199,153 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             circles = {n: {"center": v.circle["center"], "radius": v.circle["radius"]} for n, v in views.items()}
             warnings.append("no view shows the sphere's outline and no sphere_hint was given: the sphere is placed "
                             "from circles around the reflections (too small: give a sphere_hint)")
+            placed_from_reflections = True
         c_sphere, _ = fit_sphere_center([cams[n] for n in circles], circles, sphere_radius)
 
-    # reflected directions of every accepted quad
-    items = []  # (view, quad index, p (4,3), r (4,3), mean direction)
-    for vname, vd in views.items():
-        for qi, q in enumerate(vd.quads):
-            p, r, ok = _quad_rays(cams[vname], q.corners, c_sphere, sphere_radius)
-            rec = next(b for b in vd.blobs if b["blob"] == q.blob)
-            if not ok:
-                rec.update(status="rejected", reason="a corner's ray misses the sphere (sphere misplaced?)")
-                continue
-            items.append((vname, qi, p, r, _unit(r.mean(axis=0))))
-
-    # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
-    # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
-    # where the bar's height subtends the quad's length): the same bar's mean reflected direction
-    # differs between views by the parallax over the sphere (~1.4° for a 5 cm sphere at 1 m),
-    # about half the angle between the two bars of a pair, so directions alone mixed up pairs
     gate = np.radians(opts.match_gate_deg)
-    bar_height = float(np.median([max(w_, h_) for w_, h_ in bar_sizes])) if bar_sizes else None
 
-    def centre_ray(it):
-        p_, r_ = it[2], it[3]
-        e = np.linalg.norm(np.roll(r_, -1, axis=0) - r_, axis=1)
-        if e[0] + e[2] > e[1] + e[3]:
-            ang = _angle(_unit(r_[1] + r_[2]), _unit(r_[3] + r_[0]))
-        else:
-            ang = _angle(_unit(r_[2] + r_[3]), _unit(r_[0] + r_[1]))
-        depth = bar_height / max(float(ang), 1e-6) if bar_height else 1.0
-        return p_.mean(axis=0), it[4], depth
-
-    def cluster_point(cl):
-        rays = [centre_ray(items[i]) for i in cl["members"].values()]
-        if len(rays) == 1:
-            o, d, depth = rays[0]
-            return o + depth * d
-        # nearly parallel rays (the sphere is a short baseline) leave the depth loose: a weak pull
-        # towards the depths the bar's height gives holds it
-        prior = np.mean([o + depth * d for o, d, depth in rays], axis=0)
-        A = 0.05 * len(rays) * np.eye(3)
-        b = A @ prior
-        for o, d, _ in rays:
-            Pm = np.eye(3) - np.outer(d, d)
-            A += Pm
-            b += Pm @ o
-        return np.linalg.solve(A, b)
-
-    clusters: list[dict] = []  # {"sum": (3,), "members": {view: item index}, "point": (3,)}
-    order_views = sorted(views, key=lambda v: -len(views[v].quads))
-    for vname in order_views:
-        idx = [i for i, it in enumerate(items) if it[0] == vname]
-        if not idx:
-            continue
-        if clusters:
-            X = np.stack([c["point"] for c in clusters])
-            O = np.stack([items[i][2].mean(axis=0) for i in idx])
-            D = np.stack([items[i][4] for i in idx])
-            cost = _angle(D[:, None, :], _unit(X[None, :, :] - O[:, None, :]))
-            rows, cols = linear_sum_assignment(np.where(cost < gate, cost, 1e3))
-            taken = {}
-            for r_, c_ in zip(rows, cols):
-                if cost[r_, c_] < gate:
-                    taken[r_] = c_
-        else:
-            taken = {}
-        for j, i in enumerate(idx):
-            if j in taken:
-                cl = clusters[taken[j]]
-                cl["members"][vname] = i
-                cl["sum"] = cl["sum"] + items[i][4]
-            else:
-                cl = {"sum": items[i][4].copy(), "members": {vname: i}}
-                clusters.append(cl)
-            cl["point"] = cluster_point(cl)
-
-    # frame and corner order per cluster
-    aspect_range = None
-    if bar_sizes is not None:
-        ar = [float(w_) / float(h_) for w_, h_ in bar_sizes]
-        aspect_range = (min(ar), max(ar))
-    bars: list[DetectedBar] = []
-    for cl in clusters:
-        m = _unit(cl["sum"])
-        # height axis hint: from one end's middle to the other's, along the quad's longer sides
-        hs = []
-        for vname, i in cl["members"].items():
-            r = items[i][3]
-            e = np.linalg.norm(np.roll(r, -1, axis=0) - r, axis=1)  # side k: corner k -> k+1
-            if e[0] + e[2] > e[1] + e[3]:  # sides 0 and 2 are the long ones: ends are sides 1 and 3
-                h = 0.5 * (r[1] + r[2]) - 0.5 * (r[3] + r[0])
-            else:
-                h = 0.5 * (r[2] + r[3]) - 0.5 * (r[0] + r[1])
-            if hs and h @ hs[0] < 0:
-                h = -h
-            hs.append(h)
-        w_ax, h_ax, n_ax = _bar_frame(m, np.sum(hs, axis=0), opts.horizontal_deg)
-        per_view, dirs, origins, dropped = {}, {}, {}, {}
-        for vname, i in cl["members"].items():
-            perm, margin = _order_quad(items[i][3], w_ax, h_ax)
-            if margin < 0.2:
-                dropped[vname] = "corner order ambiguous (square-looking reflection)"
-                continue
-            rk = items[i][3][perm]
-            if aspect_range is not None:
-                ratio = _angular_aspect(rk)
-                if not (aspect_range[0] / opts.aspect_tolerance <= ratio <= aspect_range[1] * opts.aspect_tolerance):
-                    dropped[vname] = (f"angular width/height {ratio:.3f} far from the bars' "
-                                      f"{aspect_range[0]:.3f}..{aspect_range[1]:.3f} (merged or cut reflection)")
+    def assemble(c_sphere, record: bool = True) -> list[DetectedBar]:
+        """The bars the views' quads make with the sphere at `c_sphere`: every quad's corners
+        reflected on it, clustered across views, ordered and checked for consistency (`record`:
+        mark the quads whose rays miss the sphere in the views' reports)."""
+        # reflected directions of every accepted quad
+        items = []  # (view, quad index, p (4,3), r (4,3), mean direction)
+        for vname, vd in views.items():
+            for qi, q in enumerate(vd.quads):
+                p, r, ok = _quad_rays(cams[vname], q.corners, c_sphere, sphere_radius)
+                rec = next(b for b in vd.blobs if b["blob"] == q.blob)
+                if not ok:
+                    if record:
+                        rec.update(status="rejected", reason="a corner's ray misses the sphere (sphere misplaced?)")
                     continue
-            per_view[vname] = views[vname].quads[items[i][1]].corners[perm]
-            dirs[vname], origins[vname] = rk, items[i][2][perm]
-        # consistency: each view's corner rays against the corners triangulated from all views
-        if len(dirs) >= 3:
-            X = _triangulate_corners(origins, dirs, c_sphere)
-            dev = {v: float(np.degrees(np.max(_angle(dirs[v], _unit(X - origins[v]))))) for v in dirs}
-            med = float(np.median(list(dev.values())))
-            for v, d in dev.items():
-                if d > max(opts.consistency_deg, 4.0 * med):
-                    dropped[v] = (f"corners disagree with the other views by {d:.2f} deg (occluded or merged "
-                                  "reflection)")
-                    per_view.pop(v)
-                    dirs.pop(v)
-        elif len(dirs) == 2:
-            a_, b_ = list(dirs.values())
-            d = float(np.degrees(np.max(_angle(a_, b_))))
-            if d > opts.match_gate_deg:
-                for v in list(dirs):
-                    dropped[v] = f"two views disagree by {d:.2f} deg and no third view decides"
-                    per_view.pop(v)
-                    dirs.pop(v)
-        D = _unit(np.sum(list(dirs.values()), axis=0)) if dirs else None
-        bars.append(DetectedBar(None, per_view, D if D is not None else np.full((4, 3), np.nan), None, "rule",
-                                dropped))
-    bars = [b for b in bars if b.corners or b.dropped]
+                items.append((vname, qi, p, r, _unit(r.mean(axis=0))))
+
+        # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
+        # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
+        # where the bar's height subtends the quad's length): the same bar's mean reflected direction
+        # differs between views by the parallax over the sphere (~1.4° for a 5 cm sphere at 1 m),
+        # about half the angle between the two bars of a pair, so directions alone mixed up pairs
+        bar_height = float(np.median([max(w_, h_) for w_, h_ in bar_sizes])) if bar_sizes else None
+
+        def centre_ray(it):
+            p_, r_ = it[2], it[3]
+            e = np.linalg.norm(np.roll(r_, -1, axis=0) - r_, axis=1)
+            if e[0] + e[2] > e[1] + e[3]:
+                ang = _angle(_unit(r_[1] + r_[2]), _unit(r_[3] + r_[0]))
+            else:
+                ang = _angle(_unit(r_[2] + r_[3]), _unit(r_[0] + r_[1]))
+            depth = bar_height / max(float(ang), 1e-6) if bar_height else 1.0
+            return p_.mean(axis=0), it[4], depth
+
+        def cluster_point(cl):
+            rays = [centre_ray(items[i]) for i in cl["members"].values()]
+            if len(rays) == 1:
+                o, d, depth = rays[0]
+                return o + depth * d
+            # nearly parallel rays (the sphere is a short baseline) leave the depth loose: a weak pull
+            # towards the depths the bar's height gives holds it
+            prior = np.mean([o + depth * d for o, d, depth in rays], axis=0)
+            A = 0.05 * len(rays) * np.eye(3)
+            b = A @ prior
+            for o, d, _ in rays:
+                Pm = np.eye(3) - np.outer(d, d)
+                A += Pm
+                b += Pm @ o
+            return np.linalg.solve(A, b)
+
+        clusters: list[dict] = []  # {"sum": (3,), "members": {view: item index}, "point": (3,)}
+        order_views = sorted(views, key=lambda v: -len(views[v].quads))
+        for vname in order_views:
+            idx = [i for i, it in enumerate(items) if it[0] == vname]
+            if not idx:
+                continue
+            if clusters:
+                X = np.stack([c["point"] for c in clusters])
+                O = np.stack([items[i][2].mean(axis=0) for i in idx])
+                D = np.stack([items[i][4] for i in idx])
+                cost = _angle(D[:, None, :], _unit(X[None, :, :] - O[:, None, :]))
+                rows, cols = linear_sum_assignment(np.where(cost < gate, cost, 1e3))
+                taken = {}
+                for r_, c_ in zip(rows, cols):
+                    if cost[r_, c_] < gate:
+                        taken[r_] = c_
+            else:
+                taken = {}
+            for j, i in enumerate(idx):
+                if j in taken:
+                    cl = clusters[taken[j]]
+                    cl["members"][vname] = i
+                    cl["sum"] = cl["sum"] + items[i][4]
+                else:
+                    cl = {"sum": items[i][4].copy(), "members": {vname: i}}
+                    clusters.append(cl)
+                cl["point"] = cluster_point(cl)
+
+        # frame and corner order per cluster
+        aspect_range = None
+        if bar_sizes is not None:
+            ar = [float(w_) / float(h_) for w_, h_ in bar_sizes]
+            aspect_range = (min(ar), max(ar))
+        bars: list[DetectedBar] = []
+        for cl in clusters:
+            m = _unit(cl["sum"])
+            # height axis hint: from one end's middle to the other's, along the quad's longer sides
+            hs = []
+            for vname, i in cl["members"].items():
+                r = items[i][3]
+                e = np.linalg.norm(np.roll(r, -1, axis=0) - r, axis=1)  # side k: corner k -> k+1
+                if e[0] + e[2] > e[1] + e[3]:  # sides 0 and 2 are the long ones: ends are sides 1 and 3
+                    h = 0.5 * (r[1] + r[2]) - 0.5 * (r[3] + r[0])
+                else:
+                    h = 0.5 * (r[2] + r[3]) - 0.5 * (r[0] + r[1])
+                if hs and h @ hs[0] < 0:
+                    h = -h
+                hs.append(h)
+            w_ax, h_ax, n_ax = _bar_frame(m, np.sum(hs, axis=0), opts.horizontal_deg)
+            per_view, dirs, origins, dropped = {}, {}, {}, {}
+            for vname, i in cl["members"].items():
+                perm, margin = _order_quad(items[i][3], w_ax, h_ax)
+                if margin < 0.2:
+                    dropped[vname] = "corner order ambiguous (square-looking reflection)"
+                    continue
+                rk = items[i][3][perm]
+                if aspect_range is not None:
+                    ratio = _angular_aspect(rk)
+                    if not (aspect_range[0] / opts.aspect_tolerance <= ratio <= aspect_range[1] * opts.aspect_tolerance):
+                        dropped[vname] = (f"angular width/height {ratio:.3f} far from the bars' "
+                                          f"{aspect_range[0]:.3f}..{aspect_range[1]:.3f} (merged or cut reflection)")
+                        continue
+                per_view[vname] = views[vname].quads[items[i][1]].corners[perm]
+                dirs[vname], origins[vname] = rk, items[i][2][perm]
+            # consistency: each view's corner rays against the corners triangulated from all views
+            if len(dirs) >= 3:
+                X = _triangulate_corners(origins, dirs, c_sphere)
+                dev = {v: float(np.degrees(np.max(_angle(dirs[v], _unit(X - origins[v]))))) for v in dirs}
+                med = float(np.median(list(dev.values())))
+                for v, d in dev.items():
+                    if d > max(opts.consistency_deg, 4.0 * med):
+                        dropped[v] = (f"corners disagree with the other views by {d:.2f} deg (occluded or merged "
+                                      "reflection)")
+                        per_view.pop(v)
+                        dirs.pop(v)
+            elif len(dirs) == 2:
+                a_, b_ = list(dirs.values())
+                d = float(np.degrees(np.max(_angle(a_, b_))))
+                if d > opts.match_gate_deg:
+                    for v in list(dirs):
+                        dropped[v] = f"two views disagree by {d:.2f} deg and no third view decides"
+                        per_view.pop(v)
+                        dirs.pop(v)
+            D = _unit(np.sum(list(dirs.values()), axis=0)) if dirs else None
+            bars.append(DetectedBar(None, per_view, D if D is not None else np.full((4, 3), np.nan), None, "rule",
+                                    dropped))
+        bars = [b for b in bars if b.corners or b.dropped]
+        return bars
+
+    bars = assemble(c_sphere)
+    if placed_from_reflections:
+        c_sphere, bars, search = _search_sphere(c_sphere, assemble, opts)
+        warnings.append(search)
 
     # names
     name_set = set(bar_names)

@@ -398,3 +398,29 @@ def test_thin_reflections_of_a_pair_are_each_found():
             if errs[best] <= 1.5:
                 found[best] += 1
     assert all(v >= 2 for v in found.values()), found
+
+
+def test_a_dark_studio_sphere_is_placed_where_the_views_agree():
+    """The rig matrix's dark studio (no silhouette, no sphere_hint): the circles around the
+    reflections put the sphere 7 mm off and 23 of 32 bars were found. The sphere is now moved to
+    where the most views' quads agree across views: it lands within 1 mm, every bar is found in
+    2+ views with its corners within 1.5 px, and the report says how far it moved."""
+    from facelight_addon.testing.rigs import RigSpec, annotations, make_rig, mirror_photos
+
+    rig = make_rig(RigSpec(dark=True))
+    photos = mirror_photos(rig)
+    truth = annotations(rig, 0.0, seed=1)["corners"]
+    res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
+    assert any("where the most views' quads agree" in w for w in res.report["warnings"])
+    assert 1e3 * np.linalg.norm(res.sphere_center - rig.sphere_center) < 1.0
+    found = {n: 0 for n in rig.names}
+    for cam, quads in (res.annotations.get("corners") or {}).items():
+        for quad in quads.values():
+            q = np.asarray(quad)
+            errs = {n: min(np.max(np.linalg.norm(np.roll(q, k, 0)[::s] - np.asarray(t), axis=1))
+                           for k in range(4) for s in (1, -1))
+                    for n, t in truth[cam].items()}
+            best = min(errs, key=errs.get)
+            if errs[best] <= 1.5:
+                found[best] += 1
+    assert all(v >= 2 for v in found.values()), found
