@@ -1311,7 +1311,8 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                 rk = items[i][3][perm]
                 if aspect_range is not None:
                     ratio = _angular_aspect(rk)
-                    if not (aspect_range[0] / opts.aspect_tolerance <= ratio <= aspect_range[1] * opts.aspect_tolerance):
+                    lo_r, hi_r = aspect_range[0] / opts.aspect_tolerance, aspect_range[1] * opts.aspect_tolerance
+                    if not (lo_r <= ratio <= hi_r):
                         dropped[vname] = (f"angular width/height {ratio:.3f} far from the bars' "
                                           f"{aspect_range[0]:.3f}..{aspect_range[1]:.3f} (merged or cut reflection)")
                         continue

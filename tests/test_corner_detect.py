@@ -373,6 +373,22 @@ def test_cycles_sample_capture_corners():
     assert err.max() < 0.5 and np.sqrt(np.mean(err ** 2)) < 0.045
 
 
+def _views_found(res, truth: dict, names) -> dict:
+    """Per bar, the views holding a detected quad whose every corner is within 1.5 px of the
+    bar's true corners (in any cyclic order or direction)."""
+    found = {n: 0 for n in names}
+    for cam, quads in (res.annotations.get("corners") or {}).items():
+        for quad in quads.values():
+            q = np.asarray(quad)
+            errs = {n: min(np.max(np.linalg.norm(np.roll(q, k, 0)[::s] - np.asarray(t), axis=1))
+                           for k in range(4) for s in (1, -1))
+                    for n, t in truth[cam].items()}
+            best = min(errs, key=errs.get)
+            if errs[best] <= 1.5:
+                found[best] += 1
+    return found
+
+
 def test_thin_reflections_of_a_pair_are_each_found():
     """The rig matrix's base rig (facelight_addon.testing.rigs: 5 cm bars at 0.9-1.2 m, the
     sphere imaged at 85 px): reflections 1.5-2 px wide with no plateau, the two bars of a pair
@@ -387,16 +403,7 @@ def test_thin_reflections_of_a_pair_are_each_found():
     photos = mirror_photos(rig)
     truth = annotations(rig, 0.0, seed=1)["corners"]
     res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
-    found = {n: 0 for n in rig.names}
-    for cam, quads in (res.annotations.get("corners") or {}).items():
-        for quad in quads.values():
-            q = np.asarray(quad)
-            errs = {n: min(np.max(np.linalg.norm(np.roll(q, k, 0)[::s] - np.asarray(t), axis=1))
-                           for k in range(4) for s in (1, -1))
-                    for n, t in truth[cam].items()}
-            best = min(errs, key=errs.get)
-            if errs[best] <= 1.5:
-                found[best] += 1
+    found = _views_found(res, truth, rig.names)
     assert all(v >= 2 for v in found.values()), found
 
 
@@ -413,14 +420,5 @@ def test_a_dark_studio_sphere_is_placed_where_the_views_agree():
     res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
     assert any("where the most views' quads agree" in w for w in res.report["warnings"])
     assert 1e3 * np.linalg.norm(res.sphere_center - rig.sphere_center) < 1.0
-    found = {n: 0 for n in rig.names}
-    for cam, quads in (res.annotations.get("corners") or {}).items():
-        for quad in quads.values():
-            q = np.asarray(quad)
-            errs = {n: min(np.max(np.linalg.norm(np.roll(q, k, 0)[::s] - np.asarray(t), axis=1))
-                           for k in range(4) for s in (1, -1))
-                    for n, t in truth[cam].items()}
-            best = min(errs, key=errs.get)
-            if errs[best] <= 1.5:
-                found[best] += 1
+    found = _views_found(res, truth, rig.names)
     assert all(v >= 2 for v in found.values()), found
