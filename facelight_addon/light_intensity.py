@@ -289,17 +289,22 @@ def blurred_radiances(coverage: np.ndarray, val: np.ndarray, valid: np.ndarray):
 def fit_blur(fine: np.ndarray, val: np.ndarray, valid: np.ndarray, guess: float):
     """The view's blur (sigma, px) that best explains its photo by `blurred_radiances`, by a
     bounded 1-D search within BLUR_SEARCH of `guess` (the outline stage's estimate), with the
-    blurred coverage and that fit. With the blur 20 % off, the least-squares studio took up the
-    profile's misfit and the totals moved 7-9 %; the residual has one sharp minimum at the true
-    blur (0.31 against 0.99 at 0.8x, 1 px on 1.9 px reflections)."""
+    blurred coverage and that fit, and a note when the search ended within BLUR_BOUND_MARGIN of
+    its bounds (the photo's blur lies outside them: `guess` is far off; "" otherwise). With the
+    blur 20 % off, the least-squares studio took up the profile's misfit and the totals moved
+    7-9 %; the residual has one sharp minimum at the true blur (0.31 against 0.99 at 0.8x, 1 px
+    on 1.9 px reflections)."""
     lo, hi = max(BLUR_MIN_PX, guess * (1.0 - BLUR_SEARCH)), guess * (1.0 + BLUR_SEARCH)
 
     def rms(sigma):
         return blurred_radiances(blurred_coverage(fine, valid, sigma), val, valid)[3]
 
-    best = minimize_scalar(rms, bounds=(lo, hi), method="bounded", options={"xatol": 0.005}).x
-    coverage = blurred_coverage(fine, valid, float(best))
-    return float(best), coverage, blurred_radiances(coverage, val, valid)
+    best = float(minimize_scalar(rms, bounds=(lo, hi), method="bounded", options={"xatol": 0.005}).x)
+    coverage = blurred_coverage(fine, valid, best)
+    at_bound = min(best - lo, hi - best) < BLUR_BOUND_MARGIN * (hi - lo)
+    note = (f"blur fit at its bound ({best:.3f} px of {lo:.3f}-{hi:.3f}): the given {guess:.3f} px is far off"
+            if at_bound else "")
+    return best, coverage, blurred_radiances(coverage, val, valid), note
 
 
 def pixel_shares(hard: np.ndarray, B: int, coverage: np.ndarray | None = None,
@@ -492,13 +497,11 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         fitted, note = None, ""
         if blur > 0 and B:  # blurred: shares by the bars' blurred coverage, the studio fitted with them
             fine = fine_coverage(cam, box, center, sphere_radius, rects, cells_per_pixel(blur))
-            fitted, coverage, (radiance_b, studio_b, near, _) = fit_blur(fine, val, valid, blur)
-            lo, hi = max(BLUR_MIN_PX, blur * (1.0 - BLUR_SEARCH)), blur * (1.0 + BLUR_SEARCH)
-            if min(fitted - lo, hi - fitted) < BLUR_BOUND_MARGIN * (hi - lo):
+            fitted, coverage, (radiance_b, studio_b, near, _), note = fit_blur(fine, val, valid, blur)
+            if note:
                 # the photo's blur is outside the search: the given one is far off (a sharp view
                 # given 0.4 px was 6 % off shared, 0.4 % by nearest ray), so nearest ray it is
-                note = (f"blur fit at its bound ({fitted:.3f} px of {lo:.3f}-{hi:.3f}): the given {blur:.3f} px is "
-                        "far off, shared by nearest ray")
+                note += ", shared by nearest ray"
             else:
                 radiance, studio = radiance_b, studio_b
                 cover = coverage[:, iy, ix].T  # (M, B)
