@@ -1411,16 +1411,20 @@ def identifiable_bars(frames: Sequence[tuple[str, object]], names: Sequence[str]
 
 
 def mirror_uncertainty(cameras: Sequence[Camera], images: Sequence, names: Sequence[str], rects, center, radius,
-                       points_per_bar: int, reflectance=1.0,
-                       blur_px: Mapping[str, float] | None = None) -> tuple[np.ndarray, dict]:
+                       points_per_bar: int, reflectance=1.0, blur_px: Mapping[str, float] | None = None,
+                       known: Mapping[str, tuple[object, IntensityCalibration]] | None = None
+                       ) -> tuple[np.ndarray, dict]:
     """(a)'s relative uncertainty per bar (B,): the spread (standard deviation over views) of the
     per-bar totals that each unpolarized camera's mirror photo gives alone, over the views that
     see all of the bar's cells, floored (MIRROR_SIGMA_FLOOR; MIRROR_SIGMA_ONE_VIEW for a bar one
-    view sees). Returns it with each view's totals."""
+    view sees). Returns it with each view's totals. `known`: camera name -> (photo, its one-view
+    calibration) already made with the same arguments, used for that photo instead of a second
+    run (a blurred view costs 1-3.5 s)."""
     per_view, totals, seen = {}, [], []
     for cam, img in zip(cameras, images):
-        c = calibrate_from_mirror([cam], [img], names, rects, center, radius, points_per_bar, reflectance,
-                                  blur_px=blur_px)
+        done = (known or {}).get(cam.name)
+        c = done[1] if done is not None and done[0] is img else calibrate_from_mirror(
+            [cam], [img], names, rects, center, radius, points_per_bar, reflectance, blur_px=blur_px)
         t = c.totals().mean(axis=1)
         totals.append(t)
         seen.append(c.seen.all(axis=1))
@@ -1595,9 +1599,10 @@ def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: S
     mirror = calibrate_from_mirror([c for c, _ in mirror_views], [i for _, i in mirror_views], names, rects,
                                    lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance,
                                    blur_px=blur_px)
+    known = {mirror_views[0][0].name: (mirror_views[0][1], mirror)} if len(mirror_views) == 1 else None
     sigma_a, per_view = mirror_uncertainty([c for c, _ in plain_views], [i for _, i in plain_views], names, rects,
                                            lights.sphere_center, lights.sphere_radius, points_per_bar, reflectance,
-                                           blur_px=blur_px)
+                                           blur_px=blur_px, known=known)
     mirror.diagnostics["bar_sigma_relative"] = sigma_a
     mirror.diagnostics["per_view_totals"] = per_view
     face, decisions = None, []
