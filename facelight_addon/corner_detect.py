@@ -1343,10 +1343,11 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
         bars = [b for b in bars if b.corners or b.dropped]
         return bars
 
-    bars = assemble(c_sphere)
-    if placed_from_reflections:
+    if placed_from_reflections:  # the search assembles at its start and, recording, at its end
         c_sphere, bars, search = _search_sphere(c_sphere, assemble, opts)
         warnings.append(search)
+    else:
+        bars = assemble(c_sphere)
 
     # names
     name_set = set(bar_names)
