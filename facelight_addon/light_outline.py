@@ -1,8 +1,9 @@
 """Second stage of the light fit: refine the sphere centre and every bar against every pixel of its
 reflection in the HDR mirror photos, not just four clicked corners.
 
-The pixel model. A pixel's value is B + L c: c the fraction of the pixel that the bar's reflection
-covers, L the bar's radiance in that view, B the background (the studio the sphere reflects). A
+The pixel model. A pixel's value is B (1 - c) + L c: c the fraction of the pixel that the bar's
+reflection covers, L the bar's radiance in that view, B the background (the studio the sphere
+reflects, which the bar hides where it covers the pixel; B may slope across the group). A
 pixel's square (a box filter) is cut into m x m cells; each cell's four corner rays are reflected
 on the sphere and met with the bar's plane, and the cell's coverage is area(cell quad ∩ rectangle)
 / area(cell quad), by polygon clipping in the bar's own (width, height) coordinates (cells wholly
@@ -13,9 +14,9 @@ In a view whose photos are blurred (a Gaussian of `blur` px, estimated per view:
 `estimate_blur`) the cells of the group's whole raster are blurred by it before they are summed
 into pixels (m = 2 to 4 cells per pixel, so the discrete Gaussian is a fine one).
 
-L and B are unknowns per (view, bar) group, linear in the model, and so is a change of the
-reflection's apparent width (`WIDTH_STEP`): all three are eliminated exactly for every
-evaluation (variable projection), so the geometry is fitted jointly with them. Residuals are in
+L and B (a constant and its slope across the group) are unknowns per (view, bar) group, linear
+in the model, and so is a change of the reflection's apparent width (`WIDTH_STEP`): all are
+eliminated exactly for every evaluation (variable projection), so the geometry is fitted jointly with them. Residuals are in
 coverage units (over the group's L at the stage-1 geometry) over the pixels' noise (`edge_sigma`,
 estimated from the residuals). Pixels another bar's reflection could reach, and pixels whose
 cells cross the sphere's silhouette, are left out. Corners (in their stage-1 noise), the normal
@@ -48,8 +49,10 @@ from .mirror_sphere import project_reflection, ray_sphere, reflect
 #: for yaw: on 1.6 px reflections a blur model 20 % too wide yawed the bars by 20°
 WIDTH_STEP = 0.02
 #: the columns eliminated freely per group: background (constant and its gradient across the
-#: group: the studio the sphere reflects, 0.3 % of coverage on the matrix's lit studio), radiance,
-#: apparent width
+#: group: the studio the sphere reflects, 0.3 % of coverage on the matrix's lit studio; the
+#: gradient's columns are (1 - c) du and (1 - c) dv, as the bar hides the studio it covers: taken
+#: as du and dv, the slope left 8e-4 of coverage along each reflection and moved the bars of
+#: noiseless photos 2 mm at sigma 0.25 px corners, 7 mm at 0.5 px of blur), radiance, apparent width
 FREE_COLUMNS = 5
 #: the nuisances' columns, forward differences: the coverage with the pixels moved by SHIFT_STEP_PX,
 #: the bar longer by STRETCH_STEP (relative) and turned about its normal by TURN_STEP (rad)
@@ -409,7 +412,7 @@ class OutlineEdges:
                         (self.coverage(j, (t, _turned(R, TURN_STEP)), c, width, height) - cov) / TURN_STEP]
             if not self.frozen:
                 self._columns[j] = nuisance
-        cols = [np.ones_like(cov), px.du, px.dv, cov] + nuisance
+        cols = [np.ones_like(cov), px.du * (1.0 - cov), px.dv * (1.0 - cov), cov] + nuisance
         arm = np.stack([np.ones(len(px.groups))] * 2 + [px.half_length] * 2, axis=1)  # px per unit coefficient
         ridge = None
         if model_sigma is not None:
@@ -607,8 +610,8 @@ def estimate_blur(cameras, radius, pixels: list[BarPixels], bars: list[BarData],
     Every group's whole raster at 4 cells per pixel is made once; each trial blur only filters
     and sums it. At a geometry off by a fraction of a pixel more blur would explain the
     misalignment too, so each group may shift by (du, dv), linearized (the blurred raster's
-    gradient) and eliminated with the radiance, background (and its gradient) and width
-    (grouped_residuals): what is left to the blur is the edges' profile. A golden-section search
+    gradient) and eliminated with the radiance, background (and its gradient, hidden where the
+    bar covers) and width (grouped_residuals): what is left to the blur is the edges' profile. A golden-section search
     over `blur_range`, every view's at once (a view's cost, the median over its groups of their
     mean squared residual, depends on its own blur only)."""
     views = np.asarray(list(views), dtype=int)
@@ -640,8 +643,9 @@ def estimate_blur(cameras, radius, pixels: list[BarPixels], bars: list[BarData],
                 cov = to_px(f0b)
                 for k, col in enumerate((cov, (to_px(f1b) - cov) / WIDTH_STEP, to_px(gu), to_px(gv))):
                     cols[k].append(col)
-            res = grouped_residuals([np.ones_like(px.y), px.du, px.dv] + [np.concatenate(k) for k in cols], px.y,
-                                    px.group, len(px.groups))
+            cols = [np.concatenate(k) for k in cols]
+            res = grouped_residuals([np.ones_like(px.y), px.du * (1.0 - cols[0]), px.dv * (1.0 - cols[0])] + cols,
+                                    px.y, px.group, len(px.groups))
             res = res / px.scale[px.group]
             ms = np.bincount(px.group, res * res, len(px.groups)) / np.bincount(px.group, minlength=len(px.groups))
             for g, m in zip(px.groups, ms):

@@ -131,6 +131,28 @@ def test_thin_reflections_are_explained_without_a_plateau(thin_rig):
     assert np.sqrt(np.mean(np.concatenate(res) ** 2)) < 4e-3  # measured 2.4e-3: the renders' 32^2 edge samples
 
 
+def test_a_bar_hides_the_lit_studio_behind_it():
+    """The studio the sphere reflects is hidden where a bar covers it: y = B (1 - c) + L c, with
+    B sloping across the group. The same bars before the matrix's lit studio and before a black
+    one leave the same residuals at the true geometry (the renders' sampling errors are the same
+    in both, so they cancel). Modelled as B + L c the slope left 7.8e-4 of coverage, which moved
+    the bars of noiseless photos 2 mm (0.5 px blur: 7 mm) from corners at σ = 0.25 px."""
+    spec = RigSpec(bar_width=0.04)
+    out = {}
+    for dark in (False, True):
+        rig = make_rig(replace(spec, dark=dark)).subset([3, 6, 10], [9, 20, 31])
+        images = mirror_photos(rig)
+        blur = np.zeros(len(rig.cameras))
+        pix, _ = gather_pixels(rig.cameras, images, rig.sphere_center, rig.sphere_radius, rig.rects, rig.names,
+                               OutlineOptions(), blur)
+        edges = OutlineEdges(rig.cameras, rig.sphere_radius, pix, blur, sigma=1e-3, model_sigma=0.005)
+        out[dark] = [edges.projection(j, (r.center, r.rotation), rig.sphere_center, r.width, r.height, 0.005)[0]
+                     / rig.radiance[j].mean() for j, r in enumerate(rig.rects)]
+        assert all(p.y.size > 300 for p in pix)
+    diff = np.concatenate([a - b for a, b in zip(out[False], out[True])])
+    assert np.sqrt(np.mean(diff ** 2)) < 3e-4  # measured 1.1e-4 (as B + L c: 7.8e-4)
+
+
 def test_exact_data_the_outline_stage_moves_nothing(thin_rig):
     """Exact corners and exact photos of 1.6 px reflections: the stage moves no bar (issue 12:
     <= 0.5 mm); corners and pixels agree."""
