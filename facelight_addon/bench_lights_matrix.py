@@ -182,7 +182,9 @@ def _detect(rig, photos, ann) -> dict:
     found = sum(1 for n in rig.names if seen[n] and good[n] >= 2)
     pairs = sum(seen.values())
     rejected = sum(len(v.get("rejected", [])) for v in (res.report.get("views") or {}).values())
+    blur = [v["blur_px"] for v in (res.report.get("views") or {}).values() if v.get("blur_px") is not None]
     return {"found": found, "bars": sum(1 for n in rig.names if seen[n]), "seconds": seconds,
+            "view_blur_px": [float(np.min(blur)), float(np.max(blur))] if blur else None,
             "view_share": sum(good.values()) / pairs if pairs else None, "wrong_quads": wrong,
             "rejected_blobs": rejected, "corner_max_px_median": float(np.median(errs)) if errs else None,
             "missing": [n for n in rig.names if seen[n] and good[n] < 2]}

@@ -422,3 +422,34 @@ def test_a_dark_studio_sphere_is_placed_where_the_views_agree():
     assert 1e3 * np.linalg.norm(res.sphere_center - rig.sphere_center) < 1.0
     found = _views_found(res, truth, rig.names)
     assert all(v >= 2 for v in found.values()), found
+
+
+def test_a_blurred_views_thin_reflections_keep_their_width():
+    """The base rig photographed through 1 px of Gaussian blur (and sharp): the view's blur is
+    read off its reflections' ends, and the thin reflections' widths are taken from their light's
+    spread less that blur, not from the half-level contour, which the blur widens (by 1.1 px).
+    Measured in this view: each quad's worst corner 1.02 -> 0.75 px off in the median, 77 -> 81 %
+    of the quads within 1.5 px; blur 1.01 px. A sharp view keeps its contour widths."""
+    from facelight_addon.testing.rigs import RigSpec, annotations, make_rig, mirror_photos
+
+    def worst_corners(rig, photo):
+        cam = rig.cameras[0]
+        view = detect_view(photo, cam, sphere_radius=rig.sphere_radius)
+        truth = [np.asarray(q) for q in annotations(rig, 0.0, seed=1)["corners"][cam.name].values()]
+        worst = []
+        for q in view.quads:
+            orders = [np.roll(t, k, 0) for t in truth for k in range(4)] + [np.roll(t[::-1], k, 0) for t in truth
+                                                                            for k in range(4)]
+            worst.append(min(np.linalg.norm(o - q.corners, axis=1).max() for o in orders))
+        return view, np.array(worst)
+
+    blurred = make_rig(RigSpec(blur_px=1.0)).subset([0])
+    view, worst = worst_corners(blurred, mirror_photos(blurred)["cam00"])
+    assert view.blur_px == pytest.approx(1.0, abs=0.1)
+    assert len(worst) >= 24
+    assert np.median(worst) < 0.85 and np.mean(worst < 1.5) > 0.75, (np.median(worst), np.mean(worst < 1.5))
+    sharp = make_rig(RigSpec()).subset([0])
+    view, worst = worst_corners(sharp, mirror_photos(sharp)["cam00"])
+    assert view.blur_px < 0.3
+    assert not any("deblurred" in b for b in view.blobs)
+    assert np.median(worst) < 0.2
