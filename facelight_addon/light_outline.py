@@ -16,11 +16,11 @@ into pixels (m = 2 to 4 cells per pixel, so the discrete Gaussian is a fine one)
 
 L and B (a constant and its slope across the group) are unknowns per (view, bar) group, linear
 in the model, and so is a change of the reflection's apparent width (`WIDTH_STEP`): all are
-eliminated exactly for every evaluation (variable projection), so the geometry is fitted jointly with them. Residuals are in
-coverage units (over the group's L at the stage-1 geometry) over the pixels' noise (`edge_sigma`,
-estimated from the residuals). Pixels another bar's reflection could reach, and pixels whose
-cells cross the sphere's silhouette, are left out. Corners (in their stage-1 noise), the normal
-prior and the sphere's outline circles stay in.
+eliminated exactly for every evaluation (variable projection), so the geometry is fitted
+jointly with them. Residuals are in coverage units (over the group's L at the stage-1
+geometry) over the pixels' noise (`edge_sigma`, estimated from the residuals). Pixels another
+bar's reflection could reach, and pixels whose cells cross the sphere's silhouette, are left
+out. Corners (in their stage-1 noise), the normal prior and the sphere's outline circles stay in.
 
 Where the outline stage contradicts a bar's corners by more than their noise allows (the corner
 chi^2 grows by more than `drop_chi2` against stage 1), the stage is dropped for that bar: it keeps
@@ -611,8 +611,8 @@ def estimate_blur(cameras, radius, pixels: list[BarPixels], bars: list[BarData],
     and sums it. At a geometry off by a fraction of a pixel more blur would explain the
     misalignment too, so each group may shift by (du, dv), linearized (the blurred raster's
     gradient) and eliminated with the radiance, background (and its gradient, hidden where the
-    bar covers) and width (grouped_residuals): what is left to the blur is the edges' profile. A golden-section search
-    over `blur_range`, every view's at once (a view's cost, the median over its groups of their
+    bar covers) and width (grouped_residuals): what is left to the blur is the edges' profile. A
+    golden-section search over `blur_range`, every view's at once (a view's cost, the median over its groups of their
     mean squared residual, depends on its own blur only)."""
     views = np.asarray(list(views), dtype=int)
     fine_blur = np.full(len(cameras), 0.25)  # 4 cells per pixel in every view
