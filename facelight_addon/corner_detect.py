@@ -1047,11 +1047,10 @@ def _deblur_widths(lum, lab, states: dict, quads: list, blur: float) -> None:
         if st["touching"]:  # the nearest other reflection beside this one, across its centre line
             _, m0, m1 = _quad_ends(q.corners)
             half, a = 0.5 * float(np.linalg.norm(m1 - m0)), np.array([n[1], -n[0]])
-            beside = [(abs(float((centre[j] - centre[k]) @ n)), j) for j in states if j != k
-                      and abs(float((centre[j] - centre[k]) @ n)) < contour + 2 * pad
-                      and abs(float((centre[j] - centre[k]) @ a)) < half]
-            if beside:
-                gap = min(beside)[0]
+            offsets = np.array([centre[j] - centre[k] for j in states if j != k]).reshape(-1, 2)
+            across, along = np.abs(offsets @ n), np.abs(offsets @ a)
+            beside = across[(across < contour + 2 * pad) & (along < half)]
+            gap = float(beside.min()) if beside.size else None
         far = 0.5 * contour + pad  # the window the light was measured in, across the centre line
         near = 0.5 * gap if gap is not None else far
         spread = lambda width: _territory_spread(width, blur, near, far, gap) - sd  # noqa: E731
