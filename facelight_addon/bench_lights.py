@@ -417,7 +417,7 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
     def intensities(row, fit, with_faces):
         lights = lights_from_fit(fit, capture, 10)
         t = time.perf_counter()
-        blur = (fit.outline or {}).get("blur_px")  # as calibrate passes it: the outline stage's estimate
+        blur = fit.blur_px  # as calibrate passes it: the outline stage's estimate
         rep = calibrate_capture(capture, lights, points_per_bar=10, faces=False, blur_px=blur)
         row["time_s"]["mirror"] = time.perf_counter() - t
         row["mirror"] = intensity_errors(calibration_totals(rep.mirror), gt_totals)

@@ -131,7 +131,7 @@ def _intensities(fit, rig, photos, faces, mesh) -> dict:
         lights, [(front, photos[front.name])], [(c, photos[c.name]) for c in plain], rig.frames,
         face_views_of=lambda used: [FaceView(face_cams[n], {f: faces[n][f] for f in used}) for n in face_cams],
         mesh_of=lambda: mesh, polarizer_axes_of=lambda keep: [lights.bar(n).rect.width_axis for n in keep],
-        blur_px=(fit.outline or {}).get("blur_px"))
+        blur_px=fit.blur_px)
     truth = rig.bar_totals()
 
     def errs(calib_totals):
@@ -235,7 +235,7 @@ def run_row(spec, mesh, quick: bool, detect: bool, progress) -> dict:
                 final = refine_with_outlines(fit, rig.cameras, images, rig.sphere_radius, ann.get("sphere", {}))
                 part["stage2_s"] = time.perf_counter() - t
                 part["dropped"] = list(final.outline.get("dropped") or {})
-                blur = list((final.outline.get("blur_px") or {}).values())
+                blur = list(final.blur_px.values())
                 part["blur_px"] = float(np.mean(blur)) if blur else None
                 part["edge_sigma"] = final.outline.get("edge_sigma")
                 part["model_sigma_px"] = final.outline.get("model_sigma_px")

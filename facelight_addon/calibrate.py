@@ -258,7 +258,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
 
     t = time.perf_counter()
     progress("calibrating point-light intensities")
-    blur = (fit.outline or {}).get("blur_px") or {}  # the mirror photos' blur, as the outline stage found it
+    blur = fit.blur_px  # the mirror photos' blur, as the outline stage found it
     warnings: list[str] = []
     try:
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,

@@ -151,6 +151,11 @@ class LightFitResult:
     outline: dict = field(default_factory=dict)  # the outline stage's record (light_outline)
     uncertainty: dict = field(default_factory=dict)  # bar -> its predicted 1-sigma errors (bar_uncertainty)
 
+    @property
+    def blur_px(self) -> dict[str, float]:
+        """Camera name -> the mirror photos' blur (px) the outline stage found; {} without it."""
+        return dict((self.outline or {}).get("blur_px") or {})
+
     def summary(self) -> str:
         rms = float(np.sqrt(np.mean(self.residuals_px ** 2))) if len(self.residuals_px) else 0.0
         return (f"{len(self.rectangles)} bars from {len(self.observations)} corners: corner RMS {rms:.3f} px, "
