@@ -78,7 +78,8 @@ class MatrixRecord:
                 f"| {s2.get('prior_tilted_bars', '–')}/{s2.get('bars', '–')} "
                 f"| {_fmt(s.get('sphere_mm'), '{:.3f}')} | {_fmt(it.get('mirror_max_pct'))} "
                 f"| {_fmt(it.get('faces_max_pct'))} ({it.get('faces_bars', 0)}) | {_fmt(it.get('chosen_max_pct'))} "
-                f"| {det.get('found', '–')}/{det.get('bars', '–')} ({_fmt(100 * det['view_share'], '{:.0f}') if det.get('view_share') is not None else '–'} % views) "
+                f"| {det.get('found', '–')}/{det.get('bars', '–')} ({_fmt(100 * det['view_share'], '{:.0f}') if det.get('view_share') is not None else '–'} % views; "
+                f"{det.get('wrong_names', '–')} wrong names, {det.get('unnamed', '–')} unnamed) "
                 f"| {_fmt(s.get('blur_px'))} "
                 f"| {_fmt(r.get('time_s'), '{:.0f}')} |")
         L += ["", "| target | rows passing | worst row (value) | verdict |", "|---|---|---|---|"]
@@ -151,24 +152,28 @@ def _intensities(fit, rig, photos, faces, mesh) -> dict:
 
 
 def _detect(rig, photos, ann) -> dict:
-    """Detection on the photos, no hint. Each detected quad is matched to the nearest true bar in
-    its view (names by position order may differ from the truth's); a bar is found when 2 or
-    more views (the detector's min_views) hold a quad of it with every corner within FOUND_PX of
-    the truth, and `view_share` is the share of (view, bar) pairs the truth sees whole that the
-    detector wrote correctly."""
+    """Detection on the photos, no hint, no anchors (so names come from position order alone).
+    Each quad of every cluster seen in 2 or more views (the detector's min_views), named or not,
+    is matched to the nearest true bar in its view; a bar is found when 2 or more views hold a
+    quad of it with every corner within FOUND_PX of the truth, and `view_share` is the share of
+    (view, bar) pairs the truth sees whole that the detector found so. Names: `wrong_names`
+    counts written bars whose name is not the truth's bar of most of their quads (must be 0:
+    a wrong name is a silent error), `unnamed` the clusters position order refused to name."""
     from .corner_detect import detect_corners
 
     t = time.perf_counter()
     res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
     seconds = time.perf_counter() - t
     truth = ann["corners"]
-    det = res.annotations.get("corners") or {}
     good = {n: 0 for n in rig.names}
     seen = {n: sum(1 for cam in truth if n in truth[cam]) for n in rig.names}
-    errs, wrong = [], 0
-    for cam, quads in det.items():
-        for _, quad in quads.items():
-            q = np.asarray(quad, dtype=np.float64)
+    errs, wrong, wrong_names, unnamed = [], 0, 0, 0
+    for bar in res.bars:
+        if len(bar.corners) < 2:
+            continue
+        unnamed += bar.name is None
+        matched = []
+        for cam, q in bar.corners.items():
             best, err = None, np.inf
             for n, tq in truth.get(cam, {}).items():
                 e = float(np.max(np.linalg.norm(np.asarray(tq) - q, axis=1)))
@@ -177,8 +182,11 @@ def _detect(rig, photos, ann) -> dict:
             if best is not None and err <= FOUND_PX:
                 good[best] += 1
                 errs.append(err)
+                matched.append(best)
             else:
                 wrong += 1
+        if bar.name is not None and matched:
+            wrong_names += max(set(matched), key=matched.count) != bar.name
     found = sum(1 for n in rig.names if seen[n] and good[n] >= 2)
     pairs = sum(seen.values())
     rejected = sum(len(v.get("rejected", [])) for v in (res.report.get("views") or {}).values())
@@ -186,6 +194,7 @@ def _detect(rig, photos, ann) -> dict:
     return {"found": found, "bars": sum(1 for n in rig.names if seen[n]), "seconds": seconds,
             "view_blur_px": [float(np.min(blur)), float(np.max(blur))] if blur else None,
             "view_share": sum(good.values()) / pairs if pairs else None, "wrong_quads": wrong,
+            "wrong_names": wrong_names, "unnamed": unnamed,
             "rejected_blobs": rejected, "corner_max_px_median": float(np.median(errs)) if errs else None,
             "missing": [n for n in rig.names if seen[n] and good[n] < 2]}
 
@@ -294,6 +303,11 @@ def _targets(rows: list, detect: bool) -> list:
                     "rows": len(vals), "worst_row": worst[0],
                     "worst": float((worst[1].get("found") or 0) - (worst[1].get("bars") or 0)),
                     "verdict": "PASS" if all(ok) else "FAIL"})
+        wrong = [(n, d.get("wrong_names")) for n, d in vals]
+        worst = max(wrong, key=lambda nv: nv[1] or 0)
+        out.append({"label": "--detect writes no wrong name", "limit": 0,
+                    "passing": sum(1 for _, w in wrong if w == 0), "rows": len(vals), "worst_row": worst[0],
+                    "worst": float(worst[1] or 0), "verdict": "PASS" if all(w == 0 for _, w in wrong) else "FAIL"})
     return out
 
 

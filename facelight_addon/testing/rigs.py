@@ -19,6 +19,9 @@ Photos (`render_photos`):
   points of I V cos_i cos_e / d^2 (1 - s0), 10 points per bar, with multiplicative noise
   `face_noise`; frames all-on plus `pair_frames` of the 16 pairs alone.
 
+Bars are listed (and numbered) in corner_detect's documented position order: the upper row's
+pairs, then the lower row's, each row left to right as the cameras see it.
+
 Ground truth: the rectangles, the sphere, per point intensities I = L A / 10 (A the bar's
 area), exact corner annotations (`annotations`), and the sphere's image circles (none in a dark
 studio: no silhouette to click).
@@ -181,7 +184,7 @@ def make_rig(spec: RigSpec) -> Rig:
         side = np.cross(dpair, [0.0, 0.0, 1.0])
         side /= np.linalg.norm(side)
         pair_names = []
-        for k in range(2):
+        for k in (1, 0):  # listed left to right as the cameras see them: corner_detect's position order
             c = dist * dpair + (k - 0.5) * spacing * side
             target = np.zeros(3) if spec.aim == "face" else sphere
             n = (target - c) / np.linalg.norm(target - c)
@@ -191,7 +194,7 @@ def make_rig(spec: RigSpec) -> Rig:
             h /= np.linalg.norm(h)
             w = np.cross(h, n)  # right-handed: w x h = n
             rects.append(Rectangle(c, np.column_stack([w, h, n]), spec.bar_width, spec.bar_height))
-            name = f"bar{2 * p + k:02d}"
+            name = f"bar{2 * p + len(pair_names):02d}"
             names.append(name)
             pair_names.append(name)
             radiance.append(BAR_RADIANCE * gains[k] * tints[k] / tints[k].mean())
