@@ -32,7 +32,8 @@ position order ("position-order"). A capture whose face frames light single bars
    "frame-shading". Several detected bars with as many free names (the two bars of a pair no frame
    separates): named within the group by the documented position order (corner_detect's rule),
    "frame-shading+position". Refused, with the reason recorded, and named by position order among the
-   names left ("position-order"): a margin (weakest on-weight - strongest off-weight) / strongest
+   names left where that is certain (corner_detect.names_by_position; "position-order", or
+   "elimination" for the last bar; else left unnamed): a margin (weakest on-weight - strongest off-weight) / strongest
    on-weight below `min_margin` (0.3), a signature that no capture bar has, or a group whose size
    differs from its free names. Bars named by "annotation" are never renamed.
 
@@ -50,7 +51,7 @@ from scipy.optimize import nnls
 
 from .errors import FaceLightError
 
-SOURCES = ("annotation", "frame-shading", "frame-shading+position", "position-order")
+SOURCES = ("annotation", "frame-shading", "frame-shading+position", "position-order", "elimination")
 
 
 @dataclass
@@ -117,7 +118,7 @@ class NamingResult:
     def counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
         for b in self.bars.values():
-            out[str(b.source)] = out.get(str(b.source), 0) + 1
+            out[b.source or "unnamed"] = out.get(b.source or "unnamed", 0) + 1
         return out
 
     def to_dict(self) -> dict:
@@ -329,7 +330,8 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
     name_set = set(names)
     center = np.asarray(detection.sphere_center if sphere_center is None else sphere_center, dtype=np.float64)
     warnings: list[str] = []
-    live = [i for i, b in enumerate(detection.bars) if b.name is not None]
+    # the named bars and those position order could not place (detect_corners' `unplaced`)
+    live = [i for i, b in enumerate(detection.bars) if b.name is not None or b.unplaced]
     result_bars = {i: BarNaming(i, detection.bars[i].name, detection.bars[i].naming, None,
                                 previous=(detection.bars[i].name, detection.bars[i].naming)) for i in live}
 
@@ -537,25 +539,31 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
 
 
 def _position_fallback(capture, detection, center, res: NamingResult, opt: NamingOptions) -> None:
-    """Bars neither anchored nor named by frames: the names left, by the documented position order."""
+    """Bars neither anchored nor named by frames: the names left, by the documented position order
+    where it is certain (corner_detect.names_by_position: the anchored bars cut the order, and a
+    stretch short of bars is left unnamed rather than shifted)."""
+    from .corner_detect import names_by_position
+
     cams = {c.name: c for c in capture.cameras}
-    taken = {b.name for b in res.bars.values() if b.source in ("annotation", "frame-shading", "frame-shading+position")}
-    rest = [i for i, b in sorted(res.bars.items()) if b.source not in ("annotation", "frame-shading",
-                                                                        "frame-shading+position")]
-    free = [b.name for b in capture.bars if b.name not in taken]
-    if not rest:
+    firm = ("annotation", "frame-shading", "frame-shading+position")
+    idx = sorted(res.bars)
+    anchors = {k: res.bars[i].name for k, i in enumerate(idx) if res.bars[i].source in firm}
+    if len(anchors) == len(idx):
         return
     views = [v for v in detection.views if v in cams]
     cam_dir = _unit(np.mean([_unit(cams[v].center - center) for v in views], axis=0)) if views else np.array([0.0, -1.0, 0.0])
-    dirs = np.stack([_unit(detection.bars[i].directions.mean(axis=0)) for i in rest])
-    order = _position_order(dirs, cam_dir, opt.row_gap_deg)
-    for j, k in enumerate(order):
-        b = res.bars[rest[k]]
-        if j < len(free):
-            b.name, b.source = free[j], "position-order"
+    dirs = np.stack([_unit(detection.bars[i].directions.mean(axis=0)) for i in idx])
+    got, refused, notes = names_by_position(dirs, anchors, [b.name for b in capture.bars], cam_dir, opt.row_gap_deg)
+    for k, i in enumerate(idx):
+        if k in anchors:
+            continue
+        b = res.bars[i]
+        if k in got:
+            b.name, b.source = got[k], ("elimination" if len(idx) - len(anchors) == 1 and anchors else "position-order")
         else:
             b.name, b.source = None, None
-            b.reason = (b.reason + "; " if b.reason else "") + "no bar name left"
+            b.reason = (b.reason + "; " if b.reason else "") + refused.get(k, "no bar name left")
+    res.warnings.extend(w for w in dict.fromkeys(notes) if w not in res.warnings)
 
 
 def apply_names(detection, naming: NamingResult) -> dict[str, str]:
@@ -583,6 +591,12 @@ def apply_names(detection, naming: NamingResult) -> dict[str, str]:
         corners[cam] = out
     for i, b in new_names.items():
         bar = detection.bars[i]
+        if bar.name is None and b.name is not None:  # position order had left it unnamed: now written
+            for cam, q in bar.corners.items():
+                corners.setdefault(cam, {})[b.name] = [[float(x), float(y)] for x, y in q]
+            bar.unplaced = None
+        if b.name is None:
+            bar.unplaced = b.reason or "not named"
         bar.name, bar.naming = b.name, b.source
     rep = detection.report
     if isinstance(rep, dict) and "bars" in rep:
@@ -593,17 +607,27 @@ def apply_names(detection, naming: NamingResult) -> dict[str, str]:
             if nk is not None:
                 newbars[nk] = entry
         for i, b in new_names.items():
-            if b.name in newbars:
-                e = dict(newbars[b.name])
-                e["naming"] = b.source
-                if b.margin is not None:
-                    e["naming_margin"] = round(float(b.margin), 4)
-                if b.reason:
-                    e["naming_note"] = b.reason
-                newbars[b.name] = e
+            bar = detection.bars[i]
+            if b.name is None:  # named before, refused now: listed with the reason
+                if b.previous[0] is not None:
+                    rep.setdefault("unnamed", []).append({"index": i, "views": sorted(bar.corners), "naming": None,
+                                                          "not_written": b.reason})
+                continue
+            if b.name not in newbars:  # unnamed before
+                newbars[b.name] = {"views": sorted(bar.corners), "corner_order": bar.corner_order,
+                                   "dropped_views": bar.dropped}
+            e = dict(newbars[b.name])
+            e["naming"] = b.source
+            if b.margin is not None:
+                e["naming_margin"] = round(float(b.margin), 4)
+            if b.reason:
+                e["naming_note"] = b.reason
+            newbars[b.name] = e
         rep["bars"] = newbars
         if "missing" in rep:
             rep["missing"] = sorted((set(rep["missing"]) | set(rename)) - set(newbars))
+            now_named = {i for i, b in new_names.items() if b.name is not None}
+            rep["unnamed"] = [e for e in rep.get("unnamed", []) if e.get("index") not in now_named]
         rep["frame_naming"] = naming.to_dict()
         if rename:
             rep.setdefault("warnings", []).append(

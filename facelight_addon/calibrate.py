@@ -201,6 +201,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
 
     given = _read_annotations(capture)
     naming = {}
+    naming_warnings: list[str] = []
     frame_naming = None
     if opts.detect:
         from .corner_detect import detect_corners
@@ -214,8 +215,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
                                    [b.name for b in capture.bars], bar_sizes=[(b.width, b.height) for b in capture.bars],
                                    annotations=given, sphere_hint=hint)
         timings["detect_s"] = time.perf_counter() - t
-        found = sum(len(per) for per in (detection.annotations.get("corners") or {}).values())
-        if not detection.bars or found == 0:
+        if not any(len(b.corners) >= 2 for b in detection.bars):
             rejected = sum(len(v.get("rejected", [])) for v in (detection.report.get("views") or {}).values())
             raise FaceLightError(f"--detect found no bar reflections in the {len(images)} mirror photos "
                                  f"({rejected} candidate blobs rejected; reflections need to be a few pixels wide): "
@@ -228,12 +228,19 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
             apply_names(detection, names_from_frames)
             frame_naming = names_from_frames.to_dict()
             timings["naming_s"] = time.perf_counter() - t
-            progress(f"  {names_from_frames.summary()}")
         else:
             frame_naming = None
             decisions.append("no frame lights a subset of the bars: detected bars named by position order")
         annotations = detection.annotations
         naming = {bar.name: bar.naming for bar in detection.bars if bar.name}
+        unplaced = [bar.unplaced for bar in detection.bars if bar.name is None and bar.unplaced]
+        if not naming:
+            raise FaceLightError(f"--detect found {len(unplaced)} bars in the mirror photos but could name none of "
+                                 f"them ({unplaced[0] if unplaced else 'no name left'}): annotate one bar in Blender "
+                                 "and run again")
+        if unplaced:  # a name it cannot be sure of is not written: the bar is left out, and said so
+            naming_warnings.append(f"{len(unplaced)} detected bars were left unnamed and out of lights.json: "
+                                   f"{unplaced[0]}")
         ann_out = out.parent / "annotations.detected.json"
         write_json_atomic(ann_out, annotations)
         decisions.append(f"corners detected automatically; written to {ann_out.name} for review (the capture's own "
@@ -259,7 +266,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     t = time.perf_counter()
     progress("calibrating point-light intensities")
     blur = fit.blur_px  # the mirror photos' blur, as the outline stage found it
-    warnings: list[str] = []
+    warnings: list[str] = list(naming_warnings)
     try:
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
                                    mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0,

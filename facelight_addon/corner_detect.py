@@ -17,8 +17,11 @@ Per view (`detect_view`):
 
 Across views (`detect_corners`):
 3. Sphere centre from the circles (`light_fit.fit_sphere_center`); every quad's corners reflected
-   on it; quads clustered across views by mean reflected direction (Hungarian assignment per view,
-   gate `match_gate_deg`): the same bar reflects in nearly the same direction from every camera.
+   on it; an outline SIDE_BY_SIDE_ASPECT times as wide for its height as a bar split into two
+   bars of the known width (a blurred pair whose gap filled in); quads clustered across views by
+   mean reflected direction (Hungarian assignment per view, gate `match_gate_deg`): the same bar
+   reflects in nearly the same direction from every camera. A quad overlapping another bar's in
+   its view by more than OVERLAP_PX is a second outline of that light and is dropped there.
 4. Corner order per cluster in the bar's frame from the sphere: height axis along the long side,
    towards world +Z (or, for a bar within `horizontal_deg` of horizontal, along Z x m, m the
    direction from the sphere to the bar: to the right as seen from the cameras); normal n = -m
@@ -29,7 +32,9 @@ Across views (`detect_corners`):
    bar names the cluster its corners reflect into), "frame-shading" (the `identify` hook),
    "position-order" (the remaining clusters in rows by elevation, top row first, each row by
    azimuth about +Z counter-clockwise from the cameras' side, take the remaining capture names in
-   their capture order).
+   their capture order), but only where that is certain (names_by_position: a missing bar would
+   shift every later name, so a stretch of the order short of bars is left unnamed and said so),
+   "elimination" (the one bar left takes the one name left).
 
 Output: `DetectionResult.annotations` in design.md's annotations format (version 1, sphere
 circles, corners per camera per bar) and `DetectionResult.report` (per view: circle, blobs found,
@@ -53,7 +58,7 @@ from .lights import CORNER_SIGNS
 from .mirror_sphere import fit_circle, reflected_rays, sphere_image_circle
 
 ANNOTATIONS_VERSION = 1
-NAMING_SOURCES = ("annotation", "frame-shading", "position-order")
+NAMING_SOURCES = ("annotation", "frame-shading", "position-order", "elimination")
 _COS30 = np.cos(np.radians(30.0))
 
 
@@ -984,6 +989,85 @@ def _perpendicular_width(corners: np.ndarray) -> tuple[float, np.ndarray]:
     return float(w), n
 
 
+#: an outline at least this many times as wide (angularly, for its height) as one bar holds two
+#: bars side by side (a pair with its gap blurred shut: 3.7-4.5x on the rig matrix's 1 px blur
+#: row; one blurred bar comes to 1.6-2x)
+SIDE_BY_SIDE_ASPECT = 2.5
+
+
+#: only an outline at least this share of the bars' median angular height is split
+FULL_HEIGHT_SHARE = 0.75
+
+
+def _angular_sides(r: np.ndarray) -> tuple[float, float, int]:
+    """(mean chord of the ends, mean chord of the long sides, k) of a quad's reflected
+    directions r (4, 3) in cyclic order; its ends are sides k -> k+1 and k+2 -> k+3."""
+    side = np.linalg.norm(np.roll(r, -1, axis=0) - r, axis=1)
+    k = 0 if side[0] + side[2] < side[1] + side[3] else 1
+    return 0.5 * (side[k] + side[(k + 2) % 4]), 0.5 * (side[(k + 1) % 4] + side[(k + 3) % 4]), k
+
+
+def _split_side_by_side(corners: np.ndarray, r: np.ndarray, bar_aspect: float) -> list[np.ndarray] | None:
+    """Two quads for an outline around two bars side by side (corners (4, 2) in the image, r
+    their reflected directions), or None for an outline of one bar. Each bar keeps one outer
+    long side of the outline and is one bar's width across, the width a share of the outline's
+    (the bars' known aspect over the outline's angular aspect), taken along both ends."""
+    across, along, k = _angular_sides(r)
+    aspect = across / max(along, 1e-12)
+    if aspect < SIDE_BY_SIDE_ASPECT * bar_aspect:
+        return None
+    f = bar_aspect / aspect
+    q = np.roll(np.asarray(corners, dtype=np.float64), -k, axis=0)  # ends: 0 -> 1 and 2 -> 3
+    first = np.array([q[0], q[0] + f * (q[1] - q[0]), q[3] + f * (q[2] - q[3]), q[3]])
+    second = np.array([q[1] + f * (q[0] - q[1]), q[1], q[2], q[2] + f * (q[3] - q[2])])
+    return [first, second]
+
+
+def _strip_overlap(qa: np.ndarray, qb: np.ndarray) -> tuple[float, float]:
+    """How two quads of one view overlap: (across the wider one's centre line, px; along it, as
+    a share of the shorter one's length). Two bars' reflections never share pixels beyond their
+    edges' rounding; touching ones overlap by about 0 px."""
+    if _perpendicular_width(qa)[0] < _perpendicular_width(qb)[0]:
+        qa, qb = qb, qa
+    k, m0, m1 = _quad_ends(qa)
+    length = float(np.linalg.norm(m1 - m0))
+    a = (m1 - m0) / max(length, 1e-9)
+    n = np.array([-a[1], a[0]])
+    pa, pb = (qa - m0) @ n, (qb - m0) @ n
+    across = float(min(pa.max(), pb.max()) - max(pa.min(), pb.min()))
+    sa, sb = (qa - m0) @ a, (qb - m0) @ a
+    along = float(min(sa.max(), sb.max()) - max(sa.min(), sb.min()))
+    return across, along / max(min(np.ptp(sa), np.ptp(sb)), 1e-9)
+
+
+#: quads of one view overlapping by more than this across are two outlines of one light: the
+#: sample's touching pairs come to -0.19 px at most, the matrix's merged outlines to 0.56-0.73 px
+OVERLAP_PX = 0.25
+
+
+def _drop_overlapping_quads(bars: list, min_overlap_px: float = OVERLAP_PX) -> list[str]:
+    """A quad that shares pixels with another bar's quad in the same view is a second outline of
+    light already claimed (seen on the rig matrix's 1 px blur row: a pair's merged outline, 1.6 to
+    2.9 px from both of the pair's own quads in two views, clustered into a 33rd "bar" that then
+    took a position name and shifted every name after it). Of two overlapping quads the one of
+    the bar seen in fewer views is dropped there; returns the report's lines."""
+    notes = []
+    views = sorted({v for b in bars for v in b.corners})
+    for v in views:
+        held = sorted((i for i, b in enumerate(bars) if v in b.corners), key=lambda i: -len(bars[i].corners))
+        for x, i in enumerate(held):
+            for j in held[x + 1:]:
+                if v not in bars[i].corners or v not in bars[j].corners:
+                    continue
+                across, along = _strip_overlap(bars[i].corners[v], bars[j].corners[v])
+                if across > min_overlap_px and along > 0.5:
+                    bars[j].corners.pop(v)
+                    bars[j].dropped[v] = (f"overlaps the quad of a bar seen in {len(bars[i].corners)} views by "
+                                          f"{across:.1f} px (a second outline of that light)")
+                    notes.append(f"{v}: a quad overlapping another bar's by {across:.1f} px was dropped")
+    return notes
+
+
 def _widened(corners: np.ndarray, width: float) -> np.ndarray:
     """The quad with each end scaled about its midpoint to `width` across the centre line."""
     k, m0, m1 = _quad_ends(corners)
@@ -1178,6 +1262,7 @@ class DetectedBar:
     naming: str | None  # "annotation", "frame-shading", "position-order" or None (unnamed)
     corner_order: str  # "rule" (height up, right-handed) or "annotation"
     dropped: dict[str, str] = field(default_factory=dict)  # camera -> why its quad was not used
+    unplaced: str | None = None  # why position order left it unnamed (names_by_position)
 
 
 @dataclass
@@ -1238,6 +1323,58 @@ def _position_key(ms: np.ndarray, cam_dir: np.ndarray, row_gap_deg: float) -> np
     gaps = np.diff(-el[by_el]) > row_gap_deg
     row[by_el] = np.concatenate([[0], np.cumsum(gaps)])
     return np.lexsort((az, row))  # indices in position order
+
+
+def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list[str], cam_dir: np.ndarray,
+                      row_gap_deg: float) -> tuple[dict[int, str], dict[int, str], list[str]]:
+    """Position-order names for the bars of directions `dirs` (K, 3) that `anchors` ({index:
+    name}, named by annotation or frame shading) leaves unnamed, only where the names are certain.
+
+    The rule (_position_key) names bar j of the position order bar_names[j] only if every bar is
+    found: one bar missing anywhere before j shifts every later name by one, silently. So the
+    anchors and the two ends of the order cut it into intervals; in an interval holding as many
+    bars as names the bars take them in order, and in one holding fewer bars than names (a bar
+    missing, but not known where) they are refused. An interval with more bars than names (the
+    capture's bar list does not follow the rule) refuses every position name. A single bar left with a
+    single name left takes it by elimination. Returns ({index: name}, {index: why refused},
+    warnings)."""
+    K = len(dirs)
+    free = [i for i in range(K) if i not in anchors]
+    if not free:
+        return {}, {}, []
+    q_of = {n: q for q, n in enumerate(bar_names)}
+    names_left = [n for n in bar_names if n not in set(anchors.values())]
+    if len(free) == 1 and len(names_left) == 1:
+        return {free[0]: names_left[0]}, {}, []
+    order = _position_key(np.asarray(dirs, dtype=np.float64), cam_dir, row_gap_deg)
+    pos = np.empty(K, int)
+    pos[order] = np.arange(K)
+    cuts = [(-1, -1, "the start")] + sorted((int(pos[i]), q_of[n], n) for i, n in anchors.items()) + \
+        [(K, len(bar_names), "the end")]
+    bad = [(a[2], b[2]) for a, b in zip(cuts, cuts[1:]) if b[1] - a[1] < b[0] - a[0]]
+    if bad:
+        why = (f"the bars named by annotation or frame shading contradict the position order (more bars than names "
+               f"between {bad[0][0]} and {bad[0][1]}): the capture's bar list is not in position order (or a "
+               "detected bar is a piece of one), so no bar is named by position")
+        return {}, {i: why for i in free}, [why]
+    names: dict[int, str] = {}
+    refused: dict[int, str] = {}
+    warnings = []
+    for a, b in zip(cuts, cuts[1:]):
+        between = [int(order[j]) for j in range(a[0] + 1, b[0])]
+        if not between:
+            continue
+        if b[1] - a[1] == b[0] - a[0]:
+            for j, i in zip(range(a[0] + 1, b[0]), between):
+                names[i] = bar_names[a[1] + j - a[0]]
+            continue
+        cand = bar_names[a[1] + 1:b[1]]
+        why = (f"only {len(between)} bars found between {a[2]} and {b[2]} of the position order for the "
+               f"{len(cand)} names {', '.join(cand)}: position order cannot say which bar is missing, so none is named; "
+               "annotate one of them")
+        refused.update({i: why for i in between})
+        warnings.append(why)
+    return names, refused, warnings
 
 
 def _sphere_hint_check(sphere_hint, cameras):
@@ -1355,13 +1492,21 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
         c_sphere, _ = fit_sphere_center([cams[n] for n in circles], circles, sphere_radius)
 
     gate = np.radians(opts.match_gate_deg)
+    # one bar's angular width/height, when every bar has about the same (two side by side in one
+    # outline are split at it; _split_side_by_side)
+    bar_aspect = None
+    if bar_sizes is not None:
+        ar = np.array([float(w_) / float(h_) for w_, h_ in bar_sizes])
+        if ar.max() <= 1.2 * ar.min():
+            bar_aspect = float(np.median(ar))
 
     def assemble(c_sphere, record: bool = True) -> list[DetectedBar]:
         """The bars the views' quads make with the sphere at `c_sphere`: every quad's corners
         reflected on it, clustered across views, ordered and checked for consistency (`record`:
         mark the quads whose rays miss the sphere in the views' reports)."""
         # reflected directions of every accepted quad
-        items = []  # (view, quad index, p (4,3), r (4,3), mean direction)
+        items = []  # (view, quad index, p (4,3), r (4,3), mean direction, corners (4,2))
+        rayed = []
         for vname, vd in views.items():
             for qi, q in enumerate(vd.quads):
                 p, r, ok = _quad_rays(cams[vname], q.corners, c_sphere, sphere_radius)
@@ -1370,7 +1515,23 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                     if record:
                         rec.update(status="rejected", reason="a corner's ray misses the sphere (sphere misplaced?)")
                     continue
-                items.append((vname, qi, p, r, _unit(r.mean(axis=0))))
+                rayed.append((vname, qi, q, rec, p, r))
+        # a bar's typical angular height: a wide outline that is also short is a piece of a bar
+        # (cut by the rim or an occluder), not two bars side by side
+        full_height = float(np.median([_angular_sides(r)[1] for *_, r in rayed])) if rayed else 0.0
+        for vname, qi, q, rec, p, r in rayed:
+            halves = None
+            if bar_aspect and _angular_sides(r)[1] >= FULL_HEIGHT_SHARE * full_height:
+                halves = _split_side_by_side(q.corners, r, bar_aspect)
+            if halves is None:
+                items.append((vname, qi, p, r, _unit(r.mean(axis=0)), q.corners))
+                continue
+            if record:
+                rec["note"] = "two bars side by side in one outline: split at the bars' known width"
+            for half in halves:
+                p, r, ok = _quad_rays(cams[vname], half, c_sphere, sphere_radius)
+                if ok:
+                    items.append((vname, qi, p, r, _unit(r.mean(axis=0)), half))
 
         # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
         # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
@@ -1468,7 +1629,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                         dropped[vname] = (f"angular width/height {ratio:.3f} far from the bars' "
                                           f"{aspect_range[0]:.3f}..{aspect_range[1]:.3f} (merged or cut reflection)")
                         continue
-                per_view[vname] = views[vname].quads[items[i][1]].corners[perm]
+                per_view[vname] = items[i][5][perm]
                 dirs[vname], origins[vname] = rk, items[i][2][perm]
             # consistency: each view's corner rays against the corners triangulated from all views
             if len(dirs) >= 3:
@@ -1500,6 +1661,10 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
         warnings.append(search)
     else:
         bars = assemble(c_sphere)
+    overlaps = _drop_overlapping_quads(bars)
+    if overlaps:
+        warnings.append(f"{len(overlaps)} quads overlapping another bar's quad in their view were dropped "
+                        f"({overlaps[0]})")
 
     # names
     name_set = set(bar_names)
@@ -1573,34 +1738,28 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             else:
                 bars[bi].name, bars[bi].naming = nm, "frame-shading"
                 used[nm] = bi
-    # 3. position order
+    # 3. position order, where it is certain (names_by_position)
     cam_dir = _unit(np.mean([_unit(cams[v].center - c_sphere) for v in views], axis=0))
     rest = [bi for bi in live if bars[bi].name is None]
-    free = [n for n in bar_names if n not in used]
-    surplus = []
-    if len(rest) > len(free):  # more bars than names: the ones seen in the fewest views are pieces
+    n_free = len([n for n in bar_names if n not in used])
+    if len(rest) > n_free:  # more bars than names: the ones seen in the fewest views are pieces
         by_views = sorted(rest, key=lambda bi: -len(bars[bi].corners))
-        rest, surplus = sorted(by_views[: len(free)]), by_views[len(free):]
-    if rest:
-        order = _position_key(np.stack([_unit(bars[bi].directions.mean(axis=0)) for bi in rest]), cam_dir,
-                              opts.row_gap_deg)
-        for j, k in enumerate(order):
-            if j < len(free):
-                bars[rest[k]].name, bars[rest[k]].naming = free[j], "position-order"
-    if surplus:
+        rest, surplus = sorted(by_views[:n_free]), by_views[n_free:]
         warnings.append(f"{len(surplus)} detected bars more than bar names left: those seen in the fewest views "
                         f"({', '.join(str(len(bars[bi].corners)) for bi in surplus)}) are left unnamed")
-    # position order check against the annotated bars
-    if used and any(bars[b].naming == "annotation" for b in live):
-        full = _position_key(np.stack([_unit(bars[bi].directions.mean(axis=0)) for bi in live]), cam_dir,
-                             opts.row_gap_deg)
-        guess = {live[k]: bar_names[j] for j, k in enumerate(full) if j < len(bar_names)}
-        anchored = [bi for bi in live if bars[bi].naming == "annotation"]
-        agree = sum(guess.get(bi) == bars[bi].name for bi in anchored)
-        if agree < len(anchored):
-            warnings.append(f"position order would name {len(anchored) - agree} of {len(anchored)} annotated bars "
-                            "differently: the capture's bar list is not in position order, so position-order names "
-                            "are unreliable")
+    if rest:
+        placed = [bi for bi in live if bars[bi].name is not None] + rest
+        anchors = {k: bars[bi].name for k, bi in enumerate(placed) if bars[bi].name is not None}
+        got, refused, notes = names_by_position(
+            np.stack([_unit(bars[bi].directions.mean(axis=0)) for bi in placed]), anchors, bar_names, cam_dir,
+            opts.row_gap_deg)
+        for k, nm in got.items():
+            bars[placed[k]].name = nm
+            bars[placed[k]].naming = "elimination" if len(rest) == 1 and len(got) == 1 and len(anchors) else \
+                "position-order"
+        for k, why in refused.items():
+            bars[placed[k]].unplaced = why
+        warnings.extend(dict.fromkeys(notes))
 
     # documents
     ann = {"version": ANNOTATIONS_VERSION,
@@ -1632,9 +1791,12 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
         entry = {"views": sorted(b.corners), "naming": b.naming, "corner_order": b.corner_order,
                  "dropped_views": b.dropped, **report_bars_extra.get(bi, {})}
         if b.name is None:
+            entry["index"] = bi
             entry["directions"] = np.round(_unit(b.directions.mean(axis=0)), 4).tolist() if b.corners else None
             if len(b.corners) < opts.min_views:
                 entry["not_written"] = f"seen in {len(b.corners)} view(s) < min_views {opts.min_views}"
+            elif b.unplaced:
+                entry["not_written"] = b.unplaced
             unnamed.append(entry)
             continue
         rep_bars[b.name] = entry
@@ -1649,7 +1811,8 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
 _NAMING_RULE = ("names by precedence: 'annotation' (a partially annotated bar names the detected bar its corners "
                 "reflect into), 'frame-shading' (the identify hook), 'position-order' (remaining bars in rows by "
                 "elevation, top row first, each row by azimuth about +Z counter-clockwise from the cameras' side, "
-                "take the remaining capture names in capture order)")
+                "take the remaining capture names in capture order, only between anchors (or ends) where as many "
+                "bars as names were found), 'elimination' (the last bar takes the last name)")
 
 
 def _angular_aspect(r: np.ndarray) -> float:

@@ -201,19 +201,14 @@ def test_all_on_only_falls_back_to_position_order(tiny):
     assert apply_names(det, res) == {}
 
 
-def test_single_bar_frames_give_frame_shading(tiny):
-    """Single-bar frames (rendered by the module's own Lambert + shadow model from the ground-truth
-    bars, albedo 1): every bar named "frame-shading", each with a clear margin."""
+def single_bar_frames(cap, inv) -> dict:
+    """Single-bar frames of `cap` rendered by the module's own Lambert + shadow model from the
+    ground-truth bars (albedo 1, one cross-polarized view); sets cap.frames, returns the images."""
     from facelight_addon.lights import load_lights
     from facelight_addon.mesh import load_obj
     from facelight_addon.raycast import RayCaster
 
-    folder, _ = tiny
-    cap = load_capture(folder)
-    center = gt_center(cap)
-    det, truth = detection_from_annotations(cap, center)
     gt = load_lights(cap.path("gt/lights.json"))
-    inv = {v: k for k, v in tiny[1].items()}  # new name -> physical (gt) name
     mesh = load_obj(cap.path(cap.mesh))
     rc = RayCaster(mesh)
     cam = next(c for c in cap.cameras if c.cross_polarized)
@@ -235,11 +230,65 @@ def test_single_bar_frames_give_frame_shading(tiny):
     frames["all_on"] = {cam.name: sum(images.values())}
     cap.frames = [Frame("all_on", "all", {cam.name: "x.exr"})] + \
         [Frame(f"single_{nm}", [nm], {cam.name: "x.exr"}) for nm in names]
+    return frames
+
+
+def test_single_bar_frames_give_frame_shading(tiny):
+    """Single-bar frames: every bar named "frame-shading", each with a clear margin."""
+    folder, ren = tiny
+    cap = load_capture(folder)
+    center = gt_center(cap)
+    det, truth = detection_from_annotations(cap, center)
+    frames = single_bar_frames(cap, {v: k for k, v in ren.items()})
     res = name_bars_from_frames(cap, det, center, frame_images=frames)
     for i, b in res.bars.items():
         assert b.source == "frame-shading" and b.name == truth[i], (i, b, truth[i])
         assert b.margin > 0.4
     print(f"\nsingle-bar frames: margins {[round(b.margin, 3) for b in res.bars.values()]}")
+
+
+def test_a_bar_position_order_left_unnamed_is_named_by_frames_and_written(tiny):
+    """The detector leaves a bar unnamed when position order cannot place it (a bar missing
+    before it): the frames still name it, and apply_names writes its corners and report entry."""
+    folder, ren = tiny
+    cap = load_capture(folder)
+    center = gt_center(cap)
+    det, truth = detection_from_annotations(cap, center)
+    k = 2
+    for cam in det.annotations["corners"].values():
+        cam.pop(det.bars[k].name, None)
+    det.report["bars"].pop(det.bars[k].name)
+    det.report["missing"] = [det.bars[k].name]
+    det.report["unnamed"] = [{"index": k, "views": sorted(det.bars[k].corners), "not_written": "unplaced"}]
+    det.bars[k].name, det.bars[k].naming, det.bars[k].unplaced = None, None, "unplaced"
+    frames = single_bar_frames(cap, {v: kk for kk, v in ren.items()})
+    res = name_bars_from_frames(cap, det, center, frame_images=frames)
+    assert res.bars[k].name == truth[k] and res.bars[k].source == "frame-shading"
+    apply_names(det, res)
+    assert det.bars[k].unplaced is None and det.bars[k].name == truth[k]
+    for cam, q in det.bars[k].corners.items():
+        assert np.allclose(det.annotations["corners"][cam][truth[k]], q)
+    assert set(det.report["bars"]) == set(truth.values()) and det.report["unnamed"] == []
+    assert det.report["missing"] == []
+
+
+def test_the_fallback_does_not_shift_names_past_a_missing_bar(tiny):
+    """All-on frames only, one of the capture's 4 bars not detected: the fallback names none of
+    the three by position (the missing one could be any), and says why."""
+    folder, _ = tiny
+    cap = load_capture(folder)
+    center = gt_center(cap)
+    det, truth = detection_from_annotations(cap, center)
+    gone = det.bars.pop(1).name
+    for per in det.annotations["corners"].values():
+        per.pop(gone)
+    det.report["bars"].pop(gone)
+    cap.frames = [f for f in cap.frames if f.lights_on == "all"]
+    res = name_bars_from_frames(cap, det, center)
+    assert all(b.name is None and "cannot say which bar is missing" in b.reason for b in res.bars.values())
+    apply_names(det, res)
+    assert det.annotations["corners"] == {c: {} for c in det.annotations["corners"]}
+    assert det.report["bars"] == {} and len(det.report["unnamed"]) == 3
 
 
 # --- the sample: real detection ------------------------------------------------------------------

@@ -151,8 +151,8 @@ def test_detect_on_tiny(capture):
     """--detect with only the sphere circles annotated (so the corners must come from the
     detector) never tracebacks and never touches an earlier lights.json when it fails. On the
     tiny capture detection cannot work: the two bars of a pair reflect as one blob ~2 px wide on
-    the 36 px sphere, which the detector rejects (merged, or a side with too few points). The
-    success half is skipped with that reason."""
+    the 36 px sphere, which the detector rejects (merged, or a side with too few points); the one
+    bar it finds in two views cannot be named, and calibrate says so in one line."""
     from facelight_addon.capture import load_capture
     from facelight_addon.corner_detect import detect_corners
     from facelight_addon.exr import read_exr
@@ -171,6 +171,12 @@ def test_detect_on_tiny(capture):
     if proc.returncode != 0:
         assert_one_line_error(proc)
         assert lights.read_bytes() == before
+    if not any((det.annotations.get("corners") or {}).values()) and any(len(b.corners) >= 2 for b in det.bars):
+        # measured: one bar seen in 2 views, which position order cannot name (1 bar found for
+        # 4 names) and the pair frames do not: refused with the reason, nothing written
+        assert_one_line_error(proc, "could name none of them", "annotate one bar in Blender")
+        assert not (capture / "annotations.detected.json").exists()
+        return
     if not any((det.annotations.get("corners") or {}).values()):  # clusters in < 2 views are not written
         pytest.skip("tiny mirror photos too small for the detector: no bar found in any view (rejected: "
                     + "; ".join(reasons) + "); calibrate --detect said: " + proc.stderr.strip().splitlines()[-1])

@@ -182,12 +182,43 @@ def test_partial_annotations_anchor_names(rig):
     for name in ("bar06", "bar21"):  # anchored names are right in every view, corner order too
         err, _ = corner_errors(res, cams, [truth[name]], [name])
         assert err.size == 16 and err.max() < 0.5
-    others = [n for n in bars if bars[n]["naming"] != "annotation"]
-    assert len(others) == 4 and all(bars[n]["naming"] == "position-order" for n in others)
-    assert any("position order would name" in w for w in res.report["warnings"])  # and says it is unreliable
+    # the anchors contradict the position order, so no other bar takes a (wrong) position name
+    assert set(bars) == {"bar06", "bar21"}
+    assert len(res.report["unnamed"]) == 4
+    assert all("contradict the position order" in e["not_written"] for e in res.report["unnamed"])
+    assert any("contradict the position order" in w for w in res.report["warnings"])
+    assert {n for per in res.annotations["corners"].values() for n in per} == {"bar06", "bar21"}
     # the detector's corners replace the (offset) annotated ones
     assert np.abs(np.asarray(res.annotations["corners"][cams[1].name]["bar06"])
                   - exact_corners(cams[1], truth["bar06"])[0]).max() < 0.5
+
+
+def test_a_missing_bar_does_not_shift_the_position_names(rig):
+    """bar05 is not in the photos: position order alone would call bar06 "bar05", bar07 "bar06" and
+    so on. Without anchors no bar is named; an annotated bar06 names the stretch after it (as many
+    bars as names there), and the stretch before it (bar04 alone for bar04 and bar05) stays
+    unnamed, with the reason."""
+    cams, rects, _ = rig
+    gone = NAMES.index("bar05")
+    kept = [r for k, r in enumerate(rects) if k != gone]
+    views = cams[:2]
+    images = {c.name: render_mirror_sphere(c, CENTER, RADIUS, kept, 1.0, environment=environment) for c in views}
+    alone = detect_corners(images, views, RADIUS, NAMES, bar_sizes=SIZES)
+    assert alone.report["bars"] == {} and len(alone.report["unnamed"]) == 5
+    assert all("cannot say which bar is missing" in e["not_written"] for e in alone.report["unnamed"])
+    truth = dict(zip(NAMES, rects))
+    anchor = {views[0].name: {"bar06": exact_corners(views[0], truth["bar06"])[0].tolist()}}
+    res = detect_corners(images, views, RADIUS, NAMES, bar_sizes=SIZES, annotations=anchor)
+    named = res.report["bars"]
+    assert set(named) == {"bar06", "bar07", "bar20", "bar21"}
+    assert named["bar06"]["naming"] == "annotation"
+    assert all(named[n]["naming"] == "position-order" for n in ("bar07", "bar20", "bar21"))
+    err, seen = corner_errors(res, views, [truth[n] for n in named], list(named))
+    assert seen == 8 and err.max() < 0.5  # each name on its own bar
+    assert [e["not_written"] for e in res.report["unnamed"]] == [
+        "only 1 bars found between the start and bar06 of the position order for the 2 names bar04, bar05: "
+        "position order cannot say which bar is missing, so none is named; annotate one of them"]
+    assert res.report["missing"] == ["bar04", "bar05"]
 
 
 def test_annotation_in_a_flipped_corner_order_is_followed(rig):
@@ -216,7 +247,7 @@ def test_identify_hook_names_bars(rig):
     assert calls and all(s == (4, 3) for s in calls)
     bars = res.report["bars"]
     assert {n for n in bars if bars[n]["naming"] == "frame-shading"} == set(NAMES) - {"bar20"}
-    assert bars["bar20"]["naming"] == "position-order"  # the only name left
+    assert bars["bar20"]["naming"] == "elimination"  # the only name left
     err, seen = corner_errors(res, cams, rects)
     assert seen == 24 and err.max() < 0.5
 
@@ -453,3 +484,56 @@ def test_a_blurred_views_thin_reflections_keep_their_width():
     assert view.blur_px < 0.3
     assert not any("deblurred" in b for b in view.blobs)
     assert np.median(worst) < 0.2
+
+
+def test_a_pair_blurred_into_one_outline_is_split_and_named():
+    """The rig matrix's 1 px blur row: bar14 and bar15 (a pair 10 cm apart) merge into one outline
+    in 11 of 12 views, 3.7-4.5 times a bar's angular width for its height, and the aspect check
+    dropped it, so bar14 was never found and position order shifted the names after it. Now the
+    outline is split at the bars' known width (each keeps one outer long side): both bars are
+    found in every view with their corners within 1.5 px, and every written name is right."""
+    from facelight_addon.testing.rigs import RigSpec, annotations, make_rig, mirror_photos
+
+    rig = make_rig(RigSpec(blur_px=1.0)).subset(cameras=[0, 3, 4], bars=range(14, 18))
+    photos = mirror_photos(rig)
+    truth = annotations(rig, 0.0, seed=1)["corners"]
+    res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
+    notes = [b.get("note", "") for v in res.views.values() for b in v.blobs]
+    assert sum("side by side" in n for n in notes) >= 3  # the 14/15 outline in every view (and 16/17 in some)
+    for bar in res.bars:
+        if len(bar.corners) < 2:
+            continue
+        for cam, q in bar.corners.items():
+            err = {n: np.linalg.norm(np.asarray(t) - q, axis=1).max() for n, t in truth[cam].items()}
+            nearest = min(err, key=err.get)
+            assert bar.name is None or bar.name == nearest, (bar.name, nearest, cam)
+    written = res.annotations["corners"]
+    assert set(res.report["bars"]) == set(rig.names)
+    for name in ("bar14", "bar15"):
+        got = [np.linalg.norm(np.asarray(written[c][name]) - np.asarray(truth[c][name]), axis=1).max()
+               for c in written if name in written[c]]
+        assert len(got) == 3 and max(got) < 1.5, (name, got)
+
+
+def test_a_second_outline_over_a_bars_light_is_dropped():
+    """Two quads of one view sharing pixels cannot both be bars: the one of the bar seen in fewer
+    views is dropped there (a pair's merged outline otherwise clusters into an extra "bar" that
+    takes a position name). Touching reflections (0 px overlap) and ones 0.2 px into each other
+    (the sample's touching pairs reach -0.19 px) are both kept."""
+    from facelight_addon.corner_detect import DetectedBar, _drop_overlapping_quads
+
+    def strip(x0, width, y0=10.0, length=40.0):
+        return np.array([[x0, y0], [x0 + width, y0], [x0 + width, y0 + length], [x0, y0 + length]])
+
+    def bar(views, quad):
+        return DetectedBar(None, {v: quad.copy() for v in views}, np.zeros((4, 3)), None, "rule")
+
+    strong = bar([f"cam{i:02d}" for i in range(6)], strip(100.0, 2.0))
+    touching = bar([f"cam{i:02d}" for i in range(6)], strip(102.0, 2.0))
+    close = bar(["cam00", "cam01", "cam02"], strip(103.8, 2.0))  # 0.2 px into `touching`
+    extra = bar(["cam00", "cam01"], strip(101.4, 2.4))  # 0.6 px into `strong`, 2 px into `touching`
+    bars = [strong, touching, close, extra]
+    notes = _drop_overlapping_quads(bars)
+    assert len(strong.corners) == 6 and len(touching.corners) == 6 and len(close.corners) == 3
+    assert extra.corners == {} and set(extra.dropped) == {"cam00", "cam01"}
+    assert "overlaps the quad of a bar seen in 6 views" in extra.dropped["cam00"] and len(notes) == 2
