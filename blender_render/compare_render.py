@@ -506,7 +506,7 @@ def run_compare(capture: Path | str, out: Path | str | None = None, cameras: lis
             paths = {}
             for kind, mat in (("diffuse", mat_d), ("specular", mat_s)):
                 head.data.materials[0] = mat
-                sr._set_passes(view_layer, geometry=(kind == "specular"))
+                sr.set_passes(view_layer, geometry=(kind == "specular"))
                 view_layer.use_pass_uv = kind == "specular" and maps_arr.mask is not None
                 progress(f"compare: render {cam.name} {kind} ({cam.width}x{cam.height}, {samples} spp)")
                 t1 = time.perf_counter()
@@ -560,14 +560,14 @@ def _compose(cam, paths, compose_bars, params, want_uv):
     combined = f"{sr.VIEW_LAYER}.Combined"
     names = list(compose_bars)
     layers = [f"{combined}_{n}" for n in names]
-    d = synth_core._read_layers(paths["diffuse"], layers)
-    s = synth_core._read_layers(paths["specular"], layers)
-    geo = synth_core._read_layers(paths["specular"], [f"{sr.VIEW_LAYER}.Position", f"{sr.VIEW_LAYER}.Normal"],
+    d = synth_core.read_layers(paths["diffuse"], layers)
+    s = synth_core.read_layers(paths["specular"], layers)
+    geo = synth_core.read_layers(paths["specular"], [f"{sr.VIEW_LAYER}.Position", f"{sr.VIEW_LAYER}.Normal"],
                                   ("X", "Y", "Z"))
-    alpha = synth_core._read_layers(paths["specular"], [combined], ("A",))[combined][..., 0]
+    alpha = synth_core.read_layers(paths["specular"], [combined], ("A",))[combined][..., 0]
     uv = None
     if want_uv:
-        uv = synth_core._read_layers(paths["specular"], [f"{sr.VIEW_LAYER}.UV"], ("U", "V"))[f"{sr.VIEW_LAYER}.UV"]
+        uv = synth_core.read_layers(paths["specular"], [f"{sr.VIEW_LAYER}.UV"], ("U", "V"))[f"{sr.VIEW_LAYER}.UV"]
     if not names:  # no bar lit: black
         return np.zeros(alpha.shape + (3,), np.float32), alpha, uv
     frames = compose.compose_camera(cam, {n: d[f"{combined}_{n}"] for n in names},

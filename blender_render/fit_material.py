@@ -97,10 +97,6 @@ class MapsMaterial:
                 f"IOR {self.ior:g} ({self.params_source})")
 
 
-def linear_colorspace() -> str:
-    return photos._linear_colorspace()
-
-
 def image_name(obj_name: str, role: str) -> str:
     return f"{obj_name} {role}"
 
@@ -225,7 +221,7 @@ def load_map_images(folder, obj_name: str, files: dict[str, Path] | None = None)
     new = {}
     try:
         for role, path in files.items():
-            space = linear_colorspace() if MAPS[role][2] == "linear" else "Non-Color"
+            space = photos.linear_colorspace() if MAPS[role][2] == "linear" else "Non-Color"
             new[role] = _load_new(path, role, space)
     except BaseException:
         for img in new.values():

@@ -38,7 +38,7 @@ def load_photo(path: Path, *, capture: str, camera: str, frame: str, relpath: st
     cannot open the file."""
     img = bpy.data.images.load(str(path), check_existing=False)
     img.name = photo_name(frame, camera)
-    img.colorspace_settings.name = _linear_colorspace()
+    img.colorspace_settings.name = linear_colorspace()
     img[PROP_CAPTURE] = capture
     img[PROP_CAMERA] = camera
     img[PROP_FRAME] = frame
@@ -46,7 +46,7 @@ def load_photo(path: Path, *, capture: str, camera: str, frame: str, relpath: st
     return img
 
 
-def _linear_colorspace() -> str:
+def linear_colorspace() -> str:
     """Scene-linear Rec.709: 'Linear Rec.709' since Blender 4.0 ('Linear' before)."""
     items = bpy.types.ColorManagedInputColorspaceSettings.bl_rna.properties["name"].enum_items.keys()
     for name in ("Linear Rec.709", "Linear"):
@@ -64,7 +64,7 @@ def image_from_array(name: str, pixels: np.ndarray, *, non_color: bool = False) 
     rgba = _as_rgba(pixels)
     h, w = rgba.shape[:2]
     img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
-    img.colorspace_settings.name = "Non-Color" if non_color else _linear_colorspace()
+    img.colorspace_settings.name = "Non-Color" if non_color else linear_colorspace()
     set_pixels(img, rgba)
     return img
 

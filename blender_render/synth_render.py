@@ -300,7 +300,7 @@ def area_light(name: str, width: float, height: float, radiance_rgb, matrix_worl
     return obj
 
 
-def _set_passes(view_layer, geometry: bool) -> None:
+def set_passes(view_layer, geometry: bool) -> None:
     view_layer.use_pass_combined = True
     view_layer.use_pass_normal = geometry
     view_layer.use_pass_position = geometry
@@ -383,7 +383,7 @@ def render_capture(spec: SceneSpec, progress=lambda s: None, on_camera=None) -> 
         scene.cycles.seed = int(st.seed)
         head.hide_render, sphere.hide_render = True, False
         scene.cycles.samples = st.mirror_samples
-        _set_passes(scene.view_layers[VIEW_LAYER], geometry=False)
+        set_passes(scene.view_layers[VIEW_LAYER], geometry=False)
         progress(f"render {cam.name} mirror sphere ({st.mirror_samples} spp)")
         t0 = time.perf_counter()
         _border_to_sphere(scene, cam, spec.rig)  # only the sphere's pixels are not black: skip the rest
@@ -444,7 +444,7 @@ def _component_face_renders(scene, spec: SceneSpec, cam, head, bars, progress, o
         scene.cycles.seed = int(seed)
         for kind, mat in (("diffuse", mat_d), ("specular", mat_s)):
             head.data.materials[0] = mat
-            _set_passes(view_layer, geometry=(kind == "specular"))
+            set_passes(view_layer, geometry=(kind == "specular"))
             progress(f"render {cam.name} {kind}{suffix.replace('_', ' ')} ({cam.width}x{cam.height}, "
                      f"{st.samples} spp, seed {seed})")
             path = render_to(scene, spec.out_dir / f"{cam.name}_{kind}{suffix}.exr", st.quiet)
@@ -458,7 +458,7 @@ def _component_face_renders(scene, spec: SceneSpec, cam, head, bars, progress, o
 def _set_principled_passes(view_layer, cross: bool) -> None:
     """Combined; a cross-polarized view also the Diffuse and Glossy passes (Color, Direct,
     Indirect) and Position/Normal, from which the core makes its photo."""
-    _set_passes(view_layer, geometry=cross)
+    set_passes(view_layer, geometry=cross)
     for kind in ("diffuse", "glossy"):
         for part in ("direct", "indirect", "color"):
             setattr(view_layer, f"use_pass_{kind}_{part}", cross)

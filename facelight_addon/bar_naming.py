@@ -49,7 +49,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import nnls
 
+from .corner_detect import names_by_position, position_key
 from .errors import FaceLightError
+from .exr import read_exr
+from .mesh import load_obj
+from .mirror_sphere import reflected_rays
+from .raycast import RayCaster
+from .vectors import unit
 
 SOURCES = ("annotation", "frame-shading", "frame-shading+position", "position-order", "elimination")
 
@@ -141,9 +147,6 @@ class NamingResult:
 
 
 # --- geometry ---------------------------------------------------------------------------------
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
 
 
 def _angle(a, b):
@@ -157,7 +160,7 @@ def bar_emitter(directions: np.ndarray, sphere_center, bar_height: float, points
     0-1 and 3-2 are the short ends, 0-3 and 1-2 the long sides), from the sphere centre or, better,
     from `origins` (4, 3): the mean reflection points of each corner's rays on the sphere (a 7.5 cm
     sphere's reflection points sit up to ~4 degrees of parallax off the centre at 1 m)."""
-    r = _unit(np.asarray(directions, dtype=np.float64).reshape(4, 3))
+    r = unit(np.asarray(directions, dtype=np.float64).reshape(4, 3))
     c = np.asarray(sphere_center, dtype=np.float64) if origins is None else np.asarray(origins, dtype=np.float64)
     if distance is None:
         alpha = 0.5 * (_angle(r[0], r[3]) + _angle(r[1], r[2]))  # angular height
@@ -165,7 +168,7 @@ def bar_emitter(directions: np.ndarray, sphere_center, bar_height: float, points
         if not np.isfinite(distance) or not 0.05 < distance < 50.0:
             distance = default_distance
     X = c + distance * r  # corners on the sphere of radius d: the bar is small against d
-    m = _unit(r.mean(axis=0))
+    m = unit(r.mean(axis=0))
     t = (np.arange(points_along) + 0.5) / points_along
     bottom = 0.5 * (X[0] + X[1])
     top = 0.5 * (X[3] + X[2])
@@ -176,7 +179,6 @@ def bar_emitter(directions: np.ndarray, sphere_center, bar_height: float, points
 def _mean_rays(bar, cams: dict, center, radius):
     """Mean reflection points and directions (4, 3) of a detected bar's corner rays over its views,
     or (None, None) when the sphere radius or the cameras are unknown."""
-    from .mirror_sphere import reflected_rays
 
     if radius is None:
         return None, None
@@ -190,7 +192,7 @@ def _mean_rays(bar, cams: dict, center, radius):
             D.append(r)
     if not P:
         return None, None
-    return np.mean(P, axis=0), _unit(np.mean(D, axis=0))
+    return np.mean(P, axis=0), unit(np.mean(D, axis=0))
 
 
 def _face_samples(rc, mesh, vnormals, cam, target: int, min_cos: float):
@@ -222,7 +224,7 @@ def _face_samples(rc, mesh, vnormals, cam, target: int, min_cos: float):
     hc = rc.intersect(o, d)
     ok &= hc.hit
     x = hc.points(mesh)
-    n = _unit(hc.interpolate(mesh, vnormals))
+    n = unit(hc.interpolate(mesh, vnormals))
     fn = mesh.face_normals()[np.where(hc.hit, hc.triangle, 0)]
     fn = np.where((np.einsum("...i,...i->...", fn, d) > 0)[..., None], -fn, fn)
     n = np.where((np.einsum("...i,...i->...", n, fn) < 0)[..., None], -n, n)
@@ -255,9 +257,7 @@ def shading_matrix(rc, x, n, fn, emitters) -> np.ndarray:
 
 # --- names ------------------------------------------------------------------------------------
 def _position_order(dirs: np.ndarray, cam_dir: np.ndarray, row_gap_deg: float) -> np.ndarray:
-    from .corner_detect import _position_key  # the documented rule, shared with the detector
-
-    return _position_key(dirs, cam_dir, row_gap_deg)
+    return position_key(dirs, cam_dir, row_gap_deg)
 
 
 def _frame_weights(R, Sh, Ph, n_on, ridge):
@@ -305,13 +305,13 @@ def phantom_directions(bar_dirs: np.ndarray, spacing_deg: float = 7.0, exclude_d
 def _phantom_emitter(m, like: np.ndarray, center, distance: float, points: int):
     """A bar of the angular size of `like` (4, 3 corner directions) at direction m, height along
     world Z as far as it can be (a vertical bar)."""
-    like = _unit(like)
+    like = unit(like)
     a_h = 0.5 * (_angle(like[0], like[3]) + _angle(like[1], like[2]))
     z = np.array([0.0, 0.0, 1.0])
     h = z - (z @ m) * m
-    h = _unit(h) if np.linalg.norm(h) > 1e-6 else _unit(np.cross(m, [1.0, 0.0, 0.0]))
+    h = unit(h) if np.linalg.norm(h) > 1e-6 else unit(np.cross(m, [1.0, 0.0, 0.0]))
     t = (np.arange(points) + 0.5) / points - 0.5
-    pts = np.asarray(center) + distance * _unit(m[None] + np.tan(a_h / 2) * 2 * t[:, None] * h[None])
+    pts = np.asarray(center) + distance * unit(m[None] + np.tan(a_h / 2) * 2 * t[:, None] * h[None])
     return pts, -m, float(distance)
 
 
@@ -370,10 +370,8 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
     if not views:
         return fallback("no camera has an image of every face frame: names by position order")
 
-    from .raycast import RayCaster
 
     if mesh is None:
-        from .mesh import load_obj
 
         mesh = load_obj(capture.path(capture.mesh))
     rc = raycaster or RayCaster(mesh)
@@ -388,7 +386,7 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         result_bars[i].distance_m = e[2]
     phantoms = []
     if opt.phantoms:
-        mdirs = np.stack([_unit(detection.bars[i].directions.mean(axis=0)) for i in live])
+        mdirs = np.stack([unit(detection.bars[i].directions.mean(axis=0)) for i in live])
         pd = phantom_directions(mdirs, opt.phantom_spacing_deg, opt.phantom_exclude_deg, opt.phantom_reach_deg)
         dist0 = float(np.median([e[2] for e in emitters]))
         near = np.argmax(pd @ mdirs.T, axis=1) if len(pd) else []
@@ -399,7 +397,6 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         if frame_images is not None and frame.name in frame_images and cam in frame_images[frame.name]:
             img = frame_images[frame.name][cam]
         else:
-            from .exr import read_exr
 
             img = read_exr(capture.path(frame.images[cam]))
         a = np.asarray(img, dtype=np.float64)
@@ -508,7 +505,7 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
             continue
         groups.setdefault(sig, []).append(i)
 
-    cam_dir = _unit(np.mean([_unit(cams[v].center - center) for v in detection.views if v in cams], axis=0)) \
+    cam_dir = unit(np.mean([unit(cams[v].center - center) for v in detection.views if v in cams], axis=0)) \
         if detection.views else np.array([0.0, -1.0, 0.0])
     taken = set(anchored)
     named: dict[int, tuple[str, str]] = {}
@@ -522,7 +519,7 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         if len(members) == 1:
             named[members[0]] = (cand[0], "frame-shading")
         else:
-            dirs = np.stack([_unit(detection.bars[i].directions.mean(axis=0)) for i in members])
+            dirs = np.stack([unit(detection.bars[i].directions.mean(axis=0)) for i in members])
             order = _position_order(dirs, cam_dir, opt.row_gap_deg)
             for j, k in enumerate(order):
                 named[members[k]] = (cand[j], "frame-shading+position")
@@ -542,7 +539,6 @@ def _position_fallback(capture, detection, center, res: NamingResult, opt: Namin
     """Bars neither anchored nor named by frames: the names left, by the documented position order
     where it is certain (corner_detect.names_by_position: the anchored bars cut the order, and a
     stretch short of bars is left unnamed rather than shifted)."""
-    from .corner_detect import names_by_position
 
     cams = {c.name: c for c in capture.cameras}
     firm = ("annotation", "frame-shading", "frame-shading+position")
@@ -551,8 +547,8 @@ def _position_fallback(capture, detection, center, res: NamingResult, opt: Namin
     if len(anchors) == len(idx):
         return
     views = [v for v in detection.views if v in cams]
-    cam_dir = _unit(np.mean([_unit(cams[v].center - center) for v in views], axis=0)) if views else np.array([0.0, -1.0, 0.0])
-    dirs = np.stack([_unit(detection.bars[i].directions.mean(axis=0)) for i in idx])
+    cam_dir = unit(np.mean([unit(cams[v].center - center) for v in views], axis=0)) if views else np.array([0.0, -1.0, 0.0])
+    dirs = np.stack([unit(detection.bars[i].directions.mean(axis=0)) for i in idx])
     got, refused, notes = names_by_position(dirs, anchors, [b.name for b in capture.bars], cam_dir, opt.row_gap_deg)
     for k, i in enumerate(idx):
         if k in anchors:

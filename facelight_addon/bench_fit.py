@@ -48,18 +48,26 @@ time exponent per model: log(t_max / t_min) / log(texels_max / texels_min), texe
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
 import subprocess
 import sys
+import tarfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_json_atomic, write_text_atomic
+from .capture import load_capture
 from .errors import FaceLightError
+from .exr import read_exr
+from .fit import FitOptions, run_fit
+from .mesh import load_obj
+from .texture_space import bake, check_resolution
 
 HOLDOUT = ("pair03", "pair07", "pair11", "pair15")
 MODELS = ("baseline", "positional", "polarized")
@@ -92,7 +100,7 @@ COSTLIER_NOTE = {"fresnel10": "the saving is what the default lattice saves agai
                  "shadow_full": "the saving is what the coarser level's shadows save against casting every ray"}
 
 
-def check_resolution(key, resolutions):
+def plan_check_resolution(key, resolutions):
     """The resolution a plan check runs at: the smallest benchmarked one it applies to (None: none)."""
     ok = [R for R in sorted(resolutions) if R >= PLAN_CHECK_MIN_RES.get(key, 0)]
     return ok[0] if ok else None
@@ -224,8 +232,6 @@ _MESH_NORMALS: dict = {}
 
 def mesh_normal_image(capture, R) -> np.ndarray:
     """(R, R, 3) the mesh's interpolated normals baked at R (cached per capture and R)."""
-    from .mesh import load_obj
-    from .texture_space import bake
 
     key = (str(capture.root), int(R))
     if key not in _MESH_NORMALS:
@@ -282,15 +288,11 @@ def time_exponent(points):
 
 
 def read_maps(folder: Path) -> dict:
-    from .exr import read_exr
-
     return {n: np.asarray(read_exr(folder / f"{n}.exr"), np.float64)
             for n in ("diffuse", "specular", "normal", "mask")}
 
 
 def read_gt(capture) -> dict:
-    from .exr import read_exr
-
     maps = (capture.ground_truth or {}).get("maps") or {}
     missing = [k for k in ("diffuse", "specular", "normal") if not maps.get(k)]
     if missing:
@@ -304,8 +306,6 @@ def read_gt(capture) -> dict:
 def export_commit(commit: str, base: Path) -> tuple[Path, str]:
     """`git archive` of facelight_addon/ at `commit` into base/code_<sha>/ (made once); the fits
     then run from there (`python -P` with PYTHONPATH), untouched by edits to the working tree."""
-    import io
-    import tarfile
 
     root = Path(__file__).resolve().parents[1]
     r = subprocess.run(["git", "rev-parse", "--verify", f"{commit}^{{commit}}"], cwd=root, capture_output=True,
@@ -884,18 +884,14 @@ def _paths_of(args, capture):
 
 
 def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
-    from .capture import load_capture
-
     t_all = time.perf_counter()
     models = parse_list(getattr(args, "models", None) or ",".join(MODELS), str, "models")
     bad = [m for m in models if m not in MODELS]
     if bad:
         raise FaceLightError(f"--models: unknown model {bad[0]!r} (expected {', '.join(MODELS)})")
     resolutions = sorted(set(parse_list(getattr(args, "resolutions", None) or "256,512,1024", int, "resolutions")))
-    from .texture_space import _check_resolution
-
     for R in resolutions:
-        _check_resolution(R)
+        check_resolution(R)
     seed = int(getattr(args, "seed", 0) or 0)
     path = Path(getattr(args, "capture", None) or default_capture_path())
     if not (path / "capture.json").exists() and not (path.is_file() and path.suffix == ".json"):
@@ -937,7 +933,7 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
         "area-averaged to each fit resolution",
         f"views: lower {', '.join(lower) or 'none'} / upper {', '.join(upper)} (split at the largest gap of the camera centres' z)",
         (f"plan check: {ref_model} with each switchable decision flipped: "
-         + "; ".join(f"{v[2]} (at {check_resolution(k, resolutions) or 'no benchmarked resolution: skipped'})"
+         + "; ".join(f"{v[2]} (at {plan_check_resolution(k, resolutions) or 'no benchmarked resolution: skipped'})"
                      for k, v in PLAN_CHECKS.items())) if do_checks else "plan check: skipped",
         f"runs in {runs}; a finished run with the same command line is reused",
     ]
@@ -963,7 +959,7 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
             jobs += [(run_key(m, R, sss), m, R, None, sss) for m in order]
             if do_checks and sss == settings[0]:
                 jobs += [(run_key(ref_model, R, sss, k), ref_model, R, k, sss) for k in PLAN_CHECKS
-                         if check_resolution(k, resolutions) == R]
+                         if plan_check_resolution(k, resolutions) == R]
     infos = {}
     for ji, (key, m, R, check, sss) in enumerate(jobs):
         if ji:  # the record so far, so a stopped bench still leaves every finished run's figures
@@ -992,7 +988,7 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
     rec.plan_decisions, rec.plan_checks, rec.exponents = [], [], {}
     # the plan decisions of the reference run at R0, then those only a check's larger reference has
     seen = set()
-    resolutions = [R0] + sorted({check_resolution(k, rec.resolutions) for k in PLAN_CHECKS} - {None, R0})
+    resolutions = [R0] + sorted({plan_check_resolution(k, rec.resolutions) for k in PLAN_CHECKS} - {None, R0})
     for R in resolutions:
         info = infos.get(run_key(ref_model, R, ref_sss), {})
         for d in info.get("report", {}).get("plan", []):
@@ -1007,7 +1003,7 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
                            "switchable" if sw else _other_switch(d.get("decision", "")))})
     if do_checks:
         for k, (dec, over, label) in PLAN_CHECKS.items():
-            Rk = check_resolution(k, rec.resolutions)
+            Rk = plan_check_resolution(k, rec.resolutions)
             ref_key = run_key(ref_model, Rk, ref_sss)
             info = infos.get(run_key(ref_model, Rk, ref_sss, k), {})
             if Rk is None or "report" not in info or "report" not in infos.get(ref_key, {}):
@@ -1052,7 +1048,6 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
     rec.time_s = time.perf_counter() - t_all
     if hasattr(os, "getloadavg"):
         rec.environment["load_average_at_end"] = list(os.getloadavg())
-    from .atomic import write_json_atomic, write_text_atomic
 
     if rec.rows:
         commits = sorted({(r.get("commit") or "?")[:7] for r in rec.rows})
@@ -1073,7 +1068,6 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
 def _fit_options_main(argv) -> int:
     """One fit with FitOptions fields the fit CLI has no switch for (the plan check), in its own
     process like the CLI's, printing the same one-line summary."""
-    from .fit import FitOptions, run_fit
 
     if len(argv) != 4:
         print("usage: python -m facelight_addon.bench_fit fit-options OPTIONS_JSON CAPTURE LIGHTS OUT", file=sys.stderr)

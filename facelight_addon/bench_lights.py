@@ -41,13 +41,25 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_json_atomic, write_text_atomic
+from .calibrate import lights_from_fit
+from .capture import load_capture
+from .envmap import default_camera, distant_model_errors, envmap_from_mirror, frontal_axis
 from .errors import FaceLightError
+from .exr import read_exr
+from .light_fit import CornerObservations, LightFitOptions, fit_lights
+from .light_intensity import calibrate_capture
+from .light_outline import OutlineOptions, refine_with_outlines
+from .lights import load_lights
+from .mesh import load_obj
+from .synth import run_synth
 
 #: targets from the issue, checked at σ = 0.5 px with 12 views (stat: which number is compared)
 TARGETS = [
@@ -194,7 +206,6 @@ def face_samples(mesh, cameras, center, min_cos: float = 0.3, max_points: int = 
     """Frontal vertices of the face mesh and their normals: vertex normal within acos(min_cos)
     of the frontal axis (sphere centre towards the cameras) and in front of the mesh's centre;
     a regular stride keeps at most `max_points`."""
-    from .envmap import frontal_axis
 
     axis = frontal_axis(cameras, center)
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -307,13 +318,9 @@ class BenchLightsRecord:
 
 # --- the run ----------------------------------------------------------------------------------
 def _load(path: Path, progress):
-    from .capture import load_capture
-    from .lights import load_lights
-
     if not (path / "capture.json").exists() and not (path.is_file() and path.suffix == ".json"):
         if path.resolve() != default_capture_path().resolve():
             raise FaceLightError("no capture here (capture.json missing)", str(path))
-        from .synth import run_synth
 
         progress(f"{path} is missing: rendering the sample synthetic capture (synth --preset sample --seed 0, ~6 min)")
         run_synth(path, preset="sample", seed=0, progress=progress)
@@ -339,14 +346,6 @@ def _nearest(values, target):
 
 
 def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
-    from .calibrate import lights_from_fit
-    from .envmap import default_camera, distant_model_errors, envmap_from_mirror, frontal_axis
-    from .exr import read_exr
-    from .light_fit import CornerObservations, LightFitOptions, fit_lights
-    from .light_intensity import calibrate_capture
-    from .light_outline import OutlineOptions, refine_with_outlines
-    from .mesh import load_obj
-
     t_all = time.perf_counter()
     sigmas = parse_list(getattr(args, "sigmas", "0,0.25,0.5,1"), float, "sigmas")
     if any(s < 0 or not math.isfinite(s) for s in sigmas):
@@ -389,7 +388,6 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
     ]
     for p in rec.plan:
         progress(p)
-    import os
     rec.environment = {"cpus": os.cpu_count(),
                        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
@@ -553,7 +551,6 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
     print(md)
     out = getattr(args, "out", None)
     if out:
-        from .atomic import write_json_atomic, write_text_atomic
 
         out = Path(out)
         if out.is_dir() or not out.suffix:

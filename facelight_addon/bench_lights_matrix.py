@@ -28,7 +28,17 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_json_atomic, write_text_atomic
+from .bench_lights import rectangle_errors, summarize_geometry
+from .corner_detect import detect_corners
+from .envmap import default_camera
 from .errors import FaceLightError
+from .light_fit import PRIOR_HELD_SHARE, CornerObservations, fit_lights
+from .light_intensity import FaceView, calibrate_intensities
+from .light_outline import refine_with_outlines
+from .lights import BarLight, Lights
+from .mirror_sphere import project_reflection
+from .testing.rigs import add_photo_noise, annotations, face_photos, head_mesh, make_rig, matrix_specs, mirror_photos
 
 SIGMA_PX = 0.25
 PHOTO_NOISE = 0.01
@@ -94,9 +104,6 @@ class MatrixRecord:
 
 
 def _geometry(fit, rig) -> dict:
-    from .bench_lights import rectangle_errors, summarize_geometry
-
-    from .light_fit import PRIOR_HELD_SHARE
 
     per_bar = rectangle_errors(fit.rectangles, dict(zip(rig.names, rig.rects)))
     g = summarize_geometry(per_bar)
@@ -112,8 +119,6 @@ def _geometry(fit, rig) -> dict:
 
 
 def _lights(fit, rig):
-    from .lights import BarLight, Lights
-
     bars = [BarLight(n, fit.rectangles[n], fit.rectangles[n].sample_points(10), np.zeros((10, 3)))
             for n in rig.names if n in fit.rectangles]
     return Lights(fit.sphere_center.copy(), rig.sphere_radius, bars)
@@ -121,8 +126,6 @@ def _lights(fit, rig):
 
 def _intensities(fit, rig, photos, faces, mesh) -> dict:
     """(a), (b) and the per-bar choice against the truth (% of each bar's total)."""
-    from .envmap import default_camera
-    from .light_intensity import FaceView, calibrate_intensities
 
     lights = _lights(fit, rig)
     plain = [c for c in rig.cameras if not c.cross_polarized]
@@ -159,7 +162,6 @@ def _detect(rig, photos, ann) -> dict:
     (view, bar) pairs the truth sees whole that the detector found so. Names: `wrong_names`
     counts written bars whose name is not the truth's bar of most of their quads (must be 0:
     a wrong name is a silent error), `unnamed` the clusters position order refused to name."""
-    from .corner_detect import detect_corners
 
     t = time.perf_counter()
     res = detect_corners(photos, rig.cameras, rig.sphere_radius, rig.names, bar_sizes=rig.sizes)
@@ -200,11 +202,6 @@ def _detect(rig, photos, ann) -> dict:
 
 
 def run_row(spec, mesh, quick: bool, detect: bool, progress) -> dict:
-    from .light_fit import CornerObservations, fit_lights
-    from .light_outline import refine_with_outlines
-    from .mirror_sphere import project_reflection
-    from .testing.rigs import add_photo_noise, annotations, face_photos, make_rig, mirror_photos
-
     t_row = time.perf_counter()
     rig = make_rig(spec)
     row = {"name": spec.name, "spec": spec.to_dict()}
@@ -312,8 +309,6 @@ def _targets(rows: list, detect: bool) -> list:
 
 
 def run_matrix(args, progress=lambda m: None) -> MatrixRecord:
-    from .testing.rigs import head_mesh, matrix_specs
-
     t0 = time.perf_counter()
     seed = int(getattr(args, "seed", 0) or 0)
     quick = bool(getattr(args, "quick", False))
@@ -355,7 +350,6 @@ def run_matrix(args, progress=lambda m: None) -> MatrixRecord:
 def _write(rec: MatrixRecord, out, progress=None) -> None:
     if not out:
         return
-    from .atomic import write_json_atomic, write_text_atomic
 
     out = Path(out)
     if out.is_dir() or not out.suffix:

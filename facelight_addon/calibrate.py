@@ -24,8 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json_atomic
+from .bar_naming import apply_names, name_bars_from_frames
+from .calibrate_preview import write_previews
 from .capture import Capture, load_capture
+from .corner_detect import detect_corners
+from .envmap import default_camera, envmap_from_mirror, frontal_axis
 from .errors import FaceLightError
+from .exr import read_exr
 from .light_fit import PRIOR_HELD_SHARE, CornerObservations, LightFitOptions, LightFitResult, fit_lights
 from .light_intensity import BLUR_SPREAD, calibrate_capture
 from .light_outline import OutlineOptions, refine_with_outlines
@@ -68,8 +73,6 @@ class CalibrationRecord:
 
 
 def _mirror_images(capture: Capture) -> dict:
-    from .exr import read_exr
-
     ms = capture.mirror_sphere
     if ms is None or not ms.images:
         raise FaceLightError("the capture has no mirror-sphere photos to calibrate lights from",
@@ -204,7 +207,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     naming_warnings: list[str] = []
     frame_naming = None
     if opts.detect:
-        from .corner_detect import detect_corners
 
         t = time.perf_counter()
         progress(f"detecting bar corners in {len(images)} mirror photos")
@@ -221,7 +223,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
                                  f"({rejected} candidate blobs rejected; reflections need to be a few pixels wide): "
                                  "annotate the corners in Blender instead")
         if any(f.lights_on != "all" for f in capture.frames):
-            from .bar_naming import apply_names, name_bars_from_frames
 
             t = time.perf_counter()
             names_from_frames = name_bars_from_frames(capture, detection, progress=progress)
@@ -301,7 +302,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     for w in warnings:
         progress(f"warning: {w}")
 
-    from .envmap import default_camera, envmap_from_mirror, frontal_axis
 
     t = time.perf_counter()
     with_photo = [c for c in capture.cameras if c.name in images and not c.cross_polarized] or \
@@ -348,7 +348,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     record = CalibrationRecord(lights, fit, source, naming, intensity, timings, decisions, {"lights": str(out)},
                                warnings)
     if preview:
-        from .calibrate_preview import write_previews
 
         t = time.perf_counter()
         record.outputs["previews"] = [str(p) for p in write_previews(capture, images, annotations, lights,

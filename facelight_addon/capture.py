@@ -16,9 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from . import exr
 from .atomic import write_json_atomic
 from .camera import Camera
 from .errors import FaceLightError
+from .mesh import load_obj
 
 FORMAT_NAME = "facelight-capture"
 FORMAT_VERSION = 1
@@ -572,7 +574,6 @@ def _check_file(root: Path, label: str, json_path: str, rel: str, camera: dict |
         return [Problem(label, json_path, f"file {rel!r} not found", "an existing file")]
     if kind != "image":
         return []
-    from . import exr  # local: the EXR module pulls in OpenEXR
 
     size = (int(camera["width"]), int(camera["height"])) if camera else None
     if deep:
@@ -673,7 +674,6 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
         if not mp.is_file():
             problems.append(Problem(label, "mesh", f"file {mesh!r} not found", "an OBJ file"))
         else:
-            from .mesh import load_obj
 
             try:
                 m = load_obj(mp)

@@ -12,8 +12,17 @@ import sys
 import time
 from pathlib import Path
 
+from .atomic import write_json_atomic
+from .bench_fit import run_bench_fit
+from .bench_lights import run_bench_lights
+from .bench_lights_matrix import run_matrix
 from .blender_side import import_blender_side
+from .calibrate import CalibrateOptions, run_calibrate
+from .camera_import import load_cameras
+from .capture import count_errors, validate_capture
 from .errors import FaceLightError
+from .fit import FitOptions, run_fit
+from .synth import run_synth
 
 
 def progress(message: str) -> None:
@@ -33,8 +42,6 @@ def parse_floats(text: str, count: int, what: str) -> list[float]:
 
 # --- commands --------------------------------------------------------------------------------
 def cmd_validate(args) -> int:
-    from .capture import count_errors, validate_capture
-
     t0 = time.perf_counter()
     problems = validate_capture(args.capture, deep=not args.quick)
     errors = [p for p in problems if p.severity == "error"]
@@ -49,8 +56,6 @@ def cmd_validate(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .synth import run_synth
-
     record = run_synth(Path(args.out), preset=args.preset, seed=args.seed, progress=progress,
                        noise_twin=not args.no_noise_twin, skin=args.skin, roughness=args.roughness)
     summary = getattr(record, "summary", None)
@@ -59,8 +64,6 @@ def cmd_synth(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from .calibrate import CalibrateOptions, run_calibrate
-
     if not (args.disagreement_limit > 0 and args.disagreement_limit < float("inf")):
         raise FaceLightError(f"--disagreement-limit: a positive percentage (got {args.disagreement_limit})")
     opts = CalibrateOptions(detect=args.detect, points_per_bar=args.points, outline=not args.no_outline,
@@ -74,8 +77,6 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_fit(args) -> int:
-    from .fit import FitOptions, run_fit
-
     opts = FitOptions(model=args.model, resolution=args.resolution, sss=not args.no_sss,
                       holdout=[h for h in (args.holdout or "").split(",") if h],
                       frames=[f for f in args.frames.split(",") if f] if args.frames else None,
@@ -137,15 +138,12 @@ def _specular_summary(r: dict) -> str:
 
 def cmd_bench(args) -> int:
     if args.what == "lights" and args.matrix:
-        from .bench_lights_matrix import run_matrix
 
         record = run_matrix(args, progress=progress)
     elif args.what == "lights":
-        from .bench_lights import run_bench_lights
 
         record = run_bench_lights(args, progress=progress)
     elif args.what == "fit":
-        from .bench_fit import run_bench_fit
 
         record = run_bench_fit(args, progress=progress)
     else:  # argparse restricts the choices
@@ -155,9 +153,6 @@ def cmd_bench(args) -> int:
 
 
 def cmd_import_cameras(args) -> int:
-    from .camera_import import load_cameras
-    from .atomic import write_json_atomic
-
     cams = load_cameras(args.source)
     out = [c.to_dict() for c in cams]
     if args.out:

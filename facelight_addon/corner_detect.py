@@ -50,12 +50,15 @@ from typing import Callable
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import brentq, least_squares, linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
 from .camera import Camera
 from .errors import FaceLightError
+from .light_fit import fit_sphere_center
 from .lights import CORNER_SIGNS
 from .mirror_sphere import fit_circle, reflected_rays, sphere_image_circle
+from .vectors import unit
 
 ANNOTATIONS_VERSION = 1
 NAMING_SOURCES = ("annotation", "frame-shading", "position-order", "elimination")
@@ -100,9 +103,6 @@ def _luminance(img: np.ndarray, name: str) -> np.ndarray:
     return a
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
 
 
 def _interp_matrix(n: int, up: int) -> np.ndarray:
@@ -144,7 +144,7 @@ def iso_contour_points(patch: np.ndarray, level: float, up: int = 4) -> tuple[np
             x, y = j.astype(np.float64), i + f
             g = np.stack([(1 - f) * gx[i, j] + f * gx[i + 1, j], (1 - f) * gy[i, j] + f * gy[i + 1, j]], axis=1)
         pts.append(np.stack([x, y], axis=1) / up)
-        nrm.append(-_unit(g))
+        nrm.append(-unit(g))
     return np.concatenate(pts), np.concatenate(nrm)
 
 
@@ -484,7 +484,7 @@ def _fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
     s, t = (pts - m) @ a, (pts - m) @ b
     ns, nt = nrm @ a, nrm @ b
     slope = 2 * bend[0] * s + bend[1]
-    T = _unit(np.stack([np.ones_like(s), slope], axis=1))  # local tangent in (s, t)
+    T = unit(np.stack([np.ones_like(s), slope], axis=1))  # local tangent in (s, t)
     cT = ns * T[:, 0] + nt * T[:, 1]
     cB = -ns * T[:, 1] + nt * T[:, 0]
     groups = [cB < -_COS30, cT > _COS30, cB > _COS30, cT < -_COS30]  # long-, end+, long+, end-
@@ -615,7 +615,6 @@ def _refine_sides_by_area(patch, B, P, m, a, b, fits, cst, side_normals, opts, v
     edge under a box filter whatever its slope (the half-level crossing of the bilinear surface
     errs by up to ~0.08 px with the sub-pixel phase). Sides with too few clean lines (a reflection
     narrower than ~2.5 px) keep their contour fit. Returns (fits, refined flags)."""
-    from scipy.spatial import cKDTree
 
     norm = (patch - B) / (P - B)
     H, W = patch.shape
@@ -1310,7 +1309,7 @@ def _bar_frame(m: np.ndarray, h_hint: np.ndarray, horizontal_deg: float):
     return w, np.cross(n, w), n
 
 
-def _position_key(ms: np.ndarray, cam_dir: np.ndarray, row_gap_deg: float) -> np.ndarray:
+def position_key(ms: np.ndarray, cam_dir: np.ndarray, row_gap_deg: float) -> np.ndarray:
     """Position order of directions ms (K, 3): rows by elevation (top first, a new row at a gap
     of row_gap_deg), each row by azimuth about +Z counter-clockwise from the cameras' side."""
     ref = np.array([cam_dir[0], cam_dir[1], 0.0])
@@ -1330,7 +1329,7 @@ def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list
     """Position-order names for the bars of directions `dirs` (K, 3) that `anchors` ({index:
     name}, named by annotation or frame shading) leaves unnamed, only where the names are certain.
 
-    The rule (_position_key) names bar j of the position order bar_names[j] only if every bar is
+    The rule (position_key) names bar j of the position order bar_names[j] only if every bar is
     found: one bar missing anywhere before j shifts every later name by one, silently. So the
     anchors and the two ends of the order cut it into intervals; in an interval holding as many
     bars as names the bars take them in order, and in one holding fewer bars than names (a bar
@@ -1346,7 +1345,7 @@ def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list
     names_left = [n for n in bar_names if n not in set(anchors.values())]
     if len(free) == 1 and len(names_left) == 1:
         return {free[0]: names_left[0]}, {}, []
-    order = _position_key(np.asarray(dirs, dtype=np.float64), cam_dir, row_gap_deg)
+    order = position_key(np.asarray(dirs, dtype=np.float64), cam_dir, row_gap_deg)
     pos = np.empty(K, int)
     pos[order] = np.arange(K)
     cuts = [(-1, -1, "the start")] + sorted((int(pos[i]), q_of[n], n) for i, n in anchors.items()) + \
@@ -1447,7 +1446,6 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
     (design.md format, or just its "corners" mapping) whose bars name the clusters they reflect
     into. `identify(directions)`: called with a cluster's (4, 3) consensus corner directions from
     the sphere centre (world, unit, annotation order); returns a bar name or None."""
-    from .light_fit import fit_sphere_center
 
     opts = options or DetectOptions()
     t0 = time.perf_counter()
@@ -1524,14 +1522,14 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             if bar_aspect and _angular_sides(r)[1] >= FULL_HEIGHT_SHARE * full_height:
                 halves = _split_side_by_side(q.corners, r, bar_aspect)
             if halves is None:
-                items.append((vname, qi, p, r, _unit(r.mean(axis=0)), q.corners))
+                items.append((vname, qi, p, r, unit(r.mean(axis=0)), q.corners))
                 continue
             if record:
                 rec["note"] = "two bars side by side in one outline: split at the bars' known width"
             for half in halves:
                 p, r, ok = _quad_rays(cams[vname], half, c_sphere, sphere_radius)
                 if ok:
-                    items.append((vname, qi, p, r, _unit(r.mean(axis=0)), half))
+                    items.append((vname, qi, p, r, unit(r.mean(axis=0)), half))
 
         # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
         # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
@@ -1544,9 +1542,9 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             p_, r_ = it[2], it[3]
             e = np.linalg.norm(np.roll(r_, -1, axis=0) - r_, axis=1)
             if e[0] + e[2] > e[1] + e[3]:
-                ang = _angle(_unit(r_[1] + r_[2]), _unit(r_[3] + r_[0]))
+                ang = _angle(unit(r_[1] + r_[2]), unit(r_[3] + r_[0]))
             else:
-                ang = _angle(_unit(r_[2] + r_[3]), _unit(r_[0] + r_[1]))
+                ang = _angle(unit(r_[2] + r_[3]), unit(r_[0] + r_[1]))
             depth = bar_height / max(float(ang), 1e-6) if bar_height else 1.0
             return p_.mean(axis=0), it[4], depth
 
@@ -1576,7 +1574,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                 X = np.stack([c["point"] for c in clusters])
                 O = np.stack([items[i][2].mean(axis=0) for i in idx])
                 D = np.stack([items[i][4] for i in idx])
-                cost = _angle(D[:, None, :], _unit(X[None, :, :] - O[:, None, :]))
+                cost = _angle(D[:, None, :], unit(X[None, :, :] - O[:, None, :]))
                 rows, cols = linear_sum_assignment(np.where(cost < gate, cost, 1e3))
                 taken = {}
                 for r_, c_ in zip(rows, cols):
@@ -1601,7 +1599,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             aspect_range = (min(ar), max(ar))
         bars: list[DetectedBar] = []
         for cl in clusters:
-            m = _unit(cl["sum"])
+            m = unit(cl["sum"])
             # height axis hint: from one end's middle to the other's, along the quad's longer sides
             hs = []
             for vname, i in cl["members"].items():
@@ -1634,7 +1632,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             # consistency: each view's corner rays against the corners triangulated from all views
             if len(dirs) >= 3:
                 X = _triangulate_corners(origins, dirs, c_sphere)
-                dev = {v: float(np.degrees(np.max(_angle(dirs[v], _unit(X - origins[v]))))) for v in dirs}
+                dev = {v: float(np.degrees(np.max(_angle(dirs[v], unit(X - origins[v]))))) for v in dirs}
                 med = float(np.median(list(dev.values())))
                 for v, d in dev.items():
                     if d > max(opts.consistency_deg, 4.0 * med):
@@ -1650,7 +1648,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                         dropped[v] = f"two views disagree by {d:.2f} deg and no third view decides"
                         per_view.pop(v)
                         dirs.pop(v)
-            D = _unit(np.sum(list(dirs.values()), axis=0)) if dirs else None
+            D = unit(np.sum(list(dirs.values()), axis=0)) if dirs else None
             bars.append(DetectedBar(None, per_view, D if D is not None else np.full((4, 3), np.nan), None, "rule",
                                     dropped))
         bars = [b for b in bars if b.corners or b.dropped]
@@ -1688,8 +1686,8 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
             if not ok or not live:
                 warnings.append(f"annotation {cam}/{bname}: corners off the sphere's image, ignored")
                 continue
-            md = _unit(r.mean(axis=0))
-            ang = np.array([_angle(md, _unit(bars[i].directions.mean(axis=0))) for i in live])
+            md = unit(r.mean(axis=0))
+            ang = np.array([_angle(md, unit(bars[i].directions.mean(axis=0))) for i in live])
             j = int(np.argmin(ang))
             if ang[j] > gate:
                 warnings.append(f"annotation {cam}/{bname}: matches no detected bar (nearest {np.degrees(ang[j]):.1f} deg)")
@@ -1739,7 +1737,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                 bars[bi].name, bars[bi].naming = nm, "frame-shading"
                 used[nm] = bi
     # 3. position order, where it is certain (names_by_position)
-    cam_dir = _unit(np.mean([_unit(cams[v].center - c_sphere) for v in views], axis=0))
+    cam_dir = unit(np.mean([unit(cams[v].center - c_sphere) for v in views], axis=0))
     rest = [bi for bi in live if bars[bi].name is None]
     n_free = len([n for n in bar_names if n not in used])
     if len(rest) > n_free:  # more bars than names: the ones seen in the fewest views are pieces
@@ -1751,7 +1749,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
         placed = [bi for bi in live if bars[bi].name is not None] + rest
         anchors = {k: bars[bi].name for k, bi in enumerate(placed) if bars[bi].name is not None}
         got, refused, notes = names_by_position(
-            np.stack([_unit(bars[bi].directions.mean(axis=0)) for bi in placed]), anchors, bar_names, cam_dir,
+            np.stack([unit(bars[bi].directions.mean(axis=0)) for bi in placed]), anchors, bar_names, cam_dir,
             opts.row_gap_deg)
         for k, nm in got.items():
             bars[placed[k]].name = nm
@@ -1792,7 +1790,7 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
                  "dropped_views": b.dropped, **report_bars_extra.get(bi, {})}
         if b.name is None:
             entry["index"] = bi
-            entry["directions"] = np.round(_unit(b.directions.mean(axis=0)), 4).tolist() if b.corners else None
+            entry["directions"] = np.round(unit(b.directions.mean(axis=0)), 4).tolist() if b.corners else None
             if len(b.corners) < opts.min_views:
                 entry["not_written"] = f"seen in {len(b.corners)} view(s) < min_views {opts.min_views}"
             elif b.unplaced:
@@ -1842,6 +1840,6 @@ def _triangulate_corners(origins: dict, dirs: dict, center) -> np.ndarray:
             A += P
             rhs += P @ origins[v][k]
         lam = 1e-3 * len(views)
-        X0 = np.asarray(center) + 1.0 * _unit(np.mean([dirs[v][k] for v in views], axis=0))
+        X0 = np.asarray(center) + 1.0 * unit(np.mean([dirs[v][k] for v in views], axis=0))
         X[k] = np.linalg.solve(A + lam * np.eye(3), rhs + lam * X0)
     return X

@@ -8,7 +8,7 @@ sphere centre towards the cameras.
 
 Intensities: `envmap_from_mirror` — from ONE camera's HDR mirror photo (default the most
 frontal unpolarized camera): each sphere pixel's radiance × the solid angle of its reflected
-rays (light_intensity.pixel_footprints) goes to the nearest direction, so a direction's
+rays (mirror_pixels.pixel_footprints) goes to the nearest direction, so a direction's
 intensity is the irradiance that a surface facing it receives from its cell; a surface of normal
 n then receives Σ_j I_j max(0, n·ω_j). Reflected directions behind the frontal hemisphere are
 dropped (their energy is reported).
@@ -37,25 +37,23 @@ import numpy as np
 from .camera import Camera
 from .errors import FaceLightError
 from .lights import EnvMap, Lights
+from .mirror_pixels import as_image, bar_assignment, pixel_footprints, sphere_box, triangle_solid_angle
+from .vectors import unit
 
 DEFAULT_DIRECTIONS = 450
 _GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 _CHUNK = 1 << 15
 
 
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
 
 
 def _frame(axis) -> np.ndarray:
     """Rotation (3, 3) whose third column is the unit `axis`."""
-    z = _unit(axis)
+    z = unit(axis)
     if not np.all(np.isfinite(z)) or np.linalg.norm(z) == 0:
         raise FaceLightError(f"envmap axis {axis!r} is not a direction")
     helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = _unit(np.cross(helper, z))
+    x = unit(np.cross(helper, z))
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
 
@@ -77,10 +75,10 @@ def frontal_axis(cameras: Sequence[Camera], sphere_center) -> np.ndarray:
     if not cameras:
         raise FaceLightError("envmap: no cameras to define the frontal hemisphere")
     c = np.asarray(sphere_center, dtype=np.float64)
-    mean = _unit(np.array([cam.center for cam in cameras]) - c).mean(axis=0)
+    mean = unit(np.array([cam.center for cam in cameras]) - c).mean(axis=0)
     if np.linalg.norm(mean) < 1e-6:
         raise FaceLightError("envmap: cameras surround the sphere, no frontal direction")
-    return _unit(mean)
+    return unit(mean)
 
 
 def default_camera(cameras: Sequence[Camera], sphere_center, axis=None) -> Camera:
@@ -88,9 +86,9 @@ def default_camera(cameras: Sequence[Camera], sphere_center, axis=None) -> Camer
     plain = [c for c in cameras if not c.cross_polarized]
     if not plain:
         raise FaceLightError("envmap: no unpolarized camera (cross-polarized views barely see the mirror)")
-    ax = frontal_axis(cameras, sphere_center) if axis is None else _unit(axis)
+    ax = frontal_axis(cameras, sphere_center) if axis is None else unit(axis)
     c = np.asarray(sphere_center, dtype=np.float64)
-    return max(plain, key=lambda cam: float(_unit(cam.center - c) @ ax))
+    return max(plain, key=lambda cam: float(unit(cam.center - c) @ ax))
 
 
 def nearest_direction(dirs: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -122,7 +120,6 @@ def envmap_from_mirror(cam: Camera, image, sphere_center, sphere_radius: float,
     ignored (0: everything counts, as a lat-long map would). `info`, if given, receives
     diagnostics: energy total / dropped behind the hemisphere, pixels used, axis.
     """
-    from .light_intensity import _as_image, _sphere_box, _triangle_solid_angle, pixel_footprints
 
     center = np.asarray(sphere_center, dtype=np.float64).reshape(3)
     if not (np.isfinite(sphere_radius) and sphere_radius > 0):
@@ -132,11 +129,11 @@ def envmap_from_mirror(cam: Camera, image, sphere_center, sphere_radius: float,
         raise FaceLightError(f"envmap: mirror reflectance must be positive, one value or RGB (got {reflectance!r})")
     if parallax_distance is not None and not parallax_distance > 2 * sphere_radius:
         raise FaceLightError(f"envmap: parallax distance {parallax_distance} must exceed the sphere's diameter")
-    ax = _unit(cam.center - center) if axis is None else _unit(axis)
+    ax = unit(cam.center - center) if axis is None else unit(axis)
     dirs = fibonacci_hemisphere(n_directions, ax)
-    img = _as_image(image, cam, "mirror photo")
+    img = as_image(image, cam, "mirror photo")
     inten = np.zeros((len(dirs), 3))
-    box = _sphere_box(cam, center, sphere_radius)
+    box = sphere_box(cam, center, sphere_radius)
     total = dropped = 0.0
     used = 0
     if box is not None:
@@ -147,10 +144,10 @@ def envmap_from_mirror(cam: Camera, image, sphere_center, sphere_radius: float,
             raise FaceLightError(f"mirror photo of camera {cam.name!r} has NaN/inf pixels on the sphere")
         if parallax_distance is not None:
             D = float(parallax_distance)
-            X = _unit(_sphere_exit(pc, rc, center, D) - center)  # corner directions from the centre
+            X = unit(_sphere_exit(pc, rc, center, D) - center)  # corner directions from the centre
             a, b, c, d = X[:-1, :-1], X[:-1, 1:], X[1:, 1:], X[1:, :-1]
-            omega = np.where(valid, _triangle_solid_angle(a, b, c) + _triangle_solid_angle(a, c, d), 0.0)
-            r = _unit(_sphere_exit(p, r, center, D) - center)
+            omega = np.where(valid, triangle_solid_angle(a, b, c) + triangle_solid_angle(a, c, d), 0.0)
+            r = unit(_sphere_exit(p, r, center, D) - center)
         keep = valid & (val.mean(axis=2) > threshold)
         rv, wv, Lv = r[keep], omega[keep], val[keep]
         energy = Lv * wv[:, None]
@@ -194,7 +191,7 @@ def irradiance_near(points, normals, positions, intensities, light_normals, rayc
     """(N, 3) irradiance at surface points from point lights: Σ I max(0, n·l) max(0, n_k·(−l)) / d²
     (times visibility if a RayCaster is given). Chunked over points."""
     x = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    n = unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     I = np.asarray(intensities, dtype=np.float64).reshape(-1, 3)
     ln = np.asarray(light_normals, dtype=np.float64).reshape(-1, 3)
@@ -221,7 +218,7 @@ def irradiance_near(points, normals, positions, intensities, light_normals, rayc
 def irradiance_env(normals, envmap: EnvMap, points=None, raycaster=None) -> np.ndarray:
     """(N, 3) irradiance from the distant lights: Σ_j I_j max(0, n·ω_j) (times visibility along
     ω_j from `points` if a RayCaster is given)."""
-    n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    n = unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
     dirs = np.asarray(envmap.directions, dtype=np.float64)
     I = np.asarray(envmap.intensities, dtype=np.float64)
     out = np.zeros((len(n), 3))
@@ -242,11 +239,10 @@ def irradiance_env(normals, envmap: EnvMap, points=None, raycaster=None) -> np.n
 def assign_cells_to_bars(envmap: EnvMap, lights: Lights, margin_rad: float = np.deg2rad(8.0)) -> np.ndarray:
     """(N,) index into lights.bars of the bar each env-map direction belongs to (-1: none): the
     rectangle a ray from the sphere centre along the direction passes nearest, angularly."""
-    from .light_intensity import _bar_assignment
 
     c = np.asarray(lights.sphere_center, dtype=np.float64)
     dirs = np.asarray(envmap.directions, dtype=np.float64)
-    bar, _ = _bar_assignment(np.broadcast_to(c, dirs.shape), dirs, [b.rect for b in lights.bars], margin_rad)
+    bar, _ = bar_assignment(np.broadcast_to(c, dirs.shape), dirs, [b.rect for b in lights.bars], margin_rad)
     return bar
 
 
@@ -273,14 +269,14 @@ def distant_model_errors(points, normals, lights: Lights, envmap: EnvMap | None 
     the figures for frames with single bars or pairs on.
     """
     x = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    n = unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
     if len(x) != len(n) or len(x) == 0:
         raise FaceLightError(f"distant-model errors need as many normals as points (got {len(x)}, {len(n)})")
     if not lights.bars:
         raise FaceLightError("distant-model errors: the lights have no bars")
     if envmap is None:
         pos, I, ln = lights.point_lights()
-        towards = np.mean([_unit(b.rect.center - lights.sphere_center) for b in lights.bars], axis=0)
+        towards = np.mean([unit(b.rect.center - lights.sphere_center) for b in lights.bars], axis=0)
         envmap = envmap_from_points(pos, I, ln, lights.sphere_center, axis=towards)
     cell_bar = assign_cells_to_bars(envmap, lights)
     bars = {}
@@ -302,9 +298,9 @@ def distant_model_errors(points, normals, lights: Lights, envmap: EnvMap | None 
             continue
         strong = lit & (w >= min_share * np.median(w[lit]))
         cw = _lum(envmap.intensities[cells])
-        d_env = _unit((envmap.directions[cells] * cw[:, None]).sum(axis=0)) if cw.sum() > 0 else \
-            _unit(envmap.directions[cells].mean(axis=0))
-        d_true = _unit(bar.rect.center - x)
+        d_env = unit((envmap.directions[cells] * cw[:, None]).sum(axis=0)) if cw.sum() > 0 else \
+            unit(envmap.directions[cells].mean(axis=0))
+        d_true = unit(bar.rect.center - x)
         ang = np.degrees(np.arccos(np.clip(d_true @ d_env, -1.0, 1.0)))
         rel = 100.0 * (_lum(E_env) - w) / np.where(lit, w, 1.0)
         ws = w[strong]

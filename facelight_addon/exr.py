@@ -45,7 +45,6 @@ __all__ = [
 
 HALF_MAX = 65504.0
 _MAGIC = b"\x76\x2f\x31\x01"
-_PIXEL_TYPES = {0: "uint", 1: "half", 2: "float"}
 # scanlines per chunk for the compression codes of the EXR 2 spec (others: not checked)
 _LINES_PER_CHUNK = {0: 1, 1: 1, 2: 1, 3: 16, 4: 32, 5: 16, 6: 32, 7: 32, 8: 32, 9: 256}
 # the names exr_info reports (as the binding's enum, without _COMPRESSION)
@@ -153,25 +152,8 @@ class _Part:
     tiles: tuple | None = None                    # (xsize, ysize, mode byte)
 
 
-def _cstr(buf: bytes, pos: int, limit: int, path) -> tuple[str, int]:
-    end = buf.find(b"\0", pos, min(limit, len(buf)))
-    if end < 0:
-        raise _err(path, "not a readable OpenEXR file (corrupt or truncated header)")
-    return buf[pos:end].decode("latin-1"), end + 1
-
-
 def _parse_chlist(value: bytes, path) -> dict:
-    chans, pos = {}, 0
-    while pos < len(value) and value[pos] != 0:
-        name, pos = _cstr(value, pos, len(value), path)
-        if pos + 16 > len(value):
-            raise _err(path, "not a readable OpenEXR file (corrupt channel list)")
-        ptype, _plin, xs, ys = struct.unpack_from("<iB3xii", value, pos)
-        pos += 16
-        if ptype not in _PIXEL_TYPES:
-            raise _err(path, f"not a readable OpenEXR file (channel {name!r} has pixel type {ptype})")
-        chans[name] = (_PIXEL_TYPES[ptype], xs, ys)
-    return chans
+    return {name: (kind, xs, ys) for name, kind, xs, ys in exr_codec.channel_list(value, path)}
 
 
 def _parse_header(head: bytes, pos: int, long_names: bool, path) -> tuple[_Part, int]:
@@ -182,8 +164,8 @@ def _parse_header(head: bytes, pos: int, long_names: bool, path) -> tuple[_Part,
         if head[pos] == 0:
             pos += 1
             break
-        name, pos = _cstr(head, pos, pos + (256 if long_names else 32), path)
-        typ, pos = _cstr(head, pos, pos + (256 if long_names else 32), path)
+        name, pos = exr_codec.c_string(head, pos, pos + (256 if long_names else 32), path)
+        typ, pos = exr_codec.c_string(head, pos, pos + (256 if long_names else 32), path)
         if pos + 4 > len(head):
             raise _err(path, "not a readable OpenEXR file (truncated header)")
         n, = struct.unpack_from("<i", head, pos)

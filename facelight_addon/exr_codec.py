@@ -26,6 +26,7 @@ from __future__ import annotations
 import os
 import struct
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,7 +56,6 @@ def _map(fn, items: list) -> list:
     total = sum(len(x) for x in items)
     if len(items) < 4 or total < (1 << 20):
         return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
     with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
         return list(pool.map(fn, items, chunksize=max(1, len(items) // 16)))
 
@@ -94,17 +94,19 @@ class ExrHeader:
         return COMPRESSION_NAMES.get(self.compression, str(self.compression))
 
 
-def _cstr(buf, pos: int, limit: int, path) -> tuple[str, int]:
+def c_string(buf, pos: int, limit: int, path) -> tuple[str, int]:
+    """The NUL-terminated header string at `pos` (before `limit`) and the position after it."""
     end = buf.find(b"\0", pos, min(limit, len(buf)))
     if end < 0:
         raise _err(path, "not a readable OpenEXR file (corrupt or truncated header)")
     return bytes(buf[pos:end]).decode("latin-1"), end + 1
 
 
-def _chlist(value: bytes, path) -> list:
+def channel_list(value: bytes, path) -> list:
+    """A `chlist` attribute's channels: [(name, "uint" | "half" | "float", x sampling, y sampling)]."""
     chans, pos = [], 0
     while pos < len(value) and value[pos] != 0:
-        name, pos = _cstr(value, pos, len(value), path)
+        name, pos = c_string(value, pos, len(value), path)
         if pos + 16 > len(value):
             raise _err(path, "not a readable OpenEXR file (corrupt channel list)")
         ptype, _plinear, xs, ys = struct.unpack_from("<iB3xii", value, pos)
@@ -138,8 +140,8 @@ def read_header(buf: bytes, path="<bytes>") -> ExrHeader:
         if buf[pos] == 0:
             pos += 1
             break
-        name, pos = _cstr(buf, pos, pos + name_limit, path)
-        typ, pos = _cstr(buf, pos, pos + name_limit, path)
+        name, pos = c_string(buf, pos, pos + name_limit, path)
+        typ, pos = c_string(buf, pos, pos + name_limit, path)
         if pos + 4 > len(buf):
             raise _err(path, "not a readable OpenEXR file (truncated header)")
         n, = struct.unpack_from("<i", buf, pos)
@@ -157,7 +159,7 @@ def read_header(buf: bytes, path="<bytes>") -> ExrHeader:
             raise _err(path, f"not a readable OpenEXR file (bad {name} attribute)")
         return v
 
-    channels = _chlist(get("channels", "chlist"), path)
+    channels = channel_list(get("channels", "chlist"), path)
     dw = struct.unpack("<iiii", get("dataWindow", "box2i", 16))
     compression = get("compression", "compression", 1)[0]
     line_order = attrs["lineOrder"][1][0] if "lineOrder" in attrs and attrs["lineOrder"][1] else 0

@@ -14,11 +14,14 @@ re-render errors and the peak memory. docs/fit.md explains the model variants an
 from __future__ import annotations
 
 import resource
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage, sparse
 
 from . import fit_solver as fs
 from . import fit_specular as fsp
@@ -26,7 +29,15 @@ from . import fit_terms as ft
 from . import reflectance as rf
 from . import texture_space as ts
 from .atomic import atomic_dir, write_json_atomic
+from .capture import Frame, load_capture
+from .envmap import distant_model_errors
 from .errors import FaceLightError
+from .exr import read_exr, write_exr
+from .lights import load_lights
+from .mesh import load_obj
+from .raycast import RayCaster
+from .sss import TextureSSS
+from .vectors import unit
 
 __all__ = ["MODELS", "FitOptions", "FitResult", "FitCancelled", "run_fit", "levels_for"]
 
@@ -100,7 +111,7 @@ class FitOptions:
         if self.model == "full":
             raise FaceLightError("model 'full' needs texture-space indirect illumination, which this version "
                                  "does not have yet; use baseline, positional or polarized")
-        ts._check_resolution(self.resolution)
+        ts.check_resolution(self.resolution)
         if self.separation_fresnel not in rf.SEPARATION_FRESNELS:
             raise FaceLightError(f"separation_fresnel must be 'unpolarized' or 'p' (got {self.separation_fresnel!r})")
         if self.shadow_samples < 0:
@@ -162,14 +173,10 @@ class _Photos:
     stack's mask (its samples are not valid)."""
 
     def __init__(self, capture, frames, limit):
-        import threading
-
         self.capture, self.frames, self.limit, self.cache, self.bytes = capture, frames, limit, {}, 0
         self._lock = threading.Lock()  # the next tile is prepared in a worker thread
 
     def _read(self, frame, cam):
-        from .exr import read_exr
-
         rel = frame.images.get(cam.name)
         if rel is None:
             return None
@@ -259,7 +266,6 @@ def _sample_map(geom_prev, values, geom, dilate=True):
 
 def _fill_nearest(geom, values, have):
     """Values at texels without a solution (`have` False) from the nearest texel with one."""
-    from scipy import ndimage
 
     if have.all() or not have.any():
         return values
@@ -279,7 +285,6 @@ def _sss_ratio(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
     the texels (sss.TextureSSS on the irradiance of the starting normals, shadows left out). The
     fit multiplies its diffuse terms by it: rho_d * S(E) / E * E = rho_d * S(E), the
     post-scatter albedo model of docs/model.md, as a fixed point refreshed at each level."""
-    from .sss import TextureSSS
 
     E = np.zeros((geom.n_texels, n_frames, 3))
     memberf = ls.member.astype(np.float64)
@@ -304,7 +309,6 @@ def photo_noise(img, band: int = 16) -> float:
     The fit weighs each frame's observations by 1 / noise^2 (a 16-spp pair frame is 7x noisier
     than the all-on frame of the same capture). Taken on every other band of `band` rows (their
     inner rows): half the pixels give the same estimate to ~1 %, for half the filtering."""
-    from scipy import ndimage
 
     a = np.asarray(img)
     rows = np.flatnonzero((np.arange(a.shape[0]) // band) % 2 == 0) if a.shape[0] > 4 * band else np.arange(a.shape[0])
@@ -440,7 +444,6 @@ def _frame_bars(capture):
 def _plan_distance(lights, mesh, opts, plan, samples: int = 2000):
     """Would the distant model do? The per-bar irradiance error of the ideal env map of these
     lights (seen from the sphere centre) over the face's vertices, against `distant_tolerance`."""
-    from .envmap import distant_model_errors
 
     rng = np.random.default_rng(0)
     V = np.asarray(mesh.vertices, dtype=np.float64)
@@ -593,7 +596,6 @@ def _sample_tile(photos, cams, geom_pos, obs_texel, obs_view):
 def _twin_photos(capture, frames, fit_mask, limit):
     """The noise twin's photos of the held-out frames (ground_truth.noise_twin, facelight_addon.synth)
     and those frames' indices."""
-    from .capture import Frame
 
     where = str(capture.root / "capture.json")
     twin = ((capture.ground_truth or {}).get("noise_twin") or {}).get("images")
@@ -614,10 +616,6 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             progress=None, cancel=None) -> FitResult:
     """Fit the maps and write them with fit.json to `out_dir` (default CAPTURE/maps), atomically.
     `progress(fraction, message)`; `cancel()` -> True stops the fit with FitCancelled."""
-    from .capture import load_capture
-    from .lights import load_lights
-    from .mesh import load_obj
-    from .raycast import RayCaster
 
     opts = options or FitOptions()
     opts.check()
@@ -734,7 +732,7 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             rhos0 = np.full(geom.n_texels, 0.5)
         else:
             pg, pn, pa, ps = prev
-            normal0 = fs._unit(_sample_map(pg, pn, geom))
+            normal0 = unit(_sample_map(pg, pn, geom))
             bad = ~np.all(np.isfinite(normal0), axis=1) | (np.linalg.norm(normal0, axis=1) < 0.5)
             normal0[bad] = geom.normal[bad]
             albedo0 = _sample_map(pg, pa, geom)
@@ -815,7 +813,6 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             sec["terms"] = time.perf_counter() - t
             return terms, ot, ov, ow, y, valid, twin, hint, rays, sec
 
-        from concurrent.futures import ThreadPoolExecutor
 
         spec_sub = None
         if li == 0 and (opts.roughness is None or prior_on):  # a seeded subset of the level's texels
@@ -1042,7 +1039,6 @@ def _accumulate_errors(terms, state, valid, sums, cell, twin=None, twin_cols=Non
     ~64 texels of a cell, a wrong light model's low-frequency shading error does not.
     `twin` (y, valid) of the frames `twin_cols`: the same sums of photo - twin, whose halved
     squares are the photos' own noise (facelight_addon.synth's docstring)."""
-    from scipy import sparse
 
     res = _rerender(terms, state)
     res -= terms.y
@@ -1210,12 +1206,10 @@ def _tangent_space(geom, normal):
     N = geom.normal
     t = np.stack([np.einsum("ij,ij->i", normal, T), np.einsum("ij,ij->i", normal, B),
                   np.einsum("ij,ij->i", normal, N)], axis=1)
-    return fs._unit(t)
+    return unit(t)
 
 
 def _write_maps(out_dir, geom, normal, albedo, rho_s, solved, report, clock, t0, confidence=None):
-    from .exr import write_exr
-
     for name, a in (("normal", normal), ("diffuse", albedo), ("specular", rho_s),
                     ("specular confidence", np.zeros(1) if confidence is None else confidence)):
         if not np.all(np.isfinite(a)):

@@ -22,32 +22,26 @@ specular no camera sees takes the face's typical value instead of running to a b
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve
 
 from .batched import solve_spd_batch
 from .errors import FaceLightError
 from .fit_terms import Terms
+from .vectors import unit
 
 __all__ = ["SolverOptions", "SolverState", "evaluate", "normal_of", "coordinates_of", "neighbour_mean", "solve_texels",
            "solve_albedo", "specular_information", "rho_s_information"]
 
 
-def _unit(a):
-    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
 
 
-def tangent_basis(n, hint):
-    """(t1, t2) orthonormal, perpendicular to n; t1 from `hint` (any when degenerate)."""
-    t1 = hint - n * np.einsum("ij,ij->i", hint, n)[:, None]
-    bad = np.linalg.norm(t1, axis=1) < 1e-6
-    if np.any(bad):
-        alt = np.where(np.abs(n[bad, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-        t1[bad] = alt - n[bad] * np.einsum("ij,ij->i", alt, n[bad])[:, None]
-    t1 = _unit(t1)
-    return t1, np.cross(n, t1)
 
 
 @dataclass
@@ -162,7 +156,6 @@ def data_moments(terms: Terms, *, rows: int = 8192, threads: int | None = None) 
     Made in chunks of about `rows` (observation, frame) rows: the 28 distinct products of the raw
     row (M, S0, SG, y) as long vectors, summed per texel (the rows of a texel are contiguous), then
     the diffuse block turned to the frame per texel (B^T Z B, B = (n_e, t1, t2))."""
-    import os
 
     T, F = len(terms.texel_start) - 1, terms.n_frames
     if terms.n_obs == 0:
@@ -205,7 +198,6 @@ def data_moments(terms: Terms, *, rows: int = 8192, threads: int | None = None) 
             r += m
 
     if threads > 1 and len(cuts) > 2:  # numpy releases the GIL in these passes
-        from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(chunk, range(len(cuts) - 1)))
@@ -291,7 +283,7 @@ def neighbour_mean(normal, neighbours):
     ok = neighbours >= 0
     acc = np.where(ok[..., None], normal[np.maximum(neighbours, 0)], 0.0).sum(axis=1)
     has = ok.any(axis=1)
-    return np.where(has[:, None], _unit(acc), normal)
+    return np.where(has[:, None], unit(acc), normal)
 
 
 def _reg_terms(terms, ab, prior, scale, opts: SolverOptions, smooth_target=None):
@@ -472,8 +464,6 @@ def _coarse(K, neighbours, size: int = 16):
     couplings between variables) with R summing each variable over runs of up to `size`
     consecutive texels that are neighbours (the texels come in raster order: runs are row
     segments); None when the runs are too short to pay."""
-    from scipy import sparse
-    from scipy.sparse.linalg import splu
 
     T = len(neighbours)
     i = np.arange(T)
@@ -500,8 +490,6 @@ def _solve_spd(K, rhs, x0, blocks, rtol: float = 1e-7, neighbours=None):
     correction on runs of neighbouring texels (`_coarse`: the smoothness' slow modes, which the
     blocks alone take hundreds of iterations over); a sparse LU when CG does not converge in 500
     iterations."""
-    from scipy import sparse
-    from scipy.sparse.linalg import LinearOperator, cg, spsolve
 
     T = len(blocks)
     K = K.tocsr()
@@ -571,7 +559,6 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
     ridge = 1e-9 * np.maximum(np.einsum("tii->t", A), 1e-30)[:, None]
     lam = np.array([opts.albedo_smoothness] * 3 + [opts.specular_smoothness])
     if neighbours is not None and np.any(lam > 0) and T > 1:
-        from scipy import sparse
 
         i, j = _laplacian_pairs(neighbours)
         # a ridge towards the current values at 1e-6 of each variable's median data weight keeps

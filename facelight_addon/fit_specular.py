@@ -45,6 +45,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy import optimize
 
 from . import fit_solver as fs
 from . import fit_terms as ft
@@ -231,7 +232,6 @@ def search_roughness(profile, bounds=ROUGHNESS_RANGE, xtol: float = ROUGHNESS_XT
     best is at a bound). Returns (r*, the candidates in evaluation order {roughness, cost, seconds},
     the curvature c'' of the cost at r* from a second difference of half-width `step`, None when
     not positive). Costs are cached by r (Brent re-evaluates its bracket)."""
-    from scipy import optimize
 
     lo, hi = float(bounds[0]), float(bounds[1])
     if not (0 < lo < hi):

@@ -22,13 +22,19 @@ env-map baseline), `LightSet`.
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 
 from . import reflectance as rf
+from . import specular_kernel as sk
+from .envmap import assign_cells_to_bars
 from .errors import FaceLightError
+from .vectors import tangent_basis, unit
 
 __all__ = ["LightSet", "FresnelGrid", "Terms", "build_terms", "expand_specular", "specular_kernel_for",
            "light_set_from_bars", "light_set_from_envmap", "select_texels"]
@@ -36,9 +42,6 @@ __all__ = ["LightSet", "FresnelGrid", "Terms", "build_terms", "expand_specular",
 _INV_PI = 1.0 / np.pi
 
 
-def _unit(a):
-    n = np.linalg.norm(a, axis=-1, keepdims=True)
-    return a / np.maximum(n, 1e-300)
 
 
 @dataclass
@@ -91,9 +94,8 @@ def light_set_from_envmap(envmap, lights, frames, bars_of_frame, far: float = 50
     """The distant baseline: the env map's directions (unpolarized irradiance, as measured on the
     mirror sphere), each frame lit by the cells of its bars (envmap.assign_cells_to_bars); a frame
     with every bar on has every cell."""
-    from .envmap import assign_cells_to_bars
 
-    d = _unit(np.asarray(envmap.directions, dtype=np.float64))
+    d = unit(np.asarray(envmap.directions, dtype=np.float64))
     irr = np.asarray(envmap.intensities, dtype=np.float64)
     names = [b.name for b in lights.bars]
     cell_bar = assign_cells_to_bars(envmap, lights)
@@ -141,15 +143,15 @@ class FresnelGrid:
         self.c_view = np.zeros(len(views))
         group_axis = lightset.group_axis
         for v, view in enumerate(views):
-            vv = _unit(view.center[None, :] - nodes)[None]
+            vv = unit(view.center[None, :] - nodes)[None]
             for which, src, axis in (("t", lightset.group_position, group_axis),
                                      ("g", lightset.lights.position if self.per_light_gain else lightset.group_position,
                                       None if group_axis is None else
                                       (group_axis[lightset.group] if self.per_light_gain else group_axis))):
                 if near:
-                    l = _unit(src[:, None, :] - nodes[None, :, :])  # (G or J, Q, 3)
+                    l = unit(src[:, None, :] - nodes[None, :, :])  # (G or J, Q, 3)
                 else:
-                    l = np.broadcast_to(_unit(np.asarray(lightset.lights.direction, dtype=np.float64))[:, None, :],
+                    l = np.broadcast_to(unit(np.asarray(lightset.lights.direction, dtype=np.float64))[:, None, :],
                                         (G, len(nodes), 3))
                 ax_g = None if axis is None else np.broadcast_to(axis[:, None, :], l.shape)
                 t, g, c = rf.fresnel_terms(model, l, np.broadcast_to(vv, l.shape), ax_g, view.analyzer)
@@ -165,7 +167,6 @@ class FresnelGrid:
     def _weights(self, positions, views=None):
         """The trilinear weights at positions (n, 3) as a sparse (n, Q) float32 matrix, 8 lattice
         corners per row; with `views` (n,) int, (n, V Q): row i on view views[i]'s nodes."""
-        from scipy import sparse
 
         n1 = self.cells + 1
         x = (np.asarray(positions, dtype=np.float64) - self.lo) / (self.hi - self.lo) * self.cells
@@ -273,12 +274,10 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
     (J, T) fraction of each light reaching each texel (None: unoccluded). y and w are left zero
     (fit.py fills them from the photos); the specular expansion is made by `expand_specular`.
     Chunks of at most `chunk_pairs` pairs on `threads` threads (default: the CPU count, at most 4)."""
-    from concurrent.futures import ThreadPoolExecutor
-    import os
 
     t0 = time.perf_counter()
     P = np.asarray(positions, dtype=np.float64)
-    N0 = _unit(np.asarray(normals0, dtype=np.float64))
+    N0 = unit(np.asarray(normals0, dtype=np.float64))
     obs_texel = np.asarray(obs_texel, dtype=np.int64)
     obs_view = np.asarray(obs_view, dtype=np.int64)
     O, F, J, T = len(obs_texel), lightset.member.shape[0], lightset.n_lights, len(P)
@@ -335,7 +334,7 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
         if cancel is not None:
             cancel()
         ti, vi = obs_texel[oi], obs_view[oi]
-        to_view[oi] = _unit(centers[vi] - P[ti])
+        to_view[oi] = unit(centers[vi] - P[ti])
         t_g, spec_gain[oi] = fresnel.lookup_obs(vi, P[ti])
         t_g *= scale[vi][:, None]
         Y = A[ti]  # (o, 9, G)
@@ -497,12 +496,10 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     terms and the v.t_k term of the derivatives), one small product per block of lights with the
     same frame membership then one (F, C) product (one J x 3F product when the lights do not form
     such blocks). Unlit pairs carry zero irradiance (the compiled kernel skips them)."""
-    import os
 
-    from .fit_solver import tangent_basis
 
     t0 = time.perf_counter()
-    n = _unit(np.asarray(normal, dtype=np.float64))
+    n = unit(np.asarray(normal, dtype=np.float64))
     t1, t2 = tangent_basis(n, np.asarray(tangent_hint, dtype=np.float64))
     parts = _lobe_parts(lobe)
     n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
@@ -519,7 +516,6 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
 def _map_threads(work, items, n_threads: int) -> None:
     """work(item) for each item, on `n_threads` threads when there is more than one of each
     (numpy and the compiled kernel release the GIL)."""
-    from concurrent.futures import ThreadPoolExecutor
 
     if n_threads > 1 and len(items) > 1:
         with ThreadPoolExecutor(n_threads) as pool:
@@ -614,8 +610,6 @@ def specular_kernel_for(lobe) -> str:
 
 
 def _use_compiled(kernel: str, parts) -> bool:
-    from . import specular_kernel as sk
-
     if kernel not in ("auto", "compiled", "numpy"):
         raise FaceLightError(f"unknown specular kernel {kernel!r} (expected auto, compiled or numpy)")
     known = all(sk.lobe_kind(lb) is not None for _, lb in parts)
@@ -628,7 +622,6 @@ def _expand_compiled(terms: Terms, lightset: LightSet, n, t1, t2, parts, cancel,
     """(S0, SG) by specular_kernel over texel ranges of about equal observation counts, on
     `n_threads` threads; each range writes its own rows of S0 and SG (`chunk_pairs`, the numpy
     path's chunk size, does not apply)."""
-    from . import specular_kernel as sk
 
     O, F = terms.n_obs, terms.n_frames
     T, J = terms.light_e.shape

@@ -35,7 +35,7 @@ from .batched import inv_spd_batch
 from .camera import Camera, CameraStack
 from .errors import FaceLightError
 from .lights import CORNER_SIGNS, Rectangle
-from .mirror_sphere import mirror_points, ray_sphere, reflected_rays, sphere_image_circle
+from .mirror_sphere import mirror_points, reflected_rays, sphere_image_circle
 
 
 #: outline points per view for the predicted image circle (a circle fit to the exact outline)

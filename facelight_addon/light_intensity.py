@@ -27,19 +27,27 @@ per-bar disagreement and `apply_to_lights` writes one into a `Lights`.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.optimize import minimize_scalar, nnls
+from scipy.sparse.csgraph import connected_components
 
 from .camera import Camera
+from .envmap import default_camera
 from .errors import FaceLightError
+from .exr import read_exr
 from .light_outline import BLUR_MIN_PX, BLUR_TRUNCATE, cell_coverage, cells_per_pixel
 from .lights import BarLight, Lights, Rectangle, grid_columns
-from .mesh import Mesh
-from .mirror_sphere import mirror_points, outline_pixels, reflected_rays
+from .mesh import Mesh, load_obj
+from .mirror_pixels import as_image, bar_assignment, pixel_footprints, plane_coords, sphere_box
+from .mirror_sphere import mirror_points, reflected_rays
+from .polarization import fresnel_amplitudes
+from .raycast import Hits, RayCaster
+from .vectors import unit
 
 DEFAULT_POINTS = 10
 #: a pixel belongs to a bar if its reflected ray passes this close to the rectangle (radians);
@@ -98,9 +106,6 @@ def _jsonable(x):
     return x
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
 
 
 def _check_rects(names: Sequence[str], rects: Sequence[Rectangle]) -> None:
@@ -118,86 +123,6 @@ def _check_rects(names: Sequence[str], rects: Sequence[Rectangle]) -> None:
 def point_positions(rects: Sequence[Rectangle], points_per_bar: int = DEFAULT_POINTS) -> np.ndarray:
     """(B, L, 3) point-light positions, `Rectangle.sample_points` of each bar."""
     return np.stack([r.sample_points(points_per_bar) for r in rects]) if rects else np.zeros((0, points_per_bar, 3))
-
-
-def _as_image(img, cam: Camera, what: str) -> np.ndarray:
-    a = np.asarray(img, dtype=np.float64)
-    if a.ndim == 2:
-        a = a[..., None]
-    if a.ndim != 3 or a.shape[:2] != (cam.height, cam.width) or a.shape[2] not in (1, 3, 4):
-        raise FaceLightError(f"{what} of camera {cam.name!r} is {a.shape}, expected "
-                             f"({cam.height}, {cam.width}[, 3])")
-    a = a[..., :3]
-    return np.repeat(a, 3, axis=2) if a.shape[2] == 1 else a
-
-
-# --- (a) mirror sphere -----------------------------------------------------------------------
-def _sphere_box(cam: Camera, center, radius: float):
-    uv = outline_pixels(cam, center, radius, n=720)
-    if not np.all(np.isfinite(uv)):
-        return 0, 0, cam.width, cam.height
-    x0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
-    y0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
-    x1 = min(int(np.ceil(uv[:, 0].max())) + 2, cam.width)
-    y1 = min(int(np.ceil(uv[:, 1].max())) + 2, cam.height)
-    return (x0, y0, x1, y1) if x0 < x1 and y0 < y1 else None
-
-
-def _triangle_solid_angle(a, b, c) -> np.ndarray:
-    """Solid angle of spherical triangles of unit vectors (Van Oosterom & Strackee)."""
-    num = np.abs(np.einsum("...i,...i->...", a, np.cross(b, c)))
-    den = 1.0 + np.einsum("...i,...i->...", a, b) + np.einsum("...i,...i->...", b, c) \
-        + np.einsum("...i,...i->...", c, a)
-    return 2.0 * np.arctan2(num, den)
-
-
-def pixel_footprints(cam: Camera, box, center, radius: float):
-    """Reflected rays at the pixel centres of `box` and at the pixel corners.
-
-    Returns (p, r, omega, valid, pc, rc): sphere points and reflected directions at the centres
-    (h, w, 3), each pixel's reflected solid angle (the spherical quadrilateral of the reflected
-    directions at its four corners, steradians), whether the centre and the four corners hit the
-    sphere, and the corner rays (h + 1, w + 1, 3).
-    """
-    x0, y0, x1, y1 = box
-    vv, uu = np.mgrid[y0:y1, x0:x1].astype(np.float64)
-    p, _, r, hit = reflected_rays(cam, np.stack([uu, vv], -1), center, radius)
-    cv, cu = np.mgrid[y0 - 0.5:y1, x0 - 0.5:x1].astype(np.float64)
-    pc, _, rc, hc = reflected_rays(cam, np.stack([cu, cv], -1), center, radius)
-    a, b, c, d = rc[:-1, :-1], rc[:-1, 1:], rc[1:, 1:], rc[1:, :-1]
-    with np.errstate(invalid="ignore"):
-        omega = _triangle_solid_angle(a, b, c) + _triangle_solid_angle(a, c, d)
-    valid = hit & hc[:-1, :-1] & hc[:-1, 1:] & hc[1:, 1:] & hc[1:, :-1] & np.isfinite(omega)
-    return p, r, np.where(valid, omega, 0.0), valid, pc, rc
-
-
-def _plane_coords(p, r, rect: Rectangle):
-    """In-plane (width, height) coordinates where rays (p, r) meet the rectangle's plane from
-    its emitting side, the distance along the ray, and whether they do."""
-    n = rect.normal
-    rn = r @ n
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = ((rect.center - p) @ n) / rn
-    front = (rn < 0) & (t > 0) & np.isfinite(t)
-    q = p + np.where(front, t, 0.0)[..., None] * r - rect.center
-    return np.stack([q @ rect.width_axis, q @ rect.height_axis], axis=-1), np.where(front, t, np.inf), front
-
-
-def _bar_assignment(p, r, rects, margin):
-    """For rays (p, r): the rectangle they pass nearest, angularly, from its emitting side (-1
-    when further than `margin` radians, an array or a scalar), and the angular miss."""
-    M = len(p)
-    best = np.full(M, -1)
-    best_miss = np.full(M, np.inf)
-    for k, rect in enumerate(rects):
-        ab, t, front = _plane_coords(p, r, rect)
-        out = np.hypot(np.maximum(np.abs(ab[:, 0]) - rect.width / 2, 0.0),
-                       np.maximum(np.abs(ab[:, 1]) - rect.height / 2, 0.0))
-        miss = np.where(front, out / np.where(front, t, 1.0), np.inf)
-        better = miss < best_miss
-        best = np.where(better, k, best)
-        best_miss = np.where(better, miss, best_miss)
-    return np.where(best_miss <= margin, best, -1), best_miss
 
 
 #: the ring around a bar's assigned pixels whose median is its background: this many pixel
@@ -223,7 +148,7 @@ def _ring_background(p, r, omega, val, valid, rects, margin_rad, reach: float = 
     reflection made the totals 5-10 % high."""
     iy, ix = np.nonzero(valid)
     foot = np.sqrt(omega[iy, ix])
-    near, miss = _bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (reach + RING_FOOTPRINTS) * foot)
+    near, miss = bar_assignment(p[iy, ix], r[iy, ix], rects, margin_rad + (reach + RING_FOOTPRINTS) * foot)
     ring = (near >= 0) & (miss > margin_rad + reach * foot)
     out = np.zeros((len(rects), val.shape[-1]))
     for k in range(len(rects)):
@@ -377,7 +302,7 @@ def _cells_seen(cam: Camera, center, radius, rects, count, max_normal_deg=80.0) 
     P, ok = mirror_points(cam.center, center, radius, X)
     uv = cam.project(P)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)
-    to_cam = _unit(cam.center - np.asarray(center, dtype=np.float64))
+    to_cam = unit(cam.center - np.asarray(center, dtype=np.float64))
     ncos = ((P - center) / radius) @ to_cam
     ok &= inside & (ncos >= np.cos(np.deg2rad(max_normal_deg)))
     return ok.reshape(corners.shape[:3]).all(axis=2)
@@ -389,7 +314,7 @@ def _footprint_terms(pv, rv, wv, pc, rc, at, rect: Rectangle, points: np.ndarray
     its footprint's area on the bar's plane (n,; 0 where untrusted: MIN_EMIT_COS), and how many
     fell back from the exact footprint to the point one (calibrate_from_mirror's `footprint`)."""
     L = len(points)
-    ab, _, front = _plane_coords(pv, rv, rect)
+    ab, _, front = plane_coords(pv, rv, rect)
     cell = _cell_index(ab, rect, L)
     to_sphere = pv - points[cell]
     d2 = np.einsum("ij,ij->i", to_sphere, to_sphere)
@@ -403,7 +328,7 @@ def _footprint_terms(pv, rv, wv, pc, rc, at, rect: Rectangle, points: np.ndarray
     iy, ix = at
     cab, cfront = [], []
     for (cy, cx) in ((iy, ix), (iy, ix + 1), (iy + 1, ix + 1), (iy + 1, ix)):
-        q, _, f_ = _plane_coords(pc[cy, cx], rc[cy, cx], rect)
+        q, _, f_ = plane_coords(pc[cy, cx], rc[cy, cx], rect)
         cab.append(q)
         cfront.append(f_)
     cab = np.stack(cab)  # (4, n, 2)
@@ -469,8 +394,8 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
     views = np.zeros((B, L))
     per_cam = {}
     for cam, img in zip(cameras, images):
-        img = _as_image(img, cam, "mirror photo")
-        box = _sphere_box(cam, center, sphere_radius)
+        img = as_image(img, cam, "mirror photo")
+        box = sphere_box(cam, center, sphere_radius)
         if box is None:
             per_cam[cam.name] = {"pixels": 0, "note": "sphere not in view"}
             continue
@@ -490,7 +415,7 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
         blur = max(float((blur_px or {}).get(cam.name, 0.0)), 0.0)
         blur = blur if blur >= BLUR_MIN_PX else 0.0  # as the outline stage: below it a view is sharp
         reach = 1.5 + BLUR_SPREAD * blur
-        bar, _ = _bar_assignment(pv, rv, rects, margin_rad + reach * np.sqrt(wv))
+        bar, _ = bar_assignment(pv, rv, rects, margin_rad + reach * np.sqrt(wv))
         background = _ring_background(p, r, omega, val, valid, rects, margin_rad, reach)
         cover, radiance, studio = None, None, background  # sharp: nearest ray, ring-median studio
         pixel_studio = background[np.maximum(bar, 0)] if B else np.zeros((len(wv), 3))
@@ -637,7 +562,6 @@ def _view_samples(rc, mesh, vnormals, cam: Camera, target: int, opt: FaceFitOpti
         t = full.t[iv, iu]
         o, d = cam.rays(uv)
         tri = np.where(hit, full.triangle[iv, iu], 0)
-        from .raycast import Hits
 
         sub = Hits(t, tri, full.u[iv, iu], full.v[iv, iu], hit)
     else:
@@ -647,7 +571,7 @@ def _view_samples(rc, mesh, vnormals, cam: Camera, target: int, opt: FaceFitOpti
         tri = np.where(hit, sub.triangle, 0)
     x = o + np.where(hit, t, 0.0)[..., None] * d
     fn = mesh.face_normals()[tri]
-    n = _unit(sub.interpolate(mesh, vnormals))
+    n = unit(sub.interpolate(mesh, vnormals))
     # orient towards the camera (meshes may be wound either way; shading normal follows)
     flip = np.einsum("...i,...i->...", fn, d) > 0
     fn = np.where(flip[..., None], -fn, fn)
@@ -678,7 +602,6 @@ def _one_minus_s0(l, m, ref, ior: float, polarizer_axes) -> np.ndarray:
     projected across the beam (rows of NaN, or None = unpolarized: (r_s + r_p)/2). The plane of
     incidence is spanned by l and `ref` (N, P, 3): e_s = unit(l × ref), e_p = (−l) × e_s; where
     l is parallel to ref the incidence is normal and r_s = r_p."""
-    from .polarization import fresnel_amplitudes
 
     cos_i = np.clip(np.einsum("npi,npi->np", l, m), 0.0, 1.0)
     a_s, a_p = fresnel_amplitudes(cos_i, ior)
@@ -689,7 +612,7 @@ def _one_minus_s0(l, m, ref, ior: float, polarizer_axes) -> np.ndarray:
     a = np.asarray(polarizer_axes, dtype=np.float64)
     polarized = np.all(np.isfinite(a), axis=1)
     a = np.where(polarized[:, None], a, 0.0)
-    a = _unit(a[None] - np.einsum("npi,pi->np", l, a)[..., None] * l)  # across the beam
+    a = unit(a[None] - np.einsum("npi,pi->np", l, a)[..., None] * l)  # across the beam
     es = np.cross(l, ref)
     es_n = np.linalg.norm(es, axis=-1, keepdims=True)
     normal_inc = es_n[..., 0] < 1e-9
@@ -723,7 +646,7 @@ def diffuse_modulation(l, v, ior: float, polarizer_axes=None) -> np.ndarray:
     polarization.specular_gains(...).free."""
     l = np.asarray(l, dtype=np.float64)
     v = np.broadcast_to(np.asarray(v, dtype=np.float64)[:, None, :], l.shape)
-    return _one_minus_s0(l, _unit(l + v), v, ior, polarizer_axes)
+    return _one_minus_s0(l, unit(l + v), v, ior, polarizer_axes)
 
 
 def _geometry(rc, x, n, fn, pos, pnorm, ior, pol_axes=None, to_view=None, model="half_vector"):
@@ -1063,7 +986,6 @@ def _scale_components(M: np.ndarray, S_bar: np.ndarray, min_samples: int) -> tup
     are usable in both (their ratio cancels the albedo) or when they light a common bar; the bars
     of each connected group of frames are one component (B,), -1 for bars no frame lights. Each
     component's scale is the albedo's, unknown: only the reference (a) can set it."""
-    from scipy.sparse.csgraph import connected_components
 
     both = M.T.astype(np.int64) @ M.astype(np.int64)
     shared = (S_bar.astype(np.int64) @ S_bar.T.astype(np.int64)) > 0
@@ -1162,7 +1084,6 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
     `reference`, each channel is scaled once so that the total over all bars equals the
     reference's total; without one the albedo scale is arbitrary (diagnostics["scale"]).
     """
-    import time
 
     opt = options or FaceFitOptions()
     _check_rects(names, rects)
@@ -1177,7 +1098,6 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
     if F == 0:
         raise FaceLightError("face calibration needs at least one frame")
     t_start = time.perf_counter()
-    from .raycast import RayCaster
 
     rc = raycaster or RayCaster(mesh)
     vnormals = mesh.vertex_normals()
@@ -1221,7 +1141,7 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
         jump = _grid_neighbour_jump(frac.reshape(gh, gw, B), ok).reshape(-1, B)[idx]
         boundary_bar = (jump > opt.boundary_jump) | ((fr > 0) & (fr < 1))  # (N, B)
         # --- specular cone: the half vector of light and view close to the normal ---------
-        hvec = _unit(ldir + vs[:, None, :])
+        hvec = unit(ldir + vs[:, None, :])
         spec = (np.einsum("npi,ni->np", hvec, ns) > np.cos(np.deg2rad(opt.specular_cone_deg))) & lit_free
         unreliable = (lit_free & boundary_bar[:, bar_of]) | ((cos_i > 0) & (cos_i < opt.grazing_cos)) | spec
         U = A_free * unreliable  # (N, P)
@@ -1230,7 +1150,7 @@ def calibrate_from_faces(mesh: Mesh, views: Sequence[FaceView], frames: Sequence
         Y = np.empty((len(idx), F, 3))
         good = np.ones((len(idx), F), bool)
         for f, fname in enumerate(fnames):
-            img = _as_image(view.images[fname], cam, f"face photo {fname!r}").reshape(-1, 3)
+            img = as_image(view.images[fname], cam, f"face photo {fname!r}").reshape(-1, 3)
             vals = img[blk]  # (N, s², 3)
             good[:, f] = np.all(np.isfinite(vals), axis=(1, 2))
             if opt.saturation is not None:
@@ -1646,9 +1566,6 @@ def calibrate_capture(capture, lights: Lights, points_per_bar: int = DEFAULT_POI
     `mirror_images`: camera name -> mirror photo already read (else read from the capture);
     `blur_px`: camera name -> the mirror photos' blur (the outline stage's estimate).
     """
-    from .envmap import default_camera
-    from .exr import read_exr
-    from .mesh import load_obj
 
     ms = capture.mirror_sphere
     if ms is None or not ms.images:

@@ -20,6 +20,7 @@ from __future__ import annotations
 from typing import Callable, Sequence
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
 from .camera import Camera
 from .errors import FaceLightError
@@ -214,7 +215,6 @@ def render_mirror_sphere(cam: Camera, sphere_center, sphere_radius: float, rects
         trace = (center, sphere_radius, rect_arrays, L, environment, background, reflectance, channels)
         acc, mixed = _supersampled(cam, px, subsample_offsets(int(supersample), pattern), trace)
         if edge_supersample is not None:
-            from scipy.ndimage import binary_dilation
 
             mixed = binary_dilation(mixed.reshape(y1 - y0, x1 - x0), np.ones((3, 3), bool)).ravel()
             acc[mixed], _ = _supersampled(cam, px[mixed], subsample_offsets(int(edge_supersample), "r2"), trace)

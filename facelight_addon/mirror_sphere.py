@@ -12,11 +12,6 @@ from .camera import Camera
 from .errors import FaceLightError
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
-
-
 def ray_sphere(origins: np.ndarray, dirs: np.ndarray, center, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit distance t (NaN where missed) and the hit mask; `dirs` are unit vectors."""
     oc = origins - np.asarray(center, dtype=np.float64)

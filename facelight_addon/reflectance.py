@@ -51,6 +51,7 @@ from scipy.special import erfc
 
 from . import polarization as pol
 from .errors import FaceLightError
+from .vectors import unit
 
 __all__ = [
     "POLARIZATION_MODES", "SEPARATION_FRESNELS", "Lobe", "GGX", "Beckmann", "LobeMix", "make_lobe", "PointLights",
@@ -69,9 +70,6 @@ def _dot(a, b):
     return np.sum(a * b, axis=-1)
 
 
-def _unit(a):
-    n = np.linalg.norm(a, axis=-1, keepdims=True)
-    return a / np.maximum(n, _TINY)
 
 
 # --- microfacet lobes ------------------------------------------------------------------------
@@ -260,13 +258,13 @@ class DirectionalLights:
 
     def incident(self, points):
         T = len(points)
-        l = np.broadcast_to(_unit(np.asarray(self.direction, dtype=np.float64)), (T,) + self.direction.shape)
+        l = np.broadcast_to(unit(np.asarray(self.direction, dtype=np.float64)), (T,) + self.direction.shape)
         return l, np.broadcast_to(self.irradiance, (T,) + self.irradiance.shape)
 
     def falloff(self, points):
         """PointLights.falloff for distant lights: the directions, and f = 1 (E = irradiance)."""
         T = len(points)
-        d = _unit(np.asarray(self.direction, dtype=np.float64))
+        d = unit(np.asarray(self.direction, dtype=np.float64))
         return [np.repeat(d[None, :, k], T, axis=0) for k in range(3)], np.ones((T, len(d)))
 
 
@@ -315,7 +313,7 @@ def fresnel_terms(model: Model, to_light, to_view, light_axis=None, analyzer=Non
             return 1.0 - g.free, g.free, 1.0
         return 1.0 - g.free, g.analyzed, pol.ideal_analyzer_diffuse
     l, v = np.broadcast_arrays(np.asarray(to_light, dtype=np.float64), np.asarray(to_view, dtype=np.float64))
-    cos_i = np.clip(_dot(_unit(l + v), l), 0.0, 1.0)
+    cos_i = np.clip(_dot(unit(l + v), l), 0.0, 1.0)
     if mode == "separation" and model.separation_fresnel == "p":
         F = pol.fresnel_amplitudes(cos_i, model.ior)[1] ** 2
     else:
@@ -356,16 +354,16 @@ def prepare(points, lights, view: View, model: Model, visibility=None) -> Prepar
     l, E = lights.incident(P)
     if visibility is not None:
         E = E * np.asarray(visibility, dtype=np.float64)[..., None]
-    v = _unit(view.center[None, :] - P)
+    v = unit(view.center[None, :] - P)
     vb = np.broadcast_to(v[:, None, :], l.shape)
     axis = None if lights.axis is None else np.broadcast_to(lights.axis[None], l.shape)
     t, g, c = fresnel_terms(model, l, vb, axis, view.analyzer)
-    return Prepared(l, v, _unit(l + vb), E, c * _INV_PI * t, g)
+    return Prepared(l, v, unit(l + vb), E, c * _INV_PI * t, g)
 
 
 def tangent_frame(normal, tangent=None):
     """(t1, t2): unit vectors perpendicular to n, t1 from the tangent hint (any when None)."""
-    n = _unit(np.asarray(normal, dtype=np.float64))
+    n = unit(np.asarray(normal, dtype=np.float64))
     if tangent is None:
         tangent = pol.stokes_basis(n)
     t1 = np.asarray(tangent, dtype=np.float64)
@@ -373,13 +371,13 @@ def tangent_frame(normal, tangent=None):
     bad = np.linalg.norm(t1, axis=-1) < 1e-9
     if np.any(bad):
         t1 = np.where(bad[..., None], pol.stokes_basis(n), t1)
-    t1 = _unit(t1)
+    t1 = unit(t1)
     return t1, np.cross(n, t1)
 
 
 def shade(prep: Prepared, normal, albedo, rho_s, lobe: Lobe, tangent=None, derivatives: bool = True) -> Shading:
     """Radiance of the prepared texels for shading normals (T, 3), albedo (T, 3), rho_s (T,)."""
-    n = _unit(np.asarray(normal, dtype=np.float64))
+    n = unit(np.asarray(normal, dtype=np.float64))
     albedo = np.asarray(albedo, dtype=np.float64)
     rho_s = np.asarray(rho_s, dtype=np.float64)
     l, h, v = prep.to_light, prep.half, prep.to_view

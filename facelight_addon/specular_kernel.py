@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from . import reflectance as rf
+
 try:  # optional: the numpy path stands in where numba is not installed
     import numba
 except ImportError:  # pragma: no cover - exercised where numba is absent
@@ -39,7 +41,6 @@ def available() -> bool:
 
 def lobe_kind(lobe) -> int | None:
     """The kernel's code of a component lobe: 0 GGX, 1 Beckmann, None (no compiled form)."""
-    from . import reflectance as rf
 
     return 0 if isinstance(lobe, rf.GGX) else 1 if isinstance(lobe, rf.Beckmann) else None
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import convolve1d
 from scipy.signal import fftconvolve
+from scipy.sparse.linalg import LinearOperator
 
 from .errors import FaceLightError
 
@@ -245,7 +246,6 @@ class TextureSSS:
 
     def as_linear_operator(self, channels: int = 3):
         """scipy.sparse.linalg.LinearOperator on maps flattened from (H, W, channels)."""
-        from scipy.sparse.linalg import LinearOperator
         H, W = self.shape
         shape = (H, W, channels) if channels > 1 else (H, W)
         n = H * W * channels

@@ -43,14 +43,20 @@ Conventions (stated once):
 from __future__ import annotations
 
 import functools
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
+from scipy import ndimage
 
 from .camera import Camera
 from .errors import FaceLightError
+from .exr import read_exr
+from .lights import grid_columns
 from .mesh import Mesh
 from .raycast import norm3
 
@@ -70,7 +76,7 @@ MIN_UV_AREA = 1e-12
 MAX_VIEW_ANGLE_DEG = 80.0
 
 
-def _check_resolution(resolution: int) -> int:
+def check_resolution(resolution: int) -> int:
     r = int(resolution)
     if r != resolution or not MIN_RESOLUTION <= r <= MAX_RESOLUTION:
         raise FaceLightError(f"texture resolution must be an integer in {MIN_RESOLUTION}..{MAX_RESOLUTION} "
@@ -393,7 +399,6 @@ def _gutter(rows, cols, flat, R: int, g: int):
     """Texels outside the mask within g texels (Euclidean) of it, and the index of a nearest
     masked texel for each: candidates from a binary dilation by the disk, then the disk's offsets
     tried in order of distance (a loop over ~pi g^2 offsets, vectorized over the candidates)."""
-    from scipy import ndimage
 
     empty = (np.zeros(0, np.uint16), np.zeros(0, np.uint16), np.zeros(0, np.int32))
     if g <= 0:
@@ -425,7 +430,7 @@ def _gutter(rows, cols, flat, R: int, g: int):
 def bake(mesh: Mesh, resolution: int, gutter: int = DEFAULT_GUTTER) -> TexelGeometry:
     """Rasterize `mesh` into its UV square at `resolution`^2 (256..4096): per-texel geometry of
     every texel a triangle covers, plus the gutter (module docstring for the conventions)."""
-    R = _check_resolution(resolution)
+    R = check_resolution(resolution)
     problems = mesh.validate()
     if problems:
         raise FaceLightError(f"cannot bake the mesh: {problems[0]}")
@@ -681,8 +686,6 @@ class LightPoints:
 
     @classmethod
     def from_lights(cls, lights, bar_names=None) -> "LightPoints":
-        from .lights import grid_columns
-
         bars = lights.bars if bar_names is None else [lights.bar(b) for b in bar_names]
         pos, nrm, cu, cv, names = [], [], [], [], []
         for b in bars:
@@ -774,8 +777,6 @@ def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *
     `trace` (P, n) bool, optional: the pairs whose rays are cast; the other pairs above the horizon
     and in front of the bar are taken as lit without a ray (`stats["assumed_lit"]`; the fit passes
     the pairs near a shadow of the coarser level)."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
 
     if not isinstance(points, LightPoints):
         points = LightPoints.points(points)
@@ -862,7 +863,6 @@ class _ShadowChunk:
 
     def __init__(self, raycaster, light: _ShadowLights, geom: TexelGeometry, ti: np.ndarray, lit: np.ndarray,
                  trace: np.ndarray | None = None):
-        import threading
 
         self.rc, self.light, self.ti, self.lit, self.trace = raycaster, light, ti, lit, trace
         self.eps = raycaster.epsilon
@@ -1102,7 +1102,6 @@ def sample_photos(geom: TexelGeometry, images: Mapping, cameras: Sequence[Camera
     """Sample one frame's photos (`images`: camera name -> (H, W[, C]) array or EXR path) into the
     texels that `vis` says each camera sees with a positive weight. Projection through
     `Camera.project` with distortion (the photos are distorted; nothing is undistorted)."""
-    from .exr import read_exr
 
     t0 = time.perf_counter()
     names = [c.name for c in cameras]

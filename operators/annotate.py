@@ -16,13 +16,13 @@ to it. The state is `scene.facelight_lights.quads` (operators/lights.py).
 
 from __future__ import annotations
 
-import numpy as np
-
 import bpy
+import numpy as np
 
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
-from .lights import capture_info, redraw_editors
+from .lights import redraw_editors
+from .status import capture_info
 
 #: A press this close to a corner (screen pixels) grabs it instead of placing a new one.
 PICK_PX = 9.0

@@ -13,6 +13,10 @@ from ..blender_render.import_capture import import_capture
 from ..facelight_addon.camera import to_blender
 from ..facelight_addon.capture import CaptureInvalid, count_errors, load_capture
 from ..facelight_addon.errors import FaceLightError
+from ..facelight_addon.lights import load_lights
+from . import compare as compare_ops
+from . import fit as fit_ops
+from . import lights as lights_ops
 from . import status
 from .properties import show_image
 
@@ -50,12 +54,50 @@ def store_status(props, result) -> None:
     props.status = "Imported"
 
 
+def load_from_disk(context) -> tuple[list[str], list[str]]:
+    """Read the imported capture's own files into the panel states: the annotations file into the
+    annotation state, lights.json into the area lights, the fits' fit.json into the Appearance
+    panel. Returns (what was loaded, what could not be: one line each)."""
+    scene = context.scene
+    files = status.capture_files(scene.facelight.capture_path)
+    loaded, failed = [], []
+    if files is None:
+        return loaded, failed
+    state = scene.facelight_lights
+    if files.has_annotations:
+        try:  # the Load Annotations operator itself: one loading path (validated, all or nothing)
+            bpy.ops.facelight.load_annotations()
+        except RuntimeError as err:
+            failed.append(f"{files.rel(files.annotations)} not loaded: {_first_error(err)}")
+            state.annotations_source = "- file refused (see Load)"
+        else:
+            loaded.append(f"{len(state.quads)} annotated quads")
+    if files.has_lights:
+        try:
+            lights = load_lights(files.lights)
+            built = lights_ops.apply_lights(context, lights, str(files.lights))
+        except (FaceLightError, OSError) as err:
+            failed.append(f"{status.LIGHTS_FILE} not loaded: {err}")
+        else:
+            state.summary = f"{len(lights.bars)} bars from {status.LIGHTS_FILE}"
+            loaded.append(f"{len(built['area'])} area lights from {status.LIGHTS_FILE}")
+    n = fit_ops.scan_fit_reports(scene.facelight_fit, files.root, files.maps)
+    if n:
+        loaded.append(f"{n} fit result{'s' * (n != 1)} (fit.json)")
+    status.refresh(scene)
+    return loaded, failed
+
+
+def _first_error(err: Exception) -> str:
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    lines = [ln[len("Error: "):] if ln.startswith("Error: ") else ln for ln in lines]
+    return lines[0] if lines else type(err).__name__
+
+
 def jobs_running() -> str | None:
     """The running (or still stopping) reconstruction, fit or comparison, if any: what an import must
     wait for."""
-    from . import compare, fit, lights
-
-    for jobs, noun in ((lights.JOBS, "reconstruction"), (fit.JOBS, "fit"), (compare.JOBS, "comparison")):
+    for jobs, noun in ((lights_ops.JOBS, "reconstruction"), (fit_ops.JOBS, "fit"), (compare_ops.JOBS, "comparison")):
         if jobs.active is not None or jobs.stopping:
             return noun
     return None
@@ -126,7 +168,7 @@ class FACELIGHT_OT_import_capture(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         cleared = status.clear_results(scene)
         store_status(scene.facelight, result)
-        loaded, failed = status.load_from_disk(context)
+        loaded, failed = load_from_disk(context)
         warnings = [p for p in result.capture.problems if p.severity != "error"]
         for p in warnings[:MAX_REPORTED]:
             self.report({"WARNING"}, str(p))

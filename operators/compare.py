@@ -64,11 +64,6 @@ class FACELIGHT_PG_compare(bpy.types.PropertyGroup):
     image: StringProperty(name="Image", description="Name of the loaded comparison image")
 
 
-#: Result properties reset by an import (status.clear_results).
-RESULTS = ("running", "progress", "progress_text", "camera", "compared_frame", "rmse_rel", "bias_rel", "seconds",
-           "image")
-
-
 def renders_folder(capture: str) -> Path:
     return Path(capture) / RENDERS_DIR
 

@@ -30,42 +30,11 @@ from ..facelight_addon import annotation_file
 from ..facelight_addon.capture import CAPTURE_FILE, load_capture, validate_annotations
 from ..facelight_addon.errors import FaceLightError
 from . import status, worker
+from .status import DEFAULT_ANNOTATIONS, annotations_target, capture_info
 from .progress import CalibrateProgress
 
-#: Where annotations go when the capture names no annotations file (design.md's usual place).
-DEFAULT_ANNOTATIONS = "mirror/annotations.json"
 #: The reconstruction's lights.json is written here first, and moved over lights.json on success.
 PENDING_LIGHTS = ".lights.reconstructing.json"
-
-
-# --- the capture's names, read cheaply (no validation) for menus ------------------------------------
-_INFO_CACHE: dict = {}
-
-
-def capture_info(path: str) -> dict:
-    """{"bars": [names], "sizes": {bar: (w, h)}, "cameras": {name: camera dict}, "annotations":
-    relative path or None, "mirror": {camera: relpath}} from capture.json (cached by mtime)."""
-    if not path:
-        return {"bars": [], "sizes": {}, "cameras": {}, "annotations": None, "mirror": {}}
-    f = Path(path) / CAPTURE_FILE
-    try:
-        mtime = f.stat().st_mtime_ns
-    except OSError:
-        mtime = None
-    hit = _INFO_CACHE.get(path)
-    if hit is not None and hit[0] == mtime:
-        return hit[1]
-    try:
-        doc = json.loads(f.read_text(encoding="utf-8"))
-        ms = doc.get("mirror_sphere") or {}
-        info = {"bars": [b["name"] for b in doc.get("bars", [])],
-                "sizes": {b["name"]: (b["width"], b["height"]) for b in doc.get("bars", [])},
-                "cameras": {c["name"]: c for c in doc.get("cameras", [])},
-                "annotations": ms.get("annotations"), "mirror": dict(ms.get("images") or {})}
-    except (OSError, ValueError, KeyError, TypeError):
-        info = {"bars": [], "sizes": {}, "cameras": {}, "annotations": None, "mirror": {}}
-    _INFO_CACHE[path] = (mtime, info)
-    return info
 
 
 _ENUM_CACHE: dict = {"bars": []}
@@ -157,12 +126,6 @@ def _capture_or_poll(cls, context) -> bool:
         cls.poll_message_set("Import a capture first")
         return False
     return True
-
-
-def annotations_target(capture_path: str) -> tuple[Path, bool]:
-    """The annotations file of a capture and whether capture.json names it."""
-    rel = capture_info(capture_path)["annotations"]
-    return Path(capture_path) / (rel or DEFAULT_ANNOTATIONS), bool(rel)
 
 
 def state_base(state, target: Path) -> dict | None:

@@ -7,7 +7,7 @@ annotations file capture.json names, `lights.json`, `maps/`). The scene's panel 
 files, and are refreshed from them:
 
 - on import (`start_capture`): the previous capture's results are cleared (`clear_results`), then
-  the new capture's files are read (`load_from_disk`): its annotations into the annotation state,
+  the new capture's files are read (`capture.load_from_disk`): its annotations into the annotation state,
   its `lights.json` into area lights, its fits' `fit.json` into the Appearance panel;
 - on opening a .blend (`on_load_post`) and on Refresh Status: the file flags again;
 - after a save, load, reconstruction or fit: the operator that wrote or read the file.
@@ -26,11 +26,48 @@ from pathlib import Path
 import bpy
 
 from ..facelight_addon.capture import CAPTURE_FILE
-from ..facelight_addon.errors import FaceLightError
 
 LIGHTS_FILE = "lights.json"
 MAPS_DIR = "maps"
 MAP_FILE = "diffuse.exr"  # a maps folder holds maps when this file is there
+#: Where annotations go when the capture names no annotations file (design.md's usual place).
+DEFAULT_ANNOTATIONS = "mirror/annotations.json"
+
+
+# --- the capture's names, read cheaply (no validation) for menus ------------------------------------
+_INFO_CACHE: dict = {}
+
+
+def capture_info(path: str) -> dict:
+    """{"bars": [names], "sizes": {bar: (w, h)}, "cameras": {name: camera dict}, "annotations":
+    relative path or None, "mirror": {camera: relpath}} from capture.json (cached by mtime)."""
+    if not path:
+        return {"bars": [], "sizes": {}, "cameras": {}, "annotations": None, "mirror": {}}
+    f = Path(path) / CAPTURE_FILE
+    try:
+        mtime = f.stat().st_mtime_ns
+    except OSError:
+        mtime = None
+    hit = _INFO_CACHE.get(path)
+    if hit is not None and hit[0] == mtime:
+        return hit[1]
+    try:
+        doc = json.loads(f.read_text(encoding="utf-8"))
+        ms = doc.get("mirror_sphere") or {}
+        info = {"bars": [b["name"] for b in doc.get("bars", [])],
+                "sizes": {b["name"]: (b["width"], b["height"]) for b in doc.get("bars", [])},
+                "cameras": {c["name"]: c for c in doc.get("cameras", [])},
+                "annotations": ms.get("annotations"), "mirror": dict(ms.get("images") or {})}
+    except (OSError, ValueError, KeyError, TypeError):
+        info = {"bars": [], "sizes": {}, "cameras": {}, "annotations": None, "mirror": {}}
+    _INFO_CACHE[path] = (mtime, info)
+    return info
+
+
+def annotations_target(capture_path: str) -> tuple[Path, bool]:
+    """The annotations file of a capture and whether capture.json names it."""
+    rel = capture_info(capture_path)["annotations"]
+    return Path(capture_path) / (rel or DEFAULT_ANNOTATIONS), bool(rel)
 
 
 @dataclass(frozen=True)
@@ -65,7 +102,6 @@ def capture_files(capture_path: str) -> CaptureFiles | None:
     """The files of the capture at `capture_path` (None: no capture)."""
     if not capture_path:
         return None
-    from .lights import annotations_target  # capture.json's annotations entry, cached by mtime
 
     root = Path(capture_path)
     annotations, named = annotations_target(capture_path)
@@ -115,6 +151,8 @@ FIT_RESULTS = ("running", "progress", "progress_text", "total_seconds", "final_e
                "fitted_model", "fitted_resolution", "fitted_roughness", "peak_memory_mb", "loaded_maps",
                "material_summary", "lights_path", "out_dir", "maps_dir", "holdout")
 FIT_COLLECTIONS = ("stages", "records")
+COMPARE_RESULTS = ("running", "progress", "progress_text", "camera", "compared_frame", "rmse_rel", "bias_rel",
+                   "seconds", "image")
 
 
 @dataclass
@@ -139,8 +177,6 @@ class Cleared:
 
 def clear_results(scene) -> Cleared:
     """Reset the Lights and Appearance panel states to "nothing yet" (their options are kept)."""
-    from .compare import RESULTS as COMPARE_RESULTS
-
     lights, fit = scene.facelight_lights, scene.facelight_fit
     gone = Cleared(len(lights.quads), bool(lights.dirty and len(lights.quads)), len(lights.bars),
                    max(len(fit.records), 1 if (fit.fitted_model or fit.loaded_maps) else 0))
@@ -155,51 +191,6 @@ def clear_results(scene) -> Cleared:
 
     overlay.OUTLINES.clear()
     return gone
-
-
-def load_from_disk(context) -> tuple[list[str], list[str]]:
-    """Read the imported capture's own files into the panel states: the annotations file into the
-    annotation state, lights.json into the area lights, the fits' fit.json into the Appearance
-    panel. Returns (what was loaded, what could not be: one line each)."""
-    from . import fit as fit_ops
-    from . import lights as lights_ops
-
-    scene = context.scene
-    files = capture_files(scene.facelight.capture_path)
-    loaded, failed = [], []
-    if files is None:
-        return loaded, failed
-    state = scene.facelight_lights
-    if files.has_annotations:
-        try:  # the Load Annotations operator itself: one loading path (validated, all or nothing)
-            bpy.ops.facelight.load_annotations()
-        except RuntimeError as err:
-            failed.append(f"{files.rel(files.annotations)} not loaded: {_first_error(err)}")
-            state.annotations_source = "- file refused (see Load)"
-        else:
-            loaded.append(f"{len(state.quads)} annotated quads")
-    if files.has_lights:
-        from ..facelight_addon.lights import load_lights
-
-        try:
-            lights = load_lights(files.lights)
-            built = lights_ops.apply_lights(context, lights, str(files.lights))
-        except (FaceLightError, OSError) as err:
-            failed.append(f"{LIGHTS_FILE} not loaded: {err}")
-        else:
-            state.summary = f"{len(lights.bars)} bars from {LIGHTS_FILE}"
-            loaded.append(f"{len(built['area'])} area lights from {LIGHTS_FILE}")
-    n = fit_ops.scan_fit_reports(scene.facelight_fit, files.root, files.maps)
-    if n:
-        loaded.append(f"{n} fit result{'s' * (n != 1)} (fit.json)")
-    refresh(scene)
-    return loaded, failed
-
-
-def _first_error(err: Exception) -> str:
-    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
-    lines = [ln[len("Error: "):] if ln.startswith("Error: ") else ln for ln in lines]
-    return lines[0] if lines else type(err).__name__
 
 
 # --- why an operator cannot run now (the polls' messages) ---------------------------------------------

@@ -10,8 +10,9 @@ import bpy
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
 from ..operators import status
-from ..operators.lights import JOBS, capture_info
+from ..operators.lights import JOBS
 from ..operators.progress import stage_label
+from ..operators.status import capture_info
 from .common import ViewPanel, draw_job, wrapped
 
 #: Bars listed one per row before the list is cut short.

@@ -22,7 +22,7 @@ import pytest
 
 from facelight_addon.bar_naming import NamingOptions, apply_names, name_bars_from_frames, shading_matrix
 from facelight_addon.capture import Frame, load_capture
-from facelight_addon.corner_detect import DetectedBar, DetectionResult, _position_key
+from facelight_addon.corner_detect import DetectedBar, DetectionResult, position_key
 from facelight_addon.mirror_sphere import reflected_rays
 
 SAMPLE = Path(os.environ.get("FACELIGHT_SAMPLE", Path(__file__).resolve().parents[1] / "sample_scenes" / "sample"))
@@ -83,7 +83,7 @@ def detection_from_annotations(capture, center) -> tuple[DetectionResult, dict[i
     cam_dir /= np.linalg.norm(cam_dir)
     ms = np.stack([b.directions.mean(axis=0) / np.linalg.norm(b.directions.mean(axis=0)) for b in bars])
     names = [b.name for b in capture.bars]
-    for j, k in enumerate(_position_key(ms, cam_dir, 8.0)):
+    for j, k in enumerate(position_key(ms, cam_dir, 8.0)):
         bars[k].name, bars[k].naming = names[j], "position-order"
     out = {"version": 1, "sphere": ann["sphere"], "corners": {}}
     for b in bars:
@@ -114,7 +114,7 @@ def within_pair_rule(detection, naming, capture, center):
     for pair, members in by_pair.items():
         ms = np.stack([detection.bars[i].directions.mean(axis=0) for i in members])
         ms /= np.linalg.norm(ms, axis=1, keepdims=True)
-        order = _position_key(ms, cam_dir, 8.0)
+        order = position_key(ms, cam_dir, 8.0)
         got = [naming.bars[members[k]].name for k in order]
         assert got == [n for n in pair if n in got], (pair, got)
 

@@ -111,12 +111,12 @@ def test_fit_command_lines():
 
 
 def test_plan_checks_run_at_the_smallest_resolution_they_apply_to():
-    assert bf.check_resolution("shadow0", [1024, 256, 512]) == 256
+    assert bf.plan_check_resolution("shadow0", [1024, 256, 512]) == 256
     # fewer re-expansions at the first level: only a fit of two or more levels has one to save
-    assert bf.check_resolution("start_outer4", [256, 512, 1024]) == 512
-    assert bf.check_resolution("start_outer4", [256]) is None
-    assert bf.check_resolution("shadow_full", [256, 512]) == 512
-    assert fit.levels_for(bf.check_resolution("start_outer4", [256, 1024])) == [256, 512, 1024]
+    assert bf.plan_check_resolution("start_outer4", [256, 512, 1024]) == 512
+    assert bf.plan_check_resolution("start_outer4", [256]) is None
+    assert bf.plan_check_resolution("shadow_full", [256, 512]) == 512
+    assert fit.levels_for(bf.plan_check_resolution("start_outer4", [256, 1024])) == [256, 512, 1024]
 
 
 def test_targets_not_run_without_rows():

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
 
 from facelight_addon.exr import read_exr  # noqa: E402
 
@@ -104,7 +105,7 @@ def check_material(obj, folder: Path, roughness=0.45, ior=1.4) -> None:
     assert into_bsdf == {"Base Color", "Specular IOR Level", "Normal"}
     assert {lk.to_node.name for lk in mat.node_tree.links if lk.from_node.name == "FaceLight UV"} == \
         {f"FaceLight {r}" for r in ROLES if (folder / f"{r}.exr").exists()}
-    linear = fm.linear_colorspace()
+    linear = fm.photos.linear_colorspace()
     for role in ROLES:
         f = folder / f"{role}.exr"
         if not f.exists():

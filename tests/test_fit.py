@@ -41,6 +41,7 @@ from facelight_addon.exr import read_exr, write_exr
 from facelight_addon.lights import load_lights
 from facelight_addon.mesh import Mesh, load_obj, write_obj
 from facelight_addon.raycast import RayCaster
+from facelight_addon.vectors import unit
 
 ROOT = Path(__file__).resolve().parents[1]
 R = 256
@@ -147,7 +148,7 @@ def head(tiny_master):
     vis = ts.visibility(geom, cap.cameras, rc)
     gt = {"diffuse": geom.from_image(read_exr(tiny_master / "gt/diffuse.exr")).astype(np.float64),
           "specular": geom.from_image(read_exr(tiny_master / "gt/specular.exr")).astype(np.float64),
-          "normal": fs._unit(geom.from_image(read_exr(tiny_master / "gt/normal.exr")).astype(np.float64))}
+          "normal": unit(geom.from_image(read_exr(tiny_master / "gt/normal.exr")).astype(np.float64))}
     return {"capture": cap, "lights": lights, "mesh": mesh, "rc": rc, "views": views, "model": model, "ls": ls,
             "fresnel": ft.FresnelGrid(mesh.vertices, views, ls, model, cells=5), "geom": geom, "vis": vis,
             "n_views": (vis.weight() > 0).sum(axis=0), "gt": gt}
@@ -252,9 +253,9 @@ def test_specular_expansion_derivative_is_the_exact_one(head):
     SG, t1, t2 = terms.SG.copy(), terms.t1.copy(), terms.t2.copy()
     eps = 1e-3
     for k, tk in enumerate((t1, t2)):
-        ft.expand_specular(terms, head["ls"], fs._unit(n + eps * tk), hint, lobe)
+        ft.expand_specular(terms, head["ls"], unit(n + eps * tk), hint, lobe)
         up = terms.S0.copy()
-        ft.expand_specular(terms, head["ls"], fs._unit(n - eps * tk), hint, lobe)
+        ft.expand_specular(terms, head["ls"], unit(n - eps * tk), hint, lobe)
         fd = (up - terms.S0) / (2 * eps)
         scale = np.abs(SG[..., k]).max()
         assert scale > 0
@@ -384,7 +385,7 @@ def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed
         write_exr(dst / "gt/normal.exr", geom.to_image(geom.normal.astype(np.float32)))
     gt = {"diffuse": geom.from_image(read_exr(dst / "gt/diffuse.exr")).astype(np.float64),
           "specular": geom.from_image(read_exr(dst / "gt/specular.exr")).astype(np.float64),
-          "normal": fs._unit(geom.from_image(read_exr(dst / "gt/normal.exr")).astype(np.float64))}
+          "normal": unit(geom.from_image(read_exr(dst / "gt/normal.exr")).astype(np.float64))}
     terms = ft.build_terms(geom.position[obs], geom.normal[obs], ot, ov, views, ls, model, fresnel, shadow)
     ft.expand_specular(terms, ls, gt["normal"][obs], geom.tangent[obs].astype(np.float64), model.lobe)
     D, S = fs.evaluate(terms, np.zeros((obs.size, 2)))
@@ -1178,7 +1179,7 @@ def test_roughness_fixed_by_the_option_and_the_cli(strip_master, tmp_path):
     assert est["value"] == 0.3 and not est["estimated"] and est["candidates"] == []
     assert res.report["model_params"]["roughness"] == 0.3
     assert [p["decision"] for p in res.report["plan"] if p.get("id") == "roughness"] == ["roughness fixed: 0.3"]
-    from facelight_addon.cli import build_parser, _roughness_arg
+    from facelight_addon.cli import _roughness_arg, build_parser
 
     assert _roughness_arg(build_parser().parse_args(["fit", "x"]).roughness) is None
     assert _roughness_arg(build_parser().parse_args(["fit", "x", "--roughness", "0.35"]).roughness) == 0.35

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from facelight_addon import fit_solver as fs
+from facelight_addon.vectors import tangent_basis, unit
 
 
 def _random_terms(rng, T=60, F=5, empty=False):
@@ -14,8 +15,8 @@ def _random_terms(rng, T=60, F=5, empty=False):
         counts[[3, 4, 20, T - 1]] = 0
     start = np.concatenate([[0], np.cumsum(counts)])
     O = int(start[-1])
-    n_e = fs._unit(rng.standard_normal((T, 3)))
-    t1, t2 = fs.tangent_basis(n_e, rng.standard_normal((T, 3)))
+    n_e = unit(rng.standard_normal((T, 3)))
+    t1, t2 = tangent_basis(n_e, rng.standard_normal((T, 3)))
     f32 = lambda *shape: rng.standard_normal(shape).astype(np.float32)
     return SimpleNamespace(texel_start=start, obs_texel=np.repeat(np.arange(T), counts), n_obs=O, n_frames=F,
                            M=f32(O, F, 3, 3), S0=f32(O, F, 3), SG=f32(O, F, 3, 2), y=f32(O, F, 3),

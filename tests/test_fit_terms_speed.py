@@ -153,17 +153,19 @@ def test_kernel_survives_a_disk_cache_written_under_another_package_name(tmp_pat
     """The same specular_kernel.py imported as another package (the Blender extension tests load
     the repository as `facelight_under_test`) writes numba cache entries the plain package cannot
     unpickle (ModuleNotFoundError, seen in a bench fit after a test run): the kernel then compiles
-    afresh and gives the same numbers. Both processes run on a private copy of the module."""
+    afresh and gives the same numbers. Both processes run on a private copy of the module (and of
+    the modules it imports)."""
     import shutil
     import subprocess
     import sys
     from pathlib import Path
 
     pytest.importorskip("numba")
-    src = Path(ft.__file__).parent / "specular_kernel.py"
+    core = Path(ft.__file__).parent
     (tmp_path / "pkg_a").mkdir()
     (tmp_path / "pkg_a" / "__init__.py").write_text("")
-    shutil.copy(src, tmp_path / "pkg_a" / "specular_kernel.py")
+    for name in ("specular_kernel", "reflectance", "polarization", "vectors", "errors"):  # the kernel and its imports
+        shutil.copy(core / f"{name}.py", tmp_path / "pkg_a" / f"{name}.py")
     (tmp_path / "pkg_b").symlink_to(tmp_path / "pkg_a", target_is_directory=True)  # one folder, two names
     run = "import sys; from {p} import specular_kernel as k; print(k.self_check(), k.available())"
     first = subprocess.run([sys.executable, "-c", run.format(p="pkg_b")], cwd=tmp_path, capture_output=True, text=True)

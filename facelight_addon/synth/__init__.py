@@ -44,8 +44,16 @@ import numpy as np
 
 from ..atomic import atomic_dir, write_json_atomic
 from ..blender_side import import_blender_side
+from ..capture import save_capture, validate_capture
 from ..errors import FaceLightError
+from ..exr import exr_info, read_exr, write_exr
+from ..mesh import write_obj
+from . import compose, head, principled
+from . import maps as maps_mod
+from . import rig as rig_mod
 from .presets import PRESETS, Preset, get_preset
+from .principled import SKINS, photo_of_render
+from .scene import RenderSettings, SceneSpec
 
 __all__ = ["run_synth", "SynthRecord", "PRESETS", "get_preset", "ROUGHNESS", "IOR", "SPECULAR_SCALE"]
 
@@ -95,8 +103,6 @@ class SynthRecord:
 
 
 def _write_maps(folder: Path, maps) -> dict[str, str]:
-    from ..exr import write_exr
-
     rel = {}
     for key, arr in (("diffuse", maps.diffuse), ("specular", maps.specular), ("normal", maps.normal),
                      ("normal_tangent", maps.normal_tangent), ("mask", maps.mask)):
@@ -112,9 +118,6 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
     `noise_twin` one face render per camera, the all-on photo the sum of the pair photos (skin
     "facelight"; "principled-sss" renders all-on on its own either way, synth.principled).
     `roughness`: Principled's Roughness (GGX alpha = roughness^2), recorded in ground_truth.params."""
-    from ..mesh import write_obj
-    from . import head, maps as maps_mod, principled, rig as rig_mod
-    from .scene import RenderSettings, SceneSpec
 
     progress = progress or (lambda s: None)
     p: Preset = get_preset(preset)
@@ -214,14 +217,12 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
                                    "images": writer.twin_images}} if noise_twin else {}),
             },
         }
-        from ..capture import save_capture
 
         save_capture(doc, tmp)
     seconds["total"] = round(time.perf_counter() - t_all, 3)
 
     problems = []
     try:
-        from ..capture import validate_capture
 
         problems = [f"{q.severity}: {q.json_path}: {q.message}" for q in validate_capture(out)]
     except ImportError:  # pragma: no cover
@@ -238,8 +239,6 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
 
 
 def check_skin(skin: str) -> str:
-    from .principled import SKINS
-
     if skin not in SKINS:
         raise FaceLightError(f"--skin must be one of {', '.join(SKINS)} (got {skin!r})")
     return skin
@@ -264,8 +263,6 @@ class _PhotoWriter:
         self.seconds = 0.0
 
     def camera(self, cam, frames: dict, twin: dict, mirror, raw_paths: dict) -> None:
-        from ..exr import write_exr
-
         for name, img in twin.items():
             rel = f"{TWIN_DIR}/{name}/{cam.name}.exr"
             write_exr(self.folder / rel, np.maximum(img, 0.0), half=True)
@@ -314,19 +311,17 @@ class _PrincipledPhotos(_ComponentPhotos):
     """The principled-sss route: each frame's photo from its own render (synth.principled)."""
 
     def __call__(self, cam, paths):
-        from .principled import photo_of_render
-
         def photo(path, bars):
-            return photo_of_render(cam, path, bars, self.roughness, IOR, self.points, _read_layers)
+            return photo_of_render(cam, path, bars, self.roughness, IOR, self.points, read_layers)
 
         frames = {n: photo(path, self.pair_bars[n]) for n, path in paths["pairs"].items()}
         frames["all_on"] = photo(paths["all_on"], self.rig.bars)
         twin = {n: photo(path, self.pair_bars[n]) for n, path in paths["twin"].items()}
         combined = "ViewLayer.Combined"
-        return frames, twin, _read_layers(paths["mirror"], [combined])[combined]
+        return frames, twin, read_layers(paths["mirror"], [combined])[combined]
 
 
-def _read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict[str, np.ndarray]:
+def read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict[str, np.ndarray]:
     """Private shim: several layers of one of Blender's multilayer EXRs in one decode
     (exr.read_exr decodes the whole file for each part it returns; the raw renders have one
     part per light group). Blender 5.0 writes each layer as its own part; Blender 4.x writes one
@@ -336,7 +331,6 @@ def _read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dic
         import OpenEXR
     except ImportError:  # pragma: no cover - without the binding, fall back part by part
         OpenEXR = None
-    from ..exr import exr_info, read_exr
 
     if OpenEXR is None:
         single = exr_info(path).parts == 1
@@ -359,19 +353,17 @@ def _read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dic
 
 
 def _compose_one(cam, paths, pair_names, pair_bars, points_per_bar, roughness=ROUGHNESS):
-    from . import compose
-
     combined = "ViewLayer.Combined"
     layers = [f"{combined}_{n}" for n in pair_names]
-    d = _read_layers(paths["diffuse"], layers)
-    s = _read_layers(paths["specular"], layers)
-    geo = _read_layers(paths["specular"], ["ViewLayer.Position", "ViewLayer.Normal"], ("X", "Y", "Z"))
-    alpha = _read_layers(paths["specular"], [combined], ("A",))[combined][..., 0]
+    d = read_layers(paths["diffuse"], layers)
+    s = read_layers(paths["specular"], layers)
+    geo = read_layers(paths["specular"], ["ViewLayer.Position", "ViewLayer.Normal"], ("X", "Y", "Z"))
+    alpha = read_layers(paths["specular"], [combined], ("A",))[combined][..., 0]
     diffuse = {n: d[f"{combined}_{n}"] for n in pair_names}
     specular = {n: s[f"{combined}_{n}"] for n in pair_names}
     frames = compose.compose_camera(cam, diffuse, specular, geo["ViewLayer.Position"], geo["ViewLayer.Normal"],
                                     alpha, pair_bars, roughness, IOR, SPECULAR_SCALE, points_per_bar)
-    mirror = None if paths.get("mirror") is None else _read_layers(paths["mirror"], [combined])[combined]
+    mirror = None if paths.get("mirror") is None else read_layers(paths["mirror"], [combined])[combined]
     return frames, mirror
 
 

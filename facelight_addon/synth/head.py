@@ -92,7 +92,7 @@ def _nose(x, z):
     return (height + tip) * np.exp(-0.5 * (x / width) ** 2) * top * bottom
 
 
-def _frontness(d):
+def frontness(d):
     """Weight of the face features: 1 on the front (-Y), 0 on the sides and back."""
     f = -d[..., 1] / np.sqrt(d[..., 1] ** 2 + (0.8 * d[..., 0]) ** 2 + 1e-12)
     return np.clip((f - 0.35) / 0.45, 0.0, 1.0) ** 2 * (3 - 2 * np.clip((f - 0.35) / 0.45, 0.0, 1.0))
@@ -107,7 +107,7 @@ def surface(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     r_ell = 1.0 / np.sqrt(np.sum((d / AXES) ** 2, axis=-1))
     base = d * r_ell[..., None]
     x, z = base[..., 0], base[..., 2] + HEAD_CENTRE[2]  # face coordinates: z relative to the world origin
-    r_face = r_ell + _frontness(d) * (_gauss(x, z, _FEATURES) + _nose(x, z))
+    r_face = r_ell + frontness(d) * (_gauss(x, z, _FEATURES) + _nose(x, z))
     # neck cylinder x^2 + (y - yn)^2 = Rn^2, distance along d (horizontal part of d)
     s2 = np.maximum(st * st, 1e-9)
     dy = d[..., 1]

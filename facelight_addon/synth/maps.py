@@ -76,7 +76,7 @@ def make_maps(resolution: int, seed: int) -> GroundTruthMaps:
     x, y, z = P[..., 0], P[..., 1], P[..., 2]
     radial = P - head.HEAD_CENTRE
     radial /= np.linalg.norm(radial, axis=-1, keepdims=True)
-    front = head._frontness(radial) * _smoothstep(0.3, 0.6, np.hypot(radial[..., 0], radial[..., 1]))
+    front = head.frontness(radial) * _smoothstep(0.3, 0.6, np.hypot(radial[..., 0], radial[..., 1]))
 
     # --- regions (world coordinates, face centre at the origin) ----------------------------
     px = 2048.0 / R  # noise widths below are in texels of a 2048 map, scaled to this resolution

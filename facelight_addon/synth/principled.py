@@ -29,6 +29,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..polarization import analyzer_axis_world, ideal_analyzer_diffuse
+from .compose import pair_factors, pixel_geometry
 from .scene import Subsurface
 
 SKINS = ("facelight", "principled-sss")
@@ -82,7 +83,6 @@ def cross_polarized_photo(cam: Camera, passes: dict[str, np.ndarray], bars, roug
                           points_per_bar: int) -> np.ndarray:
     """(H, W, 3) photo of a cross-polarized view from one render's passes (module docstring):
     0.5 * diffuse + x * glossy, x the analyzer leak of `bars` at each covered pixel."""
-    from .compose import pair_factors, pixel_geometry
 
     diffuse = _pass_product(passes, DIFFUSE_PASSES)
     glossy = _pass_product(passes, GLOSSY_PASSES)

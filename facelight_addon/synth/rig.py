@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..camera import Camera, look_at
 from .presets import Preset
@@ -204,7 +205,6 @@ def envmap(rig: Rig, n_dirs: int = ENVMAP_DIRECTIONS, n_rays: int = 200_000, bar
     """Distant-light baseline seen from the sphere centre: directions (n_dirs, 3) and intensities
     (n_dirs, 3) = the radiance integrated over each direction's cell (irradiance at normal
     incidence, photo units): a surface with normal m gets sum_k I_k max(0, m . w_k)."""
-    from scipy.spatial import cKDTree
 
     bars = rig.bars if bars is None else bars
     dirs = fibonacci_hemisphere(n_dirs)

@@ -32,11 +32,16 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from ..camera import Camera, look_at
 from ..errors import FaceLightError
+from ..light_intensity import diffuse_modulation
 from ..lights import Rectangle
+from ..mirror_render import render_mirror_sphere
 from ..mirror_sphere import project_reflection, sphere_image_circle
+from ..raycast import RayCaster
+from ..synth.head import HeadGrid, build_head_mesh
 
 #: camera triplets (azimuth deg from -Y towards +X, elevation deg, distance m), as synth's rig
 TRIPLETS = ((-28.0, 14.0, 0.80), (28.0, 14.0, 0.85), (-20.0, -20.0, 0.75), (20.0, -20.0, 0.80))
@@ -257,9 +262,7 @@ def mirror_photos(rig: Rig, photo_noise: float = 0.0, seed: int = 2, supersample
                   edge_supersample: int | None = 16) -> dict:
     """camera name -> (H, W, 3) float32 mirror photo (module docstring). With blur, each photo is
     rendered BLUR_OVERSAMPLING times finer, blurred by the Gaussian there and binned."""
-    from scipy.ndimage import gaussian_filter
 
-    from ..mirror_render import render_mirror_sphere
 
     env, background = _studio(rig)
     blur = rig.spec.blur_px
@@ -288,7 +291,6 @@ def add_photo_noise(photos: dict, rig: Rig, fraction: float, seed: int = 2) -> d
 
 def head_mesh():
     """synth's procedural head (10k triangles), the subject of every rig."""
-    from ..synth.head import HeadGrid, build_head_mesh
 
     return build_head_mesh(HeadGrid(96, 56))
 
@@ -301,8 +303,6 @@ def _albedo(x: np.ndarray) -> np.ndarray:
 
 def face_photos(rig: Rig, mesh=None, face_noise: float = 0.01, seed: int = 3) -> dict:
     """camera name -> {frame name: (h, w, 3) float32 photo} for the cross-polarized views."""
-    from ..light_intensity import diffuse_modulation
-    from ..raycast import RayCaster
 
     mesh = head_mesh() if mesh is None else mesh
     rng = np.random.default_rng(seed)
