@@ -17,6 +17,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "blender: needs Blender (the bpy module, or the real Blender in its chroot)")
+    config.addinivalue_line("markers", "slow: takes more than about half a minute on the 2-core CI machine")
+
+
 @pytest.fixture
 def repo_root() -> Path:
     return ROOT

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
 
 from facelight_addon.exr import read_exr  # noqa: E402
 

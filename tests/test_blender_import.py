@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
 
 from facelight_addon.camera import Camera, look_at  # noqa: E402
 from facelight_addon.capture import save_capture  # noqa: E402

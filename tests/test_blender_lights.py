@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
 
 from facelight_addon.camera import Camera, look_at  # noqa: E402
 from facelight_addon.lights import BarLight, Lights, Rectangle, load_lights  # noqa: E402

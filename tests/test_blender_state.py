@@ -27,6 +27,7 @@ from pathlib import Path
 import pytest
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
 
 from facelight_addon.lights import load_lights  # noqa: E402
 

@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
 
 from facelight_addon.errors import FaceLightError  # noqa: E402
 from facelight_addon.exr import read_exr  # noqa: E402

@@ -376,6 +376,7 @@ def _blender_real():
     return tool
 
 
+@pytest.mark.blender
 def test_core_exr_module_inside_real_blender(tmp_path):
     tool = _blender_real()
     # blender-real shows only its current folder inside the chroot (and unmounts it on exit), so

@@ -183,7 +183,7 @@ def test_light_visibility_does_not_depend_on_blocks_threads_or_chunks(scene, sam
 
 
 @pytest.mark.parametrize("samples", [1, 4])
-def test_every_test_redone_by_the_former_calls_gives_the_same(scene, samples, monkeypatch):
+def test_visibility_without_the_dot_sign_shortcut_is_the_reference(scene, samples, monkeypatch):
     """With no dot product's sign trusted, every horizon test goes to einsum and every bar test to the
     matrix-vector product over the chunk (the former code's calls): still the reference."""
     geom, rc, pts, tex, _ = scene
@@ -195,7 +195,7 @@ def test_every_test_redone_by_the_former_calls_gives_the_same(scene, samples, mo
     _same_stats(lv, ref_stats)
 
 
-def test_nan_light_is_below_every_horizon_and_nan_texels_raise_as_before(scene):
+def test_a_nan_light_is_below_every_horizon_and_nan_texels_raise(scene):
     geom, rc, *_ = scene
     bad = ts.LightPoints.points([[np.nan, 0.0, 0.2], [0.0, 0.0, 0.2]])
     lv = ts.light_visibility(geom, bad, rc)
