@@ -39,7 +39,7 @@ def main() -> int:
     from blender_render import synth_render as sr
     from blender_render.cameras import apply_render_settings, camera_object
     from facelight_addon.camera import to_blender
-    from facelight_addon.synth import SPECULAR_SCALE, IOR, ROUGHNESS, _read_layers, head, maps, presets, principled
+    from facelight_addon.synth import SPECULAR_SCALE, IOR, ROUGHNESS, read_layers, head, maps, presets, principled
     from facelight_addon.synth import rig as rig_mod
 
     p = presets.get_preset(args.preset)
@@ -78,7 +78,7 @@ def main() -> int:
         t0 = time.perf_counter()
         path = sr.render_to(scene, tmp / f"{tag}_{seed}.exr", quiet=True)
         dt = time.perf_counter() - t0
-        return _read_layers(path, [layer])[layer].astype(np.float64), dt
+        return read_layers(path, [layer])[layer].astype(np.float64), dt
 
     def noise(P, Q):
         lum = P.mean(-1)
