@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Callable
 
 import numpy as np
@@ -1437,6 +1438,369 @@ def _search_sphere(c0: np.ndarray, assemble: Callable, opts: DetectOptions):
                      f"(agreement {start} -> {best}, the sum over bars of their views squared; {evaluations} trials)")
 
 
+@dataclass
+class _CrossViews:
+    """What the cross-view stage works on: every view's quads, the cameras, the sphere's radius
+    and the bars' sizes, with the gates derived from them."""
+
+    views: dict
+    cams: dict
+    sphere_radius: float
+    bar_sizes: list | None
+    opts: DetectOptions
+
+    @property
+    def gate(self) -> float:
+        return float(np.radians(self.opts.match_gate_deg))
+
+    @property
+    def bar_aspect(self) -> float | None:
+        """One bar's width/height, when every bar has about the same (two side by side in one
+        outline are split at it; _split_side_by_side)."""
+        if self.bar_sizes is None:
+            return None
+        ar = np.array([float(w_) / float(h_) for w_, h_ in self.bar_sizes])
+        return float(np.median(ar)) if ar.max() <= 1.2 * ar.min() else None
+
+    @property
+    def aspect_range(self) -> tuple[float, float] | None:
+        if self.bar_sizes is None:
+            return None
+        ar = [float(w_) / float(h_) for w_, h_ in self.bar_sizes]
+        return (min(ar), max(ar))
+
+
+def _reflected_quads(scene: "_CrossViews", c_sphere, record: bool) -> list[tuple]:
+    """Every accepted quad's corners reflected on the sphere at `c_sphere`, two bars side by side
+    in one outline split first: [(view, quad index, p (4, 3), r (4, 3), mean direction, corners
+    (4, 2))]. `record`: mark the quads whose rays miss the sphere in the views' reports."""
+    views, cams, sphere_radius, bar_aspect = scene.views, scene.cams, scene.sphere_radius, scene.bar_aspect
+    # reflected directions of every accepted quad
+    items = []  # (view, quad index, p (4,3), r (4,3), mean direction, corners (4,2))
+    rayed = []
+    for vname, vd in views.items():
+        for qi, q in enumerate(vd.quads):
+            p, r, ok = _quad_rays(cams[vname], q.corners, c_sphere, sphere_radius)
+            rec = next(b for b in vd.blobs if b["blob"] == q.blob)
+            if not ok:
+                if record:
+                    rec.update(status="rejected", reason="a corner's ray misses the sphere (sphere misplaced?)")
+                continue
+            rayed.append((vname, qi, q, rec, p, r))
+    # a bar's typical angular height: a wide outline that is also short is a piece of a bar
+    # (cut by the rim or an occluder), not two bars side by side
+    full_height = float(np.median([_angular_sides(r)[1] for *_, r in rayed])) if rayed else 0.0
+    for vname, qi, q, rec, p, r in rayed:
+        halves = None
+        if bar_aspect and _angular_sides(r)[1] >= FULL_HEIGHT_SHARE * full_height:
+            halves = _split_side_by_side(q.corners, r, bar_aspect)
+        if halves is None:
+            items.append((vname, qi, p, r, unit(r.mean(axis=0)), q.corners))
+            continue
+        if record:
+            rec["note"] = "two bars side by side in one outline: split at the bars' known width"
+        for half in halves:
+            p, r, ok = _quad_rays(cams[vname], half, c_sphere, sphere_radius)
+            if ok:
+                items.append((vname, qi, p, r, unit(r.mean(axis=0)), half))
+    return items
+
+
+def _cluster_quads(scene: "_CrossViews", items: list[tuple]) -> list[dict]:
+    """The reflected quads clustered across views: [{"sum": (3,), "members": {view: item
+    index}, "point": (3,)}]."""
+    views, bar_sizes, gate = scene.views, scene.bar_sizes, scene.gate
+    # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
+    # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
+    # where the bar's height subtends the quad's length): the same bar's mean reflected direction
+    # differs between views by the parallax over the sphere (~1.4° for a 5 cm sphere at 1 m),
+    # about half the angle between the two bars of a pair, so directions alone mixed up pairs
+    bar_height = float(np.median([max(w_, h_) for w_, h_ in bar_sizes])) if bar_sizes else None
+
+    def centre_ray(it):
+        p_, r_ = it[2], it[3]
+        e = np.linalg.norm(np.roll(r_, -1, axis=0) - r_, axis=1)
+        if e[0] + e[2] > e[1] + e[3]:
+            ang = _angle(unit(r_[1] + r_[2]), unit(r_[3] + r_[0]))
+        else:
+            ang = _angle(unit(r_[2] + r_[3]), unit(r_[0] + r_[1]))
+        depth = bar_height / max(float(ang), 1e-6) if bar_height else 1.0
+        return p_.mean(axis=0), it[4], depth
+
+    def cluster_point(cl):
+        rays = [centre_ray(items[i]) for i in cl["members"].values()]
+        if len(rays) == 1:
+            o, d, depth = rays[0]
+            return o + depth * d
+        # nearly parallel rays (the sphere is a short baseline) leave the depth loose: a weak pull
+        # towards the depths the bar's height gives holds it
+        prior = np.mean([o + depth * d for o, d, depth in rays], axis=0)
+        A = 0.05 * len(rays) * np.eye(3)
+        b = A @ prior
+        for o, d, _ in rays:
+            Pm = np.eye(3) - np.outer(d, d)
+            A += Pm
+            b += Pm @ o
+        return np.linalg.solve(A, b)
+
+    clusters: list[dict] = []  # {"sum": (3,), "members": {view: item index}, "point": (3,)}
+    order_views = sorted(views, key=lambda v: -len(views[v].quads))
+    for vname in order_views:
+        idx = [i for i, it in enumerate(items) if it[0] == vname]
+        if not idx:
+            continue
+        if clusters:
+            X = np.stack([c["point"] for c in clusters])
+            O = np.stack([items[i][2].mean(axis=0) for i in idx])
+            D = np.stack([items[i][4] for i in idx])
+            cost = _angle(D[:, None, :], unit(X[None, :, :] - O[:, None, :]))
+            rows, cols = linear_sum_assignment(np.where(cost < gate, cost, 1e3))
+            taken = {}
+            for r_, c_ in zip(rows, cols):
+                if cost[r_, c_] < gate:
+                    taken[r_] = c_
+        else:
+            taken = {}
+        for j, i in enumerate(idx):
+            if j in taken:
+                cl = clusters[taken[j]]
+                cl["members"][vname] = i
+                cl["sum"] = cl["sum"] + items[i][4]
+            else:
+                cl = {"sum": items[i][4].copy(), "members": {vname: i}}
+                clusters.append(cl)
+            cl["point"] = cluster_point(cl)
+    return clusters
+
+
+def _bar_of_cluster(scene: "_CrossViews", cl: dict, items: list[tuple], c_sphere) -> DetectedBar:
+    """One cluster as a bar: its frame from the sphere, each view's corners in the CORNER_SIGNS
+    order, and the views dropped (ambiguous order, wrong aspect, disagreeing corners) with why."""
+    opts, aspect_range = scene.opts, scene.aspect_range
+    m = unit(cl["sum"])
+    # height axis hint: from one end's middle to the other's, along the quad's longer sides
+    hs = []
+    for vname, i in cl["members"].items():
+        r = items[i][3]
+        e = np.linalg.norm(np.roll(r, -1, axis=0) - r, axis=1)  # side k: corner k -> k+1
+        if e[0] + e[2] > e[1] + e[3]:  # sides 0 and 2 are the long ones: ends are sides 1 and 3
+            h = 0.5 * (r[1] + r[2]) - 0.5 * (r[3] + r[0])
+        else:
+            h = 0.5 * (r[2] + r[3]) - 0.5 * (r[0] + r[1])
+        if hs and h @ hs[0] < 0:
+            h = -h
+        hs.append(h)
+    w_ax, h_ax, n_ax = _bar_frame(m, np.sum(hs, axis=0), opts.horizontal_deg)
+    per_view, dirs, origins, dropped = {}, {}, {}, {}
+    for vname, i in cl["members"].items():
+        perm, margin = _order_quad(items[i][3], w_ax, h_ax)
+        if margin < 0.2:
+            dropped[vname] = "corner order ambiguous (square-looking reflection)"
+            continue
+        rk = items[i][3][perm]
+        if aspect_range is not None:
+            ratio = _angular_aspect(rk)
+            lo_r, hi_r = aspect_range[0] / opts.aspect_tolerance, aspect_range[1] * opts.aspect_tolerance
+            if not (lo_r <= ratio <= hi_r):
+                dropped[vname] = (f"angular width/height {ratio:.3f} far from the bars' "
+                                  f"{aspect_range[0]:.3f}..{aspect_range[1]:.3f} (merged or cut reflection)")
+                continue
+        per_view[vname] = items[i][5][perm]
+        dirs[vname], origins[vname] = rk, items[i][2][perm]
+    # consistency: each view's corner rays against the corners triangulated from all views
+    if len(dirs) >= 3:
+        X = _triangulate_corners(origins, dirs, c_sphere)
+        dev = {v: float(np.degrees(np.max(_angle(dirs[v], unit(X - origins[v]))))) for v in dirs}
+        med = float(np.median(list(dev.values())))
+        for v, d in dev.items():
+            if d > max(opts.consistency_deg, 4.0 * med):
+                dropped[v] = (f"corners disagree with the other views by {d:.2f} deg (occluded or merged "
+                              "reflection)")
+                per_view.pop(v)
+                dirs.pop(v)
+    elif len(dirs) == 2:
+        a_, b_ = list(dirs.values())
+        d = float(np.degrees(np.max(_angle(a_, b_))))
+        if d > opts.match_gate_deg:
+            for v in list(dirs):
+                dropped[v] = f"two views disagree by {d:.2f} deg and no third view decides"
+                per_view.pop(v)
+                dirs.pop(v)
+    D = unit(np.sum(list(dirs.values()), axis=0)) if dirs else None
+    return DetectedBar(None, per_view, D if D is not None else np.full((4, 3), np.nan), None, "rule", dropped)
+
+
+def _assemble(scene: "_CrossViews", c_sphere, record: bool = True) -> list[DetectedBar]:
+    """The bars the views' quads make with the sphere at `c_sphere`: every quad's corners
+    reflected on it, clustered across views, ordered and checked for consistency (`record`:
+    mark the quads whose rays miss the sphere in the views' reports)."""
+    items = _reflected_quads(scene, c_sphere, record)
+    bars = [_bar_of_cluster(scene, cl, items, c_sphere) for cl in _cluster_quads(scene, items)]
+    return [b for b in bars if b.corners or b.dropped]
+
+
+def _name_from_annotations(bars: list[DetectedBar], live: list[int], ann_corners: dict, cams: dict, c_sphere,
+                           sphere_radius: float, name_set: set, gate: float,
+                           warnings: list) -> tuple[dict[str, int], dict[int, dict]]:
+    """Names from a partial annotations document: an annotated bar names the detected bar its
+    corners reflect into (votes resolved by assignment), whose corner order follows the
+    annotation's when that is a relabelling. Returns ({name: bar index}, {bar index: report
+    extras})."""
+    used: dict[str, int] = {}
+    report_bars_extra: dict[int, dict] = {}
+    votes: dict[int, dict[str, int]] = {}
+    ann_orders: dict[tuple[int, str], np.ndarray] = {}
+    for cam, per_bar in ann_corners.items():
+        if cam not in cams:
+            raise FaceLightError(f"annotations name camera {cam!r}, which the capture lacks")
+        for bname, quad in (per_bar or {}).items():
+            if bname not in name_set:
+                raise FaceLightError(f"annotations name bar {bname!r}, which the capture lacks")
+            qd = np.asarray(quad, dtype=np.float64)
+            if qd.shape != (4, 2) or not np.all(np.isfinite(qd)):
+                raise FaceLightError(f"annotations corners.{cam}.{bname} must be 4 finite [u, v] pairs")
+            p, r, ok = _quad_rays(cams[cam], qd, c_sphere, sphere_radius)
+            if not ok or not live:
+                warnings.append(f"annotation {cam}/{bname}: corners off the sphere's image, ignored")
+                continue
+            md = unit(r.mean(axis=0))
+            ang = np.array([_angle(md, unit(bars[i].directions.mean(axis=0))) for i in live])
+            j = int(np.argmin(ang))
+            if ang[j] > gate:
+                warnings.append(f"annotation {cam}/{bname}: matches no detected bar (nearest {np.degrees(ang[j]):.1f} deg)")
+                continue
+            votes.setdefault(live[j], {}).setdefault(bname, 0)
+            votes[live[j]][bname] += 1
+            ann_orders[(live[j], bname)] = r
+    if votes:
+        vb = sorted({n for v in votes.values() for n in v})
+        ci = sorted(votes)
+        V = np.array([[votes[c].get(n, 0) for n in vb] for c in ci], dtype=float)
+        rr, cc = linear_sum_assignment(-V)
+        for r_, c_ in zip(rr, cc):
+            if V[r_, c_] <= 0:
+                continue
+            bi, nm = ci[r_], vb[c_]
+            bars[bi].name, bars[bi].naming = nm, "annotation"
+            used[nm] = bi
+            extra = {}
+            if V[r_].sum() > V[r_, c_]:
+                extra["conflict"] = f"annotations also call it {', '.join(n for n in vb if votes[bi].get(n) and n != nm)}"
+            # corner order: adopt the annotation's when it is a consistent relabelling
+            ra = ann_orders[(bi, nm)]
+            dd = _angle(bars[bi].directions[:, None, :], ra[None, :, :])
+            perm = np.argmin(dd, axis=0)  # annotated corner k <- consensus corner perm[k]
+            if sorted(perm.tolist()) == [0, 1, 2, 3] and not np.array_equal(perm, np.arange(4)):
+                _reorder(bars[bi], perm)
+                bars[bi].corner_order = "annotation"
+                extra["corner_order_note"] = "the annotation's corner order differs from the rule; the annotation's is used"
+            report_bars_extra[bi] = extra
+        for bname in vb:
+            if bname not in used:
+                warnings.append(f"annotation of {bname}: its bar is already named by a stronger annotation")
+    return used, report_bars_extra
+
+
+def _name_from_identify(bars: list[DetectedBar], live: list[int], identify, name_set: set, used: dict,
+                        warnings: list) -> None:
+    """Names from the identify hook (frame shading) for the bars still unnamed."""
+    for bi in live:
+        if bars[bi].name is not None:
+            continue
+        nm = identify(bars[bi].directions.copy())
+        if nm is None:
+            continue
+        if nm not in name_set:
+            warnings.append(f"identify returned {nm!r}, not a bar of the capture: ignored")
+        elif nm in used:
+            warnings.append(f"identify returned {nm!r} for two bars: the second is ignored")
+        else:
+            bars[bi].name, bars[bi].naming = nm, "frame-shading"
+            used[nm] = bi
+
+
+def _name_by_position_order(bars: list[DetectedBar], live: list[int], used: dict, bar_names: list[str], cams: dict,
+                            views: dict, c_sphere, opts: DetectOptions, warnings: list) -> None:
+    """Position-order names for the bars still unnamed, where they are certain
+    (names_by_position); the rest are marked `unplaced` with the reason."""
+    cam_dir = unit(np.mean([unit(cams[v].center - c_sphere) for v in views], axis=0))
+    rest = [bi for bi in live if bars[bi].name is None]
+    n_free = len([n for n in bar_names if n not in used])
+    if len(rest) > n_free:  # more bars than names: the ones seen in the fewest views are pieces
+        by_views = sorted(rest, key=lambda bi: -len(bars[bi].corners))
+        rest, surplus = sorted(by_views[:n_free]), by_views[n_free:]
+        warnings.append(f"{len(surplus)} detected bars more than bar names left: those seen in the fewest views "
+                        f"({', '.join(str(len(bars[bi].corners)) for bi in surplus)}) are left unnamed")
+    if rest:
+        placed = [bi for bi in live if bars[bi].name is not None] + rest
+        anchors = {k: bars[bi].name for k, bi in enumerate(placed) if bars[bi].name is not None}
+        got, refused, notes = names_by_position(
+            np.stack([unit(bars[bi].directions.mean(axis=0)) for bi in placed]), anchors, bar_names, cam_dir,
+            opts.row_gap_deg)
+        for k, nm in got.items():
+            bars[placed[k]].name = nm
+            bars[placed[k]].naming = "elimination" if len(rest) == 1 and len(got) == 1 and len(anchors) else \
+                "position-order"
+        for k, why in refused.items():
+            bars[placed[k]].unplaced = why
+        warnings.extend(dict.fromkeys(notes))
+
+
+def _annotations_document(bars: list[DetectedBar], views: dict, cameras: list[Camera], ann_corners: dict,
+                          opts: DetectOptions) -> dict:
+    """design.md's annotations document of the named bars (annotated pairs the detector did not
+    see copied through)."""
+    ann = {"version": ANNOTATIONS_VERSION,
+           "sphere": {n: {"center": [float(x) for x in v.circle["center"]], "radius": float(v.circle["radius"])}
+                      for n, v in views.items() if v.circle["source"] in ("outline", "hint")},
+           "corners": {}}
+    for b in bars:
+        if b.name is None or len(b.corners) < opts.min_views:
+            continue
+        for v, q in b.corners.items():
+            ann["corners"].setdefault(v, {})[b.name] = [[float(x), float(y)] for x, y in q]
+    for cam, per_bar in ann_corners.items():  # annotated (cam, bar) pairs the detector did not see
+        for bname, quad in (per_bar or {}).items():
+            if bname not in ann["corners"].get(cam, {}):
+                ann["corners"].setdefault(cam, {})[bname] = [[float(x), float(y)] for x, y in quad]
+    ann["corners"] = {c.name: ann["corners"][c.name] for c in cameras if c.name in ann["corners"]}
+    return ann
+
+
+def _detection_report(bars: list[DetectedBar], views: dict, bar_names: list[str], report_bars_extra: dict,
+                      opts: DetectOptions, warnings: list, c_sphere, t0: float) -> dict:
+    """The report: per view (circle, blobs, rejections, time, blur), per bar (views, naming,
+    dropped views), the unnamed and the missing, the warnings."""
+    rep_views = {}
+    for n, v in views.items():
+        rej = [b for b in v.blobs if b["status"] != "accepted"]
+        rep_views[n] = {"sphere": v.circle, "blobs_found": len(v.blobs), "accepted": len(v.quads) - sum(
+            1 for b in v.blobs if b["status"] != "accepted" and "misses the sphere" in b["reason"]),
+            "rejected": [{"blob": b["blob"], "centroid": b["centroid"], "area_px": b["area_px"], "reason": b["reason"]}
+                         for b in rej], "time_s": v.time_s, "blur_px": v.blur_px}
+    rep_bars = {}
+    unnamed = []
+    for bi, b in enumerate(bars):
+        entry = {"views": sorted(b.corners), "naming": b.naming, "corner_order": b.corner_order,
+                 "dropped_views": b.dropped, **report_bars_extra.get(bi, {})}
+        if b.name is None:
+            entry["index"] = bi
+            entry["directions"] = np.round(unit(b.directions.mean(axis=0)), 4).tolist() if b.corners else None
+            if len(b.corners) < opts.min_views:
+                entry["not_written"] = f"seen in {len(b.corners)} view(s) < min_views {opts.min_views}"
+            elif b.unplaced:
+                entry["not_written"] = b.unplaced
+            unnamed.append(entry)
+            continue
+        rep_bars[b.name] = entry
+    rep_bars = {n: rep_bars[n] for n in bar_names if n in rep_bars}
+    missing = [n for n in bar_names if n not in rep_bars]
+    report = {"views": rep_views, "bars": rep_bars, "unnamed": unnamed, "missing": missing, "warnings": warnings,
+              "sphere_center": [float(x) for x in c_sphere], "naming_rule": _NAMING_RULE,
+              "time_s": time.perf_counter() - t0}
+    return report
+
+
 def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, bar_names: list[str], *,
                    bar_sizes: list[tuple[float, float]] | None = None, sphere_hint=None, annotations: dict | None = None,
                    identify: Callable[[np.ndarray], str | None] | None = None,
@@ -1490,169 +1854,8 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
         c_sphere, _ = fit_sphere_center([cams[n] for n in circles], circles, sphere_radius)
 
     gate = np.radians(opts.match_gate_deg)
-    # one bar's angular width/height, when every bar has about the same (two side by side in one
-    # outline are split at it; _split_side_by_side)
-    bar_aspect = None
-    if bar_sizes is not None:
-        ar = np.array([float(w_) / float(h_) for w_, h_ in bar_sizes])
-        if ar.max() <= 1.2 * ar.min():
-            bar_aspect = float(np.median(ar))
-
-    def assemble(c_sphere, record: bool = True) -> list[DetectedBar]:
-        """The bars the views' quads make with the sphere at `c_sphere`: every quad's corners
-        reflected on it, clustered across views, ordered and checked for consistency (`record`:
-        mark the quads whose rays miss the sphere in the views' reports)."""
-        # reflected directions of every accepted quad
-        items = []  # (view, quad index, p (4,3), r (4,3), mean direction, corners (4,2))
-        rayed = []
-        for vname, vd in views.items():
-            for qi, q in enumerate(vd.quads):
-                p, r, ok = _quad_rays(cams[vname], q.corners, c_sphere, sphere_radius)
-                rec = next(b for b in vd.blobs if b["blob"] == q.blob)
-                if not ok:
-                    if record:
-                        rec.update(status="rejected", reason="a corner's ray misses the sphere (sphere misplaced?)")
-                    continue
-                rayed.append((vname, qi, q, rec, p, r))
-        # a bar's typical angular height: a wide outline that is also short is a piece of a bar
-        # (cut by the rim or an occluder), not two bars side by side
-        full_height = float(np.median([_angular_sides(r)[1] for *_, r in rayed])) if rayed else 0.0
-        for vname, qi, q, rec, p, r in rayed:
-            halves = None
-            if bar_aspect and _angular_sides(r)[1] >= FULL_HEIGHT_SHARE * full_height:
-                halves = _split_side_by_side(q.corners, r, bar_aspect)
-            if halves is None:
-                items.append((vname, qi, p, r, unit(r.mean(axis=0)), q.corners))
-                continue
-            if record:
-                rec["note"] = "two bars side by side in one outline: split at the bars' known width"
-            for half in halves:
-                p, r, ok = _quad_rays(cams[vname], half, c_sphere, sphere_radius)
-                if ok:
-                    items.append((vname, qi, p, r, unit(r.mean(axis=0)), half))
-
-        # clusters: views with the most quads first, Hungarian assignment of each view's quads. A
-        # cluster is a point in space (its quads' centre rays intersected, or one ray at the depth
-        # where the bar's height subtends the quad's length): the same bar's mean reflected direction
-        # differs between views by the parallax over the sphere (~1.4° for a 5 cm sphere at 1 m),
-        # about half the angle between the two bars of a pair, so directions alone mixed up pairs
-        bar_height = float(np.median([max(w_, h_) for w_, h_ in bar_sizes])) if bar_sizes else None
-
-        def centre_ray(it):
-            p_, r_ = it[2], it[3]
-            e = np.linalg.norm(np.roll(r_, -1, axis=0) - r_, axis=1)
-            if e[0] + e[2] > e[1] + e[3]:
-                ang = _angle(unit(r_[1] + r_[2]), unit(r_[3] + r_[0]))
-            else:
-                ang = _angle(unit(r_[2] + r_[3]), unit(r_[0] + r_[1]))
-            depth = bar_height / max(float(ang), 1e-6) if bar_height else 1.0
-            return p_.mean(axis=0), it[4], depth
-
-        def cluster_point(cl):
-            rays = [centre_ray(items[i]) for i in cl["members"].values()]
-            if len(rays) == 1:
-                o, d, depth = rays[0]
-                return o + depth * d
-            # nearly parallel rays (the sphere is a short baseline) leave the depth loose: a weak pull
-            # towards the depths the bar's height gives holds it
-            prior = np.mean([o + depth * d for o, d, depth in rays], axis=0)
-            A = 0.05 * len(rays) * np.eye(3)
-            b = A @ prior
-            for o, d, _ in rays:
-                Pm = np.eye(3) - np.outer(d, d)
-                A += Pm
-                b += Pm @ o
-            return np.linalg.solve(A, b)
-
-        clusters: list[dict] = []  # {"sum": (3,), "members": {view: item index}, "point": (3,)}
-        order_views = sorted(views, key=lambda v: -len(views[v].quads))
-        for vname in order_views:
-            idx = [i for i, it in enumerate(items) if it[0] == vname]
-            if not idx:
-                continue
-            if clusters:
-                X = np.stack([c["point"] for c in clusters])
-                O = np.stack([items[i][2].mean(axis=0) for i in idx])
-                D = np.stack([items[i][4] for i in idx])
-                cost = _angle(D[:, None, :], unit(X[None, :, :] - O[:, None, :]))
-                rows, cols = linear_sum_assignment(np.where(cost < gate, cost, 1e3))
-                taken = {}
-                for r_, c_ in zip(rows, cols):
-                    if cost[r_, c_] < gate:
-                        taken[r_] = c_
-            else:
-                taken = {}
-            for j, i in enumerate(idx):
-                if j in taken:
-                    cl = clusters[taken[j]]
-                    cl["members"][vname] = i
-                    cl["sum"] = cl["sum"] + items[i][4]
-                else:
-                    cl = {"sum": items[i][4].copy(), "members": {vname: i}}
-                    clusters.append(cl)
-                cl["point"] = cluster_point(cl)
-
-        # frame and corner order per cluster
-        aspect_range = None
-        if bar_sizes is not None:
-            ar = [float(w_) / float(h_) for w_, h_ in bar_sizes]
-            aspect_range = (min(ar), max(ar))
-        bars: list[DetectedBar] = []
-        for cl in clusters:
-            m = unit(cl["sum"])
-            # height axis hint: from one end's middle to the other's, along the quad's longer sides
-            hs = []
-            for vname, i in cl["members"].items():
-                r = items[i][3]
-                e = np.linalg.norm(np.roll(r, -1, axis=0) - r, axis=1)  # side k: corner k -> k+1
-                if e[0] + e[2] > e[1] + e[3]:  # sides 0 and 2 are the long ones: ends are sides 1 and 3
-                    h = 0.5 * (r[1] + r[2]) - 0.5 * (r[3] + r[0])
-                else:
-                    h = 0.5 * (r[2] + r[3]) - 0.5 * (r[0] + r[1])
-                if hs and h @ hs[0] < 0:
-                    h = -h
-                hs.append(h)
-            w_ax, h_ax, n_ax = _bar_frame(m, np.sum(hs, axis=0), opts.horizontal_deg)
-            per_view, dirs, origins, dropped = {}, {}, {}, {}
-            for vname, i in cl["members"].items():
-                perm, margin = _order_quad(items[i][3], w_ax, h_ax)
-                if margin < 0.2:
-                    dropped[vname] = "corner order ambiguous (square-looking reflection)"
-                    continue
-                rk = items[i][3][perm]
-                if aspect_range is not None:
-                    ratio = _angular_aspect(rk)
-                    lo_r, hi_r = aspect_range[0] / opts.aspect_tolerance, aspect_range[1] * opts.aspect_tolerance
-                    if not (lo_r <= ratio <= hi_r):
-                        dropped[vname] = (f"angular width/height {ratio:.3f} far from the bars' "
-                                          f"{aspect_range[0]:.3f}..{aspect_range[1]:.3f} (merged or cut reflection)")
-                        continue
-                per_view[vname] = items[i][5][perm]
-                dirs[vname], origins[vname] = rk, items[i][2][perm]
-            # consistency: each view's corner rays against the corners triangulated from all views
-            if len(dirs) >= 3:
-                X = _triangulate_corners(origins, dirs, c_sphere)
-                dev = {v: float(np.degrees(np.max(_angle(dirs[v], unit(X - origins[v]))))) for v in dirs}
-                med = float(np.median(list(dev.values())))
-                for v, d in dev.items():
-                    if d > max(opts.consistency_deg, 4.0 * med):
-                        dropped[v] = (f"corners disagree with the other views by {d:.2f} deg (occluded or merged "
-                                      "reflection)")
-                        per_view.pop(v)
-                        dirs.pop(v)
-            elif len(dirs) == 2:
-                a_, b_ = list(dirs.values())
-                d = float(np.degrees(np.max(_angle(a_, b_))))
-                if d > opts.match_gate_deg:
-                    for v in list(dirs):
-                        dropped[v] = f"two views disagree by {d:.2f} deg and no third view decides"
-                        per_view.pop(v)
-                        dirs.pop(v)
-            D = unit(np.sum(list(dirs.values()), axis=0)) if dirs else None
-            bars.append(DetectedBar(None, per_view, D if D is not None else np.full((4, 3), np.nan), None, "rule",
-                                    dropped))
-        bars = [b for b in bars if b.corners or b.dropped]
-        return bars
+    scene = _CrossViews(views, cams, sphere_radius, bar_sizes, opts)
+    assemble = partial(_assemble, scene)
 
     if placed_from_reflections:  # the search assembles at its start and, recording, at its end
         c_sphere, bars, search = _search_sphere(c_sphere, assemble, opts)
@@ -1666,143 +1869,15 @@ def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, ba
 
     # names
     name_set = set(bar_names)
-    used: dict[str, int] = {}
-    report_bars_extra: dict[int, dict] = {}
     # only bars seen in enough views take names (a stray piece seen once must not shift the order)
     live = [i for i, b in enumerate(bars) if len(b.corners) >= opts.min_views]
-    # 1. partial annotations
-    votes: dict[int, dict[str, int]] = {}
-    ann_orders: dict[tuple[int, str], np.ndarray] = {}
-    for cam, per_bar in ann_corners.items():
-        if cam not in cams:
-            raise FaceLightError(f"annotations name camera {cam!r}, which the capture lacks")
-        for bname, quad in (per_bar or {}).items():
-            if bname not in name_set:
-                raise FaceLightError(f"annotations name bar {bname!r}, which the capture lacks")
-            qd = np.asarray(quad, dtype=np.float64)
-            if qd.shape != (4, 2) or not np.all(np.isfinite(qd)):
-                raise FaceLightError(f"annotations corners.{cam}.{bname} must be 4 finite [u, v] pairs")
-            p, r, ok = _quad_rays(cams[cam], qd, c_sphere, sphere_radius)
-            if not ok or not live:
-                warnings.append(f"annotation {cam}/{bname}: corners off the sphere's image, ignored")
-                continue
-            md = unit(r.mean(axis=0))
-            ang = np.array([_angle(md, unit(bars[i].directions.mean(axis=0))) for i in live])
-            j = int(np.argmin(ang))
-            if ang[j] > gate:
-                warnings.append(f"annotation {cam}/{bname}: matches no detected bar (nearest {np.degrees(ang[j]):.1f} deg)")
-                continue
-            votes.setdefault(live[j], {}).setdefault(bname, 0)
-            votes[live[j]][bname] += 1
-            ann_orders[(live[j], bname)] = r
-    if votes:
-        vb = sorted({n for v in votes.values() for n in v})
-        ci = sorted(votes)
-        V = np.array([[votes[c].get(n, 0) for n in vb] for c in ci], dtype=float)
-        rr, cc = linear_sum_assignment(-V)
-        for r_, c_ in zip(rr, cc):
-            if V[r_, c_] <= 0:
-                continue
-            bi, nm = ci[r_], vb[c_]
-            bars[bi].name, bars[bi].naming = nm, "annotation"
-            used[nm] = bi
-            extra = {}
-            if V[r_].sum() > V[r_, c_]:
-                extra["conflict"] = f"annotations also call it {', '.join(n for n in vb if votes[bi].get(n) and n != nm)}"
-            # corner order: adopt the annotation's when it is a consistent relabelling
-            ra = ann_orders[(bi, nm)]
-            dd = _angle(bars[bi].directions[:, None, :], ra[None, :, :])
-            perm = np.argmin(dd, axis=0)  # annotated corner k <- consensus corner perm[k]
-            if sorted(perm.tolist()) == [0, 1, 2, 3] and not np.array_equal(perm, np.arange(4)):
-                _reorder(bars[bi], perm)
-                bars[bi].corner_order = "annotation"
-                extra["corner_order_note"] = "the annotation's corner order differs from the rule; the annotation's is used"
-            report_bars_extra[bi] = extra
-        for bname in vb:
-            if bname not in used:
-                warnings.append(f"annotation of {bname}: its bar is already named by a stronger annotation")
-    # 2. identify hook (frame shading)
+    used, report_bars_extra = _name_from_annotations(bars, live, ann_corners, cams, c_sphere, sphere_radius, name_set,
+                                                     gate, warnings)
     if identify is not None:
-        for bi in live:
-            if bars[bi].name is not None:
-                continue
-            nm = identify(bars[bi].directions.copy())
-            if nm is None:
-                continue
-            if nm not in name_set:
-                warnings.append(f"identify returned {nm!r}, not a bar of the capture: ignored")
-            elif nm in used:
-                warnings.append(f"identify returned {nm!r} for two bars: the second is ignored")
-            else:
-                bars[bi].name, bars[bi].naming = nm, "frame-shading"
-                used[nm] = bi
-    # 3. position order, where it is certain (names_by_position)
-    cam_dir = unit(np.mean([unit(cams[v].center - c_sphere) for v in views], axis=0))
-    rest = [bi for bi in live if bars[bi].name is None]
-    n_free = len([n for n in bar_names if n not in used])
-    if len(rest) > n_free:  # more bars than names: the ones seen in the fewest views are pieces
-        by_views = sorted(rest, key=lambda bi: -len(bars[bi].corners))
-        rest, surplus = sorted(by_views[:n_free]), by_views[n_free:]
-        warnings.append(f"{len(surplus)} detected bars more than bar names left: those seen in the fewest views "
-                        f"({', '.join(str(len(bars[bi].corners)) for bi in surplus)}) are left unnamed")
-    if rest:
-        placed = [bi for bi in live if bars[bi].name is not None] + rest
-        anchors = {k: bars[bi].name for k, bi in enumerate(placed) if bars[bi].name is not None}
-        got, refused, notes = names_by_position(
-            np.stack([unit(bars[bi].directions.mean(axis=0)) for bi in placed]), anchors, bar_names, cam_dir,
-            opts.row_gap_deg)
-        for k, nm in got.items():
-            bars[placed[k]].name = nm
-            bars[placed[k]].naming = "elimination" if len(rest) == 1 and len(got) == 1 and len(anchors) else \
-                "position-order"
-        for k, why in refused.items():
-            bars[placed[k]].unplaced = why
-        warnings.extend(dict.fromkeys(notes))
-
-    # documents
-    ann = {"version": ANNOTATIONS_VERSION,
-           "sphere": {n: {"center": [float(x) for x in v.circle["center"]], "radius": float(v.circle["radius"])}
-                      for n, v in views.items() if v.circle["source"] in ("outline", "hint")},
-           "corners": {}}
-    kept = []
-    for b in bars:
-        if b.name is None or len(b.corners) < opts.min_views:
-            continue
-        kept.append(b)
-        for v, q in b.corners.items():
-            ann["corners"].setdefault(v, {})[b.name] = [[float(x), float(y)] for x, y in q]
-    for cam, per_bar in ann_corners.items():  # annotated (cam, bar) pairs the detector did not see
-        for bname, quad in (per_bar or {}).items():
-            if bname not in ann["corners"].get(cam, {}):
-                ann["corners"].setdefault(cam, {})[bname] = [[float(x), float(y)] for x, y in quad]
-    ann["corners"] = {c.name: ann["corners"][c.name] for c in cameras if c.name in ann["corners"]}
-    rep_views = {}
-    for n, v in views.items():
-        rej = [b for b in v.blobs if b["status"] != "accepted"]
-        rep_views[n] = {"sphere": v.circle, "blobs_found": len(v.blobs), "accepted": len(v.quads) - sum(
-            1 for b in v.blobs if b["status"] != "accepted" and "misses the sphere" in b["reason"]),
-            "rejected": [{"blob": b["blob"], "centroid": b["centroid"], "area_px": b["area_px"], "reason": b["reason"]}
-                         for b in rej], "time_s": v.time_s, "blur_px": v.blur_px}
-    rep_bars = {}
-    unnamed = []
-    for bi, b in enumerate(bars):
-        entry = {"views": sorted(b.corners), "naming": b.naming, "corner_order": b.corner_order,
-                 "dropped_views": b.dropped, **report_bars_extra.get(bi, {})}
-        if b.name is None:
-            entry["index"] = bi
-            entry["directions"] = np.round(unit(b.directions.mean(axis=0)), 4).tolist() if b.corners else None
-            if len(b.corners) < opts.min_views:
-                entry["not_written"] = f"seen in {len(b.corners)} view(s) < min_views {opts.min_views}"
-            elif b.unplaced:
-                entry["not_written"] = b.unplaced
-            unnamed.append(entry)
-            continue
-        rep_bars[b.name] = entry
-    rep_bars = {n: rep_bars[n] for n in bar_names if n in rep_bars}
-    missing = [n for n in bar_names if n not in rep_bars]
-    report = {"views": rep_views, "bars": rep_bars, "unnamed": unnamed, "missing": missing, "warnings": warnings,
-              "sphere_center": [float(x) for x in c_sphere], "naming_rule": _NAMING_RULE,
-              "time_s": time.perf_counter() - t0}
+        _name_from_identify(bars, live, identify, name_set, used, warnings)
+    _name_by_position_order(bars, live, used, bar_names, cams, views, c_sphere, opts, warnings)
+    ann = _annotations_document(bars, views, cameras, ann_corners, opts)
+    report = _detection_report(bars, views, bar_names, report_bars_extra, opts, warnings, c_sphere, t0)
     return DetectionResult(ann, report, bars, views, c_sphere)
 
 
