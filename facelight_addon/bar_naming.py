@@ -370,9 +370,7 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
     if not views:
         return fallback("no camera has an image of every face frame: names by position order")
 
-
     if mesh is None:
-
         mesh = load_obj(capture.path(capture.mesh))
     rc = raycaster or RayCaster(mesh)
     vnormals = mesh.vertex_normals()
@@ -397,7 +395,6 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         if frame_images is not None and frame.name in frame_images and cam in frame_images[frame.name]:
             img = frame_images[frame.name][cam]
         else:
-
             img = read_exr(capture.path(frame.images[cam]))
         a = np.asarray(img, dtype=np.float64)
         return a[..., :3].mean(axis=-1) if a.ndim == 3 else a

@@ -551,7 +551,6 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
     print(md)
     out = getattr(args, "out", None)
     if out:
-
         out = Path(out)
         if out.is_dir() or not out.suffix:
             out = out / "bench_lights.json"

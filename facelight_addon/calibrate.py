@@ -191,6 +191,74 @@ def lights_from_fit(fit: LightFitResult, capture: Capture, points_per_bar: int) 
     return Lights(fit.sphere_center.copy(), capture.mirror_sphere.radius, bars)
 
 
+def _detected_corners(capture, images: dict, given: dict | None, out: Path, progress, timings: dict,
+                      decisions: list) -> tuple[dict, dict, dict | None, list[str]]:
+    """`calibrate --detect`: the corners from the detector, named (the capture's own annotations
+    anchor the bars they cover; frames that light subsets name the rest), written beside
+    lights.json for review. Returns (annotations, {bar: naming source}, the frame naming record,
+    warnings)."""
+    frame_naming = None
+    naming_warnings: list[str] = []
+    t = time.perf_counter()
+    progress(f"detecting bar corners in {len(images)} mirror photos")
+    # the capture's own annotations anchor the names of the bars they cover, and their sphere
+    # circles help where the photos show no outline (a black synthetic sphere)
+    hint = (given or {}).get("sphere") or None
+    detection = detect_corners(images, capture.cameras, capture.mirror_sphere.radius,
+                               [b.name for b in capture.bars], bar_sizes=[(b.width, b.height) for b in capture.bars],
+                               annotations=given, sphere_hint=hint)
+    timings["detect_s"] = time.perf_counter() - t
+    if not any(len(b.corners) >= 2 for b in detection.bars):
+        rejected = sum(len(v.get("rejected", [])) for v in (detection.report.get("views") or {}).values())
+        raise FaceLightError(f"--detect found no bar reflections in the {len(images)} mirror photos "
+                             f"({rejected} candidate blobs rejected; reflections need to be a few pixels wide): "
+                             "annotate the corners in Blender instead")
+    if any(f.lights_on != "all" for f in capture.frames):
+        t = time.perf_counter()
+        names_from_frames = name_bars_from_frames(capture, detection, progress=progress)
+        apply_names(detection, names_from_frames)
+        frame_naming = names_from_frames.to_dict()
+        timings["naming_s"] = time.perf_counter() - t
+    else:
+        decisions.append("no frame lights a subset of the bars: detected bars named by position order")
+    annotations = detection.annotations
+    naming = {bar.name: bar.naming for bar in detection.bars if bar.name}
+    unplaced = [bar.unplaced for bar in detection.bars if bar.name is None and bar.unplaced]
+    if not naming:
+        raise FaceLightError(f"--detect found {len(unplaced)} bars in the mirror photos but could name none of "
+                             f"them ({unplaced[0] if unplaced else 'no name left'}): annotate one bar in Blender "
+                             "and run again")
+    if unplaced:  # a name it cannot be sure of is not written: the bar is left out, and said so
+        naming_warnings.append(f"{len(unplaced)} detected bars were left unnamed and out of lights.json: "
+                               f"{unplaced[0]}")
+    ann_out = out.parent / "annotations.detected.json"
+    write_json_atomic(ann_out, annotations)
+    decisions.append(f"corners detected automatically; written to {ann_out.name} for review (the capture's own "
+                     "annotations file is never overwritten)")
+    return annotations, naming, frame_naming, naming_warnings
+
+
+def _intensities(capture, lights, fit, images: dict, opts: CalibrateOptions, decisions: list, warnings: list):
+    """The point lights' intensities (light_intensity.calibrate_capture): from the faces where
+    frames separate the bars, else the mirror; a face calibration that fails falls back to the
+    mirror, recorded and warned."""
+    blur = fit.blur_px  # the mirror photos' blur, as the outline stage found it
+    try:
+        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
+                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0,
+                                   blur_px=blur)
+    except (FaceLightError, np.linalg.LinAlgError) as err:
+        if not opts.faces:
+            raise
+        # the face calibration needs enough lit, unshadowed samples per point: fall back to the
+        # mirror calibration rather than fail the whole run, and say so
+        decisions.append(f"face calibration failed ({str(err)[:120]}); intensities from the mirror photo")
+        warnings.append(f"the face calibration failed ({str(err)[:120]}): every bar keeps the mirror's intensities")
+        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
+                                   mirror_images=images, blur_px=blur)
+    return report
+
+
 def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = None, preview: bool = False,
                   progress=lambda m: None) -> CalibrationRecord:
     opts = options or CalibrateOptions()
@@ -203,49 +271,11 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     timings["load_s"] = time.perf_counter() - t
 
     given = _read_annotations(capture)
-    naming = {}
     naming_warnings: list[str] = []
     frame_naming = None
     if opts.detect:
-
-        t = time.perf_counter()
-        progress(f"detecting bar corners in {len(images)} mirror photos")
-        # the capture's own annotations anchor the names of the bars they cover, and their sphere
-        # circles help where the photos show no outline (a black synthetic sphere)
-        hint = (given or {}).get("sphere") or None
-        detection = detect_corners(images, capture.cameras, capture.mirror_sphere.radius,
-                                   [b.name for b in capture.bars], bar_sizes=[(b.width, b.height) for b in capture.bars],
-                                   annotations=given, sphere_hint=hint)
-        timings["detect_s"] = time.perf_counter() - t
-        if not any(len(b.corners) >= 2 for b in detection.bars):
-            rejected = sum(len(v.get("rejected", [])) for v in (detection.report.get("views") or {}).values())
-            raise FaceLightError(f"--detect found no bar reflections in the {len(images)} mirror photos "
-                                 f"({rejected} candidate blobs rejected; reflections need to be a few pixels wide): "
-                                 "annotate the corners in Blender instead")
-        if any(f.lights_on != "all" for f in capture.frames):
-
-            t = time.perf_counter()
-            names_from_frames = name_bars_from_frames(capture, detection, progress=progress)
-            apply_names(detection, names_from_frames)
-            frame_naming = names_from_frames.to_dict()
-            timings["naming_s"] = time.perf_counter() - t
-        else:
-            frame_naming = None
-            decisions.append("no frame lights a subset of the bars: detected bars named by position order")
-        annotations = detection.annotations
-        naming = {bar.name: bar.naming for bar in detection.bars if bar.name}
-        unplaced = [bar.unplaced for bar in detection.bars if bar.name is None and bar.unplaced]
-        if not naming:
-            raise FaceLightError(f"--detect found {len(unplaced)} bars in the mirror photos but could name none of "
-                                 f"them ({unplaced[0] if unplaced else 'no name left'}): annotate one bar in Blender "
-                                 "and run again")
-        if unplaced:  # a name it cannot be sure of is not written: the bar is left out, and said so
-            naming_warnings.append(f"{len(unplaced)} detected bars were left unnamed and out of lights.json: "
-                                   f"{unplaced[0]}")
-        ann_out = out.parent / "annotations.detected.json"
-        write_json_atomic(ann_out, annotations)
-        decisions.append(f"corners detected automatically; written to {ann_out.name} for review (the capture's own "
-                         "annotations file is never overwritten)")
+        annotations, naming, frame_naming, naming_warnings = _detected_corners(capture, images, given, out, progress,
+                                                                               timings, decisions)
         source = "detected"
     else:
         if given is None:
@@ -266,21 +296,8 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
 
     t = time.perf_counter()
     progress("calibrating point-light intensities")
-    blur = fit.blur_px  # the mirror photos' blur, as the outline stage found it
     warnings: list[str] = list(naming_warnings)
-    try:
-        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=opts.faces,
-                                   mirror_images=images, disagreement_limit=opts.disagreement_percent / 100.0,
-                                   blur_px=blur)
-    except (FaceLightError, np.linalg.LinAlgError) as err:
-        if not opts.faces:
-            raise
-        # the face calibration needs enough lit, unshadowed samples per point: fall back to the
-        # mirror calibration rather than fail the whole run, and say so
-        decisions.append(f"face calibration failed ({str(err)[:120]}); intensities from the mirror photo")
-        warnings.append(f"the face calibration failed ({str(err)[:120]}): every bar keeps the mirror's intensities")
-        report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
-                                   mirror_images=images, blur_px=blur)
+    report = _intensities(capture, lights, fit, images, opts, decisions, warnings)
     timings["intensity_s"] = time.perf_counter() - t
     decisions += mirror_blur_decisions(report.mirror)
     lights = report.lights
@@ -301,7 +318,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     intensity = report.to_dict()
     for w in warnings:
         progress(f"warning: {w}")
-
 
     t = time.perf_counter()
     with_photo = [c for c in capture.cameras if c.name in images and not c.cross_polarized] or \
@@ -348,7 +364,6 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     record = CalibrationRecord(lights, fit, source, naming, intensity, timings, decisions, {"lights": str(out)},
                                warnings)
     if preview:
-
         t = time.perf_counter()
         record.outputs["previews"] = [str(p) for p in write_previews(capture, images, annotations, lights,
                                                                       out.parent / "preview")]

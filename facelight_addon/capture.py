@@ -674,7 +674,6 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
         if not mp.is_file():
             problems.append(Problem(label, "mesh", f"file {mesh!r} not found", "an OBJ file"))
         else:
-
             try:
                 m = load_obj(mp)
                 problems += [Problem(label, "mesh", f"{mesh}: {msg}") for msg in m.validate()]

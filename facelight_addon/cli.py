@@ -138,13 +138,10 @@ def _specular_summary(r: dict) -> str:
 
 def cmd_bench(args) -> int:
     if args.what == "lights" and args.matrix:
-
         record = run_matrix(args, progress=progress)
     elif args.what == "lights":
-
         record = run_bench_lights(args, progress=progress)
     elif args.what == "fit":
-
         record = run_bench_fit(args, progress=progress)
     else:  # argparse restricts the choices
         raise FaceLightError(f"unknown benchmark {args.what!r}")

@@ -813,7 +813,6 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
             sec["terms"] = time.perf_counter() - t
             return terms, ot, ov, ow, y, valid, twin, hint, rays, sec
 
-
         spec_sub = None
         if li == 0 and (opts.roughness is None or prior_on):  # a seeded subset of the level's texels
             rng = np.random.default_rng(0)

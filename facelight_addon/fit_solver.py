@@ -559,7 +559,6 @@ def solve_albedo(terms: Terms, state: SolverState, opts: SolverOptions, neighbou
     ridge = 1e-9 * np.maximum(np.einsum("tii->t", A), 1e-30)[:, None]
     lam = np.array([opts.albedo_smoothness] * 3 + [opts.specular_smoothness])
     if neighbours is not None and np.any(lam > 0) and T > 1:
-
         i, j = _laplacian_pairs(neighbours)
         # a ridge towards the current values at 1e-6 of each variable's median data weight keeps
         # the system regular where a texel has no data for a variable

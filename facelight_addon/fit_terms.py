@@ -497,7 +497,6 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     same frame membership then one (F, C) product (one J x 3F product when the lights do not form
     such blocks). Unlit pairs carry zero irradiance (the compiled kernel skips them)."""
 
-
     t0 = time.perf_counter()
     n = unit(np.asarray(normal, dtype=np.float64))
     t1, t2 = tangent_basis(n, np.asarray(tangent_hint, dtype=np.float64))

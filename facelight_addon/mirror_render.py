@@ -215,7 +215,6 @@ def render_mirror_sphere(cam: Camera, sphere_center, sphere_radius: float, rects
         trace = (center, sphere_radius, rect_arrays, L, environment, background, reflectance, channels)
         acc, mixed = _supersampled(cam, px, subsample_offsets(int(supersample), pattern), trace)
         if edge_supersample is not None:
-
             mixed = binary_dilation(mixed.reshape(y1 - y0, x1 - x0), np.ones((3, 3), bool)).ravel()
             acc[mixed], _ = _supersampled(cam, px[mixed], subsample_offsets(int(edge_supersample), "r2"), trace)
         img[y0:y1, x0:x1] = acc.reshape(y1 - y0, x1 - x0, channels)

@@ -457,9 +457,9 @@ def principled_run(tmp_path_factory):
 
 
 def _raw_part(path, name, channels=("R", "G", "B")):
-    from facelight_addon.synth import _read_layers
+    from facelight_addon.synth import read_layers
 
-    return _read_layers(path, [f"ViewLayer.{name}"], channels)[f"ViewLayer.{name}"].astype(np.float64)
+    return read_layers(path, [f"ViewLayer.{name}"], channels)[f"ViewLayer.{name}"].astype(np.float64)
 
 
 def test_principled_capture_validates_and_records_its_route(principled_run):
@@ -625,10 +625,10 @@ def test_principled_sss_blurs_a_shadow_edge():
 @pytest.mark.parametrize("binding", [True, False], ids=["OpenEXR", "builtin"])
 def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding):
     """Blender 4.x writes a multilayer render as one part holding every layer's channels
-    ("ViewLayer.Combined_lg00.R"); _read_layers reads it, with or without the OpenEXR binding, and a
+    ("ViewLayer.Combined_lg00.R"); read_layers reads it, with or without the OpenEXR binding, and a
     one-channel layer keeps its channel axis (the coverage alpha)."""
     from facelight_addon.exr import write_exr
-    from facelight_addon.synth import _read_layers
+    from facelight_addon.synth import read_layers
 
     if not binding:
         monkeypatch.setitem(sys.modules, "OpenEXR", None)  # as inside a Blender without the binding
@@ -637,9 +637,9 @@ def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding)
     alpha = rng.random((5, 7), dtype=np.float32)
     names = [f"ViewLayer.Combined_lg00.{c}" for c in "RGB"] + ["ViewLayer.Combined.A"]
     path = write_exr(tmp_path / "render.exr", np.concatenate([lg, alpha[..., None]], axis=-1), channels=names)
-    got = _read_layers(path, ["ViewLayer.Combined_lg00"])
+    got = read_layers(path, ["ViewLayer.Combined_lg00"])
     assert np.array_equal(got["ViewLayer.Combined_lg00"], lg)
-    a = _read_layers(path, ["ViewLayer.Combined"], ("A",))["ViewLayer.Combined"]
+    a = read_layers(path, ["ViewLayer.Combined"], ("A",))["ViewLayer.Combined"]
     assert a.shape == (5, 7, 1) and np.array_equal(a[..., 0], alpha)
 
 

@@ -223,7 +223,6 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
 
     problems = []
     try:
-
         problems = [f"{q.severity}: {q.json_path}: {q.message}" for q in validate_capture(out)]
     except ImportError:  # pragma: no cover
         pass

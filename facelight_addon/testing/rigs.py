@@ -263,7 +263,6 @@ def mirror_photos(rig: Rig, photo_noise: float = 0.0, seed: int = 2, supersample
     """camera name -> (H, W, 3) float32 mirror photo (module docstring). With blur, each photo is
     rendered BLUR_OVERSAMPLING times finer, blurred by the Gaussian there and binned."""
 
-
     env, background = _studio(rig)
     blur = rig.spec.blur_px
     k = BLUR_OVERSAMPLING if blur > 0 else 1
