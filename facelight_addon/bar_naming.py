@@ -315,49 +315,9 @@ def _phantom_emitter(m, like: np.ndarray, center, distance: float, points: int):
     return pts, -m, float(distance)
 
 
-def name_bars_from_frames(capture, detection, sphere_center=None, options: NamingOptions | None = None,
-                          frame_images: dict | None = None, mesh=None, raycaster=None,
-                          progress=lambda m: None) -> NamingResult:
-    """Names for `detection.bars` (corner_detect.DetectionResult) from the capture's face frames.
-
-    capture: capture.Capture (frames, cameras, bars, mesh). sphere_center: world centre the corner
-    directions start from (default detection.sphere_center). frame_images: optional
-    {frame: {camera: image}} already in memory (else read from the capture). Returns a NamingResult;
-    `apply_names(detection, result)` applies it."""
-    t0 = time.perf_counter()
-    opt = options or NamingOptions()
-    names = [b.name for b in capture.bars]
-    name_set = set(names)
-    center = np.asarray(detection.sphere_center if sphere_center is None else sphere_center, dtype=np.float64)
-    warnings: list[str] = []
-    # the named bars and those position order could not place (detect_corners' `unplaced`)
-    live = [i for i, b in enumerate(detection.bars) if b.name is not None or b.unplaced]
-    result_bars = {i: BarNaming(i, detection.bars[i].name, detection.bars[i].naming, None,
-                                previous=(detection.bars[i].name, detection.bars[i].naming)) for i in live}
-
-    # frames: the reference (all on) and the partial ones
-    all_frames = [f for f in capture.frames if f.lights_on == "all" or set(f.lights_on) >= name_set]
-    partial = [f for f in capture.frames if f not in all_frames]
-    for f in partial:
-        unknown = [b for b in f.lights_on if b not in name_set]
-        if unknown:
-            raise FaceLightError(f"frame {f.name!r}: lights_on names bar {unknown[0]!r} which the capture lacks")
-
-    def fallback(reason):
-        for b in result_bars.values():
-            if b.source != "annotation":
-                b.reason = reason
-        res = NamingResult(result_bars, {}, "none", [], 0, 1.0, warnings + [reason])
-        _position_fallback(capture, detection, center, res, opt)
-        res.time_s = time.perf_counter() - t0
-        return res
-
-    if not partial:
-        return fallback("no face frame lights a subset of the bars: names by position order")
-    if not live:
-        return fallback("no detected bar to name")
-
-    cams = {c.name: c for c in capture.cameras}
+def _naming_views(capture, partial: list, all_frames: list, opt: NamingOptions, warnings: list) -> list:
+    """The cameras whose images of every frame the naming reads: the cross-polarized ones (their
+    highlights are filtered out), else all; at most `opt.max_views`, spread over the list."""
     with_all = [c for c in capture.cameras if all(c.name in f.images for f in partial + all_frames[:1])]
     views = [c for c in with_all if c.cross_polarized] or []
     if not views or opt.use_all_views:
@@ -367,21 +327,18 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
     if opt.max_views and len(views) > opt.max_views:
         pick = np.unique(np.round(np.linspace(0, len(views) - 1, opt.max_views)).astype(int))
         views = [views[i] for i in pick]
-    if not views:
-        return fallback("no camera has an image of every face frame: names by position order")
+    return views
 
-    if mesh is None:
-        mesh = load_obj(capture.path(capture.mesh))
-    rc = raycaster or RayCaster(mesh)
-    vnormals = mesh.vertex_normals()
+
+def _emitters(capture, detection, live: list[int], cams: dict, center, opt: NamingOptions) -> tuple[list, list]:
+    """(bar-shaped emitters of the live detected bars, phantom emitters for bars the detector
+    missed): see the module docstring, step 1."""
     height = float(np.median([b.height for b in capture.bars]))
     emitters = []
     for i in live:
         o, r = _mean_rays(detection.bars[i], cams, center, capture.mirror_sphere.radius if capture.mirror_sphere else None)
         emitters.append(bar_emitter(r if r is not None else detection.bars[i].directions, center, height,
                                     opt.points_along, opt.distance, opt.default_distance, origins=o))
-    for i, e in zip(live, emitters):
-        result_bars[i].distance_m = e[2]
     phantoms = []
     if opt.phantoms:
         mdirs = np.stack([unit(detection.bars[i].directions.mean(axis=0)) for i in live])
@@ -390,18 +347,36 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         near = np.argmax(pd @ mdirs.T, axis=1) if len(pd) else []
         phantoms = [_phantom_emitter(m, detection.bars[live[j]].directions, center, dist0, opt.phantom_points)
                     for m, j in zip(pd, near)]
+    return emitters, phantoms
 
-    def image(frame, cam):
-        if frame_images is not None and frame.name in frame_images and cam in frame_images[frame.name]:
-            img = frame_images[frame.name][cam]
-        else:
-            img = read_exr(capture.path(frame.images[cam]))
-        a = np.asarray(img, dtype=np.float64)
-        return a[..., :3].mean(axis=-1) if a.ndim == 3 else a
 
-    progress(f"frame naming: {len(live)} bars, {len(partial)} frames, {len(views)} views, {len(phantoms)} phantoms")
-    timings = {}
-    t1 = time.perf_counter()
+def _frame_records(partial: list, live: list[int], detection, on, Sh, C, Cp, Pd, R, Wn, n_on: list,
+                   warnings: list) -> dict:
+    """Per partial frame: its lights_on, the phantoms' share of the modelled light, the ratio
+    fit's relative residual, the bars found on and their largest weights."""
+    frames_rec = {}
+    for fi, f in enumerate(partial):
+        found = [k for k in range(len(live)) if on[fi, k]]
+        model_det = Sh @ C[fi]
+        model_ph = Pd @ Cp[fi] if Cp.shape[1] else np.zeros(len(R))
+        frames_rec[f.name] = {"lights_on": list(f.lights_on),
+                              "phantom_share": round(float(model_ph.sum() / max(model_det.sum() + model_ph.sum(), 1e-300)), 4),
+                              "rms_relative_residual": round(float(np.sqrt(np.mean((R[:, fi] - model_det - model_ph) ** 2))
+                                                                   / max(np.mean(np.abs(R[:, fi])), 1e-300)), 4),
+                              "found_on": [detection.bars[live[k]].name for k in found],
+                              "weights": {detection.bars[live[k]].name: round(float(Wn[fi, k]), 3)
+                                          for k in np.argsort(-Wn[fi])[:max(2 * n_on[fi], 4)]}}
+        if len(found) != n_on[fi]:
+            frames_rec[f.name]["note"] = f"{len(found)} bars found on, the frame lists {n_on[fi]}"
+            warnings.append(f"frame {f.name}: {len(found)} detected bars found on, lights_on lists {n_on[fi]}")
+    return frames_rec
+
+
+def _face_observations(rc, mesh, views: list, emitters: list, phantoms: list, partial: list, all_frames: list,
+                       image, opt: NamingOptions, warnings: list):
+    """Face samples of every view: (shading by the detected bars' emitters, by the phantoms, each
+    partial frame's block means, the reference frame's), or None when no view sees the mesh."""
+    vnormals = mesh.vertex_normals()
     As, Ps, Ys, Yref = [], [], [], []
     for cam in views:
         got = _face_samples(rc, mesh, vnormals, cam, opt.samples_per_view, opt.min_view_cos)
@@ -419,54 +394,16 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         Ys.append(Y)
         Yref.append(ref)
     if not As:
-        return fallback("no face samples in any view: names by position order")
-    A, Pm, Y, ref = np.concatenate(As), np.concatenate(Ps), np.concatenate(Ys), np.concatenate(Yref)
-    reference = f"all_on frame {all_frames[0].name!r}" if all_frames else "sum of the partial frames"
-    if not all_frames:
-        warnings.append("no all-on frame: the reference is the sum of the partial frames (assumes each bar is "
-                        "lit in as many frames)")
-    tot = A.sum(axis=1)
-    keep = (tot > 0) & np.isfinite(ref) & np.all(np.isfinite(Y), axis=1)
-    if keep.any():  # dim in the reference, or barely lit by any detected bar: ratios are noise
-        keep &= ref > opt.min_reference_fraction * np.percentile(ref[keep], 95)
-        keep &= tot > opt.min_reference_fraction * np.percentile(tot[keep], 95)
-    A, Pm, Y, ref = A[keep], Pm[keep], Y[keep], ref[keep]
-    if len(A) < 4 * len(live):
-        return fallback(f"only {len(A)} usable face samples for {len(live)} bars: names by position order")
-    R = Y / ref[:, None]
-    timings["samples_and_shading_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    n_on = [len(set(f.lights_on)) for f in partial]
-    intens = np.ones(len(live))
-    for it in range(2 if opt.refine else 1):
-        Aw = A * intens[None]
-        den = Aw.sum(axis=1, keepdims=True)
-        Sh = Aw / den
-        C, Cp, scale = _frame_weights(R, Sh, Pm / den, n_on, opt.ridge)
-        Wn = C / scale
-        on = _on_matrix(Wn, opt)
-        if it == 0 and opt.refine:  # intensities from the frames where each bar is on
-            est = np.array([Wn[on[:, k], k].mean() if on[:, k].any() else 1.0 for k in range(len(live))])
-            intens = intens * np.clip(est, 0.25, 4.0)
-            intens /= np.mean(intens)
+        return None
+    return np.concatenate(As), np.concatenate(Ps), np.concatenate(Ys), np.concatenate(Yref)
 
-    timings["weights_s"] = time.perf_counter() - t1
-    frames_rec = {}
-    for fi, f in enumerate(partial):
-        found = [k for k in range(len(live)) if on[fi, k]]
-        model_det = Sh @ C[fi]
-        model_ph = (Pm / den) @ Cp[fi] if Cp.shape[1] else np.zeros(len(R))
-        frames_rec[f.name] = {"lights_on": list(f.lights_on),
-                              "phantom_share": round(float(model_ph.sum() / max(model_det.sum() + model_ph.sum(), 1e-300)), 4),
-                              "rms_relative_residual": round(float(np.sqrt(np.mean((R[:, fi] - model_det - model_ph) ** 2))
-                                                                   / max(np.mean(np.abs(R[:, fi])), 1e-300)), 4),
-                              "found_on": [detection.bars[live[k]].name for k in found],
-                              "weights": {detection.bars[live[k]].name: round(float(Wn[fi, k]), 3)
-                                          for k in np.argsort(-Wn[fi])[:max(2 * n_on[fi], 4)]}}
-        if len(found) != n_on[fi]:
-            frames_rec[f.name]["note"] = f"{len(found)} bars found on, the frame lists {n_on[fi]}"
-            warnings.append(f"frame {f.name}: {len(found)} detected bars found on, lights_on lists {n_on[fi]}")
 
+def _names_by_signature(result_bars: dict, live: list[int], detection, Wn, on, partial: list, names: list[str],
+                        cams: dict, center, opt: NamingOptions, warnings: list) -> dict[int, tuple[str, str]]:
+    """Names from the frames each bar is found on in: a signature shared by one detected bar and
+    one free name ("frame-shading"), or by as many bars as free names, named within the group by
+    position order ("frame-shading+position"). Refusals get their reason. Returns {index:
+    (name, source)}."""
     # signatures -> candidate names
     sig_of_name = {nm: tuple(nm in set(f.lights_on) for f in partial) for nm in names}
     anchored = {detection.bars[i].name for i in live if detection.bars[i].naming == "annotation"}
@@ -521,6 +458,110 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
             for j, k in enumerate(order):
                 named[members[k]] = (cand[j], "frame-shading+position")
         taken.update(cand)
+    return named
+
+
+def name_bars_from_frames(capture, detection, sphere_center=None, options: NamingOptions | None = None,
+                          frame_images: dict | None = None, mesh=None, raycaster=None,
+                          progress=lambda m: None) -> NamingResult:
+    """Names for `detection.bars` (corner_detect.DetectionResult) from the capture's face frames.
+
+    capture: capture.Capture (frames, cameras, bars, mesh). sphere_center: world centre the corner
+    directions start from (default detection.sphere_center). frame_images: optional
+    {frame: {camera: image}} already in memory (else read from the capture). Returns a NamingResult;
+    `apply_names(detection, result)` applies it."""
+    t0 = time.perf_counter()
+    opt = options or NamingOptions()
+    names = [b.name for b in capture.bars]
+    name_set = set(names)
+    center = np.asarray(detection.sphere_center if sphere_center is None else sphere_center, dtype=np.float64)
+    warnings: list[str] = []
+    # the named bars and those position order could not place (detect_corners' `unplaced`)
+    live = [i for i, b in enumerate(detection.bars) if b.name is not None or b.unplaced]
+    result_bars = {i: BarNaming(i, detection.bars[i].name, detection.bars[i].naming, None,
+                                previous=(detection.bars[i].name, detection.bars[i].naming)) for i in live}
+
+    # frames: the reference (all on) and the partial ones
+    all_frames = [f for f in capture.frames if f.lights_on == "all" or set(f.lights_on) >= name_set]
+    partial = [f for f in capture.frames if f not in all_frames]
+    for f in partial:
+        unknown = [b for b in f.lights_on if b not in name_set]
+        if unknown:
+            raise FaceLightError(f"frame {f.name!r}: lights_on names bar {unknown[0]!r} which the capture lacks")
+
+    def fallback(reason):
+        for b in result_bars.values():
+            if b.source != "annotation":
+                b.reason = reason
+        res = NamingResult(result_bars, {}, "none", [], 0, 1.0, warnings + [reason])
+        _position_fallback(capture, detection, center, res, opt)
+        res.time_s = time.perf_counter() - t0
+        return res
+
+    if not partial:
+        return fallback("no face frame lights a subset of the bars: names by position order")
+    if not live:
+        return fallback("no detected bar to name")
+
+    cams = {c.name: c for c in capture.cameras}
+    views = _naming_views(capture, partial, all_frames, opt, warnings)
+    if not views:
+        return fallback("no camera has an image of every face frame: names by position order")
+    if mesh is None:
+        mesh = load_obj(capture.path(capture.mesh))
+    rc = raycaster or RayCaster(mesh)
+    emitters, phantoms = _emitters(capture, detection, live, cams, center, opt)
+    for i, e in zip(live, emitters):
+        result_bars[i].distance_m = e[2]
+
+    def image(frame, cam):
+        if frame_images is not None and frame.name in frame_images and cam in frame_images[frame.name]:
+            img = frame_images[frame.name][cam]
+        else:
+            img = read_exr(capture.path(frame.images[cam]))
+        a = np.asarray(img, dtype=np.float64)
+        return a[..., :3].mean(axis=-1) if a.ndim == 3 else a
+
+    progress(f"frame naming: {len(live)} bars, {len(partial)} frames, {len(views)} views, {len(phantoms)} phantoms")
+    timings = {}
+    t1 = time.perf_counter()
+    got = _face_observations(rc, mesh, views, emitters, phantoms, partial, all_frames, image, opt, warnings)
+    if got is None:
+        return fallback("no face samples in any view: names by position order")
+    A, Pm, Y, ref = got
+    reference = f"all_on frame {all_frames[0].name!r}" if all_frames else "sum of the partial frames"
+    if not all_frames:
+        warnings.append("no all-on frame: the reference is the sum of the partial frames (assumes each bar is "
+                        "lit in as many frames)")
+    tot = A.sum(axis=1)
+    keep = (tot > 0) & np.isfinite(ref) & np.all(np.isfinite(Y), axis=1)
+    if keep.any():  # dim in the reference, or barely lit by any detected bar: ratios are noise
+        keep &= ref > opt.min_reference_fraction * np.percentile(ref[keep], 95)
+        keep &= tot > opt.min_reference_fraction * np.percentile(tot[keep], 95)
+    A, Pm, Y, ref = A[keep], Pm[keep], Y[keep], ref[keep]
+    if len(A) < 4 * len(live):
+        return fallback(f"only {len(A)} usable face samples for {len(live)} bars: names by position order")
+    R = Y / ref[:, None]
+    timings["samples_and_shading_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    n_on = [len(set(f.lights_on)) for f in partial]
+    intens = np.ones(len(live))
+    for it in range(2 if opt.refine else 1):
+        Aw = A * intens[None]
+        den = Aw.sum(axis=1, keepdims=True)
+        Sh = Aw / den
+        C, Cp, scale = _frame_weights(R, Sh, Pm / den, n_on, opt.ridge)
+        Wn = C / scale
+        on = _on_matrix(Wn, opt)
+        if it == 0 and opt.refine:  # intensities from the frames where each bar is on
+            est = np.array([Wn[on[:, k], k].mean() if on[:, k].any() else 1.0 for k in range(len(live))])
+            intens = intens * np.clip(est, 0.25, 4.0)
+            intens /= np.mean(intens)
+
+    timings["weights_s"] = time.perf_counter() - t1
+    frames_rec = _frame_records(partial, live, detection, on, Sh, C, Cp, Pm / den, R, Wn, n_on, warnings)
+
+    named = _names_by_signature(result_bars, live, detection, Wn, on, partial, names, cams, center, opt, warnings)
     for i, (nm, src) in named.items():
         result_bars[i].name, result_bars[i].source = nm, src
         result_bars[i].reason = None
