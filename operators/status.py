@@ -7,8 +7,8 @@ annotations file capture.json names, `lights.json`, `maps/`). The scene's panel 
 files, and are refreshed from them:
 
 - on import (`start_capture`): the previous capture's results are cleared (`clear_results`), then
-  the new capture's files are read (`capture.load_from_disk`): its annotations into the annotation state,
-  its `lights.json` into area lights, its fits' `fit.json` into the Appearance panel;
+  the new capture's files are read (`capture.load_from_disk`): its annotations into the annotation
+  state, its `lights.json` into area lights, its fits' `fit.json` into the Appearance panel;
 - on opening a .blend (`on_load_post`) and on Refresh Status: the file flags again;
 - after a save, load, reconstruction or fit: the operator that wrote or read the file.
 
