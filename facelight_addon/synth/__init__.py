@@ -111,6 +111,31 @@ def _write_maps(folder: Path, maps) -> dict[str, str]:
     return rel
 
 
+def _capture_document(rig, writer: "_PhotoWriter", map_rel: dict, params: dict, pair_names: list[str],
+                      noise_twin: bool, twin_seed: int | None) -> dict:
+    """capture.json of the synthetic capture: its rig, photos, frames and ground truth."""
+    return {
+        "format": "facelight-capture",
+        "version": 1,
+        "cameras": [c.to_dict() for c in rig.cameras],
+        "bars": [{"name": b.name, "width": b.width, "height": b.height, "polarizer_axis": "width"}
+                 for b in rig.bars],
+        "mirror_sphere": {"radius": rig.sphere_radius, "images": writer.mirror_images,
+                          "annotations": "mirror/annotations.json"},
+        "mesh": "geometry/face.obj",
+        "frames": [{"name": "all_on", "lights_on": "all", "images": writer.frame_images["all_on"]}]
+        + [{"name": n, "lights_on": list(dict(rig.pairs)[n]), "images": writer.frame_images[n]}
+           for n in pair_names],
+        "ground_truth": {
+            "lights": "gt/lights.json",
+            "maps": map_rel,
+            "params": params,
+            **({"noise_twin": {"seed": twin_seed, "samples": params["render"]["samples"],
+                               "images": writer.twin_images}} if noise_twin else {}),
+        },
+    }
+
+
 def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
               progress: Callable[[str], None] | None = None, keep_raw: bool = False,
               noise_twin: bool = True, skin: str = "facelight", roughness: float = ROUGHNESS) -> SynthRecord:
@@ -197,35 +222,11 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
             params = principled.params_update(params, spec.subsurface,
                                               principled.render_seeds(seed, twin_seed, len(pair_names)),
                                               p.pair_samples, SPECULAR_SCALE, clipped, noise_twin)
-        doc = {
-            "format": "facelight-capture",
-            "version": 1,
-            "cameras": [c.to_dict() for c in rig.cameras],
-            "bars": [{"name": b.name, "width": b.width, "height": b.height, "polarizer_axis": "width"}
-                     for b in rig.bars],
-            "mirror_sphere": {"radius": rig.sphere_radius, "images": writer.mirror_images,
-                              "annotations": "mirror/annotations.json"},
-            "mesh": "geometry/face.obj",
-            "frames": [{"name": "all_on", "lights_on": "all", "images": writer.frame_images["all_on"]}]
-            + [{"name": n, "lights_on": list(dict(rig.pairs)[n]), "images": writer.frame_images[n]}
-               for n in pair_names],
-            "ground_truth": {
-                "lights": "gt/lights.json",
-                "maps": map_rel,
-                "params": params,
-                **({"noise_twin": {"seed": twin_seed, "samples": params["render"]["samples"],
-                                   "images": writer.twin_images}} if noise_twin else {}),
-            },
-        }
-
+        doc = _capture_document(rig, writer, map_rel, params, pair_names, noise_twin, twin_seed)
         save_capture(doc, tmp)
     seconds["total"] = round(time.perf_counter() - t_all, 3)
 
-    problems = []
-    try:
-        problems = [f"{q.severity}: {q.json_path}: {q.message}" for q in validate_capture(out)]
-    except ImportError:  # pragma: no cover
-        pass
+    problems = [f"{q.severity}: {q.json_path}: {q.message}" for q in validate_capture(out)]
     files = [f for f in out.rglob("*") if f.is_file()]
     rec = SynthRecord(
         out=str(out), preset=p.name, seed=seed, cameras=len(rig.cameras), bars=len(rig.bars),
