@@ -171,6 +171,76 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def _add_fit_parser(sub) -> None:
+    """`fit`: its options (docs/fit.md)."""
+    p = sub.add_parser("fit", help="fit the appearance maps (diffuse, specular, normals) by inverse rendering",
+                       description="Bake the mesh into UV texels and fit diffuse albedo, specular intensity and "
+                                   "normals to every photo under the lights; writes maps/*.exr and fit.json.")
+    p.add_argument("capture")
+    p.add_argument("--lights", default=None, help="lights.json (default CAPTURE/lights.json)")
+    p.add_argument("--model", default="polarized", choices=("baseline", "positional", "polarized", "full"))
+    p.add_argument("--resolution", type=int, default=512, help="map resolution, 256..4096 (default 512)")
+    p.add_argument("--out", default=None, help="maps folder (default CAPTURE/maps; replaced atomically)")
+    p.add_argument("--holdout", default="", help="comma-separated frames to leave out of the fit and score")
+    p.add_argument("--frames", default=None, help="comma-separated frames to fit (default: all not held out)")
+    p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
+    p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
+    p.add_argument("--roughness", default="estimate",
+                   help="global specular roughness (GGX alpha = r^2): a number in (0, 1] fixes it; 'estimate' "
+                        "(the default) searches it over 0.2..0.8 at the coarsest level")
+    p.add_argument("--specular-prior-sigma", type=float, default=0.3,
+                   help="standard deviation (rho_s units) of the Gaussian prior that holds rho_s at the face's median "
+                        "where no highlight is seen (0.3; 0: no prior)")
+    p.add_argument("--normal-prior", type=float, default=0.03,
+                   help="relative pull of normals towards the mesh's, used without --normal-prior-deg (0.03)")
+    p.add_argument("--normal-prior-deg", type=float, default=2.0,
+                   help="standard deviation in degrees of the normals' Gaussian prior about the mesh's (2; 0: "
+                        "the relative --normal-prior instead)")
+    p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
+    p.add_argument("--fresnel-per-bar", action="store_true",
+                   help="specular Fresnel gain at each bar's centre instead of per light point (faster, less exact)")
+    p.add_argument("--separation-fresnel", choices=("p", "unpolarized"), default="p",
+                   help="baseline and positional: the Fresnel curve of the views without an analyzer (default p: "
+                        "the p-polarized curve, as the paper describes the Riviere et al. baseline; unpolarized: "
+                        "ordinary unpolarized Fresnel)")
+    p.add_argument("--noise-twin", action="store_true",
+                   help="also score the held-out frames against the capture's noise twin (a synthetic capture's "
+                        "ground_truth.noise_twin): fit.json's holdout_*_denoised errors, the photos' noise removed")
+    p.add_argument("--alternate", action="store_true",
+                   help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
+                        "(default: LM on normals and values together, then the smooth linear solve)")
+    p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
+    p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
+    p.set_defaults(func=cmd_fit)
+
+
+def _add_bench_parser(sub) -> None:
+    """`bench`: lights, the rig matrix and fit (docs/lights.md, docs/fit.md)."""
+    p = sub.add_parser("bench", help="benchmarks that print measured figures (lights, fit)",
+                       description="Measure accuracy and run time against a synthetic capture's ground truth.")
+    p.add_argument("what", choices=("lights", "fit"))
+    p.add_argument("--capture", help="synthetic capture (default: sample_scenes/sample, made if missing)")
+    p.add_argument("--sigmas", default="0,0.25,0.5,1", help="annotation noise levels in pixels")
+    p.add_argument("--views", default="4,8,12", help="numbers of views")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the table as JSON (and Markdown beside it)")
+    p.add_argument("--quick", action="store_true", help="corners-only geometry (skip the outline stage)")
+    p.add_argument("--matrix", action="store_true",
+                   help="lights: the rig matrix (FaceLight's own analytic rigs, varying bar width, sphere size, aim, "
+                        "offset, blur, pair frames, a dark studio) instead of a capture")
+    p.add_argument("--rows", help="lights --matrix: only these rows (names separated by ';' or ',')")
+    p.add_argument("--no-detect", action="store_true", help="lights --matrix: skip the corner detector")
+    p.add_argument("--models", default="baseline,positional,polarized", help="fit: model variants")
+    p.add_argument("--resolutions", default="256,512,1024", help="fit: map resolutions")
+    p.add_argument("--lights", default=None, help="fit: lights.json (default: CAPTURE/lights.json)")
+    p.add_argument("--sss", default="auto", choices=("auto", "on", "off", "both"),
+                   help="fit: the fits' subsurface scattering (auto: on when the capture was rendered with it, "
+                        "ground_truth.params.subsurface; both: the capture's own setting, then the other)")
+    p.add_argument("--no-plan-check", dest="plan_checks", action="store_false",
+                   help="fit: skip the plan check (the extra fits with each work-saving decision switched)")
+    p.set_defaults(func=cmd_bench)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m facelight_addon",
                                      description="FaceLight: near-field lights and appearance capture, headless.")
@@ -221,69 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a bar whose mirror and face calibrations differ by more keeps the mirror's (default 15)")
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("fit", help="fit the appearance maps (diffuse, specular, normals) by inverse rendering",
-                       description="Bake the mesh into UV texels and fit diffuse albedo, specular intensity and "
-                                   "normals to every photo under the lights; writes maps/*.exr and fit.json.")
-    p.add_argument("capture")
-    p.add_argument("--lights", default=None, help="lights.json (default CAPTURE/lights.json)")
-    p.add_argument("--model", default="polarized", choices=("baseline", "positional", "polarized", "full"))
-    p.add_argument("--resolution", type=int, default=512, help="map resolution, 256..4096 (default 512)")
-    p.add_argument("--out", default=None, help="maps folder (default CAPTURE/maps; replaced atomically)")
-    p.add_argument("--holdout", default="", help="comma-separated frames to leave out of the fit and score")
-    p.add_argument("--frames", default=None, help="comma-separated frames to fit (default: all not held out)")
-    p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
-    p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
-    p.add_argument("--roughness", default="estimate",
-                   help="global specular roughness (GGX alpha = r^2): a number in (0, 1] fixes it; 'estimate' "
-                        "(the default) searches it over 0.2..0.8 at the coarsest level")
-    p.add_argument("--specular-prior-sigma", type=float, default=0.3,
-                   help="standard deviation (rho_s units) of the Gaussian prior that holds rho_s at the face's median "
-                        "where no highlight is seen (0.3; 0: no prior)")
-    p.add_argument("--normal-prior", type=float, default=0.03,
-                   help="relative pull of normals towards the mesh's, used without --normal-prior-deg (0.03)")
-    p.add_argument("--normal-prior-deg", type=float, default=2.0,
-                   help="standard deviation in degrees of the normals' Gaussian prior about the mesh's (2; 0: "
-                        "the relative --normal-prior instead)")
-    p.add_argument("--smoothness", type=float, default=0.1, help="pull of normals towards their neighbours' (0.1)")
-    p.add_argument("--fresnel-per-bar", action="store_true",
-                   help="specular Fresnel gain at each bar's centre instead of per light point (faster, less exact)")
-    p.add_argument("--separation-fresnel", choices=("p", "unpolarized"), default="p",
-                   help="baseline and positional: the Fresnel curve of the views without an analyzer (default p: "
-                        "the p-polarized curve, as the paper describes the Riviere et al. baseline; unpolarized: "
-                        "ordinary unpolarized Fresnel)")
-    p.add_argument("--noise-twin", action="store_true",
-                   help="also score the held-out frames against the capture's noise twin (a synthetic capture's "
-                        "ground_truth.noise_twin): fit.json's holdout_*_denoised errors, the photos' noise removed")
-    p.add_argument("--alternate", action="store_true",
-                   help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
-                        "(default: LM on normals and values together, then the smooth linear solve)")
-    p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
-    p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
-    p.set_defaults(func=cmd_fit)
+    _add_fit_parser(sub)
 
-    p = sub.add_parser("bench", help="benchmarks that print measured figures (lights, fit)",
-                       description="Measure accuracy and run time against a synthetic capture's ground truth.")
-    p.add_argument("what", choices=("lights", "fit"))
-    p.add_argument("--capture", help="synthetic capture (default: sample_scenes/sample, made if missing)")
-    p.add_argument("--sigmas", default="0,0.25,0.5,1", help="annotation noise levels in pixels")
-    p.add_argument("--views", default="4,8,12", help="numbers of views")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="write the table as JSON (and Markdown beside it)")
-    p.add_argument("--quick", action="store_true", help="corners-only geometry (skip the outline stage)")
-    p.add_argument("--matrix", action="store_true",
-                   help="lights: the rig matrix (FaceLight's own analytic rigs, varying bar width, sphere size, aim, "
-                        "offset, blur, pair frames, a dark studio) instead of a capture")
-    p.add_argument("--rows", help="lights --matrix: only these rows (names separated by ';' or ',')")
-    p.add_argument("--no-detect", action="store_true", help="lights --matrix: skip the corner detector")
-    p.add_argument("--models", default="baseline,positional,polarized", help="fit: model variants")
-    p.add_argument("--resolutions", default="256,512,1024", help="fit: map resolutions")
-    p.add_argument("--lights", default=None, help="fit: lights.json (default: CAPTURE/lights.json)")
-    p.add_argument("--sss", default="auto", choices=("auto", "on", "off", "both"),
-                   help="fit: the fits' subsurface scattering (auto: on when the capture was rendered with it, "
-                        "ground_truth.params.subsurface; both: the capture's own setting, then the other)")
-    p.add_argument("--no-plan-check", dest="plan_checks", action="store_false",
-                   help="fit: skip the plan check (the extra fits with each work-saving decision switched)")
-    p.set_defaults(func=cmd_bench)
+    _add_bench_parser(sub)
 
     p = sub.add_parser("import-cameras", help="convert COLMAP or OpenCV calibrations to capture cameras",
                        description="Read a COLMAP model folder (txt/bin) or an OpenCV YAML/JSON calibration and "
