@@ -342,6 +342,33 @@ def _footprint_terms(pv, rv, wv, pc, rc, at, rect: Rectangle, points: np.ndarray
     return _cell_weights(lo, hi, rect, L), area * (good | ok), int(np.sum(~ok))
 
 
+def _bar_contributions(rects, bar, cover, pv, rv, wv, pc, rc, iy, ix, pos, footprint: str, radiance, Lv,
+                       pixel_studio, studio, B: int, L: int):
+    """One view's light per bar point: each bar's pixels (nearest ray, or its blurred coverage)
+    spread over its cells by their footprints, the studio it hides added back. Returns
+    (contrib (B, L, 3), the share of each pixel's light some bar took, footprint fallbacks)."""
+    terms, fallback = {}, 0
+    for k, rect in enumerate(rects):
+        near_k = (bar == k) if cover is None else ((bar == k) | (cover[:, k] > COVERAGE_FLOOR))
+        sel = np.flatnonzero(near_k)
+        if sel.size:
+            weights, e, missed = _footprint_terms(pv[sel], rv[sel], wv[sel], pc, rc, (iy[sel], ix[sel]),
+                                                  rect, pos[k], footprint)
+            terms[k] = (sel, weights, e)
+            fallback += missed
+    share = pixel_shares(bar, B, cover, radiance)
+    contrib = np.zeros((B, L, 3))
+    given = np.zeros(len(wv))  # the share of each pixel's light that reaches some bar's total
+    for k, (sel, weights, e) in terms.items():
+        given[sel] += np.where(e > 0, share[sel, k].mean(axis=1), 0.0)
+        # the studio the sphere reflects around the bar is in every assigned pixel too, except
+        # where the bar hides it: sum (L - studio) x area, plus the bar's studio over its own
+        # area (each cell's share)
+        excess = (e[:, None] * share[sel, k]) * (Lv[sel] - pixel_studio[sel])
+        contrib[k] = weights.T @ excess + studio[k][None, :] * (rects[k].width * rects[k].height / L)
+    return contrib, given, fallback
+
+
 def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Sequence[str],
                           rects: Sequence[Rectangle], sphere_center, sphere_radius: float,
                           points_per_bar: int = DEFAULT_POINTS, reflectance=1.0,
@@ -432,25 +459,8 @@ def calibrate_from_mirror(cameras: Sequence[Camera], images: Sequence, names: Se
                 cover = coverage[:, iy, ix].T  # (M, B)
                 pixel_studio = np.where((near[iy, ix] >= 0)[:, None], studio[np.maximum(near[iy, ix], 0)],
                                         pixel_studio)
-        terms, fallback = {}, 0
-        for k, rect in enumerate(rects):
-            near_k = (bar == k) if cover is None else ((bar == k) | (cover[:, k] > COVERAGE_FLOOR))
-            sel = np.flatnonzero(near_k)
-            if sel.size:
-                weights, e, missed = _footprint_terms(pv[sel], rv[sel], wv[sel], pc, rc, (iy[sel], ix[sel]),
-                                                      rect, pos[k], footprint)
-                terms[k] = (sel, weights, e)
-                fallback += missed
-        share = pixel_shares(bar, B, cover, radiance)
-        contrib = np.zeros((B, L, 3))
-        given = np.zeros(len(wv))  # the share of each pixel's light that reaches some bar's total
-        for k, (sel, weights, e) in terms.items():
-            given[sel] += np.where(e > 0, share[sel, k].mean(axis=1), 0.0)
-            # the studio the sphere reflects around the bar is in every assigned pixel too, except
-            # where the bar hides it: sum (L - studio) x area, plus the bar's studio over its own
-            # area (each cell's share)
-            excess = (e[:, None] * share[sel, k]) * (Lv[sel] - pixel_studio[sel])
-            contrib[k] = weights.T @ excess + studio[k][None, :] * (rects[k].width * rects[k].height / L)
+        contrib, given, fallback = _bar_contributions(rects, bar, cover, pv, rv, wv, pc, rc, iy, ix, pos, footprint,
+                                                      radiance, Lv, pixel_studio, studio, B, L)
         used = int(np.count_nonzero(given > 0))
         seen = _cells_seen(cam, center, sphere_radius, rects, L) if B else np.zeros((0, L), bool)
         acc += np.where(seen[..., None], contrib, 0.0)
