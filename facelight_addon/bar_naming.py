@@ -256,10 +256,6 @@ def shading_matrix(rc, x, n, fn, emitters) -> np.ndarray:
 
 
 # --- names ------------------------------------------------------------------------------------
-def _position_order(dirs: np.ndarray, cam_dir: np.ndarray, row_gap_deg: float) -> np.ndarray:
-    return position_key(dirs, cam_dir, row_gap_deg)
-
-
 def _frame_weights(R, Sh, Ph, n_on, ridge):
     """Non-negative weights (F, K) of the detected bars' shares Sh (N, K) and (F, Q) of the phantom
     columns Ph (N, Q) for the ratio images R (N, F), with a ridge pull towards 0 (`ridge` x the mean
@@ -454,7 +450,7 @@ def _names_by_signature(result_bars: dict, live: list[int], detection, Wn, on, p
             named[members[0]] = (cand[0], "frame-shading")
         else:
             dirs = np.stack([unit(detection.bars[i].directions.mean(axis=0)) for i in members])
-            order = _position_order(dirs, cam_dir, opt.row_gap_deg)
+            order = position_key(dirs, cam_dir, opt.row_gap_deg)
             for j, k in enumerate(order):
                 named[members[k]] = (cand[j], "frame-shading+position")
         taken.update(cand)
@@ -593,7 +589,7 @@ def _position_fallback(capture, detection, center, res: NamingResult, opt: Namin
             continue
         b = res.bars[i]
         if k in got:
-            b.name, b.source = got[k], ("elimination" if len(idx) - len(anchors) == 1 and anchors else "position-order")
+            b.name, b.source = got[k]
         else:
             b.name, b.source = None, None
             b.reason = (b.reason + "; " if b.reason else "") + refused.get(k, "no bar name left")

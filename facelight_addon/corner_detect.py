@@ -1326,7 +1326,7 @@ def position_key(ms: np.ndarray, cam_dir: np.ndarray, row_gap_deg: float) -> np.
 
 
 def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list[str], cam_dir: np.ndarray,
-                      row_gap_deg: float) -> tuple[dict[int, str], dict[int, str], list[str]]:
+                      row_gap_deg: float) -> tuple[dict[int, tuple[str, str]], dict[int, str], list[str]]:
     """Position-order names for the bars of directions `dirs` (K, 3) that `anchors` ({index:
     name}, named by annotation or frame shading) leaves unnamed, only where the names are certain.
 
@@ -1336,16 +1336,19 @@ def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list
     bars as names the bars take them in order, and in one holding fewer bars than names (a bar
     missing, but not known where) they are refused. An interval with more bars than names (the
     capture's bar list does not follow the rule) refuses every position name. A single bar left with a
-    single name left takes it by elimination. Returns ({index: name}, {index: why refused},
-    warnings)."""
+    single name left takes it by elimination. Returns ({index: (name, "position-order" or
+    "elimination")}, {index: why refused}, warnings); a bar named when it is the only one left
+    beside anchors is "elimination"."""
     K = len(dirs)
     free = [i for i in range(K) if i not in anchors]
     if not free:
         return {}, {}, []
     q_of = {n: q for q, n in enumerate(bar_names)}
-    names_left = [n for n in bar_names if n not in set(anchors.values())]
+    anchored = set(anchors.values())
+    names_left = [n for n in bar_names if n not in anchored]
+    source = "elimination" if len(free) == 1 and anchors else "position-order"
     if len(free) == 1 and len(names_left) == 1:
-        return {free[0]: names_left[0]}, {}, []
+        return {free[0]: (names_left[0], source)}, {}, []
     order = position_key(np.asarray(dirs, dtype=np.float64), cam_dir, row_gap_deg)
     pos = np.empty(K, int)
     pos[order] = np.arange(K)
@@ -1357,7 +1360,7 @@ def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list
                f"between {bad[0][0]} and {bad[0][1]}): the capture's bar list is not in position order (or a "
                "detected bar is a piece of one), so no bar is named by position")
         return {}, {i: why for i in free}, [why]
-    names: dict[int, str] = {}
+    names: dict[int, tuple[str, str]] = {}
     refused: dict[int, str] = {}
     warnings = []
     for a, b in zip(cuts, cuts[1:]):
@@ -1366,7 +1369,7 @@ def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list
             continue
         if b[1] - a[1] == b[0] - a[0]:
             for j, i in zip(range(a[0] + 1, b[0]), between):
-                names[i] = bar_names[a[1] + j - a[0]]
+                names[i] = (bar_names[a[1] + j - a[0]], source)
             continue
         cand = bar_names[a[1] + 1:b[1]]
         why = (f"only {len(between)} bars found between {a[2]} and {b[2]} of the position order for the "
@@ -1737,10 +1740,8 @@ def _name_by_position_order(bars: list[DetectedBar], live: list[int], used: dict
         got, refused, notes = names_by_position(
             np.stack([unit(bars[bi].directions.mean(axis=0)) for bi in placed]), anchors, bar_names, cam_dir,
             opts.row_gap_deg)
-        for k, nm in got.items():
-            bars[placed[k]].name = nm
-            bars[placed[k]].naming = "elimination" if len(rest) == 1 and len(got) == 1 and len(anchors) else \
-                "position-order"
+        for k, (nm, src) in got.items():
+            bars[placed[k]].name, bars[placed[k]].naming = nm, src
         for k, why in refused.items():
             bars[placed[k]].unplaced = why
         warnings.extend(dict.fromkeys(notes))
