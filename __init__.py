@@ -7,8 +7,12 @@ science in facelight_addon/ (no bpy) and the scene building in blender_render/.
 import bpy
 
 from . import operators, panels
-from .operators import annotate as _annotate, compare as _compare, fit as _fit, lights as _lights
-from .panels import fit as _fit_panels, lights as _lights_panels
+from .operators import annotate as _annotate
+from .operators import compare as _compare
+from .operators import fit as _fit
+from .operators import lights as _lights
+from .panels import fit as _fit_panels
+from .panels import lights as _lights_panels
 
 classes = (*operators.classes, *panels.classes, *_lights.classes, *_annotate.classes, *_lights_panels.classes,
            *_fit.classes, *_compare.classes, *_fit_panels.classes)

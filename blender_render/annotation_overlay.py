@@ -23,7 +23,7 @@ Three parts, stated once here:
 3. **Drawing** (`draw_overlay`, a `SpaceImageEditor` POST_PIXEL handler): on a capture's
    mirror-sphere photo, every annotated quad of that camera with its bar name and corner indices,
    the sphere circle, and after a reconstruction the reprojected rectangles (the reflections of
-   the fitted bars, `calibrate_preview.reprojected_outline`) in another colour (the paper's
+   the fitted bars, `lights.preview.reprojected_outline`) in another colour (the paper's
    Fig. 2). Labels avoid each other and the corner markers (`place_labels`): the active bar's name
    first, then the other bars' names, then corner indices, each at the first free spot around its
    point; one that finds none is left out (a small photo shows fewer corner indices, never a pile
@@ -41,9 +41,9 @@ import json
 import numpy as np
 
 try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon.capture import ANNOTATIONS_VERSION
+    from ..facelight_addon.io.capture import ANNOTATIONS_VERSION
 except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from facelight_addon.capture import ANNOTATIONS_VERSION
+    from facelight_addon.io.capture import ANNOTATIONS_VERSION
 
 #: Corners per bar (annotation order: lights.CORNER_SIGNS).
 N_CORNERS = 4
@@ -513,9 +513,9 @@ HIGHLIGHT: dict = {}
 def compute_outlines(capture, lights) -> dict:
     """{camera: [(bar name, closed polyline (N, 2) in pixels)]} of every bar's reflection."""
     try:
-        from ..facelight_addon.calibrate_preview import reprojected_outline
+        from ..facelight_addon.lights.preview import reprojected_outline
     except ImportError:
-        from facelight_addon.calibrate_preview import reprojected_outline
+        from facelight_addon.lights.preview import reprojected_outline
     out = {}
     for cam in capture.cameras:
         lines = []
@@ -536,11 +536,11 @@ def outlines_for(capture_path: str, lights_path: str) -> dict | None:
         return None
     try:
         try:
-            from ..facelight_addon.capture import load_capture
-            from ..facelight_addon.lights import load_lights
+            from ..facelight_addon.io.capture import load_capture
+            from ..facelight_addon.lights.model import load_lights
         except ImportError:
-            from facelight_addon.capture import load_capture
-            from facelight_addon.lights import load_lights
+            from facelight_addon.io.capture import load_capture
+            from facelight_addon.lights.model import load_lights
         OUTLINES[capture_path] = compute_outlines(load_capture(capture_path), load_lights(lights_path))
     except Exception:  # noqa: BLE001 - drawing must never raise; the panel reports the lights' state
         _OUTLINE_FAILED.add(key)

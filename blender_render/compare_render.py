@@ -43,31 +43,31 @@ import bpy
 import numpy as np
 
 try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon.atomic import atomic_dir, write_json_atomic
-    from ..facelight_addon.capture import CAPTURE_FILE, Capture, load_capture
-    from ..facelight_addon.errors import FaceLightError
-    from ..facelight_addon.exr import read_exr, write_exr
-    from ..facelight_addon.camera import to_blender
-    from ..facelight_addon.lights import BarLight, Lights, grid_columns, load_lights
-    from ..facelight_addon.mesh import load_obj
     from ..facelight_addon import synth as synth_core
+    from ..facelight_addon.base.atomic import atomic_dir, write_json_atomic
+    from ..facelight_addon.base.errors import FaceLightError
+    from ..facelight_addon.geometry.camera import to_blender
+    from ..facelight_addon.io.capture import CAPTURE_FILE, Capture, load_capture
+    from ..facelight_addon.io.exr import read_exr, write_exr
+    from ..facelight_addon.io.obj import load_obj
+    from ..facelight_addon.lights.model import BarLight, Lights, grid_columns, load_lights
     from ..facelight_addon.synth import compose
     from . import synth_render as sr
     from .cameras import apply_render_settings
     from .import_capture import build_scene
 except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from facelight_addon.atomic import atomic_dir, write_json_atomic
-    from facelight_addon.capture import CAPTURE_FILE, Capture, load_capture
-    from facelight_addon.errors import FaceLightError
-    from facelight_addon.exr import read_exr, write_exr
-    from facelight_addon.camera import to_blender
-    from facelight_addon.lights import BarLight, Lights, grid_columns, load_lights
-    from facelight_addon.mesh import load_obj
-    from facelight_addon import synth as synth_core
-    from facelight_addon.synth import compose
     from blender_render import synth_render as sr
     from blender_render.cameras import apply_render_settings
     from blender_render.import_capture import build_scene
+    from facelight_addon import synth as synth_core
+    from facelight_addon.base.atomic import atomic_dir, write_json_atomic
+    from facelight_addon.base.errors import FaceLightError
+    from facelight_addon.geometry.camera import to_blender
+    from facelight_addon.io.capture import CAPTURE_FILE, Capture, load_capture
+    from facelight_addon.io.exr import read_exr, write_exr
+    from facelight_addon.io.obj import load_obj
+    from facelight_addon.lights.model import BarLight, Lights, grid_columns, load_lights
+    from facelight_addon.synth import compose
 
 COMPARE_VERSION = 1
 #: Cycles seed of the comparison renders: fixed (deterministic output) and unlike the small seeds

@@ -51,11 +51,11 @@ import bpy
 from . import images as photos
 
 try:  # inside the extension
-    from ..facelight_addon.errors import FaceLightError
-    from ..facelight_addon.exr import exr_info
+    from ..facelight_addon.base.errors import FaceLightError
+    from ..facelight_addon.io.exr import exr_info
 except ImportError:  # from the repository (tests, scripts)
-    from facelight_addon.errors import FaceLightError
-    from facelight_addon.exr import exr_info
+    from facelight_addon.base.errors import FaceLightError
+    from facelight_addon.io.exr import exr_info
 
 #: Map files of a maps folder: role -> (file name, required, colour space: "linear" or "data").
 MAPS = {

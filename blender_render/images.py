@@ -1,7 +1,7 @@
 """Blender images from capture photos and numpy arrays, and numpy arrays back from Blender images.
 
 Conventions (stated once): numpy images are (H, W[, C]) float32 with row 0 = the top row (as in
-the capture format and `facelight_addon.exr.read_exr`); Blender stores pixels bottom row first, as
+the capture format and `facelight_addon.io.exr.read_exr`); Blender stores pixels bottom row first, as
 a flat RGBA float array. Every conversion here flips rows exactly once.
 
 Photos are loaded with `bpy.data.images.load`: the datablock references the EXR file and Blender

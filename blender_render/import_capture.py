@@ -33,15 +33,15 @@ from . import images as photos
 from .cameras import apply_render_settings, camera_object
 
 try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon.camera import to_blender
-    from ..facelight_addon.capture import CAPTURE_FILE, Capture, CaptureInvalid, load_capture
-    from ..facelight_addon.errors import FaceLightError
-    from ..facelight_addon.mesh import load_obj
+    from ..facelight_addon.base.errors import FaceLightError
+    from ..facelight_addon.geometry.camera import to_blender
+    from ..facelight_addon.io.capture import CAPTURE_FILE, Capture, CaptureInvalid, load_capture
+    from ..facelight_addon.io.obj import load_obj
 except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from facelight_addon.camera import to_blender
-    from facelight_addon.capture import CAPTURE_FILE, Capture, CaptureInvalid, load_capture
-    from facelight_addon.errors import FaceLightError
-    from facelight_addon.mesh import load_obj
+    from facelight_addon.base.errors import FaceLightError
+    from facelight_addon.geometry.camera import to_blender
+    from facelight_addon.io.capture import CAPTURE_FILE, Capture, CaptureInvalid, load_capture
+    from facelight_addon.io.obj import load_obj
 
 #: Child collections of a capture's root collection, in this order.
 CHILDREN = ("Cameras", "Mesh", "Lights", "Mirror Sphere")

@@ -27,9 +27,8 @@ from the RGB ratio, radius 0.
 
 from __future__ import annotations
 
-import numpy as np
-
 import bpy
+import numpy as np
 from mathutils import Matrix
 
 #: Name of the collection holding the reconstructed lights.
@@ -115,7 +114,7 @@ def _light_object(col, existing: dict, key, name: str, kind: str) -> "bpy.types.
 
 
 def build_lights(scene, lights, parent=None, point_lights: bool = False, capture: str = "") -> dict:
-    """Create or update the area (and point) lights of `lights` (facelight_addon.lights.Lights).
+    """Create or update the area (and point) lights of `lights` (facelight_addon.lights.model.Lights).
 
     Objects of bars no longer present (or point lights when switched off) are removed; existing
     ones (in the collection, or tagged with `capture` anywhere in the file) are updated in place

@@ -31,19 +31,19 @@ import numpy as np
 from mathutils import Matrix
 
 try:  # inside the extension
-    from ..facelight_addon.camera import to_blender
-    from ..facelight_addon.errors import FaceLightError
-    from ..facelight_addon.mirror_sphere import outline_pixels
+    from ..facelight_addon.base.errors import FaceLightError
+    from ..facelight_addon.geometry.camera import to_blender
+    from ..facelight_addon.lights.mirror_sphere import outline_pixels
     from ..facelight_addon.synth.principled import render_seeds
     from ..facelight_addon.synth.scene import RawRenders, SceneSpec
     from .cameras import apply_render_settings, camera_object
 except ImportError:  # from the repository (CLI, tests)
-    from facelight_addon.camera import to_blender
-    from facelight_addon.errors import FaceLightError
-    from facelight_addon.mirror_sphere import outline_pixels
+    from blender_render.cameras import apply_render_settings, camera_object
+    from facelight_addon.base.errors import FaceLightError
+    from facelight_addon.geometry.camera import to_blender
+    from facelight_addon.lights.mirror_sphere import outline_pixels
     from facelight_addon.synth.principled import render_seeds
     from facelight_addon.synth.scene import RawRenders, SceneSpec
-    from blender_render.cameras import apply_render_settings, camera_object
 
 VIEW_LAYER = "ViewLayer"
 

@@ -12,16 +12,16 @@ import sys
 import time
 from pathlib import Path
 
-from .atomic import write_json_atomic
-from .bench_fit import run_bench_fit
-from .bench_lights import run_bench_lights
-from .bench_lights_matrix import run_matrix
-from .blender_side import import_blender_side
-from .calibrate import CalibrateOptions, run_calibrate
-from .camera_import import load_cameras
-from .capture import count_errors, validate_capture
-from .errors import FaceLightError
-from .fit import FitOptions, run_fit
+from .appearance.fit import FitOptions, run_fit
+from .base.atomic import write_json_atomic
+from .base.blender_side import import_blender_side
+from .base.errors import FaceLightError
+from .bench.fit import run_bench_fit
+from .bench.lights import run_bench_lights
+from .bench.lights_matrix import run_matrix
+from .io.cameras import load_cameras
+from .io.capture import count_errors, validate_capture
+from .lights.calibrate import CalibrateOptions, run_calibrate
 from .synth import run_synth
 
 
@@ -107,7 +107,7 @@ def cmd_fit(args) -> int:
 
 
 def _roughness_arg(text: str):
-    """--roughness: "estimate" (None: fit_specular searches it) or a number in (0, 1] (fixed)."""
+    """--roughness: "estimate" (None: appearance.specular searches it) or a number in (0, 1] (fixed)."""
     if text is None or str(text).strip().lower() == "estimate":
         return None
     try:

@@ -10,10 +10,10 @@ from bpy_extras.io_utils import ImportHelper
 from ..blender_render import images as photos
 from ..blender_render.cameras import apply_render_settings, read_camera
 from ..blender_render.import_capture import import_capture
-from ..facelight_addon.camera import to_blender
-from ..facelight_addon.capture import CaptureInvalid, count_errors, load_capture
-from ..facelight_addon.errors import FaceLightError
-from ..facelight_addon.lights import load_lights
+from ..facelight_addon.base.errors import FaceLightError
+from ..facelight_addon.geometry.camera import to_blender
+from ..facelight_addon.io.capture import CaptureInvalid, count_errors, load_capture
+from ..facelight_addon.lights.model import load_lights
 from . import compare as compare_ops
 from . import fit as fit_ops
 from . import lights as lights_ops

@@ -26,7 +26,7 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..facelight_addon.errors import FaceLightError
+from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .fit import lights_file, maps_folder
 from .progress import CompareProgress

@@ -21,7 +21,7 @@ import bpy
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..blender_render import fit_material
-from ..facelight_addon.errors import FaceLightError
+from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .progress import FitProgress
 
@@ -275,7 +275,7 @@ class _Job(worker.Job):
 
     def __init__(self, capture: str, lights: Path, options, out: Path, echo: bool = False):
         self.capture, self.lights, self.options, self.out = capture, lights, options, out
-        from ..facelight_addon.fit import levels_for
+        from ..facelight_addon.appearance.fit import levels_for
 
         self.reader = FitProgress(levels_for(options.resolution, options.coarse_to_fine))
         super().__init__(echo)
@@ -288,7 +288,7 @@ class _Job(worker.Job):
 
     def work(self) -> tuple:  # worker thread: no bpy here
         try:
-            from ..facelight_addon.fit import FitCancelled, run_fit
+            from ..facelight_addon.appearance.fit import FitCancelled, run_fit
         except ImportError as err:
             raise FaceLightError(f"the appearance fit is not available in this build ({err})") from None
         try:
@@ -302,7 +302,7 @@ def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str
                  holdout=()):
     """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; `holdout`:
     frame names only scored; raises FaceLightError (or ImportError when the core has no fit)."""
-    from ..facelight_addon.fit import FitOptions
+    from ..facelight_addon.appearance.fit import FitOptions
 
     try:
         opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),

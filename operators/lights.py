@@ -2,7 +2,7 @@
 saving and loading the capture's annotations file, and reconstructing the LED bars as lights.
 
 Thin: each operator converts between the scene state and the core's documents and calls one
-core function (`corner_detect.detect_corners`, `annotation_file.save_annotations`,
+core function (`lights.detect.detect_corners`, `annotation_file.save_annotations`,
 `calibrate.run_calibrate`) or one blender_render function (`lights_scene.build_lights`). The
 state remembers the file it was loaded from (`base`), so a save merges the state's changes into
 the file and never drops what the state does not hold. The reconstruction runs in a worker thread that never
@@ -20,18 +20,25 @@ import time
 from pathlib import Path
 
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
-                       StringProperty)
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
 from ..blender_render import lights_scene
-from ..facelight_addon import annotation_file
-from ..facelight_addon.capture import CAPTURE_FILE, load_capture, validate_annotations
-from ..facelight_addon.errors import FaceLightError
+from ..facelight_addon.base.errors import FaceLightError
+from ..facelight_addon.io import annotation_file
+from ..facelight_addon.io.capture import CAPTURE_FILE, load_capture, validate_annotations
 from . import status, worker
-from .status import DEFAULT_ANNOTATIONS, annotations_target, capture_info
 from .progress import CalibrateProgress
+from .status import DEFAULT_ANNOTATIONS, annotations_target, capture_info
 
 #: The reconstruction's lights.json is written here first, and moved over lights.json on success.
 PENDING_LIGHTS = ".lights.reconstructing.json"
@@ -167,7 +174,7 @@ def save_state(state, capture_path: str) -> tuple[annotation_file.AnnotationsSav
 def results_from_lights(state, lights, outliers=None) -> None:
     """Per-bar residuals and outlier flags (calibrate.residual_outliers), and per-stage times, into
     the panel state."""
-    from ..facelight_addon.calibrate import residual_outliers  # scipy and the light fit: not at registration
+    from ..facelight_addon.lights.calibrate import residual_outliers  # scipy and the light fit: not at registration
 
     cal = lights.extra.get("calibration") or {}
     flagged = {}
@@ -227,8 +234,8 @@ class FACELIGHT_OT_detect_corners(bpy.types.Operator):
         return _capture_or_poll(cls, context)
 
     def execute(self, context):
-        from ..facelight_addon.corner_detect import detect_corners
-        from ..facelight_addon.exr import read_exr
+        from ..facelight_addon.io.exr import read_exr
+        from ..facelight_addon.lights.detect import detect_corners
 
         scene = context.scene
         path, state = scene.facelight.capture_path, scene.facelight_lights
@@ -391,7 +398,7 @@ class _Job(worker.Job):
         return progress.line()
 
     def work(self) -> tuple:  # worker thread: no bpy here
-        from ..facelight_addon.calibrate import run_calibrate
+        from ..facelight_addon.lights.calibrate import run_calibrate
 
         try:
             record = run_calibrate(self.capture_path, out=self.out, options=self.options, progress=self.progress)
@@ -434,7 +441,7 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
 
     def make_job(self, context, echo: bool):
         """Save changed annotations, and the job's options; returns the job or None (reported)."""
-        from ..facelight_addon.calibrate import CalibrateOptions
+        from ..facelight_addon.lights.calibrate import CalibrateOptions
 
         scene = context.scene
         state, path = scene.facelight_lights, scene.facelight.capture_path
@@ -510,7 +517,7 @@ class FACELIGHT_OT_load_lights(bpy.types.Operator):
         return " ".join(cls.__doc__.split())
 
     def execute(self, context):
-        from ..facelight_addon.lights import load_lights
+        from ..facelight_addon.lights.model import load_lights
 
         capture = context.scene.facelight.capture_path
         path = Path(bpy.path.abspath(self.filepath)) if self.filepath else Path(capture) / "lights.json"

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import bpy
 
-from ..facelight_addon.capture import CAPTURE_FILE
+from ..facelight_addon.io.capture import CAPTURE_FILE
 
 LIGHTS_FILE = "lights.json"
 MAPS_DIR = "maps"

@@ -22,7 +22,7 @@ import traceback
 
 import bpy
 
-from ..facelight_addon.errors import FaceLightError
+from ..facelight_addon.base.errors import FaceLightError
 
 
 class Cancelled(Exception):

@@ -8,9 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from facelight_addon.camera import Camera, look_at
-from facelight_addon.exr import write_exr
-from facelight_addon.mesh import Mesh, write_obj
+from facelight_addon.geometry.camera import Camera, look_at
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.io.exr import write_exr
+from facelight_addon.io.obj import write_obj
 
 W, H = 32, 24
 
@@ -66,16 +67,16 @@ def make_capture(folder: Path) -> Path:
 def finer_capture(src: Path, dst: Path, k: int, hidden_bars: tuple[str, ...] = ()) -> Path:
     """A copy of a synthetic capture (one with gt/lights.json, e.g. `synth --preset tiny`) with
     k x k pixels per pixel: the cameras' K and sizes scaled (pixel centres at integers:
-    c' = (c + 1/2) k - 1/2), the mirror photos rendered again analytically (`mirror_render`, a
+    c' = (c + 1/2) k - 1/2), the mirror photos rendered again analytically (`testing.mirror_render`, a
     dim studio so the sphere's outline shows; the bars of `hidden_bars` left out), every other
     photo repeated k x k, the annotations' corners and circles scaled. Bar reflections a few
     pixels wide: what the corner detector needs, and the tiny capture's 1 px reflections lack."""
     import shutil
 
-    from facelight_addon.capture import load_capture
-    from facelight_addon.exr import read_exr
-    from facelight_addon.lights import load_lights
-    from facelight_addon.mirror_render import render_mirror_sphere
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.exr import read_exr
+    from facelight_addon.lights.model import load_lights
+    from facelight_addon.testing.mirror_render import render_mirror_sphere
 
     dst = Path(dst)
     shutil.copytree(src, dst)

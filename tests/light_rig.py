@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from facelight_addon.camera import Camera, look_at
-from facelight_addon.lights import Rectangle
-from facelight_addon.mirror_sphere import project_reflection, sphere_image_circle
+from facelight_addon.geometry.camera import Camera, look_at
+from facelight_addon.lights.mirror_sphere import project_reflection, sphere_image_circle
+from facelight_addon.lights.model import Rectangle
 
 RADIUS = 0.05
 

@@ -1,4 +1,4 @@
-"""The annotations file's merge and save (facelight_addon.annotation_file): a save applies only
+"""The annotations file's merge and save (facelight_addon.io.annotation_file): a save applies only
 what the editor changed, keeps everything else of the file (sphere circles, other cameras and
 bars, unknown keys), keeps the previous file as annotations.json.bak, and never replaces the file
 with something invalid or unreadable."""
@@ -9,10 +9,10 @@ import copy
 import json
 
 import pytest
-
 from capture_fixtures import make_capture
-from facelight_addon.annotation_file import backup_path, merge_annotations, save_annotations
-from facelight_addon.errors import FaceLightError
+
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.io.annotation_file import backup_path, merge_annotations, save_annotations
 
 DISK = {
     "version": 1,

@@ -165,14 +165,18 @@ def local_imports_in_core(modules, imports) -> list[str]:
 
 
 def layer_table(doc: Path = ROOT / "docs" / "architecture.md") -> list[tuple[str, list[str]]]:
-    """[(layer, [core module, ...]), ...] lowest first, from docs/architecture.md's layer table."""
+    """[(layer, [core module, ...]), ...] lowest first, from docs/architecture.md's layer table: a
+    layer is one sub-package of the core (the app layer: the core's top), its modules are named
+    relative to it, and the package's own `__init__` belongs to it."""
     text = doc.read_text(encoding="utf-8")
     rows = text.split("<!-- layers:", 1)[1].split("\n\n", 1)[0].splitlines()[3:]
     out = []
     for row in rows:
         cells = [c.strip() for c in row.strip().strip("|").split("|")]
-        mods = [m.strip().replace("\\_", "_") for m in cells[1].split(",")]
-        out.append((cells[0], [CORE if m == CORE else f"{CORE}.{m}" for m in mods]))
+        package = cells[1].strip("`/").replace("/", ".")
+        package = CORE if package == CORE else f"{CORE}.{package}"
+        mods = [m.strip().replace("\\_", "_") for m in cells[2].split(",")]
+        out.append((cells[0], [package] + [f"{package}.{m}" for m in mods]))
     return out
 
 

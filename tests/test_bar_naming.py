@@ -1,4 +1,4 @@
-"""Bar names from face frames (facelight_addon/bar_naming.py) on synthetic captures whose bar names
+"""Bar names from face frames (facelight_addon/lights/naming.py) on synthetic captures whose bar names
 are shuffled pair-wise, so that the documented position order names them wrongly and only the
 frames' shading can get them right.
 
@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facelight_addon.bar_naming import NamingOptions, apply_names, name_bars_from_frames, shading_matrix
-from facelight_addon.capture import Frame, load_capture
-from facelight_addon.corner_detect import DetectedBar, DetectionResult, position_key
-from facelight_addon.mirror_sphere import reflected_rays
+from facelight_addon.io.capture import Frame, load_capture
+from facelight_addon.lights.detect import DetectedBar, DetectionResult, position_key
+from facelight_addon.lights.mirror_sphere import reflected_rays
+from facelight_addon.lights.naming import NamingOptions, apply_names, name_bars_from_frames, shading_matrix
 
 SAMPLE = Path(os.environ.get("FACELIGHT_SAMPLE", Path(__file__).resolve().parents[1] / "sample_scenes" / "sample"))
 
@@ -204,9 +204,9 @@ def test_all_on_only_falls_back_to_position_order(tiny):
 def single_bar_frames(cap, inv) -> dict:
     """Single-bar frames of `cap` rendered by the module's own Lambert + shadow model from the
     ground-truth bars (albedo 1, one cross-polarized view); sets cap.frames, returns the images."""
-    from facelight_addon.lights import load_lights
-    from facelight_addon.mesh import load_obj
-    from facelight_addon.raycast import RayCaster
+    from facelight_addon.geometry.raycast import RayCaster
+    from facelight_addon.io.obj import load_obj
+    from facelight_addon.lights.model import load_lights
 
     gt = load_lights(cap.path("gt/lights.json"))
     mesh = load_obj(cap.path(cap.mesh))
@@ -294,8 +294,8 @@ def test_the_fallback_does_not_shift_names_past_a_missing_bar(tiny):
 # --- the sample: real detection ------------------------------------------------------------------
 @pytest.mark.skipif(not (SAMPLE / "capture.json").exists(), reason="no sample capture (FACELIGHT_SAMPLE)")
 def test_sample_shuffled_detected_bars(tmp_path):
-    from facelight_addon.corner_detect import detect_corners
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
+    from facelight_addon.lights.detect import detect_corners
 
     ren = shuffled_copy(SAMPLE, tmp_path / "s")
     cap = load_capture(tmp_path / "s")

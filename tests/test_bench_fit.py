@@ -12,9 +12,9 @@ from argparse import Namespace
 import numpy as np
 import pytest
 
-from facelight_addon import bench_fit as bf
-from facelight_addon import fit
-from facelight_addon.errors import FaceLightError
+from facelight_addon.appearance import fit
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.bench import fit as bf
 
 
 def test_area_average_blocks_and_mask_weights():
@@ -105,7 +105,7 @@ def test_fit_command_lines():
     assert bf.fit_argv("c", "l", "positional", 256, [], "o", {"shadow_samples": 0})[-4:] == \
         ["--shadow-samples", "0", "--out", "o"]
     argv = bf.fit_argv("c", "l", "polarized", 256, ["pair03"], "o", {"fresnel_cells": 10})
-    assert argv[:3] == ["-m", "facelight_addon.bench_fit", "fit-options"]
+    assert argv[:3] == ["-m", "facelight_addon.bench.fit", "fit-options"]
     assert json.loads(argv[3]) == {"model": "polarized", "resolution": 256, "sss": False, "holdout": ["pair03"],
                                    "fresnel_cells": 10}
 
@@ -162,7 +162,7 @@ def test_bench_fit_on_tiny(tiny, tmp_path):
 
 def test_inputs_hash_changes_with_the_capture_and_the_lights(tmp_path):
     """A re-rendered capture under the same path must not reuse the runs of the old one."""
-    from facelight_addon.bench_fit import _inputs_hash, fit_argv
+    from facelight_addon.bench.fit import _inputs_hash, fit_argv
 
     (tmp_path / "capture.json").write_text('{"a": 1}')
     (tmp_path / "lights.json").write_text('{"b": 1}')

@@ -19,9 +19,10 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.exr import read_exr  # noqa: E402
+from blender_extension import ext, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+from blender_extension import submodule as _sub
 
-from blender_extension import ext, submodule as _sub, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+from facelight_addon.io.exr import read_exr  # noqa: E402
 
 #: A comparison's progress line as printed in background mode: every compare message in words.
 COMPARE_PROGRESS = re.compile(r"facelight: Comparing · (?:building the scene|cam00 (?:diffuse|specular) render "

@@ -6,7 +6,7 @@ The repository root is loaded as a package (as Blender loads the extension); Ble
 an empty factory file before every test. The capture is `synth --preset tiny --seed 0` (made once
 per session, copied per test); its ground-truth maps folder `gt/` has the same file names as a
 fit's output. The tests that run the fit itself are skipped while the core has no
-`facelight_addon.fit`.
+`facelight_addon.appearance.fit`.
 """
 
 from __future__ import annotations
@@ -26,14 +26,15 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.exr import read_exr  # noqa: E402
+from blender_extension import ext, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+from blender_extension import submodule as _sub
 
-from blender_extension import ext, submodule as _sub, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+from facelight_addon.io.exr import read_exr  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = Path(os.environ.get("FACELIGHT_SAMPLE", ROOT / "sample_scenes" / "sample"))
-HAS_FIT = importlib.util.find_spec("facelight_addon.fit") is not None
-needs_fit = pytest.mark.skipif(not HAS_FIT, reason="the core has no facelight_addon.fit yet")
+HAS_FIT = importlib.util.find_spec("facelight_addon.appearance.fit") is not None
+needs_fit = pytest.mark.skipif(not HAS_FIT, reason="the core has no facelight_addon.appearance.fit yet")
 ROLES = ("diffuse", "specular", "normal_tangent", "mask")
 
 
@@ -165,7 +166,7 @@ def test_reload_replaces_in_place(ext, tiny, tmp_path):
     # another folder with other values, and its own fit.json: the same datablock names, new pixels
     other = tmp_path / "maps2"
     shutil.copytree(tiny / "gt", other)
-    from facelight_addon.exr import write_exr
+    from facelight_addon.io.exr import write_exr
     diffuse = read_exr(other / "diffuse.exr")
     write_exr(other / "diffuse.exr", (0.5 * diffuse).astype(np.float32))
     (other / "mask.exr").unlink()
@@ -212,7 +213,7 @@ def _corrupt(folder: Path, how: str) -> None:
     elif how == "missing":
         f.unlink()
     elif how == "size":
-        from facelight_addon.exr import write_exr
+        from facelight_addon.io.exr import write_exr
         write_exr(f, np.zeros((128, 128), np.float32), channels=["Y"])
 
 
@@ -361,8 +362,8 @@ def test_full_model_refused_with_reason(ext, tiny):
     """'full' is listed; where the core refuses it (FitOptions.check), the Fit button is greyed out
     with the core's reason, and calling the operator anyway gives that reason in one line."""
     fit_ops = _sub("operators.fit")
-    from facelight_addon.errors import FaceLightError
-    from facelight_addon.fit import FitOptions
+    from facelight_addon.appearance.fit import FitOptions
+    from facelight_addon.base.errors import FaceLightError
 
     _fit_state(tiny, model="full")
     try:
@@ -390,7 +391,7 @@ def test_separation_fresnel_reaches_the_core(ext, tiny):
     an unknown value is refused in one line by the core's check."""
     fit_ops = _sub("operators.fit")
     state = _fit_state(tiny)
-    from facelight_addon.fit import FitOptions
+    from facelight_addon.appearance.fit import FitOptions
 
     assert state.separation_fresnel == FitOptions().separation_fresnel == "p"  # the panel shows the core's default
     assert fit_ops.make_options("baseline", 256, False).separation_fresnel == "p"
@@ -408,7 +409,7 @@ def test_roughness_choice_reaches_the_core(ext, tiny):
     FitOptions.roughness, a bad one is refused in one line; the result shows fit.json's roughness."""
     fit_ops = _sub("operators.fit")
     state = _fit_state(tiny)
-    from facelight_addon.fit import FitOptions
+    from facelight_addon.appearance.fit import FitOptions
 
     assert state.estimate_roughness and FitOptions().roughness is None
     assert fit_ops.make_options("polarized", 256, False, "p", None).roughness is None

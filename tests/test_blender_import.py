@@ -19,16 +19,14 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.camera import Camera, look_at  # noqa: E402
-from facelight_addon.capture import save_capture  # noqa: E402
-from facelight_addon.exr import read_exr, write_exr  # noqa: E402
-from facelight_addon.mesh import Mesh, load_obj, write_obj  # noqa: E402
+from facelight_addon.geometry.camera import Camera, look_at  # noqa: E402
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.io.capture import save_capture  # noqa: E402
+from facelight_addon.io.exr import read_exr, write_exr  # noqa: E402
+from facelight_addon.io.obj import load_obj, write_obj  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 from blender_extension import PACKAGE, ext, load_extension  # noqa: E402,F401  (ext is a fixture)
-
-
-
 
 # --- a small capture written with the core's own writers ------------------------------------
 W, H = 40, 30
@@ -240,7 +238,7 @@ def test_malformed_json_is_refused(ext, capture_dir, tmp_path):
 
 
 def test_missing_image_is_refused_with_the_validators_message(ext, capture_dir, tmp_path):
-    from facelight_addon.capture import validate_capture
+    from facelight_addon.io.capture import validate_capture
 
     bad = tmp_path / "missing"
     shutil.copytree(capture_dir, bad)
@@ -262,8 +260,9 @@ def test_every_problem_is_reported_up_to_a_cap(ext, capture_dir, tmp_path):
     assert "Capture refused: 6 problems" in msg.splitlines()[0]  # the summary comes first
     assert len([line for line in msg.splitlines() if "not found" in line]) == 6  # under the cap: all
 
-    from facelight_addon.capture import Problem
     from facelight_under_test.operators.capture import MAX_REPORTED, report_problems
+
+    from facelight_addon.io.capture import Problem
 
     class Op:
         reports: list = []

@@ -21,12 +21,13 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.camera import Camera, look_at  # noqa: E402
-from facelight_addon.lights import BarLight, Lights, Rectangle, load_lights  # noqa: E402
-from facelight_addon.mirror_render import render_mirror_sphere  # noqa: E402
-from facelight_addon.mirror_sphere import project_reflection  # noqa: E402
+from blender_extension import PACKAGE, ext, load_extension, tiny  # noqa: E402,F401  (fixtures)
+from blender_extension import submodule as _sub
 
-from blender_extension import PACKAGE, ext, load_extension, submodule as _sub, tiny  # noqa: E402,F401  (fixtures)
+from facelight_addon.geometry.camera import Camera, look_at  # noqa: E402
+from facelight_addon.lights.mirror_sphere import project_reflection  # noqa: E402
+from facelight_addon.lights.model import BarLight, Lights, Rectangle, load_lights  # noqa: E402
+from facelight_addon.testing.mirror_render import render_mirror_sphere  # noqa: E402
 
 
 def _import(path: Path):
@@ -261,7 +262,7 @@ def _mirror_photos_without_bars(capture: Path):
     one bar of four), so Detect finds nothing. The files are restored byte for byte after."""
     from scipy.ndimage import gaussian_filter
 
-    from facelight_addon.exr import read_exr, write_exr
+    from facelight_addon.io.exr import read_exr, write_exr
 
     saved = {}
     for f in sorted((capture / "mirror").glob("*.exr")):

@@ -29,9 +29,10 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.lights import load_lights  # noqa: E402
+from blender_extension import ext, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+from blender_extension import submodule as _sub
 
-from blender_extension import ext, submodule as _sub, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
+from facelight_addon.lights.model import load_lights  # noqa: E402
 
 BARS = {"bar06", "bar07", "bar24", "bar25"}
 
@@ -272,7 +273,7 @@ def _refused_call(fn):
 def test_progress_reads_the_core_messages(ext):
     """The core's progress messages, worded as run_fit and run_calibrate word them today (a real run's
     lines are checked in test_reconstruct_twice_replaces_its_lights and tests/test_blender_fit.py)."""
-    from facelight_addon.calibrate import CalibrateOptions
+    from facelight_addon.lights.calibrate import CalibrateOptions
 
     progress = _sub("operators.progress")
     fit = progress.FitProgress([256, 512])
@@ -334,7 +335,7 @@ def test_labels_fit_the_sidebar(ext):
     at the default sidebar width (220 px: about 190 px inside a panel, 160 px in a box with an icon)."""
     import blf
 
-    from facelight_addon.calibrate import CalibrateOptions
+    from facelight_addon.lights.calibrate import CalibrateOptions
 
     blf.size(0, 11)
 

@@ -153,9 +153,9 @@ def test_detect_on_tiny(capture):
     tiny capture detection cannot work: the two bars of a pair reflect as one blob ~2 px wide on
     the 36 px sphere, which the detector rejects (merged, or a side with too few points); the one
     bar it finds in two views cannot be named, and calibrate says so in one line."""
-    from facelight_addon.capture import load_capture
-    from facelight_addon.corner_detect import detect_corners
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.exr import read_exr
+    from facelight_addon.lights.detect import detect_corners
 
     ann_path = capture / "mirror" / "annotations.json"
     circles = json.loads(ann_path.read_text())["sphere"]
@@ -191,7 +191,7 @@ def test_bench_lights_on_tiny(capture, tmp_path, capsys):
     """The benchmark's whole path on the tiny capture (3 views: the whole triplet)."""
     from argparse import Namespace
 
-    from facelight_addon.bench_lights import run_bench_lights
+    from facelight_addon.bench.lights import run_bench_lights
 
     out = tmp_path / "bench" / "lights.json"
     rec = run_bench_lights(Namespace(capture=str(capture), sigmas="0.5", views="3", seed=0, out=str(out),
@@ -222,11 +222,11 @@ def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_a
     Taking the last round made the stage chaotic: corners 1e-7 px apart gave spheres 6.8 and
     5.6 mm off (and two CPUs' BLAS gave 1.5 and 6.8 mm). Unsettled, the stage keeps its sharp
     first solve and says so: the answers then agree to a micrometre."""
-    from facelight_addon import bench_lights as bl
-    from facelight_addon.capture import load_capture
-    from facelight_addon.exr import read_exr
-    from facelight_addon.light_fit import CornerObservations, LightFitOptions, fit_lights
-    from facelight_addon.light_outline import OutlineOptions, refine_with_outlines
+    from facelight_addon.bench import lights as bl
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.exr import read_exr
+    from facelight_addon.lights.outline import OutlineOptions, refine_with_outlines
+    from facelight_addon.lights.solve import CornerObservations, LightFitOptions, fit_lights
 
     cap = load_capture(tiny_capture / "capture.json")
     ann = json.loads(cap.path(cap.mirror_sphere.annotations).read_text())
@@ -251,7 +251,7 @@ def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_a
 def test_a_bar_is_an_outlier_only_above_the_corners_own_noise():
     """Twice the median and above 0.1 px: on exact annotations (median ~1e-5 px) a bar at 0.04 px
     was flagged as thousands of times the median; a bar 3 px off among 0.3 px ones still is."""
-    from facelight_addon.calibrate import residual_outliers
+    from facelight_addon.lights.calibrate import residual_outliers
 
     med, high = residual_outliers({"a": 1e-5, "b": 2e-5, "c": 1.5e-5, "d": 0.04})
     assert med == pytest.approx(1.75e-5) and high == {}

@@ -10,7 +10,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facelight_addon.camera import (  # noqa: E402
+from facelight_addon.base.errors import FaceLightError  # noqa: E402
+from facelight_addon.geometry.camera import (  # noqa: E402
     BlenderCameraParams,
     Camera,
     from_blender,
@@ -18,7 +19,6 @@ from facelight_addon.camera import (  # noqa: E402
     resolve_sensor_fit,
     to_blender,
 )
-from facelight_addon.errors import FaceLightError  # noqa: E402
 
 # Typical machine-vision lenses (k1, k2, p1, p2, k3) with the focal length they come with, in
 # pixels, for a 2448 x 2048 sensor: a wide 8 mm lens with strong barrel distortion, a 16 mm lens

@@ -25,7 +25,7 @@ from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Vector  # noqa: E402
 
 from blender_render.cameras import apply_render_settings, camera_object, read_camera  # noqa: E402
-from facelight_addon.camera import Camera, look_at, to_blender  # noqa: E402
+from facelight_addon.geometry.camera import Camera, look_at, to_blender  # noqa: E402
 
 # name: (width, height, fx, fy, cx, cy)
 CASES = {

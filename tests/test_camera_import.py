@@ -17,9 +17,9 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facelight_addon.camera import Camera, look_at  # noqa: E402
-from facelight_addon.camera_import import load_cameras, load_colmap, load_opencv  # noqa: E402
-from facelight_addon.errors import FaceLightError  # noqa: E402
+from facelight_addon.base.errors import FaceLightError  # noqa: E402
+from facelight_addon.geometry.camera import Camera, look_at  # noqa: E402
+from facelight_addon.io.cameras import load_cameras, load_colmap, load_opencv  # noqa: E402
 
 COLMAP_MODEL_IDS = {"SIMPLE_PINHOLE": 0, "PINHOLE": 1, "SIMPLE_RADIAL": 2, "RADIAL": 3, "OPENCV": 4,
                     "OPENCV_FISHEYE": 5, "FULL_OPENCV": 6}

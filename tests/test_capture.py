@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from capture_fixtures import H, W, make_capture, quad_mesh
-from facelight_addon.atomic import atomic_dir, atomic_path, write_json_atomic
-from facelight_addon.capture import CaptureInvalid, load_capture, save_capture, validate_capture
-from facelight_addon.exr import write_exr
-from facelight_addon.mesh import load_obj, write_obj
+
+from facelight_addon.base.atomic import atomic_dir, atomic_path, write_json_atomic
+from facelight_addon.io.capture import CaptureInvalid, load_capture, save_capture, validate_capture
+from facelight_addon.io.exr import write_exr
+from facelight_addon.io.obj import load_obj, write_obj
 
 ROOT = Path(__file__).resolve().parents[1]
 

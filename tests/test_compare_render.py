@@ -28,10 +28,10 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.errors import FaceLightError  # noqa: E402
-from facelight_addon.exr import read_exr  # noqa: E402
-from facelight_addon.lights import BarLight, Rectangle  # noqa: E402
 from blender_render import compare_render as cr  # noqa: E402
+from facelight_addon.base.errors import FaceLightError  # noqa: E402
+from facelight_addon.io.exr import read_exr  # noqa: E402
+from facelight_addon.lights.model import BarLight, Rectangle  # noqa: E402
 
 CAMS = ["cam00", "cam01", "cam02"]  # cam01 is cross-polarized
 SEED_A, SEED_B = 11, 12
@@ -251,7 +251,7 @@ def test_bar_emitters_units_and_cells():
 
 
 def test_light_groups_are_the_pairs(tiny):
-    from facelight_addon.capture import load_capture
+    from facelight_addon.io.capture import load_capture
 
     cap = load_capture(tiny)
     groups = cr.light_groups(cap, cap.frames[0].bars_on(cap.bars))

@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from facelight_addon.capture import validate_annotations
-from facelight_addon.corner_detect import detect_corners, detect_view
-from facelight_addon.errors import FaceLightError
-from facelight_addon.light_fit import CornerObservations, fit_lights
-from facelight_addon.mirror_render import render_mirror_sphere, subsample_offsets
-from facelight_addon.mirror_sphere import project_reflection, sphere_image_circle
 from light_rig import RADIUS, rig_bars, rig_cameras
+
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.io.capture import validate_annotations
+from facelight_addon.lights.detect import detect_corners, detect_view
+from facelight_addon.lights.mirror_sphere import project_reflection, sphere_image_circle
+from facelight_addon.lights.solve import CornerObservations, fit_lights
+from facelight_addon.testing.mirror_render import render_mirror_sphere, subsample_offsets
 
 CENTER = np.zeros(3)
 VIEWS = (0, 4, 7, 11)  # one or two cameras of every triplet
@@ -376,8 +376,8 @@ def test_cycles_sample_capture_corners():
     if not ann_path.exists():
         pytest.skip(f"Cycles sample capture not present ({SAMPLE}); the tiny synthetic capture's 36 px spheres "
                     "are too small for this bound")
-    from facelight_addon.capture import load_capture
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.exr import read_exr
 
     cap = load_capture(SAMPLE)
     ann = json.loads(ann_path.read_text())
@@ -520,7 +520,7 @@ def test_a_second_outline_over_a_bars_light_is_dropped():
     views is dropped there (a pair's merged outline otherwise clusters into an extra "bar" that
     takes a position name). Touching reflections (0 px overlap) and ones 0.2 px into each other
     (the sample's touching pairs reach -0.19 px) are both kept."""
-    from facelight_addon.corner_detect import DetectedBar, _drop_overlapping_quads
+    from facelight_addon.lights.detect import DetectedBar, _drop_overlapping_quads
 
     def strip(x0, width, y0=10.0, length=40.0):
         return np.array([[x0, y0], [x0 + width, y0], [x0 + width, y0 + length], [x0, y0 + length]])

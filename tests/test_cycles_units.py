@@ -8,7 +8,7 @@ over the light rectangle (1600 cells):
 - Principled specular only (black Base Color, Specular IOR Level 0.5, GGX, IOR 1.4):
   sum L f_s cos(theta_surface) cos(theta_light) / d^2 dA with f_s = D G2 F / (4 cos_i cos_o),
   D = GGX with alpha = roughness^2, G2 = 1 / (1 + Lambda_i + Lambda_o), F = dielectric Fresnel
-  at the half vector (our facelight_addon.polarization.fresnel_unpolarized);
+  at the half vector (our facelight_addon.optics.polarization.fresnel_unpolarized);
 - the same closure through a Mix Shader with Fac 0.4 and nothing in its first input: 0.4x;
 - a perfect mirror (Glossy BSDF, roughness 0) seeing the light: the light's radiance L.
 The light is set with power P = pi * w * h * L (normalize on): the test checks that it emits L.
@@ -22,9 +22,9 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from facelight_addon.exr import read_exr  # noqa: E402
-from facelight_addon.polarization import fresnel_unpolarized  # noqa: E402
 from blender_render import synth_render as sr  # noqa: E402
+from facelight_addon.io.exr import read_exr  # noqa: E402
+from facelight_addon.optics.polarization import fresnel_unpolarized  # noqa: E402
 from facelight_addon.synth.principled import skin_subsurface  # noqa: E402
 
 W = H = 64

@@ -4,14 +4,22 @@ and the distant model's errors over a face growing like s/d (physics.md "Distant
 
 import numpy as np
 import pytest
-
-from facelight_addon.envmap import (default_camera, distant_model_errors, envmap_from_mirror, envmap_from_points,
-                                    fibonacci_hemisphere, frontal_axis, irradiance_env, irradiance_near,
-                                    nearest_direction)
-from facelight_addon.errors import FaceLightError
-from facelight_addon.lights import BarLight, Lights
-from facelight_addon.mirror_render import render_mirror_sphere
 from light_rig import RADIUS, rig_bars, rig_cameras
+
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.lights.envmap import (
+    default_camera,
+    distant_model_errors,
+    envmap_from_mirror,
+    envmap_from_points,
+    fibonacci_hemisphere,
+    frontal_axis,
+    irradiance_env,
+    irradiance_near,
+    nearest_direction,
+)
+from facelight_addon.lights.model import BarLight, Lights
+from facelight_addon.testing.mirror_render import render_mirror_sphere
 
 
 def test_fibonacci_hemisphere_uniform():

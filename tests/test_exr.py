@@ -1,4 +1,4 @@
-"""facelight_addon.exr: round trips, row order, HDR precision, bad files, NaN/inf, determinism,
+"""facelight_addon.io.exr: round trips, row order, HDR precision, bad files, NaN/inf, determinism,
 atomic writes."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facelight_addon import exr
-from facelight_addon.errors import FaceLightError
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.io import exr
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -287,7 +287,7 @@ def test_deterministic_bytes_across_paths_and_processes(tmp_path):
     p2 = exr.write_exr(tmp_path / "sub" / "two.exr", a.copy())
     assert p1.read_bytes() == p2.read_bytes()
     np.save(tmp_path / "a.npy", a)
-    code = ("import numpy as np, sys; from facelight_addon import exr; "
+    code = ("import numpy as np, sys; from facelight_addon.io import exr; "
             "exr.write_exr(sys.argv[2], np.load(sys.argv[1]))")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.npy"), str(tmp_path / "three.exr")],

@@ -1,5 +1,5 @@
-"""facelight_addon.exr_codec (the built-in numpy + zlib OpenEXR codec) against the OpenEXR binding,
-the backend switch of facelight_addon.exr, bad files, and the codec inside a real Blender 4.3."""
+"""facelight_addon.io.exr_codec (the built-in numpy + zlib OpenEXR codec) against the OpenEXR binding,
+the backend switch of facelight_addon.io.exr, bad files, and the codec inside a real Blender 4.3."""
 
 from __future__ import annotations
 
@@ -15,8 +15,11 @@ import pytest
 
 OpenEXR = pytest.importorskip("OpenEXR")
 
-from facelight_addon import exr, exr_codec  # noqa: E402
-from facelight_addon.errors import FaceLightError  # noqa: E402
+from facelight_addon.base.errors import FaceLightError  # noqa: E402
+from facelight_addon.io import (
+    exr,
+    exr_codec,  # noqa: E402
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 BINDING_COMPRESSIONS = ["NONE", "RLE", "ZIPS", "ZIP", "PIZ"]   # lossless: read bit-exact
@@ -225,7 +228,7 @@ def test_corrupt_header_and_offsets(tmp_path):
     assert "not found" in raises_fl(tmp_path / "no.exr", exr_codec.read, tmp_path / "no.exr")
 
 
-# --- the backend switch in facelight_addon.exr ----------------------------------------------------
+# --- the backend switch in facelight_addon.io.exr ----------------------------------------------------
 
 def test_backend_env_variable(tmp_path, monkeypatch):
     a = np.random.default_rng(0).uniform(0, 3, (9, 11, 3)).astype(np.float32)
@@ -292,7 +295,7 @@ import sys, types
 bpy = types.ModuleType("bpy"); bpy.app = types.SimpleNamespace(binary_path="/usr/bin/blender")
 sys.modules["bpy"] = bpy
 import numpy as np
-from facelight_addon import exr
+from facelight_addon.io import exr
 p = exr.write_exr({str(tmp_path / 'b.exr')!r}, np.ones((4, 5, 3), np.float32))
 assert exr.read_exr(p).shape == (4, 5, 3) and exr.exr_info(p).compression == "ZIP"
 exr.check_image(p)
@@ -313,7 +316,7 @@ import bpy
 import numpy as np
 work = sys.argv[sys.argv.index("--") + 1]
 sys.path.insert(0, os.path.join(work, "repo"))
-from facelight_addon import exr
+from facelight_addon.io import exr
 res = {"binary_path": bpy.app.binary_path, "version": bpy.app.version_string,
        "backend": exr.backend(), "openexr_imported": "OpenEXR" in sys.modules}
 h, w = 13, 21

@@ -1,11 +1,11 @@
-"""The appearance fit (facelight_addon.fit, fit_terms, fit_solver): exactness on photos made by
+"""The appearance fit (facelight_addon.appearance.fit, appearance.terms, appearance.solver): exactness on photos made by
 FaceLight's own forward model, stiff cases, outputs and bad input (issue 4).
 
 Everything runs on the tiny synthetic capture (`synth --preset tiny --seed 0`, made once for this
 module) at 256^2, on small pieces of it:
 
 - terms level: Terms built for a few hundred texels of the head (bake, visibility, shadow rays,
-  `fit._observations`), y from `fit_solver.evaluate` at the ground-truth maps, solved with the
+  `fit._observations`), y from `appearance.solver.evaluate` at the ground-truth maps, solved with the
   outer re-expansion loop of fit.py's tile loop;
 - `run_fit` on crops of the head mesh (a 3 cm horizontal strip: every azimuth, so grazing,
   single-view and unlit texels are there; a frontal patch for the exactness run), so one fit
@@ -30,18 +30,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facelight_addon import fit
-from facelight_addon import fit_solver as fs
-from facelight_addon import fit_terms as ft
-from facelight_addon import reflectance as rf
-from facelight_addon import texture_space as ts
-from facelight_addon.capture import load_capture
-from facelight_addon.errors import FaceLightError
-from facelight_addon.exr import read_exr, write_exr
-from facelight_addon.lights import load_lights
-from facelight_addon.mesh import Mesh, load_obj, write_obj
-from facelight_addon.raycast import RayCaster
-from facelight_addon.vectors import unit
+from facelight_addon.appearance import fit
+from facelight_addon.appearance import solver as fs
+from facelight_addon.appearance import terms as ft
+from facelight_addon.appearance import texels as ts
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.base.vectors import unit
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.geometry.raycast import RayCaster
+from facelight_addon.io.capture import load_capture
+from facelight_addon.io.exr import read_exr, write_exr
+from facelight_addon.io.obj import load_obj, write_obj
+from facelight_addon.lights.model import load_lights
+from facelight_addon.optics import reflectance as rf
 
 ROOT = Path(__file__).resolve().parents[1]
 R = 256
@@ -1041,7 +1042,7 @@ def test_noise_twin_takes_the_photo_noise_out_of_the_held_out_error(strip_master
     per texel and per UV cell (the estimator of facelight_addon.synth's docstring, through the
     fit's bilinear sampling); with the twin equal to the photo it measures no noise at all. The
     held-out frame does not enter the fit, so both runs re-render the same maps."""
-    from facelight_addon.exr import write_exr
+    from facelight_addon.io.exr import write_exr
 
     rng = np.random.default_rng(3)
 

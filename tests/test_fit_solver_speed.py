@@ -5,8 +5,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from facelight_addon import fit_solver as fs
-from facelight_addon.vectors import tangent_basis, unit
+from facelight_addon.appearance import solver as fs
+from facelight_addon.base.vectors import tangent_basis, unit
 
 
 def _random_terms(rng, T=60, F=5, empty=False):
@@ -82,7 +82,7 @@ def test_inv_spd():
 
 
 def test_solve_spd_batch():
-    from facelight_addon.batched import inv_spd_batch, solve_spd_batch
+    from facelight_addon.base.batched import inv_spd_batch, solve_spd_batch
 
     rng = np.random.default_rng(4)
     A = rng.standard_normal((50, 6, 6))

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facelight_addon import fit_specular as fsp
-from facelight_addon.errors import FaceLightError
+from facelight_addon.appearance import specular as fsp
+from facelight_addon.base.errors import FaceLightError
 
 
 @pytest.mark.parametrize("r_true, sigma", [(0.37, 0.01), (0.62, 0.002), (0.21, 0.02)])

@@ -1,11 +1,11 @@
-"""The vectorized lighting terms (fit_terms.build_terms, expand_specular) against direct
+"""The vectorized lighting terms (appearance.terms.build_terms, expand_specular) against direct
 per-pair formulas on small random problems."""
 
 import numpy as np
 import pytest
 
-from facelight_addon import fit_terms as ft
-from facelight_addon import reflectance as rf
+from facelight_addon.appearance import terms as ft
+from facelight_addon.optics import reflectance as rf
 
 
 def _unit(a):
@@ -144,7 +144,7 @@ def test_specular_kernel_choice():
 
 def test_kernel_self_check_runs_compiled():
     """What the real-Blender smoke test runs: the compiled kernel against its own plain-Python run."""
-    from facelight_addon import specular_kernel as sk
+    from facelight_addon.appearance import specular_kernel as sk
 
     assert sk.self_check(1) < 1e-6
 
@@ -153,24 +153,21 @@ def test_kernel_survives_a_disk_cache_written_under_another_package_name(tmp_pat
     """The same specular_kernel.py imported as another package (the Blender extension tests load
     the repository as `facelight_under_test`) writes numba cache entries the plain package cannot
     unpickle (ModuleNotFoundError, seen in a bench fit after a test run): the kernel then compiles
-    afresh and gives the same numbers. Both processes run on a private copy of the module (and of
-    the modules it imports)."""
+    afresh and gives the same numbers. Both processes run on a private copy of the core package."""
     import shutil
     import subprocess
     import sys
     from pathlib import Path
 
     pytest.importorskip("numba")
-    core = Path(ft.__file__).parent
-    (tmp_path / "pkg_a").mkdir()
-    (tmp_path / "pkg_a" / "__init__.py").write_text("")
-    for name in ("specular_kernel", "reflectance", "polarization", "vectors", "errors"):  # the kernel and its imports
-        shutil.copy(core / f"{name}.py", tmp_path / "pkg_a" / f"{name}.py")
+    core = Path(ft.__file__).parents[1]
+    shutil.copytree(core, tmp_path / "pkg_a", ignore=shutil.ignore_patterns("__pycache__"))
     (tmp_path / "pkg_b").symlink_to(tmp_path / "pkg_a", target_is_directory=True)  # one folder, two names
-    run = "import sys; from {p} import specular_kernel as k; print(k.self_check(), k.available())"
+    run = "import sys; from {p}.appearance import specular_kernel as k; print(k.self_check(), k.available())"
     first = subprocess.run([sys.executable, "-c", run.format(p="pkg_b")], cwd=tmp_path, capture_output=True, text=True)
     assert first.returncode == 0, first.stderr
-    assert list((tmp_path / "pkg_a" / "__pycache__").glob("*.nbi")), "numba wrote no cache beside the module"
+    cache = tmp_path / "pkg_a" / "appearance" / "__pycache__"
+    assert list(cache.glob("*.nbi")), "numba wrote no cache beside the module"
     (tmp_path / "pkg_b").unlink()  # the other name is gone, its cache entries stay
     second = subprocess.run([sys.executable, "-c", run.format(p="pkg_a")], cwd=tmp_path, capture_output=True,
                             text=True)

@@ -1,4 +1,4 @@
-"""Each bar's intensities from the two calibrations (light_intensity.calibrate_intensities): (b)
+"""Each bar's intensities from the two calibrations (lights.intensity.calibrate_intensities): (b)
 only for the bars some face frame separates, (a) by its uncertainty, (a) where the two disagree.
 
 The world is facelight_addon.testing.rigs: 4 pairs of bars 5 cm wide at 0.9-1.2 m, the sphere
@@ -10,10 +10,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from facelight_addon.envmap import default_camera
-from facelight_addon.light_intensity import (FaceFitOptions, FaceView, calibrate_from_faces, calibrate_intensities,
-                                             identifiable_bars)
-from facelight_addon.lights import BarLight, Lights
+from facelight_addon.lights.envmap import default_camera
+from facelight_addon.lights.intensity import (
+    FaceFitOptions,
+    FaceView,
+    calibrate_from_faces,
+    calibrate_intensities,
+    identifiable_bars,
+)
+from facelight_addon.lights.model import BarLight, Lights
 from facelight_addon.testing.rigs import RigSpec, face_photos, head_mesh, make_rig, mirror_photos
 
 BARS = [0, 1, 6, 7, 18, 19, 28, 29]  # pairs 0, 3, 9, 14
@@ -78,7 +83,7 @@ def test_mirror_calibration_splits_a_blurred_pair_by_its_blurred_coverage():
     up to 3-5 % wrong per bar, opposite within the pair. Given the blur, each pixel is shared by
     the bars' blurred coverage and the studio fitted with them: every bar within 1.5 %, also
     when the given blur is 30 % off (the view's blur is refined from the photo)."""
-    from facelight_addon.light_intensity import calibrate_from_mirror
+    from facelight_addon.lights.intensity import calibrate_from_mirror
 
     full = make_rig(RigSpec(blur_px=1.0))
     plain = [i for i, c in enumerate(full.cameras) if not c.cross_polarized][:3]
@@ -144,7 +149,7 @@ def test_mirror_calibration_keeps_nearest_ray_where_the_given_blur_is_far_off():
     """A sharp view given 0.4 px of blur: the blur fit runs into its bound (0.2 px), where
     shared pixels were 6 % off against 0.4 % by nearest ray. (a) then keeps nearest ray and
     says why; with no bars and a blur given it runs as without one."""
-    from facelight_addon.light_intensity import calibrate_from_mirror
+    from facelight_addon.lights.intensity import calibrate_from_mirror
 
     full = make_rig(RigSpec())
     rig = full.subset([i for i, c in enumerate(full.cameras) if not c.cross_polarized][:1], BARS)

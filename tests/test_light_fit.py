@@ -16,15 +16,14 @@ import math
 
 import numpy as np
 import pytest
-
-from facelight_addon.bench_lights import rectangle_errors, summarize_geometry
-from facelight_addon.camera import Camera, look_at
-from facelight_addon.errors import FaceLightError
-from facelight_addon.light_fit import CornerObservations, LightFitOptions, fit_lights
-from facelight_addon.lights import BarLight, EnvMap, Lights, Rectangle, load_lights, save_lights
-from facelight_addon.mirror_sphere import project_reflection, sphere_image_circle
-
 from light_rig import RADIUS, annotate, rig_bars, rig_cameras
+
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.bench.lights import rectangle_errors, summarize_geometry
+from facelight_addon.geometry.camera import Camera, look_at
+from facelight_addon.lights.mirror_sphere import project_reflection, sphere_image_circle
+from facelight_addon.lights.model import BarLight, EnvMap, Lights, Rectangle, load_lights, save_lights
+from facelight_addon.lights.solve import CornerObservations, LightFitOptions, fit_lights
 
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -347,9 +346,9 @@ def test_dark_studio_sphere_from_the_corners_alone(cams6, bars4):
     assert fit.sphere_residual_px == {}
 
 
-# --- the benchmark's measures (facelight_addon/bench_lights.py) --------------------------------
+# --- the benchmark's measures (facelight_addon/bench/lights.py) --------------------------------
 def test_bench_corner_matching_allows_the_rectangle_symmetries(bars4):
-    from facelight_addon.bench_lights import RECT_SYMMETRIES
+    from facelight_addon.bench.lights import RECT_SYMMETRIES
 
     r = bars4[0]
     R = r.rotation
@@ -367,7 +366,7 @@ def test_bench_corner_matching_allows_the_rectangle_symmetries(bars4):
 
 
 def test_bench_view_subsets_keep_every_triplet_direction():
-    from facelight_addon.bench_lights import view_subset
+    from facelight_addon.bench.lights import view_subset
 
     cams = rig_cameras(4)
     pick = lambda n: [c.name for c in view_subset(cams, n)]

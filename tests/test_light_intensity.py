@@ -1,24 +1,34 @@
 """light_intensity: (a) the mirror-sphere calibration on analytic anti-aliased mirror renders
-(mirror_render) of rectangles with known radiance; (b) the inverse-rendering calibration on face
+(testing.mirror_render) of rectangles with known radiance; (b) the inverse-rendering calibration on face
 images rendered here with numpy + raycast (a bumpy closed head with a nose casting shadows, a
 spatially varying RGB albedo, bars at ~1 m drawn with twice as many points as the solver uses,
 radiance gradients along the bars, 1 % noise, specular highlights)."""
 
 import numpy as np
 import pytest
-
-from facelight_addon.errors import FaceLightError
-from facelight_addon.light_intensity import (FaceFitOptions, FaceView, IntensityCalibration, _prior_matrix,
-                                             _regularized, apply_to_lights, calibrate_from_faces,
-                                             calibrate_from_mirror, compare, diffuse_modulation,
-                                             entrance_transmission, point_positions)
-from facelight_addon.lights import Lights, Rectangle
-from facelight_addon.mesh import Mesh
-from facelight_addon.mirror_render import render_mirror_sphere
-from facelight_addon.polarization import specular_gains, specular_gains_jones
-from facelight_addon.raycast import RayCaster
 from light_rig import RADIUS, rig_bars, rig_cameras
 from test_raycast import icosphere
+
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.geometry.raycast import RayCaster
+from facelight_addon.lights.intensity import (
+    FaceFitOptions,
+    FaceView,
+    IntensityCalibration,
+    _prior_matrix,
+    _regularized,
+    apply_to_lights,
+    calibrate_from_faces,
+    calibrate_from_mirror,
+    compare,
+    diffuse_modulation,
+    entrance_transmission,
+    point_positions,
+)
+from facelight_addon.lights.model import Lights, Rectangle
+from facelight_addon.optics.polarization import specular_gains, specular_gains_jones
+from facelight_addon.testing.mirror_render import render_mirror_sphere
 
 BARS = [0, 1, 6, 7, 12, 13, 20, 21]  # four pairs: upper left/right, lower middle
 
@@ -346,7 +356,7 @@ def test_face_samples_sit_at_their_block_centre(want_stride):
     even stride half a pixel up-left of the block's centre-right pixel. Half a pixel off, the
     shading gradient biased each frame by the side its light comes from (sample capture, GT bars:
     max error 3.7 %, left bars high and right bars low; 2.5 % once centred)."""
-    from facelight_addon.light_intensity import _view_samples
+    from facelight_addon.lights.intensity import _view_samples
 
     mesh = bumpy_head()
     cam = [c for c in rig_cameras(f=330.0, size=(84, 100)) if c.polarizer_angle_deg is not None][1]

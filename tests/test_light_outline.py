@@ -1,4 +1,4 @@
-"""The outline stage of the light fit (light_outline.py): the footprint-coverage model, the
+"""The outline stage of the light fit (lights/outline.py): the footprint-coverage model, the
 radiance eliminated per view, the blur estimate, and when the stage is dropped for a bar.
 
 The worlds are facelight_addon.testing.rigs: bars 4 cm wide about 1 m away on a 5 cm sphere
@@ -11,11 +11,16 @@ import numpy as np
 import pytest
 from matplotlib.path import Path
 
-from facelight_addon.bench_lights import rectangle_errors, summarize_geometry
-from facelight_addon.light_fit import CornerObservations, LightFitOptions, fit_lights
-from facelight_addon.light_outline import OutlineEdges, gather_pixels, quad_rectangle_overlap, refine_with_outlines
-from facelight_addon.light_outline import OutlineOptions
-from facelight_addon.mirror_sphere import project_reflection, ray_sphere, reflect
+from facelight_addon.bench.lights import rectangle_errors, summarize_geometry
+from facelight_addon.lights.mirror_sphere import project_reflection, ray_sphere, reflect
+from facelight_addon.lights.outline import (
+    OutlineEdges,
+    OutlineOptions,
+    gather_pixels,
+    quad_rectangle_overlap,
+    refine_with_outlines,
+)
+from facelight_addon.lights.solve import CornerObservations, LightFitOptions, fit_lights
 from facelight_addon.testing.rigs import RigSpec, annotations, make_rig, mirror_photos
 
 CAMS = [0, 2, 4, 6, 8, 10]  # two views of each triplet

@@ -1,4 +1,4 @@
-"""Each bar's predicted errors (light_fit.bar_uncertainty, lights.json `uncertainty`) against the
+"""Each bar's predicted errors (lights.solve.bar_uncertainty, lights.json `uncertainty`) against the
 errors it actually has over repeated corner noise, and the normal prior's share of its tilt.
 
 The world is facelight_addon.testing.rigs: 8 bars 5 cm wide at 0.9-1.2 m, 12 views, the sphere
@@ -7,8 +7,8 @@ imaged at 40-160 px, corner noise 0.2-0.5 px."""
 import numpy as np
 import pytest
 
-from facelight_addon.bench_lights import rectangle_errors
-from facelight_addon.light_fit import PRIOR_HELD_SHARE, CornerObservations, LightFitOptions, fit_lights
+from facelight_addon.bench.lights import rectangle_errors
+from facelight_addon.lights.solve import PRIOR_HELD_SHARE, CornerObservations, LightFitOptions, fit_lights
 from facelight_addon.testing.rigs import RigSpec, annotations, make_rig
 
 BARS = [0, 1, 6, 7, 18, 19, 28, 29]

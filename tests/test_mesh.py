@@ -4,7 +4,8 @@ import os
 
 import numpy as np
 
-from facelight_addon.mesh import Mesh, load_obj, write_obj
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.io.obj import load_obj, write_obj
 
 
 def _quad(z=0.0):

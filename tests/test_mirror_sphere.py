@@ -3,10 +3,18 @@
 import numpy as np
 import pytest
 
-from facelight_addon.camera import Camera, look_at
-from facelight_addon.errors import FaceLightError
-from facelight_addon.mirror_sphere import (fit_circle, mirror_points, outline_pixels, project_reflection,
-                                           ray_sphere, reflect, reflected_rays, silhouette_circle)
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.geometry.camera import Camera, look_at
+from facelight_addon.lights.mirror_sphere import (
+    fit_circle,
+    mirror_points,
+    outline_pixels,
+    project_reflection,
+    ray_sphere,
+    reflect,
+    reflected_rays,
+    silhouette_circle,
+)
 
 C = np.array([0.01, 0.02, 0.0])
 R = 0.05

@@ -4,7 +4,7 @@ the independent Jones closed form (physics.md)."""
 import numpy as np
 import pytest
 
-from facelight_addon import polarization as pol
+from facelight_addon.optics import polarization as pol
 
 
 def test_fresnel_mueller_normal_incidence():
@@ -115,7 +115,7 @@ def test_cross_polarized_frontal_is_dark():
 
 
 def test_analyzer_axis_world():
-    from facelight_addon.camera import look_at
+    from facelight_addon.geometry.camera import look_at
     w2c = look_at([0, -1, 0], [0, 0, 0])
     np.testing.assert_allclose(pol.analyzer_axis_world(w2c, 90.0), [0, 0, 1], atol=1e-12)  # image up
     np.testing.assert_allclose(pol.analyzer_axis_world(w2c, 0.0), [1, 0, 0], atol=1e-12)  # image right

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 
-from facelight_addon.errors import FaceLightError
-from facelight_addon.mesh import Mesh
-from facelight_addon.raycast import EPSILON_SCALE, RayCaster
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.geometry.raycast import EPSILON_SCALE, RayCaster
 
 
 def box_mesh(lo, hi) -> Mesh:

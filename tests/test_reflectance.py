@@ -1,4 +1,4 @@
-"""Reflectance model (facelight_addon.reflectance): lobes, Fresnel / polarization variants,
+"""Reflectance model (facelight_addon.optics.reflectance): lobes, Fresnel / polarization variants,
 derivatives, limits, and agreement with the synthetic capture's pixels (docs/model.md)."""
 
 import os
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facelight_addon import polarization as pol
-from facelight_addon import reflectance as rf
+from facelight_addon.optics import polarization as pol
+from facelight_addon.optics import reflectance as rf
 
 SAMPLE = Path(os.environ.get("FACELIGHT_SAMPLE", Path(__file__).resolve().parents[1] / "sample_scenes" / "sample"))
 
@@ -331,7 +331,7 @@ def test_render_chunks_and_views():
 
 
 def test_directional_lights_and_bad_settings():
-    from facelight_addon.errors import FaceLightError
+    from facelight_addon.base.errors import FaceLightError
     dl = rf.DirectionalLights(np.array([[0.0, -1.0, 0.0]]), np.array([[1.0, 1.0, 1.0]]))
     sh = rf.render(np.zeros((1, 3)), np.array([[0.0, -1.0, 0.0]]), np.full((1, 3), 0.5), np.zeros(1), dl,
                    [rf.View(np.array([0.0, -1.0, 0.0]))], rf.Model())[0]
@@ -357,11 +357,11 @@ def _sample_map(img, uv):
 def sample_scene(tmp_path_factory):
     if not (SAMPLE / "capture.json").exists():
         pytest.skip(f"the sample synthetic capture ({SAMPLE}) is not available: make sample")
-    from facelight_addon import exr
-    from facelight_addon.capture import load_capture
-    from facelight_addon.lights import load_lights
-    from facelight_addon.mesh import load_obj
-    from facelight_addon.raycast import RayCaster
+    from facelight_addon.geometry.raycast import RayCaster
+    from facelight_addon.io import exr
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.obj import load_obj
+    from facelight_addon.lights.model import load_lights
     root = tmp_path_factory.mktemp("sample")
     frame = "pair06"  # front-right bars (lights the face; visible leak in the cross-polarized view)
     for rel in ["capture.json", "gt/lights.json", "gt/diffuse.exr", "gt/specular.exr", "gt/normal.exr",
@@ -385,7 +385,8 @@ def _model_vs_photo(scene, cam_name, models):
     the pixel centre with the ground-truth maps at the hit's UV (bilinear, as Cycles samples them).
     """
     from scipy.ndimage import binary_erosion
-    from facelight_addon import exr
+
+    from facelight_addon.io import exr
     cap, mesh, rc = scene["cap"], scene["mesh"], scene["rc"]
     cam = cap.camera(cam_name)
     frame = cap.frame(scene["frame"])

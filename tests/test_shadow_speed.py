@@ -12,10 +12,10 @@ import threading
 import numpy as np
 import pytest
 
-from facelight_addon import texture_space as ts
-from facelight_addon.errors import FaceLightError
-from facelight_addon.mesh import Mesh
-from facelight_addon.raycast import RayCaster
+from facelight_addon.appearance import texels as ts
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.geometry.raycast import RayCaster
 
 
 def _quads_mesh(quads, uv_boxes) -> Mesh:
@@ -212,7 +212,7 @@ def test_a_nan_light_is_below_every_horizon_and_nan_texels_raise(scene):
 
 def test_norm3_is_numpys_row_norm():
     """Both fast row norms (shadow rays, RayCaster's direction normalization) are np.linalg.norm."""
-    from facelight_addon.raycast import _row_norms, norm3
+    from facelight_addon.geometry.raycast import _row_norms, norm3
 
     rng = np.random.default_rng(3)
     for shape in ((100003, 3), (5000, 4, 3), (7, 1, 3)):

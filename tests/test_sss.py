@@ -1,4 +1,4 @@
-"""Texture-space subsurface scattering (facelight_addon.sss): energy, variance, adjoint, stretch,
+"""Texture-space subsurface scattering (facelight_addon.optics.sss): energy, variance, adjoint, stretch,
 masks and borders, speed at 1024^2."""
 
 import time
@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from facelight_addon import sss
-from facelight_addon.errors import FaceLightError
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.optics import sss
 
 
 def _stretch(H, W, su=0.3, sv=0.3, wobble=0.0):

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facelight_addon.errors import FaceLightError
-from facelight_addon.synth import head, maps, presets, rig as rig_mod
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.synth import head, maps, presets
+from facelight_addon.synth import rig as rig_mod
 
 
 # --- pure numpy parts ------------------------------------------------------------------------
@@ -161,7 +162,7 @@ def test_tiny_is_byte_deterministic(tiny_runs):
 
 
 def test_tiny_capture_is_valid(tiny_runs):
-    from facelight_addon.capture import load_capture, validate_capture
+    from facelight_addon.io.capture import load_capture, validate_capture
 
     _, b, rec, _, _ = tiny_runs
     problems = validate_capture(b)
@@ -177,7 +178,7 @@ def test_tiny_capture_is_valid(tiny_runs):
 
 
 def test_tiny_gt_maps_on_disk(tiny_runs):
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
 
     _, b, *_ = tiny_runs
     d = read_exr(b / "gt/diffuse.exr")
@@ -191,7 +192,7 @@ def test_tiny_gt_maps_on_disk(tiny_runs):
 
 
 def test_mirror_photos_show_the_bars_where_annotated(tiny_runs):
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
 
     _, b, *_ = tiny_runs
     ann = json.loads((b / "mirror/annotations.json").read_text())
@@ -219,7 +220,7 @@ def test_mirror_photos_show_the_bars_where_annotated(tiny_runs):
 def test_cross_polarized_camera_loses_its_highlights(tiny_runs):
     """In specular highlights, the cross-polarized camera (cam01) keeps far less specular light
     than its stereo neighbours (cam00, cam02), and is dimmer there than an unfiltered camera."""
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
 
     a, *_ = tiny_runs
     raw = a / "raw_renders"
@@ -244,8 +245,8 @@ def test_cross_polarized_camera_loses_its_highlights(tiny_runs):
 def test_pair_factors_match_the_mueller_chain():
     """The component-wise composition factors equal the Mueller chain of polarization.py for a
     one-point bar (f = 1 - s0, r = s0 / F, x = s0 through the analyzer / F)."""
-    from facelight_addon import polarization as pol
-    from facelight_addon.camera import look_at, Camera
+    from facelight_addon.geometry.camera import Camera, look_at
+    from facelight_addon.optics import polarization as pol
     from facelight_addon.synth import compose
 
     rng = np.random.default_rng(2)
@@ -276,7 +277,7 @@ def test_all_on_is_its_own_exposure_and_the_pairs_have_a_noise_twin(tiny_runs):
     the sum of the pair photos but agrees with it up to noise; that render's pair frames are the
     noise twin, listed in ground_truth.noise_twin, equal to the photos in the mean and not
     pixel for pixel."""
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
     from facelight_addon.synth import TWIN_SEED_OFFSET
 
     a, b, *_ = tiny_runs
@@ -300,7 +301,7 @@ def test_all_on_is_its_own_exposure_and_the_pairs_have_a_noise_twin(tiny_runs):
 
 
 def test_a_bad_noise_twin_entry_is_named(tiny_runs):
-    from facelight_addon.capture import validate_document
+    from facelight_addon.io.capture import validate_document
 
     _, b, *_ = tiny_runs
     doc = json.loads((b / "capture.json").read_text())
@@ -318,7 +319,7 @@ def test_a_bad_noise_twin_entry_is_named(tiny_runs):
 def test_without_the_noise_twin_all_on_is_the_sum_of_the_pairs(tmp_path):
     """synth --no-noise-twin: one face render per camera, no gt/twin, and the all-on photo the sum
     of the pair photos (to half-float rounding)."""
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
     from facelight_addon.synth import run_synth
 
     out = tmp_path / "one"
@@ -352,7 +353,7 @@ FILE_MEAN_RTOL, BLOCK_RTOL, BLOCK_ATOL = 0.005, 0.03, 2e-4
 def _fingerprint(folder: Path) -> dict:
     """What the golden test holds of a synth output: SHA-256 of each file Cycles does not draw,
     block means of each one it does."""
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
 
     exact, rendered, values = {}, {}, {}
     for name, digest in _hashes(folder).items():
@@ -427,7 +428,7 @@ def test_bad_skin_and_roughness_are_named():
 def test_roughness_option_is_rendered_and_recorded(tiny_runs, tmp_path):
     """--roughness 0.3 (facelight route): recorded in ground_truth.params, and the specular
     render's highlights are brighter at their peak than at the default 0.45 (a narrower lobe)."""
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
     from facelight_addon.synth import run_synth
 
     a, *_ = tiny_runs
@@ -466,7 +467,7 @@ def test_principled_capture_validates_and_records_its_route(principled_run):
     import subprocess
     import sys
 
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
     from facelight_addon.synth import principled
 
     out, rec = principled_run
@@ -496,9 +497,9 @@ def test_principled_photos_are_cycles_passes(principled_run):
     cross-polarized photo is 0.5 x its render's diffuse passes + the analyzer leak x its glossy
     passes, the leak from compose.pair_factors at the render's Position/Normal; the diffuse and
     glossy passes add up to Combined (the subsurface light is inside the diffuse ones)."""
-    from facelight_addon.capture import load_capture
-    from facelight_addon.exr import read_exr
-    from facelight_addon.polarization import analyzer_axis_world
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.exr import read_exr
+    from facelight_addon.optics.polarization import analyzer_axis_world
     from facelight_addon.synth import compose, principled
 
     out, _ = principled_run
@@ -537,8 +538,9 @@ def _plane_with_a_shadow_edge(build_material):
     it (edge along y at x = 0, penumbra ~0.03 mm), seen from above by an orthographic camera
     24 mm x 6 mm wide (0.25 mm pixels); returns the Combined image."""
     import bpy
+
     from blender_render import synth_render as sr
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
 
     scene = sr.reset_scene()
     sr.deterministic_cycles(scene, 64, seed=1)
@@ -627,7 +629,7 @@ def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding)
     """Blender 4.x writes a multilayer render as one part holding every layer's channels
     ("ViewLayer.Combined_lg00.R"); read_layers reads it, with or without the OpenEXR binding, and a
     one-channel layer keeps its channel axis (the coverage alpha)."""
-    from facelight_addon.exr import write_exr
+    from facelight_addon.io.exr import write_exr
     from facelight_addon.synth import read_layers
 
     if not binding:

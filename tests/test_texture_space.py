@@ -10,11 +10,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from facelight_addon import texture_space as ts
-from facelight_addon.camera import Camera, look_at
-from facelight_addon.errors import FaceLightError
-from facelight_addon.mesh import Mesh
-from facelight_addon.raycast import RayCaster
+from facelight_addon.appearance import texels as ts
+from facelight_addon.base.errors import FaceLightError
+from facelight_addon.geometry.camera import Camera, look_at
+from facelight_addon.geometry.mesh import Mesh
+from facelight_addon.geometry.raycast import RayCaster
 
 
 # --- simple meshes with known UVs ----------------------------------------------------------------
@@ -244,9 +244,9 @@ def test_soft_shadows_from_a_bar_cell():
 # --- the tiny synthetic capture -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    from facelight_addon.capture import load_capture
-    from facelight_addon.exr import read_exr
-    from facelight_addon.mesh import load_obj
+    from facelight_addon.io.capture import load_capture
+    from facelight_addon.io.exr import read_exr
+    from facelight_addon.io.obj import load_obj
     from facelight_addon.synth import run_synth
 
     out = tmp_path_factory.mktemp("texture_space") / "tiny"
@@ -300,7 +300,7 @@ def test_tiny_visibility_agrees_with_camera_rays(tiny):
 
 
 def test_tiny_nan_pixels_mask_exactly_those_observations(tiny, tmp_path):
-    from facelight_addon.exr import read_exr
+    from facelight_addon.io.exr import read_exr
 
     cap, mesh, albedo, geom, rc, vis = tiny
     frame = cap.frame("all_on")
@@ -335,7 +335,7 @@ def test_tiny_nan_pixels_mask_exactly_those_observations(tiny, tmp_path):
 
 
 def test_tiny_light_visibility_stats_for_the_plan(tiny):
-    from facelight_addon.lights import load_lights
+    from facelight_addon.lights.model import load_lights
 
     cap, mesh, albedo, geom, rc, vis = tiny
     lights = load_lights(cap.path("gt/lights.json"))

@@ -109,12 +109,12 @@ def check_install() -> None:
     print(f"SMOKE_OPERATORS={','.join(ops)}", flush=True)
 
     ext_local = bpy.utils.user_resource("EXTENSIONS", path=".local")
-    import numpy
-    import scipy
-    import OpenEXR
     import embreex
     import llvmlite
     import numba
+    import numpy
+    import OpenEXR
+    import scipy
 
     for m in (numpy, scipy, OpenEXR, embreex, numba, llvmlite):
         ver = getattr(m, "__version__", None)
@@ -139,9 +139,9 @@ def check_install() -> None:
 
     # each bundled library does real work
     import numpy as np
-    from scipy.spatial import cKDTree
     from embreex import rtcore_scene
     from embreex.mesh_construction import TriangleMesh
+    from scipy.spatial import cKDTree
 
     if cKDTree(np.eye(3)).query([1.0, 0.1, 0.0])[1] != 0:
         fail("scipy cKDTree gave a wrong neighbour")
@@ -152,7 +152,7 @@ def check_install() -> None:
     if int(hit[0]) != 0:
         fail(f"embreex missed a triangle straight below the ray: {hit}")
     say("scipy and embreex work")
-    kernel = importlib.import_module(mod.__name__ + ".facelight_addon.specular_kernel")
+    kernel = importlib.import_module(mod.__name__ + ".facelight_addon.appearance.specular_kernel")
     t = time.monotonic()
     diff = kernel.self_check()
     if not diff < 1e-6:
@@ -301,14 +301,14 @@ def render_capture(capture: str) -> None:
     # clashing binding) must read the render exactly as Blender does
     import importlib
 
-    core_exr = importlib.import_module("bl_ext.user_default.facelight.facelight_addon.exr")
+    core_exr = importlib.import_module("bl_ext.user_default.facelight.facelight_addon.io.exr")
     mine = core_exr.read_exr(out, channels=["R", "G", "B", "A"][: img.channels])
     backend = core_exr.backend()
     if mine.shape != px.shape or not np.array_equal(mine.astype(np.float64), px):
-        fail(f"facelight_addon.exr ({backend}) read {out} differently from Blender "
+        fail(f"facelight_addon.io.exr ({backend}) read {out} differently from Blender "
              f"(max difference {np.nanmax(np.abs(mine - px)) if mine.shape == px.shape else 'shape ' + str(mine.shape)})")
     print(f"SMOKE_CORE_EXR=ok:{backend}", flush=True)
-    say(f"facelight_addon.exr ({backend}) reads the render exactly as Blender does")
+    say(f"facelight_addon.io.exr ({backend}) reads the render exactly as Blender does")
     rgb = px[..., :3]
     alpha = px[..., 3] if img.channels == 4 else np.ones((h, w))
     if not np.all(np.isfinite(px)):

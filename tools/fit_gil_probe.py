@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facelight_addon import fit  # noqa: E402
+from facelight_addon.appearance import fit  # noqa: E402
 
 PERIOD = 0.02
 

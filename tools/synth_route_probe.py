@@ -36,10 +36,11 @@ def main() -> int:
     args = ap.parse_args()
 
     import bpy
+
     from blender_render import synth_render as sr
     from blender_render.cameras import apply_render_settings, camera_object
-    from facelight_addon.camera import to_blender
-    from facelight_addon.synth import SPECULAR_SCALE, IOR, ROUGHNESS, read_layers, head, maps, presets, principled
+    from facelight_addon.geometry.camera import to_blender
+    from facelight_addon.synth import IOR, ROUGHNESS, SPECULAR_SCALE, head, maps, presets, principled, read_layers
     from facelight_addon.synth import rig as rig_mod
 
     p = presets.get_preset(args.preset)

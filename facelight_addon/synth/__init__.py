@@ -42,12 +42,12 @@ from typing import Callable
 
 import numpy as np
 
-from ..atomic import atomic_dir, write_json_atomic
-from ..blender_side import import_blender_side
-from ..capture import save_capture, validate_capture
-from ..errors import FaceLightError
-from ..exr import exr_info, read_exr, write_exr
-from ..mesh import write_obj
+from ..base.atomic import atomic_dir, write_json_atomic
+from ..base.blender_side import import_blender_side
+from ..base.errors import FaceLightError
+from ..io.capture import save_capture, validate_capture
+from ..io.exr import exr_info, read_exr, write_exr
+from ..io.obj import write_obj
 from . import compose, head, principled
 from . import maps as maps_mod
 from . import rig as rig_mod

@@ -9,7 +9,7 @@ With the bars' light polarized along their width axis (Stokes (1, 1, 0, 0)), the
   unpolarized camera:      I_k = D_k * f_k + specular_scale * S_k * r_k
   cross-polarized camera:  I_k = 0.5 * D_k * f_k + specular_scale * S_k * x_k
 
-per pixel, where (Mueller model, paper section 5; gains from facelight_addon.polarization):
+per pixel, where (Mueller model, paper section 5; gains from facelight_addon.optics.polarization):
   f_k = sum_q w_q (1 - s0_free(q)) / sum_q w_q            diffuse modulation 1 - s0,
   r_k = sum_q g_q s0_free(q) / sum_q g_q F(q)             polarized / unpolarized Fresnel,
   x_k = sum_q g_q s0_analyzed(q) / sum_q g_q F(q)         leak through the analyzer,
@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
-from ..polarization import analyzer_axis_world, ideal_analyzer_diffuse
+from ..geometry.camera import Camera
+from ..optics.polarization import analyzer_axis_world, ideal_analyzer_diffuse
 from .rig import Bar
 
 
@@ -74,7 +74,7 @@ def pair_factors(geom: PixelGeometry, bars: list[Bar], roughness: float, ior: fl
     """Polarization factors of one pair of bars at every covered pixel (see module docstring).
 
     The gains use the Jones closed form, identical to the Mueller chain of
-    facelight_addon.polarization for fully polarized light (tests/test_polarization.py: 2000
+    facelight_addon.optics.polarization for fully polarized light (tests/test_polarization.py: 2000
     random geometries; tests/test_synth.py checks this function against specular_gains), written
     component-wise because it runs for every pixel x point x pair.
     """

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..mesh import Mesh
+from ..geometry.mesh import Mesh
 
 THETA_MAX = np.deg2rad(168.0)
 BETA = 0.6  # UV warp: du/dphi is (1 + BETA) / 2pi at the face, (1 - BETA) / 2pi at the back

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ..errors import FaceLightError
+from ..base.errors import FaceLightError
 
 
 @dataclass(frozen=True)

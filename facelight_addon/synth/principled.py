@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
-from ..polarization import analyzer_axis_world, ideal_analyzer_diffuse
+from ..geometry.camera import Camera
+from ..optics.polarization import analyzer_axis_world, ideal_analyzer_diffuse
 from .compose import pair_factors, pixel_geometry
 from .scene import Subsurface
 

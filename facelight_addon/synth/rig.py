@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..camera import Camera, look_at
+from ..geometry.camera import Camera, look_at
 from .presets import Preset
 
 SPHERE_RADIUS = 0.075  # a 15 cm chrome ball: >= 150 px image radius at modest image sizes
@@ -142,7 +142,7 @@ def make_bars(preset: Preset, rng: np.random.Generator) -> tuple[list[Bar], list
         dpair = direction(az, el)
         pc = (BAR_DISTANCE + jitter_d) * dpair
         # bar 2p on the larger-azimuth side of its pair (the pairs themselves run by increasing
-        # azimuth): within a pair the rig lists its bars against corner_detect's position order,
+        # azimuth): within a pair the rig lists its bars against lights.detect's position order,
         # so a name that only position order decides is swapped within its pair (docs)
         side = np.cross(dpair, np.array([0.0, 0.0, 1.0]))
         side /= np.linalg.norm(side)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..mesh import Mesh
+from ..geometry.mesh import Mesh
 from .maps import GroundTruthMaps
 from .rig import Rig
 

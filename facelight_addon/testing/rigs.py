@@ -9,17 +9,17 @@ centre, a mirror sphere `sphere_offset_m` from the face centre whose radius imag
 World frame Z up, metres; the face centre at the origin looking towards -Y (synth's head).
 
 Photos (`render_photos`):
-- mirror: `mirror_render.render_mirror_sphere` (analytic, 4 x 4 stratified samples per pixel),
+- mirror: `testing.mirror_render.render_mirror_sphere` (analytic, 4 x 4 stratified samples per pixel),
   a dim studio reflected on the sphere and behind it (or black: `dark`), blurred by a Gaussian of
   `blur_px` (rendered 4x finer, blurred, binned: a continuous blur, as optics give) and, with
   `photo_noise`, Gaussian noise of that fraction of the mean bar radiance;
 - face: the cross-polarized views of synth's procedural head, at 1/`face_scale` of the mirror
   photos' resolution (calibration (b) needs a few thousand samples per view), in FaceLight's own
-  diffuse model (light_intensity.calibrate_from_faces): albedo / pi x 0.5 x sum over the lit
+  diffuse model (lights.intensity.calibrate_from_faces): albedo / pi x 0.5 x sum over the lit
   points of I V cos_i cos_e / d^2 (1 - s0), 10 points per bar, with multiplicative noise
   `face_noise`; frames all-on plus `pair_frames` of the 16 pairs alone.
 
-Bars are listed (and numbered) in corner_detect's documented position order: the upper row's
+Bars are listed (and numbered) in lights.detect's documented position order: the upper row's
 pairs, then the lower row's, each row left to right as the cameras see it.
 
 Ground truth: the rectangles, the sphere, per point intensities I = L A / 10 (A the bar's
@@ -34,14 +34,14 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from ..camera import Camera, look_at
-from ..errors import FaceLightError
-from ..light_intensity import diffuse_modulation
-from ..lights import Rectangle
-from ..mirror_render import render_mirror_sphere
-from ..mirror_sphere import project_reflection, sphere_image_circle
-from ..raycast import RayCaster
+from ..base.errors import FaceLightError
+from ..geometry.camera import Camera, look_at
+from ..geometry.raycast import RayCaster
+from ..lights.intensity import diffuse_modulation
+from ..lights.mirror_sphere import project_reflection, sphere_image_circle
+from ..lights.model import Rectangle
 from ..synth.head import HeadGrid, build_head_mesh
+from .mirror_render import render_mirror_sphere
 
 #: camera triplets (azimuth deg from -Y towards +X, elevation deg, distance m), as synth's rig
 TRIPLETS = ((-28.0, 14.0, 0.80), (28.0, 14.0, 0.85), (-20.0, -20.0, 0.75), (20.0, -20.0, 0.80))
@@ -189,7 +189,7 @@ def make_rig(spec: RigSpec) -> Rig:
         side = np.cross(dpair, [0.0, 0.0, 1.0])
         side /= np.linalg.norm(side)
         pair_names = []
-        for k in (1, 0):  # listed left to right as the cameras see them: corner_detect's position order
+        for k in (1, 0):  # listed left to right as the cameras see them: lights.detect's position order
             c = dist * dpair + (k - 0.5) * spacing * side
             target = np.zeros(3) if spec.aim == "face" else sphere
             n = (target - c) / np.linalg.norm(target - c)

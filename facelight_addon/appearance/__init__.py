@@ -1,0 +1,1 @@
+"""The texture-space appearance fit: texels, terms, solver, specular, the `fit` command."""

@@ -1,0 +1,1 @@
+"""The lowest layer: errors, atomic writes, vector helpers, batched small solves, the Blender gateway."""

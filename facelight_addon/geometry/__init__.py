@@ -1,0 +1,1 @@
+"""Cameras, the triangle mesh and its ray casting."""

@@ -1,0 +1,1 @@
+"""File formats: EXR, OBJ, capture.json, camera rigs, annotations."""

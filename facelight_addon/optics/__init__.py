@@ -1,0 +1,1 @@
+"""Polarization (Stokes, Mueller), the skin's reflectance, subsurface scattering."""
