@@ -5,7 +5,7 @@ Everything runs on the tiny synthetic capture (`synth --preset tiny --seed 0`, m
 module) at 256^2, on small pieces of it:
 
 - terms level: Terms built for a few hundred texels of the head (bake, visibility, shadow rays,
-  `fit._observations`), y from `appearance.solver.evaluate` at the ground-truth maps, solved with the
+  `fit_photos.tile_observations`), y from `appearance.solver.evaluate` at the ground-truth maps, solved with the
   outer re-expansion loop of fit.py's tile loop;
 - `run_fit` on crops of the head mesh (a 3 cm horizontal strip: every azimuth, so grazing,
   single-view and unlit texels are there; a frontal patch for the exactness run), so one fit
@@ -31,6 +31,10 @@ import numpy as np
 import pytest
 
 from facelight_addon.appearance import fit
+from facelight_addon.appearance.fit import photos as fit_photos
+from facelight_addon.appearance.fit import plan as fit_plan
+from facelight_addon.appearance.fit import report as fit_report
+from facelight_addon.appearance.fit import texel_maps as fit_texel_maps
 from facelight_addon.appearance import solver as fs
 from facelight_addon.appearance import terms as ft
 from facelight_addon.appearance import texels as ts
@@ -173,7 +177,7 @@ def _exact_terms(h, tex):
     geom, gt = h["geom"], h["gt"]
     pts = ts.LightPoints.from_lights(h["lights"])
     shadow = ts.light_visibility(geom, pts, h["rc"], 1, texels=tex).fraction()
-    ot, ov, ow = fit._observations(h["vis"], tex, np.ones(len(h["views"]), bool))
+    ot, ov, ow = fit_photos.tile_observations(h["vis"], tex, np.ones(len(h["views"]), bool))
     terms = ft.build_terms(geom.position[tex], geom.normal[tex], ot, ov, h["views"], h["ls"], h["model"],
                            h["fresnel"], shadow)
     hint = geom.tangent[tex].astype(np.float64)
@@ -374,14 +378,14 @@ def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed
     rc = RayCaster(mesh)
     cams = cap.cameras
     views = [rf.View.from_camera(c) for c in cams]
-    ls, model = fit._plan_lights(cap, lights, _options(roughness=roughness), [f.name for f in cap.frames], [])
+    ls, model = fit_plan.plan_lights(cap, lights, _options(roughness=roughness), [f.name for f in cap.frames], [])
     fresnel = ft.FresnelGrid(mesh.vertices, views, ls, model, cells=fit.FitOptions().fresnel_cells)
     geom = ts.bake(mesh, R)
     vis = ts.visibility(geom, cams, rc)
     nv = (vis.weight() > 0).sum(axis=0)
     obs = np.flatnonzero(nv > 0)
     shadow = ts.light_visibility(geom, ts.LightPoints.from_lights(lights), rc, 1, texels=obs).fraction()
-    ot, ov, _ = fit._observations(vis, obs, np.ones(len(cams), bool))
+    ot, ov, _ = fit_photos.tile_observations(vis, obs, np.ones(len(cams), bool))
     if mesh_normals:
         write_exr(dst / "gt/normal.exr", geom.to_image(geom.normal.astype(np.float32)))
     gt = {"diffuse": geom.from_image(read_exr(dst / "gt/diffuse.exr")).astype(np.float64),
@@ -901,7 +905,7 @@ def test_cell_error_averages_independent_noise_and_keeps_a_smooth_bias():
         sums = {k: np.zeros((1, 1)) for k in ("view_err", "view_ref", "view_n")}
         sums["cell_r"] = np.zeros((1, 1, 3, fit.ERROR_CELLS ** 2))
         sums["cell_y"] = np.zeros((1, 1, 3, fit.ERROR_CELLS ** 2))
-        fit._accumulate_errors(terms, state, np.ones((T, 1), bool), sums, fit._error_cell(geom, np.arange(T)))
+        fit_report.accumulate_errors(terms, state, np.ones((T, 1), bool), sums, fit_report.error_cell(geom, np.arange(T)))
         texel = np.sqrt(sums["view_err"].sum() / sums["view_ref"].sum())
         cell = np.sqrt((sums["cell_r"] ** 2).sum() / (sums["cell_y"] ** 2).sum())
         return texel, cell
@@ -941,12 +945,12 @@ class _PixelCamera:
 
 
 def test_tile_sampler_matches_bilinear_per_frame_with_nan_and_missing_photos():
-    """fit._sample_tile (every frame of a view in one pass over the camera's photo stack) gives
+    """fit_photos.sample_photos (every frame of a view in one pass over the camera's photo stack) gives
     ts.bilinear's values and validity frame by frame, NaN pixels and a missing photo included."""
     rng = np.random.default_rng(3)
     cams = [_PixelCamera("a", 40, 30), _PixelCamera("b", 33, 21)]
     F = 4
-    photos = fit._Photos(None, [None] * F, 1 << 30)
+    photos = fit_photos.Photos(None, [None] * F, 1 << 30)
     images = {}
     for cam in cams:
         st = rng.random((cam.height, cam.width, F, 3)).astype(np.float32) * 10
@@ -966,7 +970,7 @@ def test_tile_sampler_matches_bilinear_per_frame_with_nan_and_missing_photos():
         pos[sel, 0] = rng.uniform(-2, cam.width + 1, sel.sum())  # outside the frame: clamped
         pos[sel, 1] = rng.uniform(-2, cam.height + 1, sel.sum())
     pos[:5, :2] = np.floor(pos[:5, :2])  # on pixel centres: zero-weight taps
-    y, valid = fit._sample_tile(photos, cams, pos, np.arange(n), ov)
+    y, valid = fit_photos.sample_photos(photos, cams, pos, np.arange(n), ov)
     for v, cam in enumerate(cams):
         sel = ov == v
         st, have = images[cam.name]
@@ -1003,7 +1007,7 @@ def test_finer_level_shadow_rays_only_near_the_coarser_shadows_give_the_same_sha
     coarse, fine = ts.bake(mesh, 256), ts.bake(mesh, 512)
     lv_c = ts.light_visibility(coarse, pts, rc, 1)
     assert lv_c.stats["occluded_rays"] > 100  # the head shadows itself: there is something to find
-    lit = fit._SurelyLit(coarse, len(pts))
+    lit = fit_texel_maps.SurelyLit(coarse, len(pts))
     lit.record(np.arange(coarse.n_texels), lv_c.lit == 1)
     full = ts.light_visibility(fine, pts, rc, 1)
     trace = lit.trace(fine, np.arange(fine.n_texels))
@@ -1012,7 +1016,7 @@ def test_finer_level_shadow_rays_only_near_the_coarser_shadows_give_the_same_sha
     assert quick.stats["rays"] + quick.stats["assumed_lit"] == full.stats["rays"]
     assert np.array_equal(quick.lit, full.lit)
     # a texel without a coarser neighbourhood (here: the coarser level knows nothing) traces everything
-    blind = fit._SurelyLit(coarse, len(pts))
+    blind = fit_texel_maps.SurelyLit(coarse, len(pts))
     assert blind.trace(fine, np.arange(100)).all()
 
 
