@@ -280,8 +280,8 @@ class _Job(worker.Job):
         self.reader = FitProgress(levels_for(options.resolution, options.coarse_to_fine))
         super().__init__(echo)
 
-    def progress(self, fraction: float, message: str) -> None:  # called by the core, worker thread
-        self.post(self.reader.update(fraction, str(message)))
+    def progress(self, fraction: float, message) -> None:  # called by the core (a Step), worker thread
+        self.post(self.reader.update(fraction, message))
 
     def describe(self, progress) -> str:
         return progress.line()

@@ -1,11 +1,11 @@
 """Progress an artist reads, made from the core's progress callbacks in this one place.
 
-The core reports progress as text: `fit.run_fit(progress=f)` calls f(fraction, message) with
-messages such as "level 256: tile 2/4" or "level 256: 256/0 iteration 5: cost 2.65468e+06";
-`calibrate.run_calibrate(progress=f)` calls f(message) ("geometry from 96 corners in 3 views").
-`compare_render.run_compare(progress=f)` (the `compare` command's stderr, "facelight: " cut off)
-says "compare: render cam00 diffuse (120x160, 32 spp)".
-Here each message becomes a `Progress`: the fraction done, the stage id and a line such as
+The core reports progress as `facelight_addon.base.progress.Step` messages: text ("level 256: tile
+2/4") that also names its `Stage` and carries its figures (level, tile, iteration, ...).
+`fit.run_fit(progress=f)` calls f(fraction, step), `calibrate.run_calibrate(progress=f)` calls
+f(step). The readers here go by the stage id and the figures, never by the wording. `compare`
+runs in a child process and prints its steps as JSON lines (`--progress json`).
+Each message becomes a `Progress`: the fraction done, the stage id and a line such as
 
     Fitting 256² (level 1 of 2) · tile 2 of 4 · solving, iteration 5 · 40 %
     Reconstructing (step 2 of 3) · outline refinement · 6 %
@@ -13,8 +13,8 @@ Here each message becomes a `Progress`: the fraction done, the stage id and a li
 Stage ids are the names the command line's outputs use for the same stages: fit.json's `stages`
 and a level's parts (`bake_visibility`, `specular_pass`, `terms`, `solve`, ...), lights.json's
 `calibration.timings_s` keys without `_s` (`detect`, `geometry_corners`, `geometry_outlines`,
-`intensity`, ...). `STAGES` gives each its words; the panels' stage-time lists use the same.
-No bpy here: the readers run in the worker thread.
+`intensity`, ...). The core's `STAGE_WORDS` gives each its words; the panels' stage-time lists use
+the same. No bpy here: the readers run in the worker thread.
 """
 
 from __future__ import annotations
@@ -22,38 +22,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-#: Stage id -> the words shown for it (the progress line and the panels' stage times).
-STAGES = {
-    # the appearance fit (fit.json "stages", and the parts of a "level R" stage)
-    "load": "loading",
-    "fresnel_grid": "Fresnel lattice",
-    "bake_visibility": "baking texels",
-    "specular_pass": "roughness",
-    "sss": "subsurface",
-    "photo_noise": "photo noise",
-    "shadows": "shadow rays",
-    "photos": "photo samples",
-    "terms": "lighting terms",
-    "specular_reexpand": "re-expansion",
-    "solve": "solving",
-    "write": "writing maps",
-    "total": "total",
-    # the light reconstruction (lights.json calibration.timings_s)
-    "detect": "corner detection",
-    "naming": "bar naming",
-    "geometry_corners": "bars from corners",
-    "geometry_outlines": "outline refinement",
-    "intensity": "intensities",
-    "envmap": "env map",
-    "preview": "previews",
-    "overlay": "overlay outlines",  # the add-on's own last step: the reprojected bars for the overlay
-    # the comparison (compare.json "seconds" keys)
-    "start": "starting Blender",
-    "scene": "building the scene",
-    "render_diffuse": "diffuse render",
-    "render_specular": "specular render",
-    "compose": "composing",
-}
+from ..facelight_addon.base.progress import STAGE_WORDS, Stage
+
+#: Stage id -> the words shown for it (the progress line and the panels' stage times)
+STAGES = {str(k): v for k, v in STAGE_WORDS.items()}
 
 
 def stage_label(stage_id: str) -> str:
@@ -80,13 +52,7 @@ def _plural(n: int, word: str) -> str:
 
 
 class FitProgress:
-    """Reads run_fit's (fraction, message) calls for a fit of `levels` (fit.levels_for)."""
-
-    _LEVEL = re.compile(r"level (\d+): (.*)")
-    _TILE = re.compile(r"tile (\d+)/(\d+)")
-    _SPECULAR = re.compile(r"specular pass on (\d+) texels")
-    _ITERATION = re.compile(r"\d+/(\d+) iteration (\d+): cost .*")
-    _SEARCH = re.compile(r"roughness search on (\d+) texels over ([0-9.]+)\.\.([0-9.]+)")
+    """Reads run_fit's (fraction, step) calls for a fit of `levels` (fit.levels_for)."""
 
     def __init__(self, levels):
         self.levels = [int(r) for r in levels] or [0]
@@ -97,49 +63,47 @@ class FitProgress:
     def start(self) -> Progress:
         return Progress(0.0, "load", "Fitting · loading the capture")
 
-    def update(self, fraction: float, message: str) -> Progress:
+    def update(self, fraction: float, message) -> Progress:
         self.fraction = max(self.fraction, min(max(float(fraction), 0.0), 1.0))
-        stage, detail = None, message.strip()
-        m = self._LEVEL.fullmatch(detail)
-        if m:
-            level, detail = int(m.group(1)), m.group(2)
-            if level != self.level:
-                self.level, self.tile = level, ""
-        m_tile, m_spec = self._TILE.fullmatch(detail), self._SPECULAR.fullmatch(detail)
-        m_iter, m_search = self._ITERATION.fullmatch(detail), self._SEARCH.fullmatch(detail)
-        if detail == "bake":
-            stage, detail = "bake_visibility", STAGES["bake_visibility"]
-        elif m_spec:
-            stage, detail = "specular_pass", f"specular pass on {m_spec.group(1)} texels"
-        elif m_search:
-            stage = "specular_pass"
-            detail = f"searching the roughness {m_search.group(2)}-{m_search.group(3)}"
-        elif m_tile:
-            self.tile = f"tile {m_tile.group(1)} of {m_tile.group(2)}"
-            stage, detail = "terms", f"{self.tile} · {STAGES['terms']}"
-        elif m_iter:
-            pass_no, it = int(m_iter.group(1)) + 1, int(m_iter.group(2))
+        stage, info = getattr(message, "stage", None), getattr(message, "info", {}) or {}
+        level = info.get("level")
+        if level is not None and int(level) != self.level:
+            self.level, self.tile = int(level), ""
+        detail = str(message).strip()
+        if stage == Stage.BAKE_VISIBILITY:
+            detail = STAGES[stage]
+        elif stage == Stage.SPECULAR_PASS and "low" in info:
+            detail = f"searching the roughness {info['low']:.2f}-{info['high']:.2f}"
+        elif stage == Stage.SPECULAR_PASS:
+            detail = f"specular pass on {info['texels']} texels"
+        elif stage == Stage.TERMS and "tile" in info:
+            self.tile = f"tile {info['tile']} of {info['tiles']}"
+            detail = f"{self.tile} · {STAGES[stage]}"
+        elif stage == Stage.SOLVE:
+            pass_no, it = int(info.get("outer", 0)) + 1, int(info["iteration"])
             step = f"solving, pass {pass_no} iteration {it}" if pass_no > 1 else f"solving, iteration {it}"
-            stage, detail = "solve", f"{self.tile} · {step}" if self.tile else step
+            detail = f"{self.tile} · {step}" if self.tile else step
+        else:
+            stage = None  # a message this reader does not know: said as it is
         n = len(self.levels)
         k = self.levels.index(self.level) + 1 if self.level in self.levels else 1
         head = f"Fitting {self.level}²" + (f" (level {k} of {n})" if n > 1 else "")
-        return Progress(self.fraction, stage, f"{head} · {detail}")
+        return Progress(self.fraction, None if stage is None else str(stage), f"{head} · {detail}")
 
 
 class CalibrateProgress:
     """Reads run_calibrate's progress messages, for a run with the stages `options` enables
     (calibrate.CalibrateOptions: `detect`, `outline`)."""
 
-    #: (stage id, how the core's message starts, share of the run time on the sample capture).
-    #: The outline refinement dominates; the share sets the progress bar at each stage's start.
-    _STEPS = (("detect", "detecting bar corners", 0.05), ("geometry_corners", "geometry from", 0.06),
-              ("geometry_outlines", "refining against the reflections' outlines", 0.72),
-              ("intensity", "calibrating point-light intensities", 0.17))
+    #: (stage id, share of the run time on the sample capture). The outline refinement dominates;
+    #: the share sets the progress bar at each stage's start.
+    _STEPS = ((Stage.DETECT, 0.05), (Stage.GEOMETRY_CORNERS, 0.06), (Stage.GEOMETRY_OUTLINES, 0.72),
+              (Stage.INTENSITY, 0.17))
 
     def __init__(self, options):
-        self.steps = [(sid, start, w) for sid, start, w in self._STEPS
-                      if (sid != "geometry_outlines" or options.outline) and (sid != "detect" or options.detect)]
+        off = {Stage.GEOMETRY_OUTLINES} if not options.outline else set()
+        off |= {Stage.DETECT} if not options.detect else set()
+        self.steps = [(sid, w) for sid, w in self._STEPS if sid not in off]
         self.stage = None
         self.fraction = 0.0
 
@@ -147,28 +111,24 @@ class CalibrateProgress:
         return Progress(0.0, "load", "Reconstructing · loading the capture")
 
     def _at(self, stage: str) -> Progress:
-        ids = [s for s, _, _ in self.steps]
+        ids = [s for s, _ in self.steps]
         if stage in ids:
             k = ids.index(stage)
-            total = sum(w for _, _, w in self.steps)
-            self.fraction = max(self.fraction, sum(w for _, _, w in self.steps[:k]) / total)
+            total = sum(w for _, w in self.steps)
+            self.fraction = max(self.fraction, sum(w for _, w in self.steps[:k]) / total)
             head = f"Reconstructing (step {k + 1} of {len(ids)})"
         else:
             head = "Reconstructing"
-        return Progress(self.fraction, stage, f"{head} · {STAGES.get(stage, stage)}")
+        return Progress(self.fraction, str(stage), f"{head} · {STAGES.get(stage, stage)}")
 
-    def update(self, message: str) -> Progress:
-        text = message.strip()
-        for sid, start, _ in self.steps:
-            if text.startswith(start):
-                self.stage = sid
-                return self._at(sid)
-        if text.startswith("frame naming"):
-            self.stage = "naming"
-            return self._at("naming")
-        if self.stage is not None and (message.startswith("  ") or text.startswith("warning:")):
+    def update(self, message) -> Progress:
+        stage, info = getattr(message, "stage", None), getattr(message, "info", {}) or {}
+        if stage is not None and not info.get("result"):
+            self.stage = stage
+            return self._at(stage)
+        if self.stage is not None and (stage is not None or info.get("warning")):
             return self._at(self.stage)  # a stage's result or warning: the stage goes on
-        return Progress(self.fraction, None, f"Reconstructing · {text}")
+        return Progress(self.fraction, None, f"Reconstructing · {str(message).strip()}")
 
     def overlay(self) -> Progress:
         """The add-on's last step after the core's run."""

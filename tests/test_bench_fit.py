@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from facelight_addon.appearance import fit
+from facelight_addon.appearance.fit.plan import Decision
 from facelight_addon.base.errors import FaceLightError
 from facelight_addon.bench import fit as bf
 
@@ -110,6 +111,13 @@ def test_fit_command_lines():
                                    "fresnel_cells": 10}
 
 
+def test_every_plan_check_and_named_switch_is_a_decision_of_the_fit():
+    """bench fit matches fit.json plan entries by id: each id it names is one the fit writes."""
+    assert {v[0] for v in bf.PLAN_CHECKS.values()} <= set(Decision)
+    assert set(bf.OTHER_SWITCHES) <= set(Decision)
+    assert not {v[0] for v in bf.PLAN_CHECKS.values()} & set(bf.OTHER_SWITCHES)
+
+
 def test_plan_checks_run_at_the_smallest_resolution_they_apply_to():
     assert bf.plan_check_resolution("shadow0", [1024, 256, 512]) == 256
     # fewer re-expansions at the first level: only a fit of two or more levels has one to save
@@ -155,6 +163,15 @@ def test_bench_fit_on_tiny(tiny, tmp_path):
     assert "| polarized | 256 |" in md and "--no-sss" in md
     assert (tmp_path / "bench_fit.png").stat().st_size > 1000
     assert "bench fit: 1 fits" in rec.summary()
+    # the plan's decisions are told apart by id: the switchable ones by PLAN_CHECKS, the rest by
+    # OTHER_SWITCHES or the default
+    switchable = {v[0] for v in bf.PLAN_CHECKS.values()}
+    ids = [d["id"] for d in rec.plan_decisions]
+    assert ids and len(ids) == len(set(ids))
+    assert Decision.SHADOW_RAYS in ids and Decision.FRAMES in ids
+    for d in rec.plan_decisions:
+        want = "switchable" if d["id"] in switchable else bf.OTHER_SWITCHES.get(d["id"], "no FitOptions switch")
+        assert d["switch"].startswith(want), (d["id"], d["switch"])
     # a second bench on the same folder reuses the finished run
     again = bf.run_bench_fit(args)
     assert again.rows[0]["reused"] and again.rows[0]["total_seconds"] == row["total_seconds"]

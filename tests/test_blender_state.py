@@ -270,19 +270,23 @@ def _refused_call(fn):
 
 
 # --- progress in words --------------------------------------------------------------------------------------
-def test_progress_reads_the_core_messages(ext):
-    """The core's progress messages, worded as run_fit and run_calibrate word them today (a real run's
+def test_progress_reads_the_core_steps_by_stage_id(ext):
+    """The core's progress steps, as run_fit and run_calibrate make them (base.progress.Step: text,
+    stage id, figures), read by id and figures; the wording of the text plays no part (a real run's
     lines are checked in test_reconstruct_twice_replaces_its_lights and tests/test_blender_fit.py)."""
+    from facelight_addon.base.progress import Stage, Step, step
     from facelight_addon.lights.calibrate import CalibrateOptions
 
     progress = _sub("operators.progress")
     fit = progress.FitProgress([256, 512])
     seen = [fit.update(f, m) for f, m in (
-        (0.0, "level 256: bake"), (0.0, "level 256: specular pass on 8192 texels"),
-        (0.0, "roughness search on 8192 texels over 0.20..0.80"),
-        (0.02, "level 256: 256/0 iteration 5: cost 2.65468e+06"),  # the issue's example, before any tile
-        (0.25, "level 256: tile 2/2"), (0.30, "level 256: 256/1 iteration 3: cost 1.2e+06"),
-        (0.5, "level 512: bake"), (0.1, "level 512: tile 1/5"))]
+        (0.0, step(Stage.BAKE_VISIBILITY, "?", level=256)),
+        (0.0, step(Stage.SPECULAR_PASS, "?", level=256, texels=8192)),
+        (0.0, step(Stage.SPECULAR_PASS, "?", texels=8192, low=0.2, high=0.8)),
+        (0.02, step(Stage.SOLVE, "?", level=256, outer=0, iteration=5, cost=2.65468e6)),  # before any tile
+        (0.25, step(Stage.TERMS, "?", level=256, tile=2, tiles=2)),
+        (0.30, step(Stage.SOLVE, "?", level=256, outer=1, iteration=3, cost=1.2e6)),
+        (0.5, step(Stage.BAKE_VISIBILITY, "?", level=512)), (0.1, step(Stage.TERMS, "?", level=512, tile=1, tiles=5)))]
     assert [p.text for p in seen] == [
         "Fitting 256² (level 1 of 2) · baking texels",
         "Fitting 256² (level 1 of 2) · specular pass on 8192 texels",
@@ -297,11 +301,13 @@ def test_progress_reads_the_core_messages(ext):
     assert [p.fraction for p in seen][-2:] == [0.5, 0.5]  # never back
     assert seen[3].line() == "Fitting 256² (level 1 of 2) · solving, iteration 5 · 2 %"
     assert all(p.stage in progress.STAGES for p in seen)
+    plain = fit.update(0.6, "level 512: tile 1/5")  # plain text names no stage: said as it is
+    assert plain.stage is None and plain.text.endswith("level 512: tile 1/5")
 
     cal = progress.CalibrateProgress(CalibrateOptions(outline=True))
-    got = [cal.update(m) for m in ("geometry from 96 corners in 3 views", "  corners: 4 bars, rms 0.1 px",
-                                    "refining against the reflections' outlines", "warning: bar07 moved 2 mm",
-                                    "calibrating point-light intensities", "something new")]
+    got = [cal.update(m) for m in (step(Stage.GEOMETRY_CORNERS, "?"), step(Stage.GEOMETRY_CORNERS, "?", result=True),
+                                    step(Stage.GEOMETRY_OUTLINES, "?"), Step("warning: bar07 moved 2 mm", warning=True),
+                                    step(Stage.INTENSITY, "?"), "something new")]
     assert [(p.text, round(100 * p.fraction)) for p in got] == [
         ("Reconstructing (step 1 of 3) · bars from corners", 0),
         ("Reconstructing (step 1 of 3) · bars from corners", 0),
@@ -366,13 +372,16 @@ def test_labels_fit_the_sidebar(ext):
     for label, value in rows:  # the label's share of the row, and the value's
         assert width(label) <= fit_panel.RESULT_SPLIT * inner - 4, label
         assert width(value) <= (1 - fit_panel.RESULT_SPLIT) * inner - 4, value
+    from facelight_addon.base.progress import Stage, step
+
     reader = progress.FitProgress([256, 512, 1024])
-    p = reader.update(0.42, "level 1024: tile 12/40")
-    p = reader.update(0.43, "level 1024: 1024/2 iteration 17: cost 1.23456e+07")
+    p = reader.update(0.42, step(Stage.TERMS, "level 1024: tile 12/40", level=1024, tile=12, tiles=40))
+    p = reader.update(0.43, step(Stage.SOLVE, "level 1024: 1024/2 iteration 17: cost 1.23456e+07", level=1024,
+                                 outer=2, iteration=17))
     lines = common.wrap(p.text)  # the running job's text under its progress bar: a line a part
     assert lines == ["Fitting 1024² (level 3 of 3)", "tile 12 of 40", "solving, pass 3 iteration 17"]
     for line in lines + common.wrap(progress.CalibrateProgress(CalibrateOptions()).update(
-            "refining against the reflections' outlines").text):
+            step(Stage.GEOMETRY_OUTLINES, "refining against the reflections' outlines")).text):
         assert width(line) <= 170, line
 
 

@@ -32,6 +32,7 @@ import pytest
 
 from facelight_addon.appearance import fit
 from facelight_addon.appearance.fit import photos as fit_photos
+from facelight_addon.appearance.fit.plan import Decision
 from facelight_addon.appearance.fit import plan as fit_plan
 from facelight_addon.appearance.fit import report as fit_report
 from facelight_addon.appearance.fit import texel_maps as fit_texel_maps
@@ -801,6 +802,9 @@ def test_outputs_maps_and_fit_json(strip_fit):
         assert key in doc, key
     assert doc["model"] == "polarized"
     assert doc["plan"] and all("decision" in p for p in doc["plan"])
+    # every entry has a stable id from the one table, and says it in that table's words
+    assert all(p["id"] in set(Decision) for p in doc["plan"])
+    assert len({p["id"] for p in doc["plan"]}) == len(doc["plan"])
     assert doc["stages"] and all(isinstance(s["seconds"], (int, float)) and s["seconds"] >= 0 for s in doc["stages"])
     assert doc["iterations"] and all(isinstance(it["seconds"], (int, float)) and it["seconds"] >= 0
                                      for it in doc["iterations"])
@@ -991,7 +995,8 @@ def test_overlapped_tiles_give_the_same_maps_as_one_after_the_other(strip_master
     for overlap in (True, False):
         res = fit.run_fit(work, work / "gt/lights.json", _fast(tile_texels=1000, overlap_tiles=overlap),
                           tmp_path / f"maps_{overlap}")
-        assert sum(1 for d in res.report["plan"] if d["decision"].startswith("tiles")) == 1
+        tiles = Decision.TILES_OVERLAPPED if overlap else Decision.TILES_IN_TURN
+        assert [d["id"] for d in res.report["plan"] if d["id"].startswith("tiles_")] == [tiles]
         maps[overlap] = {n: read_exr(tmp_path / f"maps_{overlap}" / f"{n}.exr") for n in ("diffuse", "specular", "normal")}
     for n in maps[True]:
         assert np.array_equal(maps[True][n], maps[False][n]), n
@@ -1031,7 +1036,7 @@ def test_separation_fresnel_p_is_the_p_curve_in_the_unfiltered_views(strip_maste
     for curve in ("unpolarized", "p"):
         work, res = _fit_copy(strip_master, tmp_path / curve, model="positional", separation_fresnel=curve,
                               specular_prior_sigma=None)
-        entry = [p for p in res.report["plan"] if p["decision"].startswith("perfect separation")]
+        entry = [p for p in res.report["plan"] if p["id"] == Decision.SEPARATION]
         assert len(entry) == 1 and f"{curve} Fresnel" in entry[0]["decision"]
         mask = read_exr(work / "maps/mask.exr") > 0
         runs[curve] = float(np.mean(read_exr(work / "maps/specular.exr")[mask]))
@@ -1066,7 +1071,7 @@ def test_noise_twin_takes_the_photo_noise_out_of_the_held_out_error(strip_master
     clean = run("clean", 0.0)
     assert clean["holdout_twin_noise"] == 0.0 and clean["holdout_cell_twin_noise"] == 0.0
     assert clean["holdout_rel_rmse_denoised"] == pytest.approx(clean["holdout_rel_rmse"], rel=1e-9)
-    assert any(p["decision"].startswith("held-out frames scored against the noise twin") for p in clean["plan"])
+    assert any(p["id"] == Decision.NOISE_TWIN for p in clean["plan"])
     noisy = run("noisy", 0.3)
     print(f"held out: clean {100 * clean['holdout_rel_rmse']:.2f} %, noisy {100 * noisy['holdout_rel_rmse']:.2f} % "
           f"(twin noise {100 * noisy['holdout_twin_noise']:.2f} %), denoised {100 * noisy['holdout_rel_rmse_denoised']:.2f} %; "
@@ -1143,7 +1148,7 @@ def test_rho_s_never_saturates_where_no_highlight_reaches_a_camera(tiny_master, 
     assert np.mean(conf[dark & solved] < 0.5) > 0.9 and np.mean(conf[lit & solved] >= 0.5) > 0.75
     # fit.json's fallback share is the map's share of texels below 0.5
     np.testing.assert_allclose(prior["fallback_share"], np.mean(conf[solved] < 0.5), atol=1e-3)
-    entry = [p for p in res.report["plan"] if p.get("id") == "specular_prior"]
+    entry = [p for p in res.report["plan"] if p["id"] == Decision.SPECULAR_PRIOR]
     assert len(entry) == 1 and entry[0]["sigma"] == prior["sigma"] and "fell back" in entry[0]["decision"]
 
 
@@ -1171,8 +1176,8 @@ def test_roughness_is_estimated_from_forward_model_photos(tiny_master, tmp_path,
     assert len(costs) == est["evaluations"] >= 8
     assert min(costs, key=costs.get) == pytest.approx(est["value"], abs=1e-5)  # the best candidate is the answer
     assert all(c["seconds"] >= 0 for c in est["candidates"]) and est["seconds"]["total"] > 0
-    entry = [p for p in res.report["plan"] if p.get("id") == "roughness"]
-    assert len(entry) == 1 and entry[0]["decision"].startswith("roughness estimated")
+    entry = [p for p in res.report["plan"] if p["id"].startswith("roughness_")]
+    assert len(entry) == 1 and entry[0]["id"] == Decision.ROUGHNESS_ESTIMATED
 
 
 def test_roughness_fixed_by_the_option_and_the_cli(strip_master, tmp_path):
@@ -1183,7 +1188,7 @@ def test_roughness_fixed_by_the_option_and_the_cli(strip_master, tmp_path):
     est = res.report["roughness"]
     assert est["value"] == 0.3 and not est["estimated"] and est["candidates"] == []
     assert res.report["model_params"]["roughness"] == 0.3
-    assert [p["decision"] for p in res.report["plan"] if p.get("id") == "roughness"] == ["roughness fixed: 0.3"]
+    assert [p["decision"] for p in res.report["plan"] if p["id"] == Decision.ROUGHNESS_FIXED] == ["roughness fixed: 0.3"]
     from facelight_addon.cli import _roughness_arg, build_parser
 
     assert _roughness_arg(build_parser().parse_args(["fit", "x"]).roughness) is None

@@ -33,6 +33,7 @@ from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve
 
 from ..base.batched import solve_spd_batch
 from ..base.errors import FaceLightError
+from ..base.progress import Stage, Step
 from ..base.vectors import unit
 from .terms import Terms
 
@@ -438,7 +439,8 @@ def solve_texels(terms: Terms, state: SolverState, opts: SolverOptions, *, prior
         state.history.append({"level": label, "iteration": it, "cost": after, "accepted": float(ok.mean()),
                               "seconds": time.perf_counter() - t0})
         if progress is not None:
-            progress(it / opts.iterations, f"{label} iteration {it}: cost {after:.6g}")
+            progress(it / opts.iterations, Step(f"{label} iteration {it}: cost {after:.6g}", Stage.SOLVE,
+                                                iteration=it, cost=float(after)))
         if before - after <= opts.tolerance * max(before, 1e-300):
             break
     return state

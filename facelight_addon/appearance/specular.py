@@ -48,6 +48,7 @@ import numpy as np
 from scipy import optimize
 
 from ..base.errors import FaceLightError
+from ..base.progress import Stage, Step
 from ..optics import reflectance as rf
 from . import solver as fs
 from . import terms as ft
@@ -336,7 +337,8 @@ def estimate_specular(terms: ft.Terms, lightset: ft.LightSet, hint, prior_normal
         sopt_s = replace(sopt, tolerance=0.0, specular_prior_mean=None, specular_prior_weight=0.0)
         profile, best = _profile_evaluator(sub, lightset, n_start, hint[keep], lobe_kind, sopt_s, prior_normal[keep],
                                            start_state, cancel)
-        say(f"roughness search on {keep.size} texels over {bounds[0]:.2f}..{bounds[1]:.2f}")
+        say(Step(f"roughness search on {keep.size} texels over {bounds[0]:.2f}..{bounds[1]:.2f}", Stage.SPECULAR_PASS,
+                 texels=int(keep.size), low=float(bounds[0]), high=float(bounds[1])))
         r_best, cands, curv = search_roughness(profile, bounds, xtol)
         seconds["search"] = time.perf_counter() - t
         dof = max(_residual_count(sub), 1)

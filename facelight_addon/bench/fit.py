@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from ..appearance.fit import FitOptions, run_fit
+from ..appearance.fit.plan import Decision
 from ..appearance.texels import bake, check_resolution
 from ..base.atomic import write_json_atomic, write_text_atomic
 from ..base.errors import FaceLightError
@@ -76,19 +77,21 @@ GB = 1e9
 #: the core package's folder and the repository (or extension) folder that holds it
 CORE_DIR = Path(__file__).resolve().parents[1]
 REPO_ROOT = CORE_DIR.parent
-FIT_SOURCES = ("appearance/fit.py", "appearance/terms.py", "appearance/solver.py", "appearance/specular.py",
-               "optics/reflectance.py", "optics/polarization.py", "appearance/texels.py", "geometry/raycast.py",
-               "optics/sss.py")  # relative to facelight_addon/
-#: switchable work-saving decisions: key -> (plan decision it switches, FitOptions overrides, label)
+FIT_SOURCES = tuple(f"appearance/fit/{m}.py" for m in ("__init__", "options", "photos", "texel_maps", "weights", "plan",
+                                                        "report", "maps", "run")) + (
+    "appearance/terms.py", "appearance/solver.py", "appearance/specular.py", "appearance/texels.py",
+    "appearance/specular_kernel.py", "optics/reflectance.py", "optics/polarization.py", "geometry/raycast.py",
+    "optics/sss.py")  # relative to facelight_addon/
+#: switchable work-saving decisions: key -> (the plan decision it switches (fit.json plan `id`), FitOptions
+#: overrides, label)
 PLAN_CHECKS = {
-    "shadow0": ("shadow rays", {"shadow_samples": 0}, "shadow_samples 0 (no shadow rays) vs 1"),
-    "fresnel10": ("Fresnel terms on a coarse lattice", {"fresnel_cells": 10},
-                  "fresnel_cells 10 (11^3 lattice nodes) vs 5 (6^3)"),
-    "gain_per_bar": ("near-field point lights", {"fresnel_per_light": False},
+    "shadow0": (Decision.SHADOW_RAYS, {"shadow_samples": 0}, "shadow_samples 0 (no shadow rays) vs 1"),
+    "fresnel10": (Decision.FRESNEL_LATTICE, {"fresnel_cells": 10}, "fresnel_cells 10 (11^3 lattice nodes) vs 5 (6^3)"),
+    "gain_per_bar": (Decision.NEAR_FIELD_POINTS, {"fresnel_per_light": False},
                      "specular gain per bar centre vs per light point"),
-    "start_outer4": ("fewer specular re-expansions at the first level", {"start_outer_iterations": 4},
+    "start_outer4": (Decision.START_EXPANSIONS, {"start_outer_iterations": 4},
                      "4 specular re-expansions at the first level of a multi-level fit vs 2"),
-    "shadow_full": ("finer levels: shadow rays only near", {"shadow_reuse": False},
+    "shadow_full": (Decision.SHADOW_REUSE, {"shadow_reuse": False},
                     "every shadow ray at the finer levels vs only near the coarser level's shadows"),
 }
 #: the fit.json stage each decision's own work is timed in
@@ -508,32 +511,33 @@ class BenchFitRecord:
                 + (f"; {v}" if v else ""))
 
 
-#: decisions of fit.json's plan that are not work-saving switches, and what does switch them
-OTHER_SWITCHES = {"subsurface": "a model choice (--no-sss), not a work saving: not checked",
-                  "frames weighted": "an accuracy choice (FitOptions.noise_weights, robust), not a work saving: not checked",
-                  "frames": "the input (--holdout, --frames): not checked",
-                  "held-out frames scored": "scoring only (--noise-twin): the maps do not depend on it: not checked",
-                  "perfect separation": "a model choice (--separation-fresnel), not a work saving: not checked",
-                  "mueller": "follows from the capture and --model: not checked",
-                  "no mueller": "follows from the capture: not checked",
-                  "distant lights": "follows from --model: not checked",
-                  "near-field": "the per-bar transmission has no FitOptions switch: not checked",
-                  "roughness": "a model parameter (estimated, or fixed by --roughness): not checked",
-                  "rho_s shrunk": "an accuracy choice (FitOptions.specular_prior_sigma), not a work saving: not checked",
-                  "no prior on rho_s": "an accuracy choice (FitOptions.specular_prior_sigma): not checked"}
+#: decisions of fit.json's plan (by `id`) that are not work-saving switches, and what does switch them
+OTHER_SWITCHES = {
+    Decision.SSS_ON: "a model choice (--no-sss), not a work saving: not checked",
+    Decision.SSS_OFF: "a model choice (--no-sss), not a work saving: not checked",
+    Decision.NOISE_WEIGHTS: "an accuracy choice (FitOptions.noise_weights, robust), not a work saving: not checked",
+    Decision.FRAMES: "the input (--holdout, --frames): not checked",
+    Decision.NOISE_TWIN: "scoring only (--noise-twin): the maps do not depend on it: not checked",
+    Decision.SEPARATION: "a model choice (--separation-fresnel), not a work saving: not checked",
+    Decision.MUELLER: "follows from the capture and --model: not checked",
+    Decision.NO_MUELLER: "follows from the capture: not checked",
+    Decision.DISTANT_LIGHTS: "follows from --model: not checked",
+    Decision.NEAR_FIELD_KEPT: "follows from the capture's rig (FitOptions.distant_tolerance): not checked",
+    Decision.DISTANT_WITHIN_TOLERANCE: "follows from the capture's rig (FitOptions.distant_tolerance): not checked",
+    Decision.ROUGHNESS_ESTIMATED: "a model parameter (estimated, or fixed by --roughness): not checked",
+    Decision.ROUGHNESS_FIXED: "a model parameter (estimated, or fixed by --roughness): not checked",
+    Decision.SPECULAR_PRIOR: "an accuracy choice (FitOptions.specular_prior_sigma), not a work saving: not checked",
+    Decision.NO_SPECULAR_PRIOR: "an accuracy choice (FitOptions.specular_prior_sigma): not checked",
+}
 
 
-def _other_switch(decision: str) -> str:
-    d = decision.lower()
-    for k in sorted(OTHER_SWITCHES, key=len, reverse=True):
-        if d.startswith(k):
-            return OTHER_SWITCHES[k]
-    return "no FitOptions switch: not checked"
+def _other_switch(decision_id: str | None) -> str:
+    return OTHER_SWITCHES.get(decision_id, "no FitOptions switch: not checked")
 
 
 def _src_id(sources):
-    """A short id of the fit sources' blob hashes (fit.py, appearance/terms.py, appearance/solver.py)."""
-    return hashlib.sha1(" ".join(sources).encode()).hexdigest()[:7] if sources else "?"
+    """A short id of the fit sources' blob hashes (FIT_SOURCES; None: a file that commit did not have)."""
+    return hashlib.sha1(" ".join(map(str, sources)).encode()).hexdigest()[:7] if sources else "?"
 
 
 def _on(sss) -> str:
@@ -1000,12 +1004,12 @@ def _finish(rec, infos, models, ref_model, R0, do_checks, path, out, t_all, prog
             if d.get("decision") in seen:
                 continue
             seen.add(d.get("decision"))
-            sw = [k for k, v in PLAN_CHECKS.items() if d.get("decision", "").lower().startswith(v[0].lower())]
+            sw = [k for k, v in PLAN_CHECKS.items() if d.get("id") == v[0]]
             rec.plan_decisions.append({
-                "decision": d.get("decision"), "reason": d.get("reason"), "saving": d.get("saving"),
+                "id": d.get("id"), "decision": d.get("decision"), "reason": d.get("reason"), "saving": d.get("saving"),
                 "reference": run_key(ref_model, R, ref_sss),
                 "switch": (f"switchable: checked below ({sw[0]})" if sw and do_checks else
-                           "switchable" if sw else _other_switch(d.get("decision", "")))})
+                           "switchable" if sw else _other_switch(d.get("id")))})
     if do_checks:
         for k, (dec, over, label) in PLAN_CHECKS.items():
             Rk = plan_check_resolution(k, rec.resolutions)

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..base.atomic import write_json_atomic
 from ..base.errors import FaceLightError
+from ..base.progress import Stage, Step, step
 from ..io.capture import Capture, load_capture
 from ..io.exr import read_exr
 from .detect import detect_corners
@@ -97,16 +98,17 @@ def geometry_from_annotations(capture: Capture, annotations: dict, images: dict 
     circles = annotations.get("sphere") or {}
     obs = CornerObservations.from_annotations(annotations.get("corners") or {}, capture.cameras, names)
     t = time.perf_counter()
-    progress(f"geometry from {len(obs)} corners in {len(set(obs.cam.tolist()))} views")
+    progress(step(Stage.GEOMETRY_CORNERS, f"geometry from {len(obs)} corners in {len(set(obs.cam.tolist()))} views",
+                  corners=len(obs)))
     fit = fit_lights(capture.cameras, names, sizes, radius, obs, circles, opts.fit)
     timings["geometry_corners_s"] = time.perf_counter() - t
-    progress(f"  {fit.summary()}")
+    progress(step(Stage.GEOMETRY_CORNERS, f"  {fit.summary()}", result=True))
     if opts.outline and images:
         t = time.perf_counter()
-        progress("refining against the reflections' outlines")
+        progress(step(Stage.GEOMETRY_OUTLINES, "refining against the reflections' outlines"))
         fit = refine_with_outlines(fit, capture.cameras, images, radius, circles, opts.outline_options, opts.fit)
         timings["geometry_outlines_s"] = time.perf_counter() - t
-        progress(f"  {fit.summary()}")
+        progress(step(Stage.GEOMETRY_OUTLINES, f"  {fit.summary()}", result=True))
     return fit, timings
 
 
@@ -200,7 +202,7 @@ def _detected_corners(capture, images: dict, given: dict | None, out: Path, prog
     frame_naming = None
     naming_warnings: list[str] = []
     t = time.perf_counter()
-    progress(f"detecting bar corners in {len(images)} mirror photos")
+    progress(step(Stage.DETECT, f"detecting bar corners in {len(images)} mirror photos", photos=len(images)))
     # the capture's own annotations anchor the names of the bars they cover, and their sphere
     # circles help where the photos show no outline (a black synthetic sphere)
     hint = (given or {}).get("sphere") or None
@@ -295,7 +297,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     lights = lights_from_fit(fit, capture, opts.points_per_bar)
 
     t = time.perf_counter()
-    progress("calibrating point-light intensities")
+    progress(step(Stage.INTENSITY, "calibrating point-light intensities"))
     warnings: list[str] = list(naming_warnings)
     report = _intensities(capture, lights, fit, images, opts, decisions, warnings)
     timings["intensity_s"] = time.perf_counter() - t
@@ -317,7 +319,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
                          "intensities from the mirror photo")
     intensity = report.to_dict()
     for w in warnings:
-        progress(f"warning: {w}")
+        progress(Step(f"warning: {w}", None, warning=True))
 
     t = time.perf_counter()
     with_photo = [c for c in capture.cameras if c.name in images and not c.cross_polarized] or \

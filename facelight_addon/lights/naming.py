@@ -50,6 +50,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from ..base.errors import FaceLightError
+from ..base.progress import Stage, step
 from ..base.vectors import unit
 from ..geometry.raycast import RayCaster
 from ..io.exr import read_exr
@@ -518,7 +519,8 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
         a = np.asarray(img, dtype=np.float64)
         return a[..., :3].mean(axis=-1) if a.ndim == 3 else a
 
-    progress(f"frame naming: {len(live)} bars, {len(partial)} frames, {len(views)} views, {len(phantoms)} phantoms")
+    progress(step(Stage.NAMING, f"frame naming: {len(live)} bars, {len(partial)} frames, {len(views)} views, "
+                  f"{len(phantoms)} phantoms"))
     timings = {}
     t1 = time.perf_counter()
     got = _face_observations(rc, mesh, views, emitters, phantoms, partial, all_frames, image, opt, warnings)
@@ -565,7 +567,7 @@ def name_bars_from_frames(capture, detection, sphere_center=None, options: Namin
                        timings=timings)
     _position_fallback(capture, detection, center, res, opt)
     res.time_s = time.perf_counter() - t0
-    progress(f"  {res.summary()}")
+    progress(step(Stage.NAMING, f"  {res.summary()}", result=True))
     return res
 
 

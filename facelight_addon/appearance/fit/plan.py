@@ -1,6 +1,13 @@
-"""The fit's plan: which light and polarization model a capture needs, with each decision's reason."""
+"""The fit's plan: every decision the fit takes for a capture (which light and polarization model
+it needs, which work it can leave out) with its reason, as fit.json's `plan`.
+
+Each entry has a stable `id` (`Decision`) beside its words. Tools, `bench fit` and the tests match
+on the id; the words live once, in `DECISION_TEXT`, and may change without breaking them.
+"""
 
 from __future__ import annotations
+
+from enum import StrEnum
 
 import numpy as np
 
@@ -10,6 +17,85 @@ from ...optics import reflectance as rf
 from .. import specular as fsp
 from .. import terms as ft
 from .options import MODELS
+
+
+class Decision(StrEnum):
+    """fit.json plan entries' ids."""
+
+    # the light and polarization model the capture needs
+    NO_MUELLER = "no_mueller"
+    MUELLER = "mueller"
+    SEPARATION = "perfect_separation"
+    DISTANT_LIGHTS = "distant_lights"
+    NEAR_FIELD_KEPT = "near_field_kept"
+    DISTANT_WITHIN_TOLERANCE = "distant_within_tolerance"
+    NEAR_FIELD_POINTS = "near_field_points"
+    # inputs and model switches
+    FRAMES = "frames"
+    SSS_ON = "sss_on"
+    SSS_OFF = "sss_off"
+    NOISE_TWIN = "noise_twin"
+    NOISE_WEIGHTS = "noise_weights"
+    ROUGHNESS_ESTIMATED = "roughness_estimated"
+    ROUGHNESS_FIXED = "roughness_fixed"
+    SPECULAR_PRIOR = "specular_prior"
+    NO_SPECULAR_PRIOR = "no_specular_prior"
+    # work left out or shared
+    FRESNEL_LATTICE = "fresnel_lattice"
+    SPECULAR_KERNEL = "specular_kernel"
+    TILES_OVERLAPPED = "tiles_overlapped"
+    TILES_IN_TURN = "tiles_in_turn"
+    START_EXPANSIONS = "start_expansions"
+    FINAL_LEVEL_ERRORS = "final_level_errors"
+    UNLIT_PAIRS = "unlit_pairs"
+    NO_LOBE_CULLING = "no_lobe_culling"
+    DIFFUSE_PER_LIGHT_GROUP = "diffuse_per_light_group"
+    SHADOW_REUSE = "shadow_reuse"
+    SHADOW_EVERY_RAY = "shadow_every_ray"
+    SHADOW_RAYS = "shadow_rays"
+
+
+#: id -> the decision in words, as fit.json's `decision` (`str.format` fields filled by `decide`)
+DECISION_TEXT: dict[Decision, str] = {
+    Decision.NO_MUELLER: "no Mueller work",
+    Decision.MUELLER: "Mueller model",
+    Decision.SEPARATION: "perfect separation, {fresnel} Fresnel in the unfiltered views",
+    Decision.DISTANT_LIGHTS: "distant lights",
+    Decision.NEAR_FIELD_KEPT: "near-field lights kept",
+    Decision.DISTANT_WITHIN_TOLERANCE: "distant model within tolerance",
+    Decision.NEAR_FIELD_POINTS: "near-field point lights",
+    Decision.FRAMES: "frames",
+    Decision.SSS_ON: "subsurface scattering on",
+    Decision.SSS_OFF: "subsurface scattering off",
+    Decision.NOISE_TWIN: "held-out frames scored against the noise twin too",
+    Decision.NOISE_WEIGHTS: "frames weighted by their photos' noise",
+    Decision.ROUGHNESS_ESTIMATED: "roughness estimated: {roughness:.4f} +- {sigma}",
+    Decision.ROUGHNESS_FIXED: "roughness fixed: {roughness:g}",
+    Decision.SPECULAR_PRIOR: "rho_s shrunk towards the face's median {mean:.3f} (sigma {sigma:g}) where it is "
+                             "unobserved: {share:.1f} % of the texels fell back to it",
+    Decision.NO_SPECULAR_PRIOR: "no prior on rho_s",
+    Decision.FRESNEL_LATTICE: "Fresnel terms on a coarse lattice",
+    Decision.SPECULAR_KERNEL: "specular expansion: {kernel} kernel",
+    Decision.TILES_OVERLAPPED: "tiles overlapped",
+    Decision.TILES_IN_TURN: "tiles one after the other",
+    Decision.START_EXPANSIONS: "fewer specular re-expansions at the first level: {start} at {level}^2, not {outer}",
+    Decision.FINAL_LEVEL_ERRORS: "re-render errors scored at the final level only",
+    Decision.UNLIT_PAIRS: "lights below the horizon, behind their bar or shadowed carry zero irradiance",
+    Decision.NO_LOBE_CULLING: "specular lobe evaluated for every lit pair (no lobe culling)",
+    Decision.DIFFUSE_PER_LIGHT_GROUP: "diffuse per texel and light group, not per view",
+    Decision.SHADOW_REUSE: "finer levels: shadow rays only near the coarser level's shadows and horizons",
+    Decision.SHADOW_EVERY_RAY: "finer levels: every shadow ray (shadow_reuse off)",
+    Decision.SHADOW_RAYS: "shadow rays only above the horizon and in front of the bar",
+}
+
+
+def decide(plan: list, decision: Decision, reason: str, words: dict | None = None, **fields) -> dict:
+    """Append one plan entry: its id, its words (DECISION_TEXT filled with `words`), the reason,
+    and any further fields (saving, counts, ...)."""
+    entry = {"id": str(decision), "decision": DECISION_TEXT[decision].format(**(words or {})), "reason": reason,
+             **fields}
+    plan.append(entry)
+    return entry
 
 
 def frame_bars(capture):
@@ -33,12 +119,12 @@ def plan_distance(lights, mesh, opts, plan, samples: int = 2000):
     if err is None:
         return
     near = err > 100 * opts.distant_tolerance
-    plan.append({"decision": "near-field lights kept" if near else "distant model within tolerance",
-                 "reason": f"the distant model's per-bar irradiance error over the face is {err:.2f} % rms "
-                           f"({'>' if near else '<='} {100 * opts.distant_tolerance:.1f} %)",
-                 "distant_irradiance_error_percent_rms": round(float(err), 3),
-                 "note": None if near else "the point lights are evaluated all the same (the distant model "
-                                           "saves nothing in this implementation: both are per texel x light)"})
+    decide(plan, Decision.NEAR_FIELD_KEPT if near else Decision.DISTANT_WITHIN_TOLERANCE,
+           f"the distant model's per-bar irradiance error over the face is {err:.2f} % rms "
+           f"({'>' if near else '<='} {100 * opts.distant_tolerance:.1f} %)",
+           distant_irradiance_error_percent_rms=round(float(err), 3),
+           note=None if near else "the point lights are evaluated all the same (the distant model saves nothing "
+                                  "in this implementation: both are per texel x light)")
 
 
 def plan_lights(capture, lights, opts, frames, plan, mesh=None):
@@ -49,27 +135,28 @@ def plan_lights(capture, lights, opts, frames, plan, mesh=None):
     polarized_bars = [n for n, a in axes.items() if a]
     if mode == "mueller" and not polarized_views and not polarized_bars:
         mode = "none"
-        plan.append({"decision": "no Mueller work", "reason": "no camera has an analyzer and no bar a polarizer: "
-                     "the Mueller chain reduces to unpolarized Fresnel", "saving": "Stokes/Mueller terms"})
+        decide(plan, Decision.NO_MUELLER, "no camera has an analyzer and no bar a polarizer: the Mueller chain "
+               "reduces to unpolarized Fresnel", saving="Stokes/Mueller terms")
     elif mode == "mueller":
-        plan.append({"decision": "Mueller model", "reason": f"{len(polarized_views)} cross-polarized views, "
-                     f"{len(polarized_bars)} polarized bars"})
+        decide(plan, Decision.MUELLER, f"{len(polarized_views)} cross-polarized views, "
+               f"{len(polarized_bars)} polarized bars")
     lobe = rf.make_lobe(opts.lobe, fsp.ROUGHNESS_START if opts.roughness is None else opts.roughness)
     model = rf.Model(lobe=lobe, ior=opts.ior, polarization=mode, separation_fresnel=opts.separation_fresnel)
     if mode == "separation":
-        plan.append({"decision": f"perfect separation, {opts.separation_fresnel} Fresnel in the unfiltered views",
-                     "reason": "the baseline's polarization model: cross-polarized views purely diffuse, the others "
-                               + ("ordinary unpolarized Fresnel (physics.md's wording; --separation-fresnel "
-                                  "unpolarized)" if opts.separation_fresnel == "unpolarized"
-                                  else "the p-polarized Fresnel curve (the paper's description of Riviere et al. "
-                                       "2020: with the bars' light polarized along their width, the closer curve)")})
+        decide(plan, Decision.SEPARATION,
+               "the baseline's polarization model: cross-polarized views purely diffuse, the others "
+               + ("ordinary unpolarized Fresnel (physics.md's wording; --separation-fresnel unpolarized)"
+                  if opts.separation_fresnel == "unpolarized"
+                  else "the p-polarized Fresnel curve (the paper's description of Riviere et al. 2020: with the "
+                       "bars' light polarized along their width, the closer curve)"),
+               {"fresnel": opts.separation_fresnel})
     bars_of = frame_bars(capture)
     if kind == "envmap":
         if lights.envmap is None:
             raise FaceLightError("the baseline needs the distant env map: lights.json has no 'envmap' "
                                  "(run calibrate again)")
         ls = ft.light_set_from_envmap(lights.envmap, lights, frames, bars_of)
-        plan.append({"decision": "distant lights", "reason": f"the baseline model: {ls.n_lights} env-map directions"})
+        decide(plan, Decision.DISTANT_LIGHTS, f"the baseline model: {ls.n_lights} env-map directions")
     else:
         missing = [b.name for b in capture.bars if b.name not in {x.name for x in lights.bars}]
         if missing:
@@ -77,12 +164,142 @@ def plan_lights(capture, lights, opts, frames, plan, mesh=None):
         ls = ft.light_set_from_bars(lights, frames, bars_of, axes if mode == "mueller" else None)
         if mesh is not None:
             plan_distance(lights, mesh, opts, plan)
-        plan.append({"decision": "near-field point lights",
-                     "reason": f"{len(lights.bars)} bars x {ls.n_lights // max(len(lights.bars), 1)} points",
-                     "transmission_per_bar": True, "specular_gain_per_point": bool(opts.fresnel_per_light),
-                     "saving": f"diffuse transmission evaluated for {len(lights.bars)} bar centres instead of "
-                               f"{ls.n_lights} points (1 - s0 is within a few % of 1 and varies smoothly over a "
-                               f"bar); the specular gain is "
-                               + ("per point (it turns with the plane of incidence along the bar)"
-                                  if opts.fresnel_per_light else "per bar centre (--fresnel-per-bar)")})
+        decide(plan, Decision.NEAR_FIELD_POINTS,
+               f"{len(lights.bars)} bars x {ls.n_lights // max(len(lights.bars), 1)} points",
+               transmission_per_bar=True, specular_gain_per_point=bool(opts.fresnel_per_light),
+               saving=f"diffuse transmission evaluated for {len(lights.bars)} bar centres instead of "
+                      f"{ls.n_lights} points (1 - s0 is within a few % of 1 and varies smoothly over a bar); the "
+                      "specular gain is " + ("per point (it turns with the plane of incidence along the bar)"
+                                             if opts.fresnel_per_light else "per bar centre (--fresnel-per-bar)"))
     return ls, model
+
+
+def input_decisions(plan, opts, frame_names, fit_names):
+    """The frames fitted and held out, and whether subsurface scattering is on."""
+    decide(plan, Decision.FRAMES, f"fit {len(fit_names)}, held out {len(frame_names) - len(fit_names)}",
+           fit=fit_names, holdout=[n for n in frame_names if n not in fit_names])
+    if opts.sss:
+        decide(plan, Decision.SSS_ON, "texture-space sum-of-Gaussians diffusion of each frame's irradiance")
+    else:
+        decide(plan, Decision.SSS_OFF, "switched off (--no-sss)")
+
+
+def noise_twin_decision(plan, frame_names):
+    decide(plan, Decision.NOISE_TWIN,
+           "the capture's photos rendered again with another seed (ground_truth.noise_twin): |photo - twin|^2 / 2 "
+           "is the photos' own noise power, taken out of the re-render errors (holdout_*_denoised); sampled at the "
+           "final level only", frames=list(frame_names))
+
+
+def work_decisions(plan, opts, fresnel, kernel, levels):
+    """The work the run shares or leaves out, decided before the first level: the Fresnel lattice,
+    the specular kernel, tile overlap and (coarse to fine) the first level's savings."""
+    decide(plan, Decision.FRESNEL_LATTICE,
+           f"t and g vary smoothly over the face: {opts.fresnel_cells + 1}^3 lattice nodes per view and light "
+           "group, interpolated trilinearly", evaluations=int(fresnel.t.size))
+    compiled = kernel == "compiled"
+    decide(plan, Decision.SPECULAR_KERNEL,
+           "one compiled pass over the (observation, light) pairs with the light above the horizon and not "
+           "shadowed, summed into each light class's own frames (numba)" if compiled else
+           "numba is not installed here (or the lobe has no compiled form): array passes over every "
+           "(observation, light) pair", {"kernel": kernel},
+           saving="the unlit pairs and the (observation x light) temporaries" if compiled else "none")
+    decide(plan, Decision.TILES_OVERLAPPED if opts.overlap_tiles else Decision.TILES_IN_TURN,
+           "the next tile's shadow rays, photo samples and terms are made in a worker thread while this tile is "
+           "solved (its solve needs the earlier tiles' values at its border, its terms do not): the "
+           "single-threaded passes of both keep the 2 cores busy; the stage times overlap"
+           if opts.overlap_tiles else "FitOptions.overlap_tiles off",
+           memory="two tiles' terms at a time" if opts.overlap_tiles else "one tile's terms at a time")
+    if len(levels) > 1:
+        decide(plan, Decision.START_EXPANSIONS,
+               "finer levels follow and re-expand from its maps (the benchmark's plan check measures the maps' "
+               "change against 4: docs/fit.md)",
+               {"start": opts.start_outer_iterations, "level": levels[0], "outer": opts.outer_iterations},
+               saving=f"{opts.outer_iterations - opts.start_outer_iterations} expansions, moment passes and LM "
+                      f"solves per tile of the {levels[0]}^2 level")
+        decide(plan, Decision.FINAL_LEVEL_ERRORS,
+               f"the report gives the {levels[-1]}^2 maps' errors; the coarser levels only start it",
+               saving="one model evaluation and residual pass per tile of each coarser level")
+
+
+def noise_decision(plan, opts, noise, frames):
+    decide(plan, Decision.NOISE_WEIGHTS,
+           f"weights 1 / (relative noise x frame scale)^2, Cauchy IRLS at {opts.robust} sigma" if opts.robust > 0
+           else "weights 1 / noise^2",
+           relative_noise={fr.name: round(float(np.median(noise[:, f])), 4) for f, fr in enumerate(frames)})
+
+
+def level_work_decisions(plan, opts, model, level_stats):
+    """What the levels left out, with the counts they measured: unlit pairs, the lobe kept whole,
+    the diffuse sums per light group, and the shadow rays skipped."""
+    last = level_stats[-1]
+    unlit = 100 * (1 - last["lit_pairs"] / max(last["texel_light_pairs"], 1))
+    decide(plan, Decision.UNLIT_PAIRS, "they cannot light the texel", texel_light_pairs=last["texel_light_pairs"],
+           lit_pairs=last["lit_pairs"],
+           saving=f"no shadow ray for them; they are {unlit:.1f} % of the texel-light pairs, "
+                  + ("and the compiled specular kernel skips them" if ft.specular_kernel_for(model.lobe) == "compiled"
+                     else "but the numpy specular expansion still passes over them (zero weight): a dense float32 "
+                          "pass is faster than gathering the lit pairs (a 2D gather costs ~25x a row gather)"))
+    lobe = model.lobe
+    floor = float(lobe.alpha) ** 4 if isinstance(lobe, rf.GGX) else None
+    decide(plan, Decision.NO_LOBE_CULLING,
+           f"GGX's D never falls below alpha^4 = {100 * floor:.2f} % of its peak (alpha {lobe.alpha:.4f}), so no "
+           f"light is outside the lobe: hundreds of tails sum to a share of the specular" if floor is not None else
+           "the lobe's tails over hundreds of lights sum to a share of the specular",
+           spec_pairs=last.get("spec_pairs"))
+    decide(plan, Decision.DIFFUSE_PER_LIGHT_GROUP,
+           "E_j l_j is view-independent; only the bar's transmission t depends on the view",
+           saving="the per-light sums are made once per texel, not once per observation")
+    if opts.shadow_samples > 0 and len(level_stats) > 1:
+        assumed = sum(L.get("shadow_assumed_lit", 0) for L in level_stats)
+        cast = sum(L["shadow_rays"] for L in level_stats[1:])
+        decide(plan, Decision.SHADOW_REUSE if opts.shadow_reuse else Decision.SHADOW_EVERY_RAY,
+               "a (texel, light) pair whose 4 x 4 coarser texels were all fully lit is lit: shadow and horizon "
+               "edges move by less than a coarser texel between levels (the benchmark's plan check measures the "
+               "maps' change against every ray: docs/fit.md)" if opts.shadow_reuse else "FitOptions.shadow_reuse",
+               rays_cast_finer_levels=cast, pairs_taken_as_lit=assumed,
+               saving=f"{100 * assumed / max(assumed + cast, 1):.1f} % of the finer levels' shadow rays")
+    if opts.shadow_samples > 0:
+        decide(plan, Decision.SHADOW_RAYS, "a light below the texel's horizon or behind its bar cannot reach it",
+               rays=last["shadow_rays"], skipped_pairs=last["shadow_skipped_pairs"])
+
+
+def roughness_decision(plan, est, R0):
+    """The roughness: estimated (with its search and uncertainty) or fixed."""
+    if est.estimated:
+        lo, hi = est.bounds
+        sig = "–" if est.sigma is None else f"{est.sigma:.4f}"
+        decide(plan, Decision.ROUGHNESS_ESTIMATED,
+               f"one lobe width for the face, seen through the highlights' shape: Brent's method over {lo:g}..{hi:g} "
+               f"(alpha {lo * lo:.2f}..{hi * hi:.2f}) after a {fsp.GRID_POINTS}-point grid, on the {est.texels} "
+               f"texels of a seeded subset at {R0}^2 whose rho_s is well observed, profiled over each texel's "
+               f"albedo, rho_s and normal; +- from the profiled chi^2's curvature (the photos' noise alone; "
+               f"chi^2/dof {(est.chi2_per_dof or 0):.2f}, scaled by its square root where above 1: "
+               f"{(est.sigma_model or 0):.4f}; where model errors dominate the residuals neither is a bound on the "
+               f"bias)" + ("; at a bound of the range: the bound is used (the data want a lobe outside what skin "
+                           "has: a model or light error)" if est.at_bound else ""),
+               {"roughness": est.roughness, "sigma": sig},
+               cost=f"{len(est.candidates)} profile evaluations, {est.seconds.get('total', 0.0):.1f} s")
+    else:
+        decide(plan, Decision.ROUGHNESS_FIXED, "FitOptions.roughness (--roughness): not estimated",
+               {"roughness": est.roughness})
+
+
+def specular_prior_decision(plan, opts, prior, sigma, share):
+    """The rho_s prior: applied (its mean and how many texels fell back to it), or why not."""
+    if prior is not None:
+        decide(plan, Decision.SPECULAR_PRIOR,
+               "where no highlight reaches a camera rho_s is unobservable and would run to a bound on noise; a "
+               "Gaussian prior in both solves, sigma = skin's regional spread of rho_s (docs/fit.md), its weight "
+               "fading to 0 where the texel's rho_s information, pooled over its neighbourhood by the smoothness, "
+               "reaches 1 / sigma^2; fallen back: below that (the standard error above sigma); the mean: "
+               f"{prior.source} ({prior.well_observed} of {prior.texels} texels)",
+               {"mean": prior.mean, "sigma": sigma, "share": 100 * share},
+               mean=round(prior.mean, 5), sigma=sigma, fallback_share=round(share, 5))
+    else:
+        why = ("noise weights off (FitOptions.noise_weights): the cost is not a chi^2, so a sigma in rho_s units "
+               "has no weight to compare with" if opts.specular_prior_sigma is not None
+               else "FitOptions.specular_prior_sigma unset")
+        decide(plan, Decision.NO_SPECULAR_PRIOR,
+               why + f"; {100 * share:.1f} % of the texels are unobserved (pooled information < 1 / {sigma:g}^2) "
+                     "and keep the data's unregularised value")

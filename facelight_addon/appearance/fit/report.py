@@ -9,9 +9,8 @@ from dataclasses import asdict
 import numpy as np
 from scipy import sparse
 
-from ...optics import reflectance as rf
 from .. import specular as fsp
-from .. import terms as ft
+from .plan import level_work_decisions, roughness_decision, specular_prior_decision
 from .weights import rerender
 
 
@@ -38,24 +37,7 @@ def specular_report(opts, est, prior, prior_on, information, solved, plan, R0):
     by the smoothness (appearance.specular.pooled_precision)."""
     if est is None:  # roughness fixed and no prior: no specular pass ran
         est = fsp.RoughnessEstimate(float(opts.roughness), False)
-    if est.estimated:
-        lo, hi = est.bounds
-        sig = "–" if est.sigma is None else f"{est.sigma:.4f}"
-        plan.append({"id": "roughness", "decision": f"roughness estimated: {est.roughness:.4f} +- {sig}",
-                     "reason": f"one lobe width for the face, seen through the highlights' shape: Brent's method "
-                               f"over {lo:g}..{hi:g} (alpha {lo * lo:.2f}..{hi * hi:.2f}) after a "
-                               f"{fsp.GRID_POINTS}-point grid, on the {est.texels} texels of a seeded subset at "
-                               f"{R0}^2 whose rho_s is well observed, profiled over each texel's albedo, rho_s and "
-                               f"normal; +- from the profiled chi^2's curvature (the photos' noise alone; chi^2/dof "
-                               f"{(est.chi2_per_dof or 0):.2f}, scaled by its square root where above 1: "
-                               f"{(est.sigma_model or 0):.4f}; where model errors dominate the residuals neither is a "
-                               f"bound on the bias)"
-                               + ("; at a bound of the range: the bound is used (the data want a lobe outside what "
-                                  "skin has: a model or light error)" if est.at_bound else ""),
-                     "cost": f"{len(est.candidates)} profile evaluations, {est.seconds.get('total', 0.0):.1f} s"})
-    else:
-        plan.append({"id": "roughness", "decision": f"roughness fixed: {est.roughness:g}",
-                     "reason": "FitOptions.roughness (--roughness): not estimated"})
+    roughness_decision(plan, est, R0)
     sigma = prior.sigma if prior is not None else (opts.specular_prior_sigma or fsp.SPECULAR_PRIOR_SIGMA)
     w = 1.0 / sigma ** 2
     info = np.maximum(np.nan_to_num(information, nan=0.0), 0.0)
@@ -71,23 +53,7 @@ def specular_report(opts, est, prior, prior_on, information, solved, plan, R0):
     if prior is not None:
         doc.update(prior.to_dict())
         doc.update({"fallback_texels": fallback, "fallback_share": round(share, 5)})
-        plan.append({"id": "specular_prior",
-                     "decision": f"rho_s shrunk towards the face's median {prior.mean:.3f} (sigma {sigma:g}) where "
-                                 f"it is unobserved: {100 * share:.1f} % of the texels fell back to it",
-                     "reason": "where no highlight reaches a camera rho_s is unobservable and would run to a bound "
-                               "on noise; a Gaussian prior in both solves, sigma = skin's regional spread of rho_s "
-                               "(docs/fit.md), its weight fading to 0 where the texel's rho_s information, pooled "
-                               "over its neighbourhood by the smoothness, reaches 1 / sigma^2; fallen back: below "
-                               f"that (the standard error above sigma); the mean: {prior.source} "
-                               f"({prior.well_observed} of {prior.texels} texels)",
-                     "mean": round(prior.mean, 5), "sigma": sigma, "fallback_share": round(share, 5)})
-    else:
-        why = ("noise weights off (FitOptions.noise_weights): the cost is not a chi^2, so a sigma in rho_s units "
-               "has no weight to compare with" if opts.specular_prior_sigma is not None
-               else "FitOptions.specular_prior_sigma unset")
-        plan.append({"id": "specular_prior", "decision": "no prior on rho_s",
-                     "reason": why + f"; {100 * share:.1f} % of the texels are unobserved (pooled information < "
-                                     f"1 / {sigma:g}^2) and keep the data's unregularised value"})
+    specular_prior_decision(plan, opts, prior, sigma, share)
     return {"roughness": est.to_dict(), "specular_prior": doc}, confidence
 
 
@@ -205,44 +171,7 @@ def fit_report(opts, model, plan, clock, level_stats, iterations, sums, cams, fr
     frames = {n: {"rel_rmse": _rel(e[:, f].sum(), r[:, f].sum()), "cell_rel_rmse": _rel(ce[:, f].sum(), cr[:, f].sum()),
                   "fit": bool(fit_mask[f])} for f, n in enumerate(frame_names)}
     plan = list(plan)
-    unlit = 100 * (1 - last["lit_pairs"] / max(last["texel_light_pairs"], 1))
-    plan.append({"decision": "lights below the horizon, behind their bar or shadowed carry zero irradiance",
-                 "reason": "they cannot light the texel", "texel_light_pairs": last["texel_light_pairs"],
-                 "lit_pairs": last["lit_pairs"],
-                 "saving": f"no shadow ray for them; they are {unlit:.1f} % of the texel-light pairs, "
-                           + ("and the compiled specular kernel skips them"
-                              if ft.specular_kernel_for(model.lobe) == "compiled" else
-                              "but the numpy specular expansion still passes over them (zero weight): a dense "
-                              "float32 pass is faster than gathering the lit pairs (a 2D gather costs ~25x a row "
-                              "gather)")})
-    lobe = model.lobe
-    floor = None
-    if isinstance(lobe, rf.GGX):
-        floor = float(lobe.alpha) ** 4
-    plan.append({"decision": "specular lobe evaluated for every lit pair (no lobe culling)",
-                 "reason": (f"GGX's D never falls below alpha^4 = {100 * floor:.2f} % of its peak (alpha "
-                            f"{lobe.alpha:.4f}), so no light is outside the lobe: hundreds of tails sum to a "
-                            f"share of the specular" if floor is not None else
-                            "the lobe's tails over hundreds of lights sum to a share of the specular"),
-                 "spec_pairs": last.get("spec_pairs")})
-    plan.append({"decision": "diffuse per texel and light group, not per view",
-                 "reason": "E_j l_j is view-independent; only the bar's transmission t depends on the view",
-                 "saving": "the per-light sums are made once per texel, not once per observation"})
-    if opts.shadow_samples > 0 and len(level_stats) > 1:
-        assumed = sum(L.get("shadow_assumed_lit", 0) for L in level_stats)
-        cast = sum(L["shadow_rays"] for L in level_stats[1:])
-        plan.append({"decision": "finer levels: shadow rays only near the coarser level's shadows and horizons"
-                                 if opts.shadow_reuse else "finer levels: every shadow ray (shadow_reuse off)",
-                     "reason": "a (texel, light) pair whose 4 x 4 coarser texels were all fully lit is lit: shadow "
-                               "and horizon edges move by less than a coarser texel between levels (the benchmark's "
-                               "plan check measures the maps' change against every ray: docs/fit.md)"
-                               if opts.shadow_reuse else "FitOptions.shadow_reuse",
-                     "rays_cast_finer_levels": cast, "pairs_taken_as_lit": assumed,
-                     "saving": f"{100 * assumed / max(assumed + cast, 1):.1f} % of the finer levels' shadow rays"})
-    if opts.shadow_samples > 0:
-        plan.append({"decision": "shadow rays only above the horizon and in front of the bar",
-                     "rays": last["shadow_rays"], "skipped_pairs": last["shadow_skipped_pairs"],
-                     "reason": "a light below the texel's horizon or behind its bar cannot reach it"})
+    level_work_decisions(plan, opts, model, level_stats)
     return {
         "version": 1,
         "model": opts.model,

@@ -4,6 +4,7 @@ per-texel weights, and the specular pass (roughness and prior) at the first leve
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -101,8 +102,24 @@ def reduce_any(terms, per_obs_bool):
     return np.add.reduceat(per_obs_bool.astype(np.int64), terms.texel_start[:-1]) > 0
 
 
+class PreparedTile(NamedTuple):
+    """A tile made ready to solve (run.LevelFit.prepare): its terms, observations (texel, view,
+    weight), photo samples and their validity, the noise twin's samples, the tangent hints, the
+    shadow-ray counts and the seconds of each stage."""
+    terms: object
+    obs_texel: np.ndarray
+    obs_view: np.ndarray
+    obs_weight: np.ndarray
+    y: np.ndarray
+    valid: np.ndarray
+    twin: tuple | None
+    hint: np.ndarray
+    rays: tuple
+    seconds: dict
+
+
 def specular_pass(packed, normal0, opts, sopt, ls, fit_mask, noise, frame_scale, prior_on, check_cancel, say):
-    """fit_specular.estimate_specular on the prepared subset `packed` (fit.prepare's tuple) at the
+    """appearance.specular.estimate_specular on the prepared subset `packed` (a PreparedTile) at the
     coarsest level, on the fit frames only: the roughness (searched, or the fixed one) and the rho_s
     prior (None when off). Returns (RoughnessEstimate, SpecularPrior or None)."""
     terms, ot, ov, ow, y, valid, _, hint, _, _ = packed
