@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from facelight_addon.appearance import texels as ts
+from facelight_addon.appearance.texels import shadows
 from facelight_addon.base.errors import FaceLightError
 from facelight_addon.geometry.mesh import Mesh
 from facelight_addon.geometry.raycast import RayCaster
@@ -66,7 +67,7 @@ def scene_lights() -> ts.LightPoints:
 def reference(geom, pts, rc, S, texels):
     """The definition, one (light, texel) pair at a time: skip below the horizon / behind the bar,
     else `S` rays (1 for a point without a cell) to the cell's sample points, one `occluded` call."""
-    pattern, cell = ts._sample_pattern(S)
+    pattern, cell = shadows._sample_pattern(S)
     eps = rc.epsilon
     P, n = len(pts), len(texels)
     lit = np.zeros((P, n), np.uint8)
@@ -92,7 +93,7 @@ def reference(geom, pts, rc, S, texels):
             if point:
                 targets = [L]
             else:
-                jitter = (np.mod(float(t) * np.array(ts._R2), 1.0) - 0.5) * cell
+                jitter = (np.mod(float(t) * np.array(shadows._R2), 1.0) - 0.5) * cell
                 targets = []
                 for q in range(S):
                     st = np.mod((pattern[q] + jitter) * 2.0 - 1.0 + 1.0, 2.0) - 1.0
@@ -174,7 +175,7 @@ def test_light_visibility_equals_the_per_pair_reference(scene, samples):
 def test_light_visibility_does_not_depend_on_blocks_threads_or_chunks(scene, samples, monkeypatch):
     geom, rc, pts, tex, _ = scene
     base = ts.light_visibility(geom, pts, rc, samples, texels=tex, threads=1)
-    monkeypatch.setattr(ts, "_SHADOW_BLOCK_RAYS", 97)  # blocks of a few texels, many work units
+    monkeypatch.setattr(shadows, "_SHADOW_BLOCK_RAYS", 97)  # blocks of a few texels, many work units
     for threads, chunk in ((1, ts.TEXEL_CHUNK), (3, ts.TEXEL_CHUNK), (3, 211 * samples), (2, 7)):
         lv = ts.light_visibility(geom, pts, rc, samples, texels=tex, threads=threads, chunk=chunk)
         assert np.array_equal(lv.lit, base.lit), (threads, chunk)
@@ -189,7 +190,7 @@ def test_visibility_without_the_dot_sign_shortcut_is_the_reference(scene, sample
     geom, rc, pts, tex, _ = scene
     tex = tex[::2]
     ref_lit, ref_stats = reference(geom, pts, rc, samples, tex)
-    monkeypatch.setattr(ts, "_DOT_SIGN_TOL", 1e300)
+    monkeypatch.setattr(shadows, "_DOT_SIGN_TOL", 1e300)
     lv = ts.light_visibility(geom, pts, rc, samples, texels=tex, threads=2)
     assert np.array_equal(lv.lit, ref_lit)
     _same_stats(lv, ref_stats)
@@ -259,7 +260,7 @@ def test_mod2_is_numpys_mod_on_the_sample_offsets():
                                                          2.0, 2.0 + 4e-16, 4.0 - 4e-16],
                         np.nextafter(0.0, -1.0) * np.arange(1, 50), 2.0 - np.arange(1, 50) * 2.0 ** -52])
     want = np.mod(x, 2.0)
-    got = ts._mod2(x)
+    got = shadows._mod2(x)
     assert np.array_equal(got, want)  # equal values (a -0.0 where numpy has +0.0 is fine: then - 1.0)
     assert np.array_equal(got - 1.0, want - 1.0)
-    assert ts._mod2(np.array([-1e-17]))[0] == 2.0  # rounded up to 2.0, as numpy does, not wrapped to 0
+    assert shadows._mod2(np.array([-1e-17]))[0] == 2.0  # rounded up to 2.0, as numpy does, not wrapped to 0

@@ -345,35 +345,32 @@ def _nearest(values, target):
     return min(values, key=lambda v: (abs(v - target), v))
 
 
-def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
-    t_all = time.perf_counter()
-    sigmas = parse_list(getattr(args, "sigmas", "0,0.25,0.5,1"), float, "sigmas")
-    if any(s < 0 or not math.isfinite(s) for s in sigmas):
-        raise FaceLightError(f"--sigmas must be finite and non-negative (got {sigmas})")
-    views = parse_list(getattr(args, "views", "4,8,12"), int, "views")
-    seed = int(getattr(args, "seed", 0) or 0)
-    quick = bool(getattr(args, "quick", False))
-    path = Path(getattr(args, "capture", None) or default_capture_path())
-    capture, truth, annotations = _load(path, progress)
-    cams_all = capture.cameras
-    for n in views:
-        view_subset(cams_all, n)  # bad counts fail before any work
-    names = [b.name for b in capture.bars]
-    sizes = [(b.width, b.height) for b in capture.bars]
-    radius = capture.mirror_sphere.radius
-    gt_rects = {b.name: b.rect for b in truth.bars}
-    gt_totals = bar_totals(truth)
-    gt_center = np.asarray(truth.sphere_center, dtype=np.float64)
-    circles_all = annotations.get("sphere") or {}
-    noise = unit_noise(annotations, seed)
-    images_all = {cam: read_exr(capture.path(rel)) for cam, rel in capture.mirror_sphere.images.items()}
+@dataclass
+class _Bench:
+    """What every cell of the benchmark shares: the capture, its truth and the noise draw."""
+    capture: object
+    truth: object
+    annotations: dict
+    rec: BenchLightsRecord
+    progress: object
+    noise: dict
+    images_all: dict
+    face_x: np.ndarray = None
+    face_n: np.ndarray = None
 
-    v_max = max(views)
-    s_mid = _nearest(sigmas, TARGET_SIGMA)
-    outline_cells = set() if quick else {(v, s) for v in views for s in sigmas if v == v_max or s == s_mid}
-    faces_cells = {(v, s_mid) for v in views}
-    rec = BenchLightsRecord(str(path), seed, quick, sigmas, views)
-    rec.plan = [
+    def __post_init__(self):
+        self.cams_all = self.capture.cameras
+        self.names = [b.name for b in self.capture.bars]
+        self.sizes = [(b.width, b.height) for b in self.capture.bars]
+        self.radius = self.capture.mirror_sphere.radius
+        self.gt_rects = {b.name: b.rect for b in self.truth.bars}
+        self.gt_totals = bar_totals(self.truth)
+        self.gt_center = np.asarray(self.truth.sphere_center, dtype=np.float64)
+        self.circles_all = self.annotations.get("sphere") or {}
+
+
+def _plan_lines(sigmas, views, quick, v_max, s_mid, cams_all) -> list[str]:
+    return [
         f"stage 1 (corners) for every σ in {sigmas} px × views {views}",
         ("stage 2 (outlines): none (--quick)" if quick else
          f"stage 2 (outlines) for every σ at {v_max} views and for σ = {s_mid:g} px at the other view counts; "
@@ -386,139 +383,145 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
         "view subsets: " + "; ".join(f"{n}: {', '.join(c.name for c in view_subset(cams_all, n))}" for n in views),
         "noise: corners only (sphere circles exact), nested σ levels from one seeded N(0, 1) draw",
     ]
-    for p in rec.plan:
-        progress(p)
-    rec.environment = {"cpus": os.cpu_count(),
-                       "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
-    mesh = load_obj(capture.path(capture.mesh))
-    face_x, face_n = face_samples(mesh, cams_all, gt_center)
 
-    def geometry_row(fit, nv, sigma, stages, t_stage):
-        per_bar = rectangle_errors(fit.rectangles, gt_rects)
-        g = summarize_geometry(per_bar)
-        rho = float(fit.image_radius_px)
-        return {"views": nv, "sigma_px": sigma, "stages": stages, "rho_px": rho,
-                "sigma_over_rho_mrad": 1e3 * sigma / rho if rho > 0 else None,
-                "geometry": g, "per_bar": per_bar,
-                "sphere_mm": 1e3 * float(np.linalg.norm(fit.sphere_center - gt_center)),
-                "condition": float(fit.condition), "success": bool(fit.success),
-                "converged": bool(getattr(fit, "converged", True)), "message": fit.message,
-                "outliers": len(fit.outliers), "outlier_list": [list(o) for o in fit.outliers],
-                "fit": {"sphere_center": fit.sphere_center.tolist(), "stages": list(fit.stages),
-                        "rectangles": {n: {"center": r.center.tolist(), "rotation": r.rotation.tolist()}
-                                       for n, r in fit.rectangles.items()}},
-                "skipped_bars": list(fit.skipped_bars), "corner_residual_rms_px":
-                    float(np.sqrt(np.mean(fit.residuals_px ** 2))) if len(fit.residuals_px) else 0.0,
-                "time_s": dict(t_stage)}
+def _geometry_row(b: _Bench, fit, nv, sigma, stages, t_stage) -> dict:
+    per_bar = rectangle_errors(fit.rectangles, b.gt_rects)
+    g = summarize_geometry(per_bar)
+    rho = float(fit.image_radius_px)
+    return {"views": nv, "sigma_px": sigma, "stages": stages, "rho_px": rho,
+            "sigma_over_rho_mrad": 1e3 * sigma / rho if rho > 0 else None,
+            "geometry": g, "per_bar": per_bar,
+            "sphere_mm": 1e3 * float(np.linalg.norm(fit.sphere_center - b.gt_center)),
+            "condition": float(fit.condition), "success": bool(fit.success),
+            "converged": bool(getattr(fit, "converged", True)), "message": fit.message,
+            "outliers": len(fit.outliers), "outlier_list": [list(o) for o in fit.outliers],
+            "fit": {"sphere_center": fit.sphere_center.tolist(), "stages": list(fit.stages),
+                    "rectangles": {n: {"center": r.center.tolist(), "rotation": r.rotation.tolist()}
+                                   for n, r in fit.rectangles.items()}},
+            "skipped_bars": list(fit.skipped_bars), "corner_residual_rms_px":
+                float(np.sqrt(np.mean(fit.residuals_px ** 2))) if len(fit.residuals_px) else 0.0,
+            "time_s": dict(t_stage)}
 
-    def intensities(row, fit, with_faces):
-        lights = lights_from_fit(fit, capture, 10)
+
+def _intensities(b: _Bench, row, fit, with_faces):
+    """Calibration (a) on the row's geometry, and (b) when `with_faces`: their per-bar errors."""
+    lights = lights_from_fit(fit, b.capture, 10)
+    t = time.perf_counter()
+    blur = fit.blur_px  # as calibrate passes it: the outline stage's estimate
+    rep = calibrate_capture(b.capture, lights, points_per_bar=10, faces=False, blur_px=blur)
+    row["time_s"]["mirror"] = time.perf_counter() - t
+    row["mirror"] = intensity_errors(calibration_totals(rep.mirror), b.gt_totals)
+    if with_faces:
         t = time.perf_counter()
-        blur = fit.blur_px  # as calibrate passes it: the outline stage's estimate
-        rep = calibrate_capture(capture, lights, points_per_bar=10, faces=False, blur_px=blur)
-        row["time_s"]["mirror"] = time.perf_counter() - t
-        row["mirror"] = intensity_errors(calibration_totals(rep.mirror), gt_totals)
-        if with_faces:
-            t = time.perf_counter()
-            try:
-                rep = calibrate_capture(capture, lights, points_per_bar=10, faces=True, blur_px=blur)
-            except Exception as err:  # a benchmark reports a crash and goes on; the error is kept verbatim
-                rec.failures.append({"views": row["views"], "sigma_px": row["sigma_px"], "stage": "intensity (b)",
-                                     "error": f"{type(err).__name__}: {err}"})
-                row["faces"] = {"error": f"{type(err).__name__}: {err}"}
-                progress(f"  calibration (b) failed: {type(err).__name__}: {err}")
-                return lights
-            row["time_s"]["faces"] = time.perf_counter() - t
-            if rep.faces is None:
-                row["faces"] = {"note": "the capture has no cross-polarized face frames"}
-            else:
-                row["faces"] = intensity_errors(calibration_totals(rep.faces), gt_totals)
-                row["faces"]["mirror_vs_faces_percent"] = {k: v for k, v in
-                                                           (rep.to_dict()["disagreement_percent"] or {}).items()}
-        return lights
+        try:
+            rep = calibrate_capture(b.capture, lights, points_per_bar=10, faces=True, blur_px=blur)
+        except Exception as err:  # a benchmark reports a crash and goes on; the error is kept verbatim
+            b.rec.failures.append({"views": row["views"], "sigma_px": row["sigma_px"], "stage": "intensity (b)",
+                                   "error": f"{type(err).__name__}: {err}"})
+            row["faces"] = {"error": f"{type(err).__name__}: {err}"}
+            b.progress(f"  calibration (b) failed: {type(err).__name__}: {err}")
+            return lights
+        row["time_s"]["faces"] = time.perf_counter() - t
+        if rep.faces is None:
+            row["faces"] = {"note": "the capture has no cross-polarized face frames"}
+        else:
+            row["faces"] = intensity_errors(calibration_totals(rep.faces), b.gt_totals)
+            row["faces"]["mirror_vs_faces_percent"] = {k: v for k, v in
+                                                       (rep.to_dict()["disagreement_percent"] or {}).items()}
+    return lights
 
-    for nv in views:
-        sub = view_subset(cams_all, nv)
-        sub_names = [c.name for c in sub]
-        circles = {k: v for k, v in circles_all.items() if k in sub_names}
-        images = {k: v for k, v in images_all.items() if k in sub_names}
-        for sigma in sigmas:
-            corners = noisy_corners(annotations, sigma, noise, sub_names)
-            obs = CornerObservations.from_annotations(corners, sub, names)
-            label = f"{nv} views, σ {sigma:g} px"
-            progress(f"{label}: stage 1 from {len(obs)} corners")
-            t = time.perf_counter()
-            try:
-                fit1 = fit_lights(sub, names, sizes, radius, obs, circles, LightFitOptions())
-            except FaceLightError as err:
-                rec.failures.append({"views": nv, "sigma_px": sigma, "stage": "corners", "error": str(err)})
-                progress(f"  stopped: {err}")
-                continue
-            t1 = time.perf_counter() - t
-            row1 = geometry_row(fit1, nv, sigma, "1", {"stage1": t1})
-            progress(f"  {fit1.summary()}; corner RMS {row1['geometry']['corner_rms_mm']:.2f} mm, normal "
-                     f"{row1['geometry']['normal_mean_deg']:.2f}°, sphere {row1['sphere_mm']:.3f} mm")
-            final, final_row = fit1, row1
-            rows = [row1]
-            if (nv, sigma) in outline_cells:
-                progress(f"{label}: stage 2 (outlines in {len(images)} mirror photos)")
-                t = time.perf_counter()
-                try:
-                    fit2 = refine_with_outlines(fit1, sub, images, radius, circles, OutlineOptions(), LightFitOptions())
-                except FaceLightError as err:
-                    rec.failures.append({"views": nv, "sigma_px": sigma, "stage": "outlines", "error": str(err)})
-                    progress(f"  stopped: {err}")
-                    fit2 = None
-                if fit2 is not None:
-                    t2 = time.perf_counter() - t
-                    row2 = geometry_row(fit2, nv, sigma, "1+2", {"stage1": t1, "stage2": t2})
-                    progress(f"  {fit2.summary()}; corner RMS {row2['geometry']['corner_rms_mm']:.2f} mm, normal "
-                             f"{row2['geometry']['normal_mean_deg']:.2f}°, sphere {row2['sphere_mm']:.3f} mm")
-                    final, final_row = fit2, row2
-                    rows.append(row2)
-            for r in rows:
-                r["final"] = r is final_row
-            with_faces = (nv, sigma) in faces_cells
-            progress(f"{label}: intensities ((a) mirror{' and (b) faces' if with_faces else ''})")
-            if final is not fit1:  # (a) on the stage-1 geometry as well: cheap, shows what stage 2 buys
-                intensities(row1, fit1, False)
-            intensities(final_row, final, with_faces)
-            rec.rows.extend(rows)
-            if with_faces:
-                t = time.perf_counter()
-                axis = frontal_axis(cams_all, final.sphere_center)
-                plain = [c for c in cams_all if c.name in images_all and not c.cross_polarized] or \
-                    [c for c in cams_all if c.name in images_all]
-                cam = default_camera(plain, final.sphere_center, axis)
-                env = envmap_from_mirror(cam, images_all[cam.name], final.sphere_center, radius, 450, axis=axis)
-                res = distant_model_errors(face_x, face_n, truth, env)
-                rec.distant.append({"envmap": f"from {cam.name}'s mirror photo (calibrate)",
-                                    "centre": f"fit, {nv} views, σ {sigma:g} px, stages {final_row['stages']}",
-                                    "points": len(face_x), "summary": distant_summary(res), "detail": res,
-                                    "time_s": time.perf_counter() - t})
-    if truth.envmap is not None:
-        res = distant_model_errors(face_x, face_n, truth, truth.envmap)
-        rec.distant.append({"envmap": "ground truth (gt/lights.json, traced)", "centre": "true",
-                            "points": len(face_x), "summary": distant_summary(res), "detail": res, "time_s": 0.0})
 
-    # σ/ρ scaling at the largest view count, the best stages available for every σ there
+def _geometry_summary(fit, row) -> str:
+    return (f"  {fit.summary()}; corner RMS {row['geometry']['corner_rms_mm']:.2f} mm, normal "
+            f"{row['geometry']['normal_mean_deg']:.2f}°, sphere {row['sphere_mm']:.3f} mm")
+
+
+def _bench_cell(b: _Bench, nv: int, sigma: float, outline: bool, with_faces: bool):
+    """One (view count, σ) cell: stage 1, stage 2 where asked, the intensities on the final
+    geometry (and (a) on stage 1's), and the distant baseline where the faces are calibrated."""
+    rec, progress = b.rec, b.progress
+    sub = view_subset(b.cams_all, nv)
+    sub_names = [c.name for c in sub]
+    circles = {k: v for k, v in b.circles_all.items() if k in sub_names}
+    images = {k: v for k, v in b.images_all.items() if k in sub_names}
+    corners = noisy_corners(b.annotations, sigma, b.noise, sub_names)
+    obs = CornerObservations.from_annotations(corners, sub, b.names)
+    label = f"{nv} views, σ {sigma:g} px"
+    progress(f"{label}: stage 1 from {len(obs)} corners")
+    t = time.perf_counter()
+    try:
+        fit1 = fit_lights(sub, b.names, b.sizes, b.radius, obs, circles, LightFitOptions())
+    except FaceLightError as err:
+        rec.failures.append({"views": nv, "sigma_px": sigma, "stage": "corners", "error": str(err)})
+        progress(f"  stopped: {err}")
+        return
+    t1 = time.perf_counter() - t
+    row1 = _geometry_row(b, fit1, nv, sigma, "1", {"stage1": t1})
+    progress(_geometry_summary(fit1, row1))
+    final, final_row = fit1, row1
+    rows = [row1]
+    if outline:
+        progress(f"{label}: stage 2 (outlines in {len(images)} mirror photos)")
+        t = time.perf_counter()
+        try:
+            fit2 = refine_with_outlines(fit1, sub, images, b.radius, circles, OutlineOptions(), LightFitOptions())
+        except FaceLightError as err:
+            rec.failures.append({"views": nv, "sigma_px": sigma, "stage": "outlines", "error": str(err)})
+            progress(f"  stopped: {err}")
+            fit2 = None
+        if fit2 is not None:
+            t2 = time.perf_counter() - t
+            row2 = _geometry_row(b, fit2, nv, sigma, "1+2", {"stage1": t1, "stage2": t2})
+            progress(_geometry_summary(fit2, row2))
+            final, final_row = fit2, row2
+            rows.append(row2)
+    for r in rows:
+        r["final"] = r is final_row
+    progress(f"{label}: intensities ((a) mirror{' and (b) faces' if with_faces else ''})")
+    if final is not fit1:  # (a) on the stage-1 geometry as well: cheap, shows what stage 2 buys
+        _intensities(b, row1, fit1, False)
+    _intensities(b, final_row, final, with_faces)
+    rec.rows.extend(rows)
+    if with_faces:
+        _distant_from_fit(b, final, f"fit, {nv} views, σ {sigma:g} px, stages {final_row['stages']}")
+
+
+def _distant_from_fit(b: _Bench, final, centre: str):
+    """The distant baseline as calibrate makes it (env map from the most frontal plain camera's
+    mirror photo about the fitted centre), scored over the face against the truth's lights."""
+    t = time.perf_counter()
+    axis = frontal_axis(b.cams_all, final.sphere_center)
+    plain = [c for c in b.cams_all if c.name in b.images_all and not c.cross_polarized] or \
+        [c for c in b.cams_all if c.name in b.images_all]
+    cam = default_camera(plain, final.sphere_center, axis)
+    env = envmap_from_mirror(cam, b.images_all[cam.name], final.sphere_center, b.radius, 450, axis=axis)
+    res = distant_model_errors(b.face_x, b.face_n, b.truth, env)
+    b.rec.distant.append({"envmap": f"from {cam.name}'s mirror photo (calibrate)", "centre": centre,
+                          "points": len(b.face_x), "summary": distant_summary(res), "detail": res,
+                          "time_s": time.perf_counter() - t})
+
+
+def _scaling(rec: BenchLightsRecord, v_max: int):
+    """σ/ρ scaling at the largest view count, the best stages available for every σ there."""
     pts = [r for r in rec.rows if r["views"] == v_max and r.get("final")]
-    if pts:
-        stages = "+".join(sorted({r["stages"] for r in pts}))
-        points = [{"sigma_px": r["sigma_px"], "sigma_over_rho_mrad": r["sigma_over_rho_mrad"],
-                   "corner_rms_mm": r["geometry"]["corner_rms_mm"],
-                   "mm_per_mrad": (r["geometry"]["corner_rms_mm"] / r["sigma_over_rho_mrad"]
-                                   if r["sigma_over_rho_mrad"] else None)} for r in pts]
-        rec.scaling = {"views": v_max, "stages": stages, "points": points}
-        if len(points) >= 2:
-            x = np.array([p["sigma_over_rho_mrad"] for p in points])
-            y = np.array([p["corner_rms_mm"] for p in points])
-            if np.ptp(x) > 0:
-                slope, icpt = np.polyfit(x, y, 1)
-                rec.scaling.update({"slope_mm_per_mrad": float(slope), "intercept_mm": float(icpt)})
+    if not pts:
+        return
+    stages = "+".join(sorted({r["stages"] for r in pts}))
+    points = [{"sigma_px": r["sigma_px"], "sigma_over_rho_mrad": r["sigma_over_rho_mrad"],
+               "corner_rms_mm": r["geometry"]["corner_rms_mm"],
+               "mm_per_mrad": (r["geometry"]["corner_rms_mm"] / r["sigma_over_rho_mrad"]
+                               if r["sigma_over_rho_mrad"] else None)} for r in pts]
+    rec.scaling = {"views": v_max, "stages": stages, "points": points}
+    if len(points) >= 2:
+        x = np.array([p["sigma_over_rho_mrad"] for p in points])
+        y = np.array([p["corner_rms_mm"] for p in points])
+        if np.ptp(x) > 0:
+            slope, icpt = np.polyfit(x, y, 1)
+            rec.scaling.update({"slope_mm_per_mrad": float(slope), "intercept_mm": float(icpt)})
 
-    # targets
+
+def _targets(rec: BenchLightsRecord):
     tgt = [r for r in rec.rows if r["views"] == TARGET_VIEWS and r["sigma_px"] == TARGET_SIGMA and r.get("final")]
     for t in TARGETS:
         entry = dict(t)
@@ -544,6 +547,43 @@ def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
             entry["verdict"] = "NOT RUN" if m is None else ("PASS" if m <= t["limit"] else "FAIL")
         rec.targets.append(entry)
 
+
+def run_bench_lights(args, progress=lambda m: None) -> BenchLightsRecord:
+    t_all = time.perf_counter()
+    sigmas = parse_list(getattr(args, "sigmas", "0,0.25,0.5,1"), float, "sigmas")
+    if any(s < 0 or not math.isfinite(s) for s in sigmas):
+        raise FaceLightError(f"--sigmas must be finite and non-negative (got {sigmas})")
+    views = parse_list(getattr(args, "views", "4,8,12"), int, "views")
+    seed = int(getattr(args, "seed", 0) or 0)
+    quick = bool(getattr(args, "quick", False))
+    path = Path(getattr(args, "capture", None) or default_capture_path())
+    capture, truth, annotations = _load(path, progress)
+    for n in views:
+        view_subset(capture.cameras, n)  # bad counts fail before any work
+    images_all = {cam: read_exr(capture.path(rel)) for cam, rel in capture.mirror_sphere.images.items()}
+    rec = BenchLightsRecord(str(path), seed, quick, sigmas, views)
+    b = _Bench(capture, truth, annotations, rec, progress, unit_noise(annotations, seed), images_all)
+
+    v_max = max(views)
+    s_mid = _nearest(sigmas, TARGET_SIGMA)
+    outline_cells = set() if quick else {(v, s) for v in views for s in sigmas if v == v_max or s == s_mid}
+    faces_cells = {(v, s_mid) for v in views}
+    rec.plan = _plan_lines(sigmas, views, quick, v_max, s_mid, b.cams_all)
+    for p in rec.plan:
+        progress(p)
+    rec.environment = {"cpus": os.cpu_count(),
+                       "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+    mesh = load_obj(capture.path(capture.mesh))
+    b.face_x, b.face_n = face_samples(mesh, b.cams_all, b.gt_center)
+    for nv in views:
+        for sigma in sigmas:
+            _bench_cell(b, nv, sigma, (nv, sigma) in outline_cells, (nv, sigma) in faces_cells)
+    if truth.envmap is not None:
+        res = distant_model_errors(b.face_x, b.face_n, truth, truth.envmap)
+        rec.distant.append({"envmap": "ground truth (gt/lights.json, traced)", "centre": "true",
+                            "points": len(b.face_x), "summary": distant_summary(res), "detail": res, "time_s": 0.0})
+    _scaling(rec, v_max)
+    _targets(rec)
     rec.time_s = time.perf_counter() - t_all
     if hasattr(os, "getloadavg"):
         rec.environment["load_average_at_end"] = list(os.getloadavg())
