@@ -79,7 +79,9 @@ CORE_DIR = Path(__file__).resolve().parents[1]
 REPO_ROOT = CORE_DIR.parent
 FIT_SOURCES = tuple(f"appearance/fit/{m}.py" for m in ("__init__", "options", "photos", "texel_maps", "weights", "plan",
                                                         "report", "maps", "run")) + (
-    "appearance/terms.py", "appearance/solver.py", "appearance/specular.py", "appearance/texels.py",
+    "appearance/terms.py", "appearance/solver.py", "appearance/specular.py", "appearance/texels/__init__.py",
+    "appearance/texels/bake.py", "appearance/texels/visibility.py", "appearance/texels/shadows.py",
+    "appearance/texels/sampling.py",
     "appearance/specular_kernel.py", "optics/reflectance.py", "optics/polarization.py", "geometry/raycast.py",
     "optics/sss.py")  # relative to facelight_addon/
 #: switchable work-saving decisions: key -> (the plan decision it switches (fit.json plan `id`), FitOptions
