@@ -69,14 +69,12 @@ from ..base.errors import FaceLightError
 from ..io.capture import load_capture
 from ..io.exr import read_exr
 from ..io.obj import load_obj
+from .common import CORE_DIR, REPO_ROOT, default_capture_path, parse_list, table_cell
 
 HOLDOUT = ("pair03", "pair07", "pair11", "pair15")
 MODELS = ("baseline", "positional", "polarized")
 TARGET_RES = 512
 GB = 1e9
-#: the core package's folder and the repository (or extension) folder that holds it
-CORE_DIR = Path(__file__).resolve().parents[1]
-REPO_ROOT = CORE_DIR.parent
 FIT_SOURCES = tuple(f"appearance/fit/{m}.py" for m in ("__init__", "options", "photos", "texel_maps", "weights", "plan",
                                                         "report", "maps", "run")) + (
     "appearance/terms.py", "appearance/solver.py", "appearance/specular.py", "appearance/texels/__init__.py",
@@ -115,20 +113,6 @@ def plan_check_resolution(key, resolutions):
     return ok[0] if ok else None
 
 
-def default_capture_path() -> Path:
-    return REPO_ROOT / "sample_scenes" / "sample"
-
-
-def parse_list(text, kind, what):
-    try:
-        vals = [kind(s.strip()) for s in str(text).split(",") if s.strip()]
-    except ValueError:
-        raise FaceLightError(f"--{what} must be a comma-separated list (got {text!r})") from None
-    if not vals:
-        raise FaceLightError(f"--{what} is empty")
-    return vals
-
-
 SSS_CHOICES = ("auto", "on", "off", "both")
 
 
@@ -156,9 +140,7 @@ def run_key(model, R, sss: bool, check=None) -> str:
 
 
 def _f(x, fmt="{:.3f}", none="–"):
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return none
-    return fmt.format(x)
+    return table_cell(x, fmt, none)
 
 
 # --- pieces (tested alone) --------------------------------------------------------------------

@@ -60,6 +60,8 @@ from ..lights.model import load_lights
 from ..lights.outline import OutlineOptions, refine_with_outlines
 from ..lights.solve import CornerObservations, LightFitOptions, fit_lights
 from ..synth import run_synth
+from .common import default_capture_path, parse_list
+from .common import table_cell as _f
 
 #: targets from the issue, checked at σ = 0.5 px with 12 views (stat: which number is compared)
 TARGETS = [
@@ -76,21 +78,7 @@ TARGET_VIEWS = 12
 RECT_SYMMETRIES = ((0, 1, 2, 3), (2, 3, 0, 1), (1, 0, 3, 2), (3, 2, 1, 0))
 
 
-def default_capture_path() -> Path:
-    return Path(__file__).resolve().parents[2] / "sample_scenes" / "sample"
-
-
 # --- pieces (tested alone) --------------------------------------------------------------------
-def parse_list(text, kind, what: str) -> list:
-    try:
-        vals = [kind(s) for s in str(text).split(",") if s.strip()]
-    except ValueError:
-        raise FaceLightError(f"--{what} must be a comma-separated list of numbers (got {text!r})") from None
-    if not vals:
-        raise FaceLightError(f"--{what} is empty")
-    return vals
-
-
 def triplets_of(cameras) -> list[list]:
     """The rig's camera triplets: consecutive cameras in threes (synth's rig: camNN, NN = 3 t + k)."""
     cams = list(cameras)
@@ -233,12 +221,6 @@ def distant_summary(res: dict) -> dict:
 
 
 # --- the record -------------------------------------------------------------------------------
-def _f(x, fmt="{:.2f}", none="–"):
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return none
-    return fmt.format(x)
-
-
 @dataclass
 class BenchLightsRecord:
     capture: str

@@ -21,7 +21,6 @@ radius, mrad).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,18 +37,13 @@ from ..lights.model import BarLight, Lights
 from ..lights.outline import refine_with_outlines
 from ..lights.solve import PRIOR_HELD_SHARE, CornerObservations, fit_lights
 from ..testing.rigs import add_photo_noise, annotations, face_photos, head_mesh, make_rig, matrix_specs, mirror_photos
+from .common import table_cell as _fmt
 from .lights import rectangle_errors, summarize_geometry
 
 SIGMA_PX = 0.25
 PHOTO_NOISE = 0.01
 TARGETS = {"noiseless_corner_mm": 1.0, "noiseless_normal_deg": 0.3, "sigma_corner_mm": 5.0, "intensity_pct": 3.0}
 FOUND_PX = 1.5
-
-
-def _fmt(x, fmt="{:.2f}", none="–"):
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return none
-    return fmt.format(x)
 
 
 @dataclass
