@@ -16,6 +16,7 @@ from .appearance.fit import FitOptions, run_fit
 from .base.atomic import write_json_atomic
 from .base.blender_side import import_blender_side
 from .base.errors import FaceLightError
+from .base.progress import Stage, Step
 from .bench.fit import run_bench_fit
 from .bench.lights import run_bench_lights
 from .bench.lights_matrix import run_matrix
@@ -24,9 +25,20 @@ from .io.capture import count_errors, validate_capture
 from .lights.calibrate import CalibrateOptions, run_calibrate
 from .synth import run_synth
 
+#: how progress is printed: "text" (a line a person reads) or "json" (`--progress json`: one JSON object
+#: a line, `facelight-progress {"stage": ..., "text": ..., "fraction": ..., <figures>}`, for tools)
+PROGRESS_FORMAT = {"format": "text"}
 
-def progress(message: str) -> None:
-    print(f"facelight: {message}", file=sys.stderr, flush=True)
+
+def progress(message, fraction: float | None = None) -> None:
+    if PROGRESS_FORMAT["format"] == "json":
+        doc = message.to_dict() if isinstance(message, Step) else {"stage": None, "text": str(message)}
+        if fraction is not None:
+            doc["fraction"] = round(float(fraction), 4)
+        print(f"facelight-progress {json.dumps(doc)}", file=sys.stderr, flush=True)
+        return
+    text = str(message) if fraction is None else f"{100 * fraction:5.1f} % {message}"
+    print(f"facelight: {text}", file=sys.stderr, flush=True)
 
 
 def parse_floats(text: str, count: int, what: str) -> list[float]:
@@ -89,10 +101,11 @@ def cmd_fit(args) -> int:
     opts.roughness = _roughness_arg(args.roughness)
     state = {"last": -1.0}
 
-    def report(fraction, message):
-        if fraction - state["last"] >= 0.02 or "tile" in message or "bake" in message:
+    def report(fraction, message):  # every tile and bake, else every 2 %
+        if fraction - state["last"] >= 0.02 or getattr(message, "stage", None) in (Stage.TERMS,
+                                                                                    Stage.BAKE_VISIBILITY):
             state["last"] = fraction
-            progress(f"{100 * fraction:5.1f} % {message}")
+            progress(message, fraction)
 
     result = run_fit(args.capture, args.lights, opts, args.out, progress=report)
     r = result.report
@@ -244,6 +257,9 @@ def _add_bench_parser(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m facelight_addon",
                                      description="FaceLight: near-field lights and appearance capture, headless.")
+    parser.add_argument("--progress", choices=("text", "json"), default="text",
+                        help="progress on stderr as lines to read (text, default) or as JSON objects a line, "
+                             "each naming its stage id (json: for pipelines and the add-on)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("validate", help="check a capture folder (format, shapes, files, pixels)",
@@ -320,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    PROGRESS_FORMAT["format"] = args.progress
     try:
         return int(args.func(args) or 0)
     except FaceLightError as err:

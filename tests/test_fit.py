@@ -40,6 +40,7 @@ from facelight_addon.appearance import solver as fs
 from facelight_addon.appearance import terms as ft
 from facelight_addon.appearance import texels as ts
 from facelight_addon.base.errors import FaceLightError
+from facelight_addon.base.progress import Stage
 from facelight_addon.base.vectors import unit
 from facelight_addon.geometry.mesh import Mesh
 from facelight_addon.geometry.raycast import RayCaster
@@ -887,6 +888,26 @@ def test_cli_bad_input_exits_1_with_one_line(bad_inputs, case):
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1] == lines[0]
     assert not (work / "maps").exists()
+
+
+def test_cli_progress_json_names_every_step_by_stage(strip_master, tmp_path):
+    """`--progress json`: each stderr line is one JSON object whose stage is a Stage id (or null),
+    with the figures a reader needs: the bake and every tile of the level, the solver's iterations."""
+    work = tmp_path / "strip"
+    shutil.copytree(strip_master, work)
+    proc = subprocess.run([sys.executable, "-m", "facelight_addon", "--progress", "json", "fit", str(work),
+                           "--lights", str(work / "gt/lights.json"), "--resolution", "256", "--no-sss",
+                           "--frames", "pair12", "--roughness", "0.45", "--out", str(work / "maps")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert lines and all(ln.startswith("facelight-progress {") for ln in lines), lines[:3]
+    docs = [json.loads(ln.split(" ", 1)[1]) for ln in lines]
+    assert {d["stage"] for d in docs} - {None} <= set(Stage)
+    assert [d["level"] for d in docs if d["stage"] == Stage.BAKE_VISIBILITY] == [256]
+    tiles = [d for d in docs if d["stage"] == Stage.TERMS]
+    assert tiles and [d["tile"] for d in tiles] == list(range(1, tiles[0]["tiles"] + 1))
+    assert any(d["stage"] == Stage.SOLVE and d["iteration"] >= 1 for d in docs)
 
 
 def test_cell_error_averages_independent_noise_and_keeps_a_smooth_bias():
