@@ -458,7 +458,7 @@ def principled_run(tmp_path_factory):
 
 
 def _raw_part(path, name, channels=("R", "G", "B")):
-    from facelight_addon.synth import read_layers
+    from facelight_addon.io.exr import read_layers
 
     return read_layers(path, [f"ViewLayer.{name}"], channels)[f"ViewLayer.{name}"].astype(np.float64)
 
@@ -629,8 +629,7 @@ def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding)
     """Blender 4.x writes a multilayer render as one part holding every layer's channels
     ("ViewLayer.Combined_lg00.R"); read_layers reads it, with or without the OpenEXR binding, and a
     one-channel layer keeps its channel axis (the coverage alpha)."""
-    from facelight_addon.io.exr import write_exr
-    from facelight_addon.synth import read_layers
+    from facelight_addon.io.exr import read_layers, write_exr
 
     if not binding:
         monkeypatch.setitem(sys.modules, "OpenEXR", None)  # as inside a Blender without the binding

@@ -40,7 +40,8 @@ def main() -> int:
     from blender_render import synth_render as sr
     from blender_render.cameras import apply_render_settings, camera_object
     from facelight_addon.geometry.camera import to_blender
-    from facelight_addon.synth import IOR, ROUGHNESS, SPECULAR_SCALE, head, maps, presets, principled, read_layers
+    from facelight_addon.io.exr import read_layers
+    from facelight_addon.synth import IOR, ROUGHNESS, SPECULAR_SCALE, head, maps, presets, principled
     from facelight_addon.synth import rig as rig_mod
 
     p = presets.get_preset(args.preset)

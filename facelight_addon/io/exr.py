@@ -398,6 +398,37 @@ def read_exr(path, channels=None, *, allow_nonfinite: bool = False, dtype=np.flo
     return out
 
 
+def read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict[str, np.ndarray]:
+    """Several layers of one of Blender's multilayer EXRs (Cycles renders) in one decode: read_exr
+    decodes the whole file for each part it returns, and a raw render has one part per light
+    group. Blender 5.0 writes each layer as its own part; Blender 4.x writes one part that holds
+    every layer's channels ("ViewLayer.Combined_lg00.R"): both are read. Without the OpenEXR
+    binding, part by part through read_exr. A one-channel layer keeps its channel axis."""
+    try:
+        import OpenEXR
+    except ImportError:  # pragma: no cover - without the binding, fall back part by part
+        OpenEXR = None
+
+    if OpenEXR is None:
+        single = exr_info(path).parts == 1
+        out = {name: read_exr(path, list(channels), part=0 if single else name, layer=name) for name in layers}
+        return {name: a[..., None] if a.ndim == 2 else a for name, a in out.items()}  # one channel: (H, W, 1)
+    f = OpenEXR.File(str(path), separate_channels=True)
+    parts = {part.name(): part for part in f.parts}
+    out = {}
+    for name in layers:
+        if name in parts:
+            ch = parts[name].channels
+        elif len(f.parts) == 1:  # Blender 4.x: one part, every layer's channels
+            ch = f.parts[0].channels
+        else:
+            ch = {}
+        if any(f"{name}.{c}" not in ch for c in channels):
+            raise FaceLightError(f"Cycles render has no pass {name!r}", str(path))
+        out[name] = np.stack([np.asarray(ch[f"{name}.{c}"].pixels, dtype=np.float32) for c in channels], axis=-1)
+    return out
+
+
 def _read_planes(path, part_index: int, wanted: list[str]) -> list[np.ndarray]:
     if backend() == "builtin":
         if part_index:

@@ -46,7 +46,7 @@ from ..base.atomic import atomic_dir, write_json_atomic
 from ..base.blender_side import import_blender_side
 from ..base.errors import FaceLightError
 from ..io.capture import save_capture, validate_capture
-from ..io.exr import exr_info, read_exr, write_exr
+from ..io.exr import read_layers, write_exr
 from ..io.obj import write_obj
 from . import compose, head, principled
 from . import maps as maps_mod
@@ -319,37 +319,6 @@ class _PrincipledPhotos(_ComponentPhotos):
         twin = {n: photo(path, self.pair_bars[n]) for n, path in paths["twin"].items()}
         combined = "ViewLayer.Combined"
         return frames, twin, read_layers(paths["mirror"], [combined])[combined]
-
-
-def read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict[str, np.ndarray]:
-    """Private shim: several layers of one of Blender's multilayer EXRs in one decode
-    (exr.read_exr decodes the whole file for each part it returns; the raw renders have one
-    part per light group). Blender 5.0 writes each layer as its own part; Blender 4.x writes one
-    part that holds every layer's channels ("ViewLayer.Combined_lg00.R"): both are read.
-    Replace by an exr.py multi-part reader once it exists."""
-    try:
-        import OpenEXR
-    except ImportError:  # pragma: no cover - without the binding, fall back part by part
-        OpenEXR = None
-
-    if OpenEXR is None:
-        single = exr_info(path).parts == 1
-        out = {name: read_exr(path, list(channels), part=0 if single else name, layer=name) for name in layers}
-        return {name: a[..., None] if a.ndim == 2 else a for name, a in out.items()}  # one channel: (H, W, 1)
-    f = OpenEXR.File(str(path), separate_channels=True)
-    parts = {part.name(): part for part in f.parts}
-    out = {}
-    for name in layers:
-        if name in parts:
-            ch = parts[name].channels
-        elif len(f.parts) == 1:  # Blender 4.x: one part, every layer's channels
-            ch = f.parts[0].channels
-        else:
-            ch = {}
-        if any(f"{name}.{c}" not in ch for c in channels):
-            raise FaceLightError(f"{path}: Cycles render has no pass {name!r}")
-        out[name] = np.stack([np.asarray(ch[f"{name}.{c}"].pixels, dtype=np.float32) for c in channels], axis=-1)
-    return out
 
 
 def _compose_one(cam, paths, pair_names, pair_bars, points_per_bar, roughness=ROUGHNESS):
