@@ -1,7 +1,16 @@
 """Shared pytest set-up: the repository root on sys.path so `facelight_addon` (core) and the
-bpy-side packages (`blender_render`, `operators`, `panels`) import as top-level packages."""
+bpy-side packages (`blender_render`, `operators`, `panels`) import as top-level packages, the
+markers, and the fixtures several test modules use:
 
+* `tiny_master` (session): `synth --preset tiny --seed 0`, made once; read it, never write it;
+* `tiny`: a fresh copy of it per test, for tests that write into the capture;
+* `ext`: empty factory Blender with the extension registered (tests/blender_extension.py loads the
+  repository root as the extension package); skips without the bpy module.
+"""
+
+import importlib.util
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -31,7 +40,33 @@ def repo_root() -> Path:
 def tiny_master(tmp_path_factory) -> Path:
     """`synth --preset tiny --seed 0` (3 cameras, 4 bars, ground-truth annotations and maps), made
     once per session; tests copy it before changing anything."""
+    if importlib.util.find_spec("bpy") is None:
+        pytest.skip("the tiny synthetic capture is rendered with Cycles (the bpy module)")
     out = tmp_path_factory.mktemp("tiny_master") / "tiny"
     subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
                    cwd=ROOT, check=True, capture_output=True)
     return out
+
+
+@pytest.fixture
+def tiny(tiny_master, tmp_path) -> Path:
+    """A fresh copy of the tiny capture per test (tests write into it)."""
+    dst = tmp_path / "tiny"
+    shutil.copytree(tiny_master, dst)
+    return dst
+
+
+@pytest.fixture
+def ext():
+    """Empty factory Blender with the extension registered (and unregistered afterwards)."""
+    bpy = pytest.importorskip("bpy")
+    from blender_extension import load_extension
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    mod = load_extension()
+    mod.register()
+    try:
+        yield mod
+    finally:
+        if hasattr(bpy.types.Scene, "facelight"):
+            mod.unregister()

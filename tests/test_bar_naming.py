@@ -121,7 +121,7 @@ def within_pair_rule(detection, naming, capture, center):
 
 # --- tiny ----------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def shuffled_tiny(tmp_path_factory):
     pytest.importorskip("bpy")
     from facelight_addon.synth import run_synth
 
@@ -131,8 +131,8 @@ def tiny(tmp_path_factory):
     return root / "shuffled", ren
 
 
-def test_tiny_shuffled_pairs_named_by_frames(tiny):
-    folder, ren = tiny
+def test_tiny_shuffled_pairs_named_by_frames(shuffled_tiny):
+    folder, ren = shuffled_tiny
     cap = load_capture(folder)
     center = gt_center(cap)
     det, truth = detection_from_annotations(cap, center)
@@ -163,8 +163,8 @@ def test_tiny_shuffled_pairs_named_by_frames(tiny):
     json.dumps(det.report)  # the record is JSON-ready (lights.json / report)
 
 
-def test_tiny_annotation_anchor_is_kept(tiny):
-    folder, _ = tiny
+def test_tiny_annotation_anchor_is_kept(shuffled_tiny):
+    folder, _ = shuffled_tiny
     cap = load_capture(folder)
     center = gt_center(cap)
     det, truth = detection_from_annotations(cap, center)
@@ -187,8 +187,8 @@ def test_tiny_annotation_anchor_is_kept(tiny):
     assert det.bars[a].name == truth[a] and det.bars[a].naming == "annotation"
 
 
-def test_all_on_only_falls_back_to_position_order(tiny):
-    folder, _ = tiny
+def test_all_on_only_falls_back_to_position_order(shuffled_tiny):
+    folder, _ = shuffled_tiny
     cap = load_capture(folder)
     center = gt_center(cap)
     det, _ = detection_from_annotations(cap, center)
@@ -233,9 +233,9 @@ def single_bar_frames(cap, inv) -> dict:
     return frames
 
 
-def test_single_bar_frames_give_frame_shading(tiny):
+def test_single_bar_frames_give_frame_shading(shuffled_tiny):
     """Single-bar frames: every bar named "frame-shading", each with a clear margin."""
-    folder, ren = tiny
+    folder, ren = shuffled_tiny
     cap = load_capture(folder)
     center = gt_center(cap)
     det, truth = detection_from_annotations(cap, center)
@@ -247,10 +247,10 @@ def test_single_bar_frames_give_frame_shading(tiny):
     print(f"\nsingle-bar frames: margins {[round(b.margin, 3) for b in res.bars.values()]}")
 
 
-def test_a_bar_position_order_left_unnamed_is_named_by_frames_and_written(tiny):
+def test_a_bar_position_order_left_unnamed_is_named_by_frames_and_written(shuffled_tiny):
     """The detector leaves a bar unnamed when position order cannot place it (a bar missing
     before it): the frames still name it, and apply_names writes its corners and report entry."""
-    folder, ren = tiny
+    folder, ren = shuffled_tiny
     cap = load_capture(folder)
     center = gt_center(cap)
     det, truth = detection_from_annotations(cap, center)
@@ -272,10 +272,10 @@ def test_a_bar_position_order_left_unnamed_is_named_by_frames_and_written(tiny):
     assert det.report["missing"] == []
 
 
-def test_the_fallback_does_not_shift_names_past_a_missing_bar(tiny):
+def test_the_fallback_does_not_shift_names_past_a_missing_bar(shuffled_tiny):
     """All-on frames only, one of the capture's 4 bars not detected: the fallback names none of
     the three by position (the missing one could be any), and says why."""
-    folder, _ = tiny
+    folder, _ = shuffled_tiny
     cap = load_capture(folder)
     center = gt_center(cap)
     det, truth = detection_from_annotations(cap, center)

@@ -26,7 +26,6 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from blender_extension import ext, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
 from blender_extension import submodule as _sub
 
 from facelight_addon.io.exr import read_exr  # noqa: E402

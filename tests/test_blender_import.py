@@ -26,7 +26,6 @@ from facelight_addon.io.exr import read_exr, write_exr  # noqa: E402
 from facelight_addon.io.obj import load_obj, write_obj  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-from blender_extension import PACKAGE, ext, load_extension  # noqa: E402,F401  (ext is a fixture)
 
 # --- a small capture written with the core's own writers ------------------------------------
 W, H = 40, 30

@@ -21,7 +21,6 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from blender_extension import PACKAGE, ext, load_extension, tiny  # noqa: E402,F401  (fixtures)
 from blender_extension import submodule as _sub
 
 from facelight_addon.geometry.camera import Camera, look_at  # noqa: E402

@@ -10,7 +10,6 @@ one-line error and stderr progress are what is tested.
 import json
 import math
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,24 +20,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 LIGHTS_FIELDS = {"version", "sphere", "bars", "envmap"}
 BAR_FIELDS = {"name", "center", "width_axis", "height_axis", "normal", "width", "height", "points", "residual_px"}
-
-
-@pytest.fixture(scope="session")
-def tiny_capture(tmp_path_factory):
-    pytest.importorskip("bpy", reason="the tiny synthetic capture is rendered with Cycles (bpy module)")
-    from facelight_addon.synth import run_synth
-
-    out = tmp_path_factory.mktemp("calibrate") / "tiny"
-    run_synth(out, preset="tiny", seed=0)
-    return out
-
-
-@pytest.fixture
-def capture(tiny_capture, tmp_path):
-    """A private copy (calibrate writes into the capture folder)."""
-    dst = tmp_path / "tiny"
-    shutil.copytree(tiny_capture, dst)
-    return dst
 
 
 def cli(*args, timeout=120):
@@ -56,9 +37,9 @@ def assert_one_line_error(proc, *needles):
     return errors[0]
 
 
-def test_tiny_annotations_hold_every_corner_and_circle(tiny_capture):
-    doc = json.loads((tiny_capture / "capture.json").read_text())
-    ann = json.loads((tiny_capture / doc["mirror_sphere"]["annotations"]).read_text())
+def test_tiny_annotations_hold_every_corner_and_circle(tiny_master):
+    doc = json.loads((tiny_master / "capture.json").read_text())
+    ann = json.loads((tiny_master / doc["mirror_sphere"]["annotations"]).read_text())
     cams = [c["name"] for c in doc["cameras"]]
     bars = [b["name"] for b in doc["bars"]]
     assert ann["version"] == 1
@@ -67,13 +48,13 @@ def test_tiny_annotations_hold_every_corner_and_circle(tiny_capture):
     assert all(np.shape(q) == (4, 2) for per in ann["corners"].values() for q in per.values())
 
 
-def test_calibrate_end_to_end_with_previews(capture):
-    proc = cli("calibrate", capture, "--preview")
+def test_calibrate_end_to_end_with_previews(tiny):
+    proc = cli("calibrate", tiny, "--preview")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == ""  # progress goes to stderr
     assert "wrote" in proc.stderr.splitlines()[-1]
-    doc_cap = json.loads((capture / "capture.json").read_text())
-    lights = json.loads((capture / "lights.json").read_text())
+    doc_cap = json.loads((tiny / "capture.json").read_text())
+    lights = json.loads((tiny / "lights.json").read_text())
     # fixed field names (design.md "Outputs")
     assert set(lights) >= LIGHTS_FIELDS and lights["version"] == 1
     assert set(lights["sphere"]) == {"center", "radius"}
@@ -93,7 +74,7 @@ def test_calibrate_end_to_end_with_previews(capture):
     assert lights["calibration"]["stages"] == ["corners", "outlines"]
     assert lights["calibration"]["corners"] == "annotations"
     # close to the ground truth (exact annotations; a 36 px sphere)
-    gt = json.loads((capture / "gt" / "lights.json").read_text())
+    gt = json.loads((tiny / "gt" / "lights.json").read_text())
     assert np.linalg.norm(np.subtract(lights["sphere"]["center"], gt["sphere"]["center"])) < 1e-3
     gt_bars = {b["name"]: b for b in gt["bars"]}
     for b in lights["bars"]:
@@ -111,43 +92,44 @@ def test_calibrate_end_to_end_with_previews(capture):
         if (u["normal_prior_share"] or 0) > 0.5:
             assert "sets most of the tilt" in decisions and b["name"] in decisions
     # previews, one PNG per camera
-    previews = sorted(p.name for p in (capture / "preview").glob("*.png"))
+    previews = sorted(p.name for p in (tiny / "preview").glob("*.png"))
     assert previews == sorted(f"{c['name']}.png" for c in doc_cap["cameras"])
-    for p in (capture / "preview").glob("*.png"):
+    for p in (tiny / "preview").glob("*.png"):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def _sentinel(capture: Path) -> tuple[Path, bytes]:
+    """An earlier lights.json in the capture, to check that a refusal leaves it as it was."""
     path = capture / "lights.json"
     data = b'{"version": 1, "note": "an earlier calibration"}\n'
     path.write_bytes(data)
     return path, data
 
 
-def test_missing_annotations_without_detect(capture):
-    lights, before = _sentinel(capture)
-    doc = json.loads((capture / "capture.json").read_text())
+def test_missing_annotations_without_detect(tiny):
+    lights, before = _sentinel(tiny)
+    doc = json.loads((tiny / "capture.json").read_text())
     doc["mirror_sphere"]["annotations"] = None
-    (capture / "capture.json").write_text(json.dumps(doc))
-    proc = cli("calibrate", capture)
+    (tiny / "capture.json").write_text(json.dumps(doc))
+    proc = cli("calibrate", tiny)
     assert_one_line_error(proc, "no corner annotations", "--detect")
     assert lights.read_bytes() == before
-    assert not (capture / "preview").exists()
+    assert not (tiny / "preview").exists()
 
 
 @pytest.mark.parametrize("content, needle", [
     ('{"version": 1, "corners": {', "invalid JSON"),
     ('{"version": 1, "sphere": {}, "corners": {"cam00": {"bar06": [[1, 2], [3, 4]]}}}', "corners.cam00.bar06"),
 ])
-def test_malformed_annotations(capture, content, needle):
-    lights, before = _sentinel(capture)
-    (capture / "mirror" / "annotations.json").write_text(content)
-    proc = cli("calibrate", capture, "--preview")
+def test_malformed_annotations(tiny, content, needle):
+    lights, before = _sentinel(tiny)
+    (tiny / "mirror" / "annotations.json").write_text(content)
+    proc = cli("calibrate", tiny, "--preview")
     assert_one_line_error(proc, "annotations.json", needle)
     assert lights.read_bytes() == before
 
 
-def test_detect_on_tiny(capture):
+def test_detect_on_tiny(tiny):
     """--detect with only the sphere circles annotated (so the corners must come from the
     detector) never tracebacks and never touches an earlier lights.json when it fails. On the
     tiny capture detection cannot work: the two bars of a pair reflect as one blob ~2 px wide on
@@ -157,17 +139,17 @@ def test_detect_on_tiny(capture):
     from facelight_addon.io.exr import read_exr
     from facelight_addon.lights.detect import detect_corners
 
-    ann_path = capture / "mirror" / "annotations.json"
+    ann_path = tiny / "mirror" / "annotations.json"
     circles = json.loads(ann_path.read_text())["sphere"]
     ann_path.write_text(json.dumps({"version": 1, "sphere": circles, "corners": {}}))
-    cap = load_capture(capture)
+    cap = load_capture(tiny)
     images = {c: read_exr(cap.path(r)) for c, r in cap.mirror_sphere.images.items()}
     det = detect_corners(images, cap.cameras, cap.mirror_sphere.radius, [b.name for b in cap.bars],
                          bar_sizes=[(b.width, b.height) for b in cap.bars], sphere_hint=circles)
     reasons = sorted({re.sub(r"^\d+% of the outline", "part of the outline", r["reason"])
                       for v in det.report["views"].values() for r in v["rejected"]})
-    lights, before = _sentinel(capture)
-    proc = cli("calibrate", capture, "--detect", "--out", lights)
+    lights, before = _sentinel(tiny)
+    proc = cli("calibrate", tiny, "--detect", "--out", lights)
     if proc.returncode != 0:
         assert_one_line_error(proc)
         assert lights.read_bytes() == before
@@ -175,7 +157,7 @@ def test_detect_on_tiny(capture):
         # measured: one bar seen in 2 views, which position order cannot name (1 bar found for
         # 4 names) and the pair frames do not: refused with the reason, nothing written
         assert_one_line_error(proc, "could name none of them", "annotate one bar in Blender")
-        assert not (capture / "annotations.detected.json").exists()
+        assert not (tiny / "annotations.detected.json").exists()
         return
     if not any((det.annotations.get("corners") or {}).values()):  # clusters in < 2 views are not written
         pytest.skip("tiny mirror photos too small for the detector: no bar found in any view (rejected: "
@@ -184,17 +166,17 @@ def test_detect_on_tiny(capture):
     out = json.loads(lights.read_text())
     assert out["calibration"]["corners"] == "detected"
     assert {b["name"] for b in out["bars"]} <= {b.name for b in cap.bars}
-    assert (capture / "annotations.detected.json").exists()
+    assert (tiny / "annotations.detected.json").exists()
 
 
-def test_bench_lights_on_tiny(capture, tmp_path, capsys):
+def test_bench_lights_on_tiny(tiny, tmp_path, capsys):
     """The benchmark's whole path on the tiny capture (3 views: the whole triplet)."""
     from argparse import Namespace
 
     from facelight_addon.bench.lights import run_bench_lights
 
     out = tmp_path / "bench" / "lights.json"
-    rec = run_bench_lights(Namespace(capture=str(capture), sigmas="0.5", views="3", seed=0, out=str(out),
+    rec = run_bench_lights(Namespace(capture=str(tiny), sigmas="0.5", views="3", seed=0, out=str(out),
                                      quick=False))
     printed = capsys.readouterr().out
     assert "| views | σ px |" in printed and "Targets" in printed
@@ -213,10 +195,10 @@ def test_bench_lights_on_tiny(capture, tmp_path, capsys):
     assert out.with_suffix(".md").read_text().startswith("# bench lights")
     assert "2 rows" in rec.summary()
     with pytest.raises(Exception, match="4 views asked for"):
-        run_bench_lights(Namespace(capture=str(capture), sigmas="0", views="4", seed=0, out=None, quick=True))
+        run_bench_lights(Namespace(capture=str(tiny), sigmas="0", views="4", seed=0, out=None, quick=True))
 
 
-def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_apart(tiny_capture):
+def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_apart(tiny_master):
     """On the tiny capture at σ 0.5 px (36 px sphere, 3 views, stage-1 corners ~30 mm off) the
     blur rounds chase the geometry's error (0.17 -> 0.16 -> 0.42 -> 0 px) and never settle.
     Taking the last round made the stage chaotic: corners 1e-7 px apart gave spheres 6.8 and
@@ -228,7 +210,7 @@ def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_a
     from facelight_addon.lights.outline import OutlineOptions, refine_with_outlines
     from facelight_addon.lights.solve import CornerObservations, LightFitOptions, fit_lights
 
-    cap = load_capture(tiny_capture / "capture.json")
+    cap = load_capture(tiny_master / "capture.json")
     ann = json.loads(cap.path(cap.mirror_sphere.annotations).read_text())
     cams, names = cap.cameras, [b.name for b in cap.bars]
     sizes = [(b.width, b.height) for b in cap.bars]

@@ -38,24 +38,16 @@ SEED_A, SEED_B = 11, 12
 
 
 @pytest.fixture(scope="session")
-def tiny(tmp_path_factory):
-    from facelight_addon.synth import run_synth
-
-    out = tmp_path_factory.mktemp("compare") / "tiny"
-    run_synth(out, preset="tiny", seed=0)
-    return out
-
-
-@pytest.fixture(scope="session")
-def runs(tiny, tmp_path_factory):
+def runs(tiny_master, tmp_path_factory):
     root = tmp_path_factory.mktemp("compare_runs")
-    same = json.loads((tiny / "capture.json").read_text())["ground_truth"]["params"]["all_on_seed"]
+    same = json.loads((tiny_master / "capture.json").read_text())["ground_truth"]["params"]["all_on_seed"]
     plan = {"same": (CAMS, 8, same), "a8": (CAMS[:2], 8, SEED_A), "b8": (CAMS[:2], 8, SEED_B),
             "a32": (CAMS[:1], 32, SEED_A), "b32": (CAMS[:1], 32, SEED_B)}
     out = {}
     for key, (cams, spp, seed) in plan.items():
         messages = []
-        rec = cr.run_compare(tiny, out=root / key, cameras=cams, samples=spp, seed=seed, progress=messages.append)
+        rec = cr.run_compare(tiny_master, out=root / key, cameras=cams, samples=spp, seed=seed,
+                             progress=messages.append)
         out[key] = (rec, root / key, messages)
     return out
 
@@ -113,12 +105,12 @@ def test_noise_falls_with_samples(runs):
 
 
 # --- outputs ---------------------------------------------------------------------------------------
-def test_outputs_and_record(runs, tiny):
+def test_outputs_and_record(runs, tiny_master):
     rec, out, messages = runs["same"]
     assert rec.lights_source == "ground_truth" and rec.lights_path == "gt/lights.json"
     assert rec.maps_source == "ground_truth"
     assert rec.params["roughness"] == 0.45 and rec.params["ior"] == 1.4 and rec.params["source"] == "ground_truth.params"
-    params = json.loads((tiny / "capture.json").read_text())["ground_truth"]["params"]
+    params = json.loads((tiny_master / "capture.json").read_text())["ground_truth"]["params"]
     assert rec.frame == "all_on" and rec.samples == 8 and rec.seed == params["all_on_seed"] != params["seed"]
     s = rec.summary()
     assert "cam00" in s and "cam01" in s and "RMSE" in s and str(out) in s
@@ -143,25 +135,25 @@ def test_outputs_and_record(runs, tiny):
     assert sorted(p.name for p in out.iterdir()) == ["all_on", "compare.json"]  # no raw renders left
 
 
-def test_default_camera_and_carry_over(runs, tiny, tmp_path):
+def test_default_camera_and_carry_over(runs, tiny_master, tmp_path):
     """A later run for another camera keeps the earlier cameras' results in the folder."""
     out = tmp_path / "renders"
     shutil.copytree(runs["a8"][1], out)
-    rec = cr.run_compare(tiny, out=out, cameras=["cam02"], samples=1, seed=3)
+    rec = cr.run_compare(tiny_master, out=out, cameras=["cam02"], samples=1, seed=3)
     assert [c.camera for c in rec.cameras] == ["cam02"]
     doc = json.loads((out / "compare.json").read_text())
     assert sorted(e["camera"] for e in doc["results"]) == CAMS
     assert all((out / "all_on" / f"{c}_compare.png").is_file() for c in CAMS)
-    rec = cr.run_compare(tiny, out=tmp_path / "default", samples=1)
+    rec = cr.run_compare(tiny_master, out=tmp_path / "default", samples=1)
     assert [c.camera for c in rec.cameras] == ["cam00"] and rec.frame == "all_on"
 
 
-def test_pair_frame_lights_only_its_bars(runs, tiny, tmp_path):
+def test_pair_frame_lights_only_its_bars(runs, tiny_master, tmp_path):
     """Only the frame's bars are lit. The synthetic pair photos come from light-group passes of
     the all-on render (each pair gets its share of the light samples), so even the photos' seed
     does not give them back exactly: measured 12.7 % RMSE at 8 and 12.8 % at 64 spp (the photo's
     own noise), bias -0.4 % (pair03) and +0.2 ... +0.6 % (pair12), within ~2 standard errors."""
-    rec = cr.run_compare(tiny, out=tmp_path / "r", frame="pair03", cameras=["cam00"], samples=8, seed=0)
+    rec = cr.run_compare(tiny_master, out=tmp_path / "r", frame="pair03", cameras=["cam00"], samples=8, seed=0)
     r = rec.cameras[0]
     assert r.frame == "pair03" and (tmp_path / "r" / "pair03" / "cam00.exr").is_file()
     assert r.rmse_rel < 0.16 and abs(r.bias_rel) < 0.015
@@ -169,35 +161,35 @@ def test_pair_frame_lights_only_its_bars(runs, tiny, tmp_path):
 
 
 # --- errors and atomicity ----------------------------------------------------------------------------
-def test_bad_lights_path_is_one_clear_line(tiny, tmp_path):
+def test_bad_lights_path_is_one_clear_line(tiny_master, tmp_path):
     with pytest.raises(FaceLightError) as err:
-        cr.run_compare(tiny, out=tmp_path / "r", lights=tmp_path / "nope.json")
+        cr.run_compare(tiny_master, out=tmp_path / "r", lights=tmp_path / "nope.json")
     msg = str(err.value)
     assert "nope.json" in msg and "--lights" in msg and "\n" not in msg
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(FaceLightError, match="bad.json"):
-        cr.run_compare(tiny, out=tmp_path / "r", lights=bad)
+        cr.run_compare(tiny_master, out=tmp_path / "r", lights=bad)
     with pytest.raises(FaceLightError, match="maps folder not found"):
-        cr.run_compare(tiny, out=tmp_path / "r", maps=tmp_path / "no_maps")
+        cr.run_compare(tiny_master, out=tmp_path / "r", maps=tmp_path / "no_maps")
     (tmp_path / "half").mkdir()
     with pytest.raises(FaceLightError, match="diffuse.exr"):
-        cr.run_compare(tiny, out=tmp_path / "r", maps=tmp_path / "half")
+        cr.run_compare(tiny_master, out=tmp_path / "r", maps=tmp_path / "half")
     with pytest.raises(FaceLightError, match="no camera named"):
-        cr.run_compare(tiny, out=tmp_path / "r", cameras=["camXX"])
+        cr.run_compare(tiny_master, out=tmp_path / "r", cameras=["camXX"])
     assert not (tmp_path / "r").exists()
 
 
-def test_capture_without_lights_or_maps(tiny, tmp_path):
+def test_capture_without_lights_or_maps(tiny_master, tmp_path):
     cap = tmp_path / "real"
-    shutil.copytree(tiny, cap)
+    shutil.copytree(tiny_master, cap)
     doc = json.loads((cap / "capture.json").read_text())
     doc["ground_truth"] = None
     (cap / "capture.json").write_text(json.dumps(doc))
     with pytest.raises(FaceLightError) as err:
         cr.run_compare(cap)
     assert "no lights" in str(err.value) and "calibrate" in str(err.value)
-    shutil.copy(tiny / "gt" / "lights.json", cap / "lights.json")
+    shutil.copy(tiny_master / "gt" / "lights.json", cap / "lights.json")
     with pytest.raises(FaceLightError) as err:
         cr.run_compare(cap)
     assert "no maps" in str(err.value) and "--maps" in str(err.value)
@@ -209,7 +201,7 @@ def _tree(folder: Path) -> dict:
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_failure_leaves_the_earlier_renders_intact(runs, tiny, tmp_path, monkeypatch):
+def test_failure_leaves_the_earlier_renders_intact(runs, tiny_master, tmp_path, monkeypatch):
     out = tmp_path / "renders"
     shutil.copytree(runs["same"][1], out)
     before = _tree(out)
@@ -219,7 +211,7 @@ def test_failure_leaves_the_earlier_renders_intact(runs, tiny, tmp_path, monkeyp
 
     monkeypatch.setattr(cr, "write_png", boom)
     with pytest.raises(RuntimeError, match="injected"):
-        cr.run_compare(tiny, out=out, cameras=["cam00"], samples=1)
+        cr.run_compare(tiny_master, out=out, cameras=["cam00"], samples=1)
     assert _tree(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["renders"]  # no temporary folder left
 
@@ -250,10 +242,10 @@ def test_bar_emitters_units_and_cells():
     assert kind == "uniform"
 
 
-def test_light_groups_are_the_pairs(tiny):
+def test_light_groups_are_the_pairs(tiny_master):
     from facelight_addon.io.capture import load_capture
 
-    cap = load_capture(tiny)
+    cap = load_capture(tiny_master)
     groups = cr.light_groups(cap, cap.frames[0].bars_on(cap.bars))
     assert groups == [f.lights_on for f in cap.frames[1:]]
 
