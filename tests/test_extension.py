@@ -4,9 +4,11 @@
   that `blender --command extension` uses) accepts the repository's manifest.
 * The manifest lists exactly the pinned scipy / OpenEXR / embreex / numba / llvmlite wheels for
   cp311 and cp313.
-* `tools/build_extension.py` builds the zip (once per session, into a temporary folder; it
-  downloads the wheels into wheels/ the first time, ~230 MB), and the zip holds the add-on code
-  and the wheels but no tests, docs, tools, venv or caches.
+* `tools/build_extension.py --offline` builds the zip (once per session, into a temporary
+  folder) from the wheels cached in wheels/, and the zip holds the add-on code and the wheels but
+  no tests, docs, tools, venv or caches. The tests never download the wheels (~230 MB): without
+  them in wheels/ the zip's tests skip, saying to run `make extension` first (.ci/run runs them
+  after its `make extension` step).
 * The zip installs with `extensions.package_install_files(repo='user_default',
   enable_on_install=True)` in a child bpy-module Python whose BLENDER_USER_RESOURCES (honoured by
   the bpy module when set before `import bpy`) and HOME point into a temporary folder, so
@@ -51,10 +53,23 @@ def manifest() -> dict:
     return tomllib.loads((ROOT / "blender_manifest.toml").read_text())
 
 
+def uncached_wheels() -> list[str]:
+    """The pinned wheels that are not in wheels/ (those building the zip would download)."""
+    pins = build_tool.read_pins()
+    return [f"{name}=={pins[name]} cp{py.replace('.', '')} {platform}"
+            for platform in build_tool.PLATFORMS for name in build_tool.BUNDLED for py in build_tool.PYTHONS
+            if build_tool.cached_wheel(name, pins[name], py, platform) is None]
+
+
 @pytest.fixture(scope="session")
 def built_zip(tmp_path_factory) -> Path:
+    """The zip, built from the cached wheels only; skipped (not downloaded) when some are missing."""
+    missing = uncached_wheels()
+    if missing:
+        pytest.skip(f"{len(missing)} pinned wheels not in wheels/ (e.g. {missing[0]}): run `make extension` "
+                    "once (downloads ~230 MB into wheels/), then the zip's tests run")
     out = tmp_path_factory.mktemp("dist")
-    r = subprocess.run([sys.executable, str(TOOLS / "build_extension.py"), "--out", str(out)],
+    r = subprocess.run([sys.executable, str(TOOLS / "build_extension.py"), "--offline", "--out", str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, f"build_extension.py failed:\n{r.stdout}\n{r.stderr}"
     zips = sorted(out.glob("facelight-*.zip"))
