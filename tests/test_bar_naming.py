@@ -195,6 +195,7 @@ def test_all_on_only_falls_back_to_position_order(shuffled_tiny):
     before = [b.name for b in det.bars]
     cap.frames = [f for f in cap.frames if f.lights_on == "all"]
     res = name_bars_from_frames(cap, det, center)
+    assert len(res.bars) == len(before) == 4
     assert all(b.source == "position-order" for b in res.bars.values())
     assert [res.bars[i].name for i in range(len(before))] == before
     assert any("position order" in w for w in res.warnings)
@@ -285,6 +286,7 @@ def test_the_fallback_does_not_shift_names_past_a_missing_bar(shuffled_tiny):
     det.report["bars"].pop(gone)
     cap.frames = [f for f in cap.frames if f.lights_on == "all"]
     res = name_bars_from_frames(cap, det, center)
+    assert len(res.bars) == 3
     assert all(b.name is None and "cannot say which bar is missing" in b.reason for b in res.bars.values())
     apply_names(det, res)
     assert det.annotations["corners"] == {c: {} for c in det.annotations["corners"]}

@@ -120,7 +120,7 @@ def check_material(obj, folder: Path, roughness=0.45, ior=1.4) -> None:
         assert got.shape[:2] == ref.shape[:2]
         assert np.array_equal(got[..., :3], ref), role  # bit-exact
         assert np.all(got[..., 3] == 1.0)
-    assert all(p.material_index == 0 for p in obj.data.polygons)
+    assert len(obj.data.polygons) > 0 and all(p.material_index == 0 for p in obj.data.polygons)
 
 
 # --- Load Maps -----------------------------------------------------------------------------------------

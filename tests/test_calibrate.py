@@ -9,7 +9,6 @@ one-line error and stderr progress are what is tested.
 
 import json
 import math
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -42,7 +41,7 @@ def test_tiny_annotations_hold_every_corner_and_circle(tiny_master):
     ann = json.loads((tiny_master / doc["mirror_sphere"]["annotations"]).read_text())
     cams = [c["name"] for c in doc["cameras"]]
     bars = [b["name"] for b in doc["bars"]]
-    assert ann["version"] == 1
+    assert (len(cams), len(bars), ann["version"]) == (3, 4, 1)
     assert sorted(ann["sphere"]) == sorted(cams)
     assert all(set(ann["corners"][c]) == set(bars) for c in cams)
     assert all(np.shape(q) == (4, 2) for per in ann["corners"].values() for q in per.values())
@@ -129,12 +128,12 @@ def test_malformed_annotations(tiny, content, needle):
     assert lights.read_bytes() == before
 
 
-def test_detect_on_tiny(tiny):
-    """--detect with only the sphere circles annotated (so the corners must come from the
-    detector) never tracebacks and never touches an earlier lights.json when it fails. On the
-    tiny capture detection cannot work: the two bars of a pair reflect as one blob ~2 px wide on
-    the 36 px sphere, which the detector rejects (merged, or a side with too few points); the one
-    bar it finds in two views cannot be named, and calibrate says so in one line."""
+def test_detect_that_names_no_bar_is_refused_in_one_line_and_writes_nothing(tiny):
+    """calibrate --detect with only the sphere circles annotated, on the tiny capture, where the
+    detector finds one bar in two views and nothing else (the two bars of a pair reflect as one
+    blob ~2 px wide on the 36 px sphere, which it rejects): position order cannot name one bar
+    found for 4 names and the pair frames do not, so calibrate refuses in one line that says why
+    and what to do, leaves the earlier lights.json as it was and writes no detected annotations."""
     from facelight_addon.io.capture import load_capture
     from facelight_addon.io.exr import read_exr
     from facelight_addon.lights.detect import detect_corners
@@ -146,34 +145,22 @@ def test_detect_on_tiny(tiny):
     images = {c: read_exr(cap.path(r)) for c, r in cap.mirror_sphere.images.items()}
     det = detect_corners(images, cap.cameras, cap.mirror_sphere.radius, [b.name for b in cap.bars],
                          bar_sizes=[(b.width, b.height) for b in cap.bars], sphere_hint=circles)
-    reasons = sorted({re.sub(r"^\d+% of the outline", "part of the outline", r["reason"])
-                      for v in det.report["views"].values() for r in v["rejected"]})
+    # the premise, as measured: one bar found in two views (another in one), none named, no corners written
+    found = [(b.name, sorted(b.corners)) for b in det.bars]
+    assert sum(len(b.corners) >= 2 for b in det.bars) == 1 and all(b.name is None for b in det.bars), found
+    assert not any((det.annotations.get("corners") or {}).values())
     lights, before = _sentinel(tiny)
     proc = cli("calibrate", tiny, "--detect", "--out", lights)
-    if proc.returncode != 0:
-        assert_one_line_error(proc)
-        assert lights.read_bytes() == before
-    if not any((det.annotations.get("corners") or {}).values()) and any(len(b.corners) >= 2 for b in det.bars):
-        # measured: one bar seen in 2 views, which position order cannot name (1 bar found for
-        # 4 names) and the pair frames do not: refused with the reason, nothing written
-        assert_one_line_error(proc, "could name none of them", "annotate one bar in Blender")
-        assert not (tiny / "annotations.detected.json").exists()
-        return
-    if not any((det.annotations.get("corners") or {}).values()):  # clusters in < 2 views are not written
-        pytest.skip("tiny mirror photos too small for the detector: no bar found in any view (rejected: "
-                    + "; ".join(reasons) + "); calibrate --detect said: " + proc.stderr.strip().splitlines()[-1])
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(lights.read_text())
-    assert out["calibration"]["corners"] == "detected"
-    assert {b["name"] for b in out["bars"]} <= {b.name for b in cap.bars}
-    assert (tiny / "annotations.detected.json").exists()
+    assert_one_line_error(proc, "could name none of them", "annotate one bar in Blender")
+    assert lights.read_bytes() == before
+    assert not (tiny / "annotations.detected.json").exists()
 
 
 def test_bench_lights_on_tiny(tiny, tmp_path, capsys):
     """The benchmark's whole path on the tiny capture (3 views: the whole triplet)."""
     from argparse import Namespace
 
-    from facelight_addon.bench.lights import run_bench_lights
+    from facelight_addon.bench.lights import TARGETS, run_bench_lights
 
     out = tmp_path / "bench" / "lights.json"
     rec = run_bench_lights(Namespace(capture=str(tiny), sigmas="0.5", views="3", seed=0, out=str(out),
@@ -189,6 +176,7 @@ def test_bench_lights_on_tiny(tiny, tmp_path, capsys):
         assert r["sigma_over_rho_mrad"] == pytest.approx(1e3 * r["sigma_px"] / r["rho_px"])
     assert "mean_abs_pct" in rec.rows[-1]["faces"] and "faces" not in rec.rows[0]
     assert len(rec.distant) == 2 and all(d["summary"]["direction_mean_deg"] > 0 for d in rec.distant)
+    assert [t["label"] for t in rec.targets] == [t["label"] for t in TARGETS]
     assert all(t["verdict"].startswith("NOT RUN") for t in rec.targets)  # needs 12 views
     doc = json.loads(out.read_text())
     assert doc["benchmark"] == "lights" and len(doc["rows"]) == 2
@@ -226,7 +214,7 @@ def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_a
         centres.append(fit2.sphere_center)
         assert fit2.outline["blur_settled"] is False, fit2.outline["blur_rounds"]
         assert "solved as sharp" in fit2.outline["blur_decision"] and fit2.outline["blur_decision"] in fit2.message
-        assert all(v == 0.0 for v in fit2.outline["blur_px"].values())
+        assert fit2.outline["blur_px"] == {c.name: 0.0 for c in cams}
     assert 1e3 * np.linalg.norm(centres[0] - centres[1]) < 0.001
 
 

@@ -341,9 +341,11 @@ def test_truncation_past_the_header_scan_still_raises(tmp_path, good, monkeypatc
 
 
 def test_mutated_headers_give_facelight_errors_only(tmp_path, good):
-    """60 headers with 4 random bytes each: every one either reads as the image's own shape (the
-    bytes hit a field that does not matter, e.g. an attribute's value) or raises a one-line
-    FaceLightError naming the file; nothing else escapes, and most are caught (51 of 60 here)."""
+    """60 headers with 4 random bytes each: every one either reads back the image as written, bit
+    for bit (the bytes hit a field that does not matter, e.g. an attribute's value), or raises a
+    one-line FaceLightError naming the file; never a wrong image or another exception. Most are
+    caught (51 of 60 here), so both outcomes are exercised."""
+    written = exr.read_exr(good)
     data = good.read_bytes()
     rng = np.random.default_rng(0)
     p = tmp_path / "m.exr"
@@ -359,8 +361,8 @@ def test_mutated_headers_give_facelight_errors_only(tmp_path, good):
             assert_one_line_naming(e, p)
             caught += 1
         else:
-            assert a.shape == (40, 30, 3)
-    assert caught >= 30
+            np.testing.assert_array_equal(a, written)
+    assert 30 <= caught < 60
 
 
 def test_tiled_file_read_and_truncation(tmp_path):

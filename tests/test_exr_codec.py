@@ -194,6 +194,9 @@ def test_truncated_files_give_facelight_errors(tmp_path, sample):
 
 
 def test_corrupt_pixel_data_gives_facelight_errors_only(tmp_path, sample):
+    """4 random bytes inside the chunks, 40 times: a one-line FaceLightError naming the file, or the
+    file's own channels at its own size (the values may be wrong: flipped pixel bytes decode);
+    never another exception."""
     data = sample.read_bytes()
     rng = np.random.default_rng(1)
     p = tmp_path / "bad.exr"
@@ -204,9 +207,11 @@ def test_corrupt_pixel_data_gives_facelight_errors_only(tmp_path, sample):
         d[k:k + 4] = rng.bytes(4)
         p.write_bytes(bytes(d))
         try:
-            exr_codec.read(p)       # flipped bytes may decode to wrong values; no other exception
+            planes = exr_codec.read(p)
         except FaceLightError as e:
             assert "\n" not in str(e) and str(p) in str(e)
+        else:
+            assert {name: plane.shape for name, plane in planes.items()} == {c: (40, 30) for c in "RGB"}
 
 
 def test_corrupt_header_and_offsets(tmp_path):

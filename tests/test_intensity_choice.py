@@ -14,7 +14,6 @@ from facelight_addon.lights.envmap import default_camera
 from facelight_addon.lights.intensity import (
     FaceFitOptions,
     FaceView,
-    calibrate_from_faces,
     calibrate_intensities,
     identifiable_bars,
 )

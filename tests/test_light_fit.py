@@ -54,6 +54,7 @@ def fit_or_stop(cams, rects, corners, circles, opts=None, sphere_init=None):
         assert "\n" not in str(err)
         return "stopped", str(err), None
     assert np.all(np.isfinite(fit.sphere_center))
+    assert set(fit.rectangles) == set(fit.bar_condition) == set(names)  # every bar placed, none skipped
     for r in fit.rectangles.values():
         assert np.all(np.isfinite(r.center)) and np.all(np.isfinite(r.rotation))
     assert np.all(np.isfinite(fit.residuals_px)) and math.isfinite(fit.condition)

@@ -216,7 +216,6 @@ def test_brewster_p_component_vanishes():
 
 
 def test_grazing_and_eta_one_limits_have_no_nan():
-    model = rf.Model()
     # grazing incidence on the microfacet (l = -v nearly): F -> 1, the diffuse transmission -> 0
     l = np.array([[1.0, 0.0, 1e-9]])
     v = _unit(np.array([[-1.0, 0.0, 1e-9]]))
