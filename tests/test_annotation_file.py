@@ -42,7 +42,8 @@ def test_an_edit_of_one_corner_changes_only_that_corner():
 
 
 def test_an_editor_that_started_empty_adds_without_dropping():
-    """The old bug: a state holding one quad and no circles replaced the whole file."""
+    """A state holding one quad and no circles adds that quad to the file: the circles, notes and
+    other quads on disk stay."""
     edited = {"version": 1, "corners": {"camB": {"bar01": [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0], [1.0, 4.0]]}}}
     merged, m = merge_annotations(DISK, None, edited)
     assert merged["sphere"] == DISK["sphere"] and merged["notes"] == DISK["notes"]
@@ -128,7 +129,7 @@ def test_an_unreadable_file_is_never_replaced(ann_file):
     assert ann_file.read_text() == '{"version": 1, "corners": {' and not backup_path(ann_file).exists()
 
 
-def test_a_new_file(tmp_path):
+def test_a_save_where_there_is_no_file_writes_it_whole_without_a_backup(tmp_path):
     path = tmp_path / "mirror" / "annotations.json"
     edited = {"version": 1, "sphere": DISK["sphere"], "corners": DISK["corners"]}
     saved = save_annotations(path, edited, None, CAMERAS, BARS)

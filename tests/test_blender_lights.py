@@ -278,7 +278,7 @@ def _mirror_photos_without_bars(capture: Path):
 def test_detect_that_finds_nothing_changes_nothing(ext, tiny, capfd):
     """Mirror photos in which every blob is rejected (_mirror_photos_without_bars). Detect
     says so in one line and leaves the file byte for byte and the state as they were: before
-    anything is loaded (it used to put the file's own 12 quads in the state as "detected", unsaved,
+    anything is loaded (the file's own 12 quads do not enter the state as "detected", unsaved,
     without the sphere circles) and after Load."""
     state = _import(tiny)
     path = tiny / "mirror" / "annotations.json"
@@ -347,10 +347,10 @@ def test_detect_marks_only_what_it_found_and_save_keeps_the_rest(ext, fine_maste
 
 
 def test_reconstruct_keeps_the_sphere_circles(ext, tiny):
-    """The old bug: Reconstruct saved the state before reconstructing, the saved file had lost the
-    "sphere" circles, and every reconstruction failed ("the sphere's outline is annotated in no
-    view"). After a detection that found nothing (nothing to save) and after Load + an edit (a
-    merge), the file keeps its circles and the reconstruction runs."""
+    """Reconstruct never drops the annotation file's "sphere" circles when it saves the state
+    (without them every reconstruction fails: "the sphere's outline is annotated in no view").
+    After a detection that found nothing (nothing to save) and after Load + an edit (a merge), the
+    file keeps its circles and the reconstruction runs."""
     state = _import(tiny)
     state.use_outline, state.use_faces = False, False
     path = tiny / "mirror" / "annotations.json"

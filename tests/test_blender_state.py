@@ -270,7 +270,7 @@ def _refused_call(fn):
 
 # --- progress in words --------------------------------------------------------------------------------------
 def test_progress_reads_the_core_messages(ext):
-    """The core's progress messages, worded as run_fit and run_calibrate word them today (a real run's
+    """The core's progress messages, worded as run_fit and run_calibrate word them (a real run's
     lines are checked in test_reconstruct_twice_replaces_its_lights and tests/test_blender_fit.py)."""
     from facelight_addon.lights.calibrate import CalibrateOptions
 

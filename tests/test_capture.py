@@ -178,8 +178,8 @@ def _rename_field(obj: dict, old: str, new: str) -> None:
 
 def test_a_misspelt_field_is_one_error_with_a_suggestion(capture):
     """A one-letter typo in a camera's field: one structural error with the suggestion, and none of
-    the errors that used to follow (cam "names no camera" in annotations.json although it is in
-    the file)."""
+    the errors that would follow from it (cam "names no camera" in annotations.json although it is
+    in the file)."""
     _edit(capture, lambda d: _rename_field(d["cameras"][0], "world_to_camera", "world_to_camra"))
     expected = (f"{capture / 'capture.json'}: cameras[0].world_to_camra: unknown field, did you mean "
                 "'world_to_camera'? (expected the required field 'world_to_camera')")

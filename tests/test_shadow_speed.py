@@ -185,7 +185,7 @@ def test_light_visibility_does_not_depend_on_blocks_threads_or_chunks(scene, sam
 @pytest.mark.parametrize("samples", [1, 4])
 def test_visibility_without_the_dot_sign_shortcut_is_the_reference(scene, samples, monkeypatch):
     """With no dot product's sign trusted, every horizon test goes to einsum and every bar test to the
-    matrix-vector product over the chunk (the former code's calls): still the reference."""
+    matrix-vector product over the chunk (the path without the shortcut): still the reference."""
     geom, rc, pts, tex, _ = scene
     tex = tex[::2]
     ref_lit, ref_stats = reference(geom, pts, rc, samples, tex)
