@@ -28,7 +28,8 @@ if str(ROOT) not in sys.path:
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "blender: needs Blender (the bpy module, or the real Blender in its chroot)")
-    config.addinivalue_line("markers", "slow: takes more than about half a minute on the 2-core CI machine")
+    # measured: the tests over 10 s (their call) in a full `--durations=0` run on the 2-core machine
+    config.addinivalue_line("markers", "slow: over 10 s on the 2-core machine; -m 'not slow' is the quick loop")
 
 
 @pytest.fixture

@@ -294,6 +294,7 @@ def test_the_fallback_does_not_shift_names_past_a_missing_bar(shuffled_tiny):
 
 
 # --- the sample: real detection ------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.skipif(not (SAMPLE / "capture.json").exists(), reason="no sample capture (FACELIGHT_SAMPLE)")
 def test_sample_shuffled_detected_bars(tmp_path):
     from facelight_addon.io.exr import read_exr

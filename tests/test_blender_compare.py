@@ -68,6 +68,7 @@ def test_compare_poll_states(ext, tiny):
     assert op.poll()
 
 
+@pytest.mark.slow
 def test_compare_after_fit(ext, tiny, capfd):
     """Fit (positional 256) then Render Comparison for the active camera cam00 and frame all_on: the
     renders folder, the images loaded from it, the panel state, readable progress; then a comparison

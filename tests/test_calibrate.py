@@ -47,6 +47,7 @@ def test_tiny_annotations_hold_every_corner_and_circle(tiny_master):
     assert all(np.shape(q) == (4, 2) for per in ann["corners"].values() for q in per.values())
 
 
+@pytest.mark.slow
 def test_calibrate_end_to_end_with_previews(tiny):
     proc = cli("calibrate", tiny, "--preview")
     assert proc.returncode == 0, proc.stderr
@@ -156,6 +157,7 @@ def test_detect_that_names_no_bar_is_refused_in_one_line_and_writes_nothing(tiny
     assert not (tiny / "annotations.detected.json").exists()
 
 
+@pytest.mark.slow
 def test_bench_lights_on_tiny(tiny, tmp_path, capsys):
     """The benchmark's whole path on the tiny capture (3 views: the whole triplet)."""
     from argparse import Namespace
@@ -186,6 +188,7 @@ def test_bench_lights_on_tiny(tiny, tmp_path, capsys):
         run_bench_lights(Namespace(capture=str(tiny), sigmas="0", views="4", seed=0, out=None, quick=True))
 
 
+@pytest.mark.slow
 def test_the_outline_stage_answers_alike_to_corners_a_ten_millionth_of_a_pixel_apart(tiny_master):
     """On the tiny capture at σ 0.5 px (36 px sphere, 3 views, stage-1 corners ~30 mm off) the
     blur rounds chase the geometry's error (0.17 -> 0.16 -> 0.42 -> 0 px) and never settle.

@@ -205,6 +205,7 @@ def test_area_light_lambertian_units(tmp_dir):
         assert rms < 0.05, kind
 
 
+@pytest.mark.slow
 def test_principled_specular_is_single_scatter_ggx(tmp_dir):
     ref = expected_specular()
     img = _render(tmp_dir, "principled_specular", _material("principled_specular"), samples=512)
@@ -230,6 +231,7 @@ def specular_albedo_normal_view(n=4000):
     return float(np.sum(f * cos_l * np.sin(theta)) * (np.pi / 2 / n) * 2 * np.pi)
 
 
+@pytest.mark.slow
 def test_principled_layering_scales_the_diffuse(tmp_dir):
     """With Specular IOR Level 0.5 Principled scales its diffuse by ~(1 - E_spec(view)): measured
     (documented in docs/synthetic-captures.md); the synthetic renders avoid it (level 0)."""

@@ -146,6 +146,7 @@ def test_zip_passes_blender_validator(built_zip):
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.slow
 def test_zip_installs_and_registers_in_bpy(built_zip, tmp_path):
     home = tmp_path / "home"
     home.mkdir()

@@ -149,6 +149,7 @@ def test_kernel_self_check_runs_compiled():
     assert sk.self_check(1) < 1e-6
 
 
+@pytest.mark.slow
 def test_kernel_survives_a_disk_cache_written_under_another_package_name(tmp_path):
     """The same specular_kernel.py imported as another package (the Blender extension tests load
     the repository as `facelight_under_test`) writes numba cache entries the plain package cannot

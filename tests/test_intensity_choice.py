@@ -62,6 +62,7 @@ def test_identifiable_bars_are_those_some_frame_separates():
     assert ident == set(names) and left == []
 
 
+@pytest.mark.slow
 def test_mirror_calibration_removes_the_studio_around_thin_reflections(world):
     """(a) in a lit studio: the reflected studio over the assignment margin around 2 px wide
     reflections made the totals 5-10 % high; with each bar's ring background removed (and
@@ -76,6 +77,7 @@ def test_mirror_calibration_removes_the_studio_around_thin_reflections(world):
     assert np.all(sigma >= 0.01) and np.all(sigma < 0.05)  # the views agree to within their floor
 
 
+@pytest.mark.slow
 def test_mirror_calibration_splits_a_blurred_pair_by_its_blurred_coverage():
     """(a) on mirror photos blurred by 1 px (1.9 px reflections, 1 % noise, a lit studio). By
     nearest ray each pixel between a pair's reflections went wholly to one bar: the split was
@@ -104,6 +106,7 @@ def test_mirror_calibration_splits_a_blurred_pair_by_its_blurred_coverage():
     assert max(v for k, v in worst.items() if k != "nearest") < 1.5, worst
 
 
+@pytest.mark.slow
 def test_four_of_sixteen_pairs_in_frames_every_bar_within_3_percent(world):
     """All-on plus single-pair frames for 2 of the 4 pairs (issue 12: 4 of 16): calibration (b)
     solves the 4 bars those frames separate, the other 4 keep (a) and are named in a warning;
@@ -125,6 +128,7 @@ def test_four_of_sixteen_pairs_in_frames_every_bar_within_3_percent(world):
     assert any("without frame(s) all_on" in d for d in rep.decisions)
 
 
+@pytest.mark.slow
 def test_a_disagreeing_pair_takes_the_mirror_with_a_warning(world):
     """One pair 40 % brighter in the face photos than its mirror reflections say (its dimmer set
     differently between the two shots): (a) and (b) disagree by more than 15 %, both bars take

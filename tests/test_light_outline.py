@@ -170,6 +170,7 @@ def test_exact_data_the_outline_stage_moves_nothing(thin_rig):
     assert max(second.edge_rms_px.values()) < 5e-3
 
 
+@pytest.mark.slow
 def test_outline_pixels_carry_the_bars_from_noisy_corners(thin_rig):
     """Corners with σ = 0.5 px and photos with 1 % noise: the pixels of the thin reflections,
     not a plateau, move the bars towards the truth (the old plateau model moved bars of this
@@ -187,6 +188,7 @@ def test_outline_pixels_carry_the_bars_from_noisy_corners(thin_rig):
     assert 0.005 < second.outline["edge_sigma"] < 0.03  # the 1 % photo noise over the ~0.6 mean coverage
 
 
+@pytest.mark.slow
 def test_blur_is_estimated_and_modelled():
     """Photos blurred by a 1 px Gaussian (rendered finer, blurred, binned), corners with σ = 0.5 px
     and 1 % photo noise, four views of four bars: every view's blur is measured after a solve and
@@ -204,6 +206,7 @@ def test_blur_is_estimated_and_modelled():
     assert g2["corner_rms_mm"] < 0.7 * g1["corner_rms_mm"] and g2["normal_mean_deg"] < 3.0
 
 
+@pytest.mark.slow
 def test_a_contradicted_bar_keeps_its_corners(thin_rig):
     """One bar's reflections in the photos are where a bar 3 cm away would be (the corners say
     otherwise): the stage is dropped for that bar alone, recorded with the reason, and it keeps

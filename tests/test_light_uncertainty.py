@@ -26,6 +26,7 @@ def _fit(rig, seed, sigma_px=SIGMA_PX, **options):
                       options=LightFitOptions(**options))
 
 
+@pytest.mark.slow
 def test_predicted_corner_and_normal_errors_match_the_scatter():
     """Without the prior (so the truth's own tilts cannot flatter it), over 6 draws of 0.2 px
     corner noise on 8 bars (sphere at 160 px, where the errors are small enough to be linear: at

@@ -439,6 +439,7 @@ def _agreement(photo, diffuse, specular):
     return ratio, se, coef, np.sqrt(np.diag(cov)), float(np.mean(specular / model)), rms
 
 
+@pytest.mark.slow
 def test_forward_model_reproduces_the_synthetic_photos(sample_scene):
     """The ground truth maps under the GT point lights reproduce the Cycles photos of the sample
     capture (16 spp: ~37 % noise per pixel in pair frames): ratio photo/model within 2 %."""

@@ -387,6 +387,7 @@ def _assert_same_json(got, want, where: str) -> None:
         assert got == want, (where, got, want)
 
 
+@pytest.mark.slow
 def test_the_default_route_matches_its_golden_output(tmp_path):
     """`synth --preset tiny --seed 0` writes what it wrote before the principled-sss route and
     --roughness existed (recorded with bpy 5.0.1 at commit 367418b's output; regenerate with
