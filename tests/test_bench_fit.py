@@ -136,6 +136,7 @@ def tiny(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_bench_fit_on_tiny(tiny, tmp_path):
     args = Namespace(capture=str(tiny), models="polarized", resolutions="256", lights=None,
                      out=str(tmp_path / "bench_fit.json"), seed=0, plan_checks=False)

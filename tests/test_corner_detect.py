@@ -364,6 +364,7 @@ def test_round_trip_through_the_light_fit(rig, clean):
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_scenes" / "sample"
 
 
+@pytest.mark.slow
 def test_cycles_sample_capture_corners():
     """Every bar reflection of the Cycles `sample` capture (12 views x 32 bars, 64 spp, box filter,
     UV-sphere mirror) against project_reflection of the ground-truth rectangles (annotations.json).
@@ -420,6 +421,7 @@ def _views_found(res, truth: dict, names) -> dict:
     return found
 
 
+@pytest.mark.slow
 def test_thin_reflections_of_a_pair_are_each_found():
     """The rig matrix's base rig (facelight_addon.testing.rigs: 5 cm bars at 0.9-1.2 m, the
     sphere imaged at 85 px): reflections 1.5-2 px wide with no plateau, the two bars of a pair
@@ -438,6 +440,7 @@ def test_thin_reflections_of_a_pair_are_each_found():
     assert all(v >= 2 for v in found.values()), found
 
 
+@pytest.mark.slow
 def test_a_dark_studio_sphere_is_placed_where_the_views_agree():
     """The rig matrix's dark studio (no silhouette, no sphere_hint): the circles around the
     reflections put the sphere 7 mm off and 23 of 32 bars were found. The sphere is now moved to
@@ -455,6 +458,7 @@ def test_a_dark_studio_sphere_is_placed_where_the_views_agree():
     assert all(v >= 2 for v in found.values()), found
 
 
+@pytest.mark.slow
 def test_a_blurred_views_thin_reflections_keep_their_width():
     """The base rig photographed through 1 px of Gaussian blur (and sharp): the view's blur is
     read off its reflections' ends, and the thin reflections' widths are taken from their light's
@@ -486,6 +490,7 @@ def test_a_blurred_views_thin_reflections_keep_their_width():
     assert np.median(worst) < 0.2
 
 
+@pytest.mark.slow
 def test_a_pair_blurred_into_one_outline_is_split_and_named():
     """The rig matrix's 1 px blur row: bar14 and bar15 (a pair 10 cm apart) merge into one outline
     in 11 of 12 views, 3.7-4.5 times a bar's angular width for its height, and the aspect check

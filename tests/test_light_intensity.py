@@ -263,6 +263,7 @@ def test_faces_transmission_model_matters(face_scene):
                              options=FaceFitOptions(transmission_model="nope", **opt))
 
 
+@pytest.mark.slow
 def test_faces_strong_noise_no_bias():
     """Photos as noisy as 16-spp single-pair renders (15 % per observation): the Gauss-Newton
     steps with 1/μ² weights stay within a few per cent, the alternating steps with per-frame
