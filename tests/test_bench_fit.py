@@ -5,8 +5,6 @@ capture (`synth --preset tiny --seed 0`, ~12 s) at 256² for one model without t
 the sample, at the smallest size."""
 
 import json
-import subprocess
-import sys
 from argparse import Namespace
 
 import numpy as np
@@ -126,23 +124,12 @@ def test_targets_not_run_without_rows():
     assert all(t["verdict"] == "NOT RUN" for t in targets)
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bench_fit") / "tiny"
-    r = subprocess.run([sys.executable, "-m", "facelight_addon", "synth", str(out), "--preset", "tiny", "--seed", "0"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot make the tiny capture: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
-    return out
-
-
 @pytest.mark.slow
-def test_bench_fit_on_tiny(tiny, tmp_path):
-    args = Namespace(capture=str(tiny), models="polarized", resolutions="256", lights=None,
+def test_bench_fit_on_tiny(tiny_master, tmp_path):
+    args = Namespace(capture=str(tiny_master), models="polarized", resolutions="256", lights=None,
                      out=str(tmp_path / "bench_fit.json"), seed=0, plan_checks=False)
     rec = bf.run_bench_fit(args)
-    if not rec.rows:
-        pytest.skip(f"the fit did not run: {rec.failures[0]['error'] if rec.failures else '?'}")
+    assert len(rec.rows) == 1 and not rec.failures, rec.failures
     row = rec.rows[0]
     assert (row["model"], row["resolution"]) == ("polarized", 256)
     assert "ground truth" in rec.plan[0]  # tiny has no calibrated lights.json
