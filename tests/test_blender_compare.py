@@ -19,7 +19,6 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from blender_extension import ext, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
 from blender_extension import submodule as _sub
 
 from facelight_addon.io.exr import read_exr  # noqa: E402
@@ -69,6 +68,7 @@ def test_compare_poll_states(ext, tiny):
     assert op.poll()
 
 
+@pytest.mark.slow
 def test_compare_after_fit(ext, tiny, capfd):
     """Fit (positional 256) then Render Comparison for the active camera cam00 and frame all_on: the
     renders folder, the images loaded from it, the panel state, readable progress; then a comparison

@@ -26,7 +26,6 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from blender_extension import ext, tiny  # noqa: E402,F401  (ext, tiny: fixtures)
 from blender_extension import submodule as _sub
 
 from facelight_addon.io.exr import read_exr  # noqa: E402
@@ -121,7 +120,7 @@ def check_material(obj, folder: Path, roughness=0.45, ior=1.4) -> None:
         assert got.shape[:2] == ref.shape[:2]
         assert np.array_equal(got[..., :3], ref), role  # bit-exact
         assert np.all(got[..., 3] == 1.0)
-    assert all(p.material_index == 0 for p in obj.data.polygons)
+    assert len(obj.data.polygons) > 0 and all(p.material_index == 0 for p in obj.data.polygons)
 
 
 # --- Load Maps -----------------------------------------------------------------------------------------

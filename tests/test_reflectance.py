@@ -216,7 +216,6 @@ def test_brewster_p_component_vanishes():
 
 
 def test_grazing_and_eta_one_limits_have_no_nan():
-    model = rf.Model()
     # grazing incidence on the microfacet (l = -v nearly): F -> 1, the diffuse transmission -> 0
     l = np.array([[1.0, 0.0, 1e-9]])
     v = _unit(np.array([[-1.0, 0.0, 1e-9]]))
@@ -440,6 +439,7 @@ def _agreement(photo, diffuse, specular):
     return ratio, se, coef, np.sqrt(np.diag(cov)), float(np.mean(specular / model)), rms
 
 
+@pytest.mark.slow
 def test_forward_model_reproduces_the_synthetic_photos(sample_scene):
     """The ground truth maps under the GT point lights reproduce the Cycles photos of the sample
     capture (16 spp: ~37 % noise per pixel in pair frames): ratio photo/model within 2 %."""
