@@ -40,11 +40,9 @@ import json
 
 import numpy as np
 
-try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon.io.capture import ANNOTATIONS_VERSION
-except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from facelight_addon.io.capture import ANNOTATIONS_VERSION
+from .core import module
 
+ANNOTATIONS_VERSION = module("io.capture").ANNOTATIONS_VERSION
 #: Corners per bar (annotation order: lights.CORNER_SIGNS).
 N_CORNERS = 4
 #: Line hypotheses (pairs of contour points) tried by `snap_corner`.
@@ -512,10 +510,7 @@ HIGHLIGHT: dict = {}
 
 def compute_outlines(capture, lights) -> dict:
     """{camera: [(bar name, closed polyline (N, 2) in pixels)]} of every bar's reflection."""
-    try:
-        from ..facelight_addon.lights.preview import reprojected_outline
-    except ImportError:
-        from facelight_addon.lights.preview import reprojected_outline
+    reprojected_outline = module("lights.preview").reprojected_outline
     out = {}
     for cam in capture.cameras:
         lines = []
@@ -535,12 +530,7 @@ def outlines_for(capture_path: str, lights_path: str) -> dict | None:
     if not lights_path or key in _OUTLINE_FAILED:
         return None
     try:
-        try:
-            from ..facelight_addon.io.capture import load_capture
-            from ..facelight_addon.lights.model import load_lights
-        except ImportError:
-            from facelight_addon.io.capture import load_capture
-            from facelight_addon.lights.model import load_lights
+        load_capture, load_lights = module("io.capture").load_capture, module("lights.model").load_lights
         OUTLINES[capture_path] = compute_outlines(load_capture(capture_path), load_lights(lights_path))
     except Exception:  # noqa: BLE001 - drawing must never raise; the panel reports the lights' state
         _OUTLINE_FAILED.add(key)

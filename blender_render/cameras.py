@@ -6,10 +6,10 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon.geometry.camera import BlenderCameraParams, Camera, from_blender, to_blender
-except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from facelight_addon.geometry.camera import BlenderCameraParams, Camera, from_blender, to_blender
+from .core import import_names
+
+BlenderCameraParams, Camera, from_blender, to_blender = import_names(
+    "geometry.camera", "BlenderCameraParams", "Camera", "from_blender", "to_blender")
 
 
 def apply_render_settings(scene: "bpy.types.Scene", p: BlenderCameraParams) -> None:

@@ -42,32 +42,21 @@ from typing import Callable
 import bpy
 import numpy as np
 
-try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon import synth as synth_core
-    from ..facelight_addon.base.atomic import atomic_dir, write_json_atomic
-    from ..facelight_addon.base.errors import FaceLightError
-    from ..facelight_addon.geometry.camera import to_blender
-    from ..facelight_addon.io.capture import CAPTURE_FILE, Capture, load_capture
-    from ..facelight_addon.io.exr import read_exr, write_exr
-    from ..facelight_addon.io.obj import load_obj
-    from ..facelight_addon.lights.model import BarLight, Lights, grid_columns, load_lights
-    from ..facelight_addon.synth import compose
-    from . import synth_render as sr
-    from .cameras import apply_render_settings
-    from .import_capture import build_scene
-except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from blender_render import synth_render as sr
-    from blender_render.cameras import apply_render_settings
-    from blender_render.import_capture import build_scene
-    from facelight_addon import synth as synth_core
-    from facelight_addon.base.atomic import atomic_dir, write_json_atomic
-    from facelight_addon.base.errors import FaceLightError
-    from facelight_addon.geometry.camera import to_blender
-    from facelight_addon.io.capture import CAPTURE_FILE, Capture, load_capture
-    from facelight_addon.io.exr import read_exr, write_exr
-    from facelight_addon.io.obj import load_obj
-    from facelight_addon.lights.model import BarLight, Lights, grid_columns, load_lights
-    from facelight_addon.synth import compose
+from . import synth_render as sr
+from .cameras import apply_render_settings
+from .core import import_names, module
+from .import_capture import build_scene
+
+synth_core = module("synth")
+atomic_dir, write_json_atomic = import_names("base.atomic", "atomic_dir", "write_json_atomic")
+FaceLightError = module("base.errors").FaceLightError
+to_blender = module("geometry.camera").to_blender
+CAPTURE_FILE, Capture, load_capture = import_names("io.capture", "CAPTURE_FILE", "Capture", "load_capture")
+read_exr, write_exr = import_names("io.exr", "read_exr", "write_exr")
+load_obj = module("io.obj").load_obj
+BarLight, Lights, grid_columns, load_lights = import_names(
+    "lights.model", "BarLight", "Lights", "grid_columns", "load_lights")
+compose = module("synth.compose")
 
 COMPARE_VERSION = 1
 #: Cycles seed of the comparison renders: fixed (deterministic output) and unlike the small seeds

@@ -49,13 +49,10 @@ from pathlib import Path
 import bpy
 
 from . import images as photos
+from .core import module
 
-try:  # inside the extension
-    from ..facelight_addon.base.errors import FaceLightError
-    from ..facelight_addon.io.exr import exr_info
-except ImportError:  # from the repository (tests, scripts)
-    from facelight_addon.base.errors import FaceLightError
-    from facelight_addon.io.exr import exr_info
+FaceLightError = module("base.errors").FaceLightError
+exr_info = module("io.exr").exr_info
 
 #: Map files of a maps folder: role -> (file name, required, colour space: "linear" or "data").
 MAPS = {

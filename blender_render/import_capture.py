@@ -31,17 +31,13 @@ import numpy as np
 
 from . import images as photos
 from .cameras import apply_render_settings, camera_object
+from .core import import_names, module
 
-try:  # inside the extension: bl_ext.<repo>.facelight.blender_render
-    from ..facelight_addon.base.errors import FaceLightError
-    from ..facelight_addon.geometry.camera import to_blender
-    from ..facelight_addon.io.capture import CAPTURE_FILE, Capture, CaptureInvalid, load_capture
-    from ..facelight_addon.io.obj import load_obj
-except ImportError:  # from the repository (CLI, tests): the core is the top-level package
-    from facelight_addon.base.errors import FaceLightError
-    from facelight_addon.geometry.camera import to_blender
-    from facelight_addon.io.capture import CAPTURE_FILE, Capture, CaptureInvalid, load_capture
-    from facelight_addon.io.obj import load_obj
+FaceLightError = module("base.errors").FaceLightError
+to_blender = module("geometry.camera").to_blender
+CAPTURE_FILE, Capture, CaptureInvalid, load_capture = import_names(
+    "io.capture", "CAPTURE_FILE", "Capture", "CaptureInvalid", "load_capture")
+load_obj = module("io.obj").load_obj
 
 #: Child collections of a capture's root collection, in this order.
 CHILDREN = ("Cameras", "Mesh", "Lights", "Mirror Sphere")

@@ -30,20 +30,14 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-try:  # inside the extension
-    from ..facelight_addon.base.errors import FaceLightError
-    from ..facelight_addon.geometry.camera import to_blender
-    from ..facelight_addon.lights.mirror_sphere import outline_pixels
-    from ..facelight_addon.synth.principled import render_seeds
-    from ..facelight_addon.synth.scene import RawRenders, SceneSpec
-    from .cameras import apply_render_settings, camera_object
-except ImportError:  # from the repository (CLI, tests)
-    from blender_render.cameras import apply_render_settings, camera_object
-    from facelight_addon.base.errors import FaceLightError
-    from facelight_addon.geometry.camera import to_blender
-    from facelight_addon.lights.mirror_sphere import outline_pixels
-    from facelight_addon.synth.principled import render_seeds
-    from facelight_addon.synth.scene import RawRenders, SceneSpec
+from .cameras import apply_render_settings, camera_object
+from .core import import_names, module
+
+FaceLightError = module("base.errors").FaceLightError
+to_blender = module("geometry.camera").to_blender
+outline_pixels = module("lights.mirror_sphere").outline_pixels
+render_seeds = module("synth.principled").render_seeds
+RawRenders, SceneSpec = import_names("synth.scene", "RawRenders", "SceneSpec")
 
 VIEW_LAYER = "ViewLayer"
 

@@ -21,6 +21,7 @@ import bpy
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..blender_render import fit_material
+from ..blender_render.core import module
 from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .progress import FitProgress
@@ -267,6 +268,12 @@ def apply_maps(context, folder: Path) -> fit_material.MapsMaterial:
 
 
 # --- the fit ------------------------------------------------------------------------------------------
+def fit_core():
+    """The core's appearance fit (scipy, numba): imported on first use, never at registration; a build
+    without it raises FaceLightError "the appearance fit is not available in this build (...)"."""
+    return module("appearance.fit", "the appearance fit")
+
+
 class _Job(worker.Job):
     """One run_fit in a worker thread (the core checks `cancel` and stops, leaving the output folder
     as it was)."""
@@ -275,9 +282,7 @@ class _Job(worker.Job):
 
     def __init__(self, capture: str, lights: Path, options, out: Path, echo: bool = False):
         self.capture, self.lights, self.options, self.out = capture, lights, options, out
-        from ..facelight_addon.appearance.fit import levels_for
-
-        self.reader = FitProgress(levels_for(options.resolution, options.coarse_to_fine))
+        self.reader = FitProgress(fit_core().levels_for(options.resolution, options.coarse_to_fine))
         super().__init__(echo)
 
     def progress(self, fraction: float, message: str) -> None:  # called by the core, worker thread
@@ -287,23 +292,19 @@ class _Job(worker.Job):
         return progress.line()
 
     def work(self) -> tuple:  # worker thread: no bpy here
+        fit = fit_core()
         try:
-            from ..facelight_addon.appearance.fit import FitCancelled, run_fit
-        except ImportError as err:
-            raise FaceLightError(f"the appearance fit is not available in this build ({err})") from None
-        try:
-            return (run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
-                            cancel=self.cancel.is_set),)
-        except FitCancelled:
+            return (fit.run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
+                                cancel=self.cancel.is_set),)
+        except fit.FitCancelled:
             raise worker.Cancelled() from None
 
 
 def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p", roughness=None,
                  holdout=()):
     """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; `holdout`:
-    frame names only scored; raises FaceLightError (or ImportError when the core has no fit)."""
-    from ..facelight_addon.appearance.fit import FitOptions
-
+    frame names only scored; raises FaceLightError (also when the build has no fit)."""
+    FitOptions = fit_core().FitOptions
     try:
         opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),
                           separation_fresnel=str(separation_fresnel),
@@ -324,8 +325,6 @@ def model_refusal(model: str) -> str | None:
             REFUSED[model] = None
         except FaceLightError as err:
             REFUSED[model] = _one_line(err)
-        except ImportError:
-            return None  # no core fit: the operator says so
     return REFUSED[model]
 
 
@@ -384,9 +383,6 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
         try:
             opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel,
                                 None if state.estimate_roughness else state.roughness, holdout_frames(state))
-        except ImportError as err:
-            self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
-            return None
         except FaceLightError as err:
             self.report({"ERROR"}, f"Fit refused: {_one_line(err)}")
             return None
