@@ -3,12 +3,13 @@
 On a capture camera's mirror-sphere photo: click to place the next corner of the bar picked in
 the panel (corner indices 0..3 in the annotation order; the bar advances to the next one once its
 4 corners are placed), snapped to the sub-pixel corner of the bright reflection nearest the click
-(Shift: no snapping); drag a corner to move it (snapped on release; while a bar's corners are
-being placed only its own corners are grabbed, since neighbouring reflections can touch: Ctrl
-grabs any); right mouse during a drag puts the corner back; X / Delete removes the corner
-nearest the mouse, Shift X / Shift Delete the whole quad; Ctrl Z undoes the tool's own steps;
-Enter or Esc finishes (one Blender undo step for the whole session). Middle mouse and the wheel
-still pan and zoom; clicks on the sidebar and header go to them.
+(the core's `lights.corner_snap`; Shift: no snapping); drag a corner to move it (snapped on
+release; while a bar's corners are being placed only its own corners are grabbed, since
+neighbouring reflections can touch: Ctrl grabs any); right mouse during a drag puts the corner
+back; X / Delete removes the corner nearest the mouse, Shift X / Shift Delete the whole quad;
+Ctrl Z undoes the tool's own steps; Enter or Esc finishes (one Blender undo step for the whole
+session). Middle mouse and the wheel still pan and zoom; clicks on the sidebar and header go to
+them.
 
 `AnnotationEditor` holds the logic without events (tested directly); the operator maps events
 to it. The state is `scene.facelight_lights.quads` (operators/lights.py).
@@ -21,6 +22,7 @@ import numpy as np
 
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
+from ..blender_render.core import module
 from .lights import redraw_editors
 from .status import capture_info
 
@@ -97,7 +99,7 @@ class AnnotationEditor:
     def snap(self, u: float, v: float, radius: int = 7) -> tuple[float, float]:
         if self.lum is None:
             return u, v
-        s = overlay.snap_corner(self.lum, u, v, radius=radius)
+        s = module("lights.corner_snap").snap_corner(self.lum, u, v, radius=radius)
         return s if s is not None else (u, v)
 
     def place(self, bar: str, u: float, v: float, snap: bool = True, radius: int = 7):
@@ -205,7 +207,7 @@ class FACELIGHT_OT_annotate_corners(bpy.types.Operator):
             return True
         self.img = img
         self.W, self.H = img.size
-        lum = overlay.luminance(photos.image_pixels(img)[..., :3])
+        lum = module("lights.corner_snap").luminance(photos.image_pixels(img)[..., :3])  # scipy: on first use
         bars = capture_info(context.scene.facelight.capture_path)["bars"]
         state = context.scene.facelight_lights
         if getattr(self, "editor", None) is None:

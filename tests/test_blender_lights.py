@@ -1,6 +1,6 @@
 """The lights step inside Blender (the PyPI bpy module): reconstructing the LED bars as area
-lights, the annotation state and its file, the corner snapping of the annotation tool, and the
-Image Editor's region <-> pixel conversion.
+lights, the annotation state and its file, and the Image Editor's region <-> pixel conversion (the
+annotation tool's corner snapping is the core's: tests/test_corner_snap.py).
 
 The repository root is loaded as a package (as Blender loads the extension); Blender is reset to
 an empty factory file before every test. The capture is `synth --preset tiny` (3 cameras, 4 bars,
@@ -24,10 +24,7 @@ pytestmark = pytest.mark.blender
 from blender_extension import PACKAGE, ext, load_extension, tiny  # noqa: E402,F401  (fixtures)
 from blender_extension import submodule as _sub
 
-from facelight_addon.geometry.camera import Camera, look_at  # noqa: E402
-from facelight_addon.lights.mirror_sphere import project_reflection  # noqa: E402
 from facelight_addon.lights.model import BarLight, Lights, Rectangle, load_lights  # noqa: E402
-from facelight_addon.testing.mirror_render import render_mirror_sphere  # noqa: E402
 
 
 def _import(path: Path):
@@ -397,50 +394,6 @@ def test_editor_place_drag_remove_undo(ext, tiny):
         assert ed.undo()
     assert [(q.camera, q.bar, q.data) for q in state.quads] == snap0
     assert ed.remove_nearest(100.0, 100.0, max_px=2.0) is None
-
-
-# --- snapping ------------------------------------------------------------------------------------------
-def _snap_rig():
-    """A camera 0.5 m from a 5 cm mirror sphere, a thin bar (8 x 60 cm) and a square panel."""
-    cam = Camera("c", 256, 256, [[1000.0, 0, 127.5], [0, 1000.0, 127.5], [0, 0, 1]], look_at((0, -0.5, 0), (0, 0, 0)))
-    rects = []
-    for c, w, h in (((0.5, -0.8, 0.3), 0.08, 0.6), ((-0.7, -0.7, -0.2), 0.3, 0.3)):
-        c = np.array(c)
-        n = -c / np.linalg.norm(c)  # towards the sphere
-        ha = np.array([0, 0, 1.0]) - n[2] * n
-        ha /= np.linalg.norm(ha)
-        wa = np.cross(ha, n)
-        rects.append(Rectangle(c, np.stack([wa, ha, n], axis=1), w, h))
-    return cam, rects
-
-
-def test_snap_finds_synthetic_corner(ext):
-    ann = _sub("blender_render.annotation_overlay")
-    cam, rects = _snap_rig()
-    img = render_mirror_sphere(cam, np.zeros(3), 0.05, rects, 8.0, environment=0.05, supersample=8)
-    lum = ann.luminance(img)
-    worst, sizes = 0.0, []
-    for rect in rects:
-        uv, ok = project_reflection(cam, np.zeros(3), 0.05, rect.corners())
-        assert ok.all()
-        sizes.append(np.linalg.norm(uv[1] - uv[0]))
-        for k in range(4):
-            # a click 3 px off the corner: outwards along the bisector of its outer angle, and 30
-            # degrees to either side
-            e1, e2 = uv[(k + 1) % 4] - uv[k], uv[k - 1] - uv[k]
-            out = -(e1 / np.linalg.norm(e1) + e2 / np.linalg.norm(e2))
-            out /= np.linalg.norm(out)
-            for turn in (-30.0, 0.0, 30.0):
-                a = np.radians(turn)
-                d = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ out
-                got = ann.snap_corner(lum, *(uv[k] + 3.0 * d))
-                assert got is not None
-                err = float(np.hypot(got[0] - uv[k][0], got[1] - uv[k][1]))
-                worst = max(worst, err)
-                assert err < 0.3, (k, turn, err)
-    assert min(sizes) < 5.0  # the thin bar's reflection is 4 px wide, as in the sample capture
-    assert worst < 0.1
-    assert ann.snap_corner(np.zeros((50, 50)), 25.0, 25.0) is None  # nothing to snap to
 
 
 # --- coordinates -----------------------------------------------------------------------------------------
