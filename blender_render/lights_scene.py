@@ -6,19 +6,9 @@ the capture folder) and updates them in place, so running it again never duplica
 placeholder empty of the import (`facelight_bar`, uncalibrated) is removed once the bar has its
 light, and so is the placeholders' collection once it is empty.
 
-Pose. A Blender area light is the rectangle |x| <= size/2, |y| <= size_y/2 of its local XY plane
-and emits along its local -Z. A bar's `Rectangle` has columns width axis w, height axis h and
-normal n (towards the face). The object's rotation columns are (w, h, -n) when that frame is
-right-handed (det(w, h, n) = -1, what the light fit writes), else (w, -h, -n): the same
-rectangle (it is symmetric about its centre) with local -Z = n either way; size = width along
-local X, size_y = height along local Y.
-
-Power. The points of a bar have radiant intensity I_k along n (photo units, cosine fall-off:
-Lambertian). A Lambertian rectangle of area A = w h and radiance L has radiant intensity L A along
-its normal, so L = sum_k I_k / A (RGB) and, with Blender's area-light convention (radiance =
-colour * power / (pi A), `normalize` on; docs/compare.md, tests/test_cycles_units.py),
-
-    P = pi w h L = pi sum_k I_k    per channel;  energy = max over RGB, colour = P / energy.
+Pose (local X = the bar's width axis, local -Z = its normal) and power (P = pi sum_k I_k of the
+bar's points' radiant intensities, Blender's normalized area-light convention) are the core's
+(`facelight_addon.lights.emitters`: `bar_matrix`, `bar_power`, `energy_color`).
 
 Point lights (optional): power 4 pi I_k (the flux of an isotropic point of intensity I_k, so the
 head-on irradiance I_k / d^2 is kept; Blender's point lights have no cosine fall-off), colour
@@ -31,39 +21,16 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from .core import import_names
+
+bar_matrix, bar_power, energy_color = import_names("lights.emitters", "bar_matrix", "bar_power", "energy_color")
+
 #: Name of the collection holding the reconstructed lights.
 COLLECTION = "FaceLight Lights"
 #: Custom properties on the objects made here.
 PROP_BAR = "facelight_bar_light"  # bar name
 PROP_KIND = "facelight_light_kind"  # "area" or "point"
 PROP_CAPTURE = "facelight_capture"  # the capture folder (on the collection and every light)
-
-
-def bar_matrix(rect) -> np.ndarray:
-    """4x4 matrix_world of a bar's area light: local X = width axis, local -Z = normal."""
-    w = np.asarray(rect.width_axis, dtype=np.float64)
-    h = np.asarray(rect.height_axis, dtype=np.float64)
-    n = np.asarray(rect.normal, dtype=np.float64)
-    if np.linalg.det(np.stack([w, h, -n], axis=1)) < 0:
-        h = -h  # left-handed (w, h, -n): the same rectangle, mirrored along its height
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = w, h, -n, np.asarray(rect.center, dtype=np.float64)
-    return m
-
-
-def bar_power(bar) -> tuple[np.ndarray, np.ndarray]:
-    """(radiance L (RGB), power P = pi w h L (RGB)) of a bar from its points' intensities."""
-    r = bar.rect
-    I = np.maximum(np.asarray(bar.intensities, dtype=np.float64).reshape(-1, 3), 0.0)
-    L = I.sum(axis=0) / (r.width * r.height)
-    return L, np.pi * r.width * r.height * L
-
-
-def _energy_color(P: np.ndarray) -> tuple[float, tuple]:
-    ref = float(P.max())
-    if ref <= 0:
-        return 0.0, (1.0, 1.0, 1.0)
-    return ref, tuple((P / ref).tolist())
 
 
 def lights_collection(scene, parent=None, capture: str = "") -> "bpy.types.Collection":
@@ -143,7 +110,7 @@ def build_lights(scene, lights, parent=None, point_lights: bool = False, capture
         data = obj.data
         data.shape = "RECTANGLE"
         data.size, data.size_y = float(r.width), float(r.height)
-        data.energy, data.color = _energy_color(P)
+        data.energy, data.color = energy_color(P)
         if hasattr(data, "normalize"):  # Blender 4.4+; earlier versions always normalize
             data.normalize = True
         data.spread = np.pi
@@ -161,7 +128,7 @@ def build_lights(scene, lights, parent=None, point_lights: bool = False, capture
             for k, (pos, inten) in enumerate(zip(bar.positions, bar.intensities)):
                 pobj = _light_object(col, existing, (bar.name, "point", k), f"{bar.name} Point {k:02d}", "POINT")
                 I = np.maximum(np.asarray(inten, dtype=np.float64), 0.0)
-                pobj.data.energy, pobj.data.color = _energy_color(4.0 * np.pi * I)
+                pobj.data.energy, pobj.data.color = energy_color(4.0 * np.pi * I)
                 pobj.data.shadow_soft_size = 0.0
                 pobj.matrix_world = Matrix.Translation(tuple(map(float, pos)))
                 pobj[PROP_BAR], pobj[PROP_KIND], pobj["facelight_point"] = bar.name, "point", k

@@ -1,4 +1,6 @@
-"""The `compare` step (blender_render/compare_render.py) on the tiny synthetic capture, real bpy.
+"""The `compare` step (blender_render/compare_render.py, with the core's synth/compare.py) on the
+tiny synthetic capture, real bpy. Its pieces without bpy: tests/test_compare_scores.py,
+tests/test_emitters.py, tests/test_png.py.
 
 The capture's photos are Cycles renders of the very scene compare builds from the ground truth
 (lights, maps, params), at 8 spp; the all-on photos with seed ground_truth.params.all_on_seed
@@ -31,7 +33,7 @@ pytestmark = pytest.mark.blender
 from blender_render import compare_render as cr  # noqa: E402
 from facelight_addon.base.errors import FaceLightError  # noqa: E402
 from facelight_addon.io.exr import read_exr  # noqa: E402
-from facelight_addon.lights.model import BarLight, Rectangle  # noqa: E402
+from facelight_addon.synth import compare  # noqa: E402
 
 CAMS = ["cam00", "cam01", "cam02"]  # cam01 is cross-polarized
 SEED_A, SEED_B = 11, 12
@@ -66,7 +68,7 @@ def _result(run, cam):
 
 def _render(run, cam):
     a = read_exr(run[1] / "all_on" / f"{cam}.exr")
-    return a[..., :3], a[..., 3] >= cr.COVERAGE_MIN
+    return a[..., :3], a[..., 3] >= compare.COVERAGE_MIN
 
 
 def _noise(run_a, run_b, cam):
@@ -225,46 +227,9 @@ def test_failure_leaves_the_earlier_renders_intact(runs, tiny, tmp_path, monkeyp
 
 
 # --- pieces ------------------------------------------------------------------------------------------
-def _bar(intensities, positions=None):
-    R = np.stack([[1.0, 0, 0], [0, 0, 1.0], [0, 1.0, 0]], axis=1)  # width x, height z, normal +y
-    rect = Rectangle(np.array([0.0, -1.0, 0.0]), R, 0.06, 0.6)
-    pos = rect.sample_points(len(intensities)) if positions is None else positions
-    return BarLight("b", rect, np.asarray(pos, float), np.asarray(intensities, float))
-
-
-def test_bar_emitters_units_and_cells():
-    I = np.full((10, 3), 0.108)
-    emit, kind = cr.bar_emitters(_bar(I))
-    assert kind == "uniform" and len(emit) == 1
-    w, h, L, m = emit[0]
-    np.testing.assert_allclose(L, 10 * 0.108 / (0.06 * 0.6))  # L = sum I / (w h): Lambertian
-    assert np.linalg.det(m[:3, :3]) > 0  # the left-handed (w, h, -n) was made right-handed
-    np.testing.assert_allclose(-m[:3, 2], [0, 1, 0])  # emits along the normal (local -Z)
-    ramp = np.linspace(0.05, 0.15, 10)[:, None] * np.ones(3)
-    emit, kind = cr.bar_emitters(_bar(ramp))
-    assert kind == "cells" and len(emit) == 10
-    total = sum(w * h * L for w, h, L, _ in emit)
-    np.testing.assert_allclose(total, ramp.sum(axis=0))  # radiant intensity kept
-    # points off the cell grid: one uniform bar of the same total
-    emit, kind = cr.bar_emitters(_bar(ramp, positions=np.zeros((10, 3))))
-    assert kind == "uniform"
-
-
 def test_light_groups_are_the_pairs(tiny):
     from facelight_addon.io.capture import load_capture
 
     cap = load_capture(tiny)
-    groups = cr.light_groups(cap, cap.frames[0].bars_on(cap.bars))
+    groups = compare.light_groups(cap, cap.frames[0].bars_on(cap.bars))
     assert groups == [f.lights_on for f in cap.frames[1:]]
-
-
-def test_png_writer_round_trip(tmp_path):
-    import matplotlib.image as mpimg
-
-    rng = np.random.default_rng(0)
-    img = rng.random((7, 5, 3))
-    cr.write_png(tmp_path / "x.png", img)
-    back = mpimg.imread(tmp_path / "x.png")
-    np.testing.assert_allclose(back, np.round(img * 255) / 255, atol=1e-6)
-    c = cr.diverging(np.array([-2.0, 0.0, 1.0]))
-    assert c[0, 2] > c[0, 0] and np.allclose(c[1], 0.96) and c[2, 0] > c[2, 2]
