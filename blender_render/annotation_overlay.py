@@ -12,7 +12,7 @@ Three parts, stated once here:
 
    (`view_to_pixel`, `pixel_to_view`; `region_to_pixel`, `pixel_to_region` go through view2d,
    using only `region_to_view`, which is sub-pixel: `view_to_region` rounds to whole pixels).
-2. **State** (`scene.facelight_lights.quads`, operators/lights.py): one item per (camera, bar)
+2. **State** (`scene.facelight_lights.quads`, operators/props.py): one item per (camera, bar)
    whose `data` is JSON of 4 entries, each `[u, v]` (float64, exact) or null for a corner not
    placed yet; the helpers here read and write it, and turn it into the annotations document and
    back. A click is snapped to the reflection's corner by the core

@@ -1,5 +1,8 @@
-"""Blender operators (thin: Blender data <-> core types, one call into blender_render or the core)."""
+"""Blender operators (thin: Blender data <-> core types, one call into blender_render or the core).
 
-from . import capture, properties, status
+`classes`: every class of the package in registration order, the PropertyGroups (props.py) first.
+"""
 
-classes = (*properties.classes, *capture.classes)
+from . import annotate, capture, compare, fit, lights, props
+
+classes = (*props.classes, *capture.classes, *lights.classes, *annotate.classes, *fit.classes, *compare.classes)

@@ -12,7 +12,7 @@ session). Middle mouse and the wheel still pan and zoom; clicks on the sidebar a
 them.
 
 `AnnotationEditor` holds the logic without events (tested directly); the operator maps events
-to it. The state is `scene.facelight_lights.quads` (operators/lights.py).
+to it. The state is `scene.facelight_lights.quads` (operators/props.py).
 """
 
 from __future__ import annotations

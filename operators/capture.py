@@ -18,7 +18,7 @@ from . import compare as compare_ops
 from . import fit as fit_ops
 from . import lights as lights_ops
 from . import status
-from .properties import show_image
+from .props import show_image
 
 #: At most this many problems become reports (the validator CLI prints them all).
 MAX_REPORTED = 12

@@ -10,7 +10,7 @@ package as in the repository. A worker thread (`worker.Job`, no bpy) reads the c
 lines; Esc terminates the child, and the renders folder stays as it was (the core writes it
 atomically; the temporary folder the killed child leaves is removed). When it is done, the
 comparison image (photo | render | error) and the render are loaded as images and shown in an
-Image Editor; the result (RMSE, bias) goes into `scene.facelight_compare`.
+Image Editor; the result (RMSE, bias) goes into `scene.facelight_compare` (props.py).
 """
 
 from __future__ import annotations
@@ -24,12 +24,12 @@ import threading
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .fit import lights_file, maps_folder
 from .progress import CompareProgress
+from .props import show_image
 
 #: The extension's folder (holds facelight_addon/ and blender_render/).
 EXTENSION_ROOT = Path(__file__).resolve().parents[1]
@@ -37,32 +37,6 @@ RENDERS_DIR = "renders"
 PROP_COMPARE = "facelight_compare"  # on the loaded images: the capture folder they belong to
 #: How long a terminated child may take to exit before it is killed (s).
 TERMINATE_WAIT = 5.0
-
-_FRAME_ITEMS: list = []  # Blender keeps only pointers to dynamic enum strings: hold them here
-
-
-def _frame_items(self, context):
-    scene = getattr(context, "scene", None)
-    names = status.frame_names(scene.facelight.capture_path) if scene is not None else []
-    _FRAME_ITEMS[:] = [(n, n, f"Compare frame {n}") for n in names] or [("NONE", "No frames", "")]
-    return _FRAME_ITEMS
-
-
-class FACELIGHT_PG_compare(bpy.types.PropertyGroup):
-    frame: EnumProperty(name="Frame", items=_frame_items, description="Frame (lighting condition) to render")
-    samples: IntProperty(name="Samples", default=32, min=1, soft_max=512,
-                         description="Cycles samples per pixel of each of the two renders")
-    # results
-    running: bpy.props.BoolProperty(name="Running")
-    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
-    progress_text: StringProperty(name="Progress text")
-    camera: StringProperty(name="Camera", description="Camera of the last comparison")
-    compared_frame: StringProperty(name="Compared frame", description="Frame of the last comparison")
-    rmse_rel: FloatProperty(name="RMSE", default=-1.0, description="RMSE over face pixels / photo mean (-1: none)")
-    bias_rel: FloatProperty(name="Bias", description="(mean render - mean photo) / mean photo over face pixels")
-    seconds: FloatProperty(name="Seconds")
-    image: StringProperty(name="Image", description="Name of the loaded comparison image")
-
 
 def renders_folder(capture: str) -> Path:
     return Path(capture) / RENDERS_DIR
@@ -210,8 +184,6 @@ def load_image(name: str, path: Path, capture: str, colorspace: str | None = Non
 def show_in_image_editor(context, img) -> int:
     """Show `img` in the screen's Image Editors; with none, in a new render view window (GUI only).
     Returns how many editors show it."""
-    from .properties import show_image
-
     shown = show_image(context, img)
     if shown or bpy.app.background or context.window is None:
         return shown
@@ -295,4 +267,4 @@ class FACELIGHT_OT_render_comparison(worker.JobOperator, bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (FACELIGHT_PG_compare, FACELIGHT_OT_render_comparison)
+classes = (FACELIGHT_OT_render_comparison,)

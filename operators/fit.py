@@ -1,4 +1,4 @@
-"""The appearance fit in Blender: the options and results (`scene.facelight_fit`), the fit itself
+"""The appearance fit in Blender: the options and results (`scene.facelight_fit`, props.py), the fit itself
 (`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
 (`facelight.load_maps`).
 
@@ -18,94 +18,20 @@ import json
 from pathlib import Path
 
 import bpy
-from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import StringProperty
 
 from ..blender_render import fit_material
 from ..blender_render.core import module
 from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .progress import FitProgress
+from .props import MODELS
 
-MODELS = (
-    ("baseline", "Baseline", "Distant lights (the env map of lights.json), perfect polarization separation"),
-    ("positional", "Positional", "Near-field point lights, perfect polarization separation"),
-    ("polarized", "Polarized", "Near-field point lights, Mueller-calculus polarization"),
-    ("full", "Full", "Polarized plus indirect light (refused with the core's reason where it is not available)"),
-)
-SEPARATION_FRESNEL = (
-    ("p", "p-polarized", "The p-polarized Fresnel curve, as the paper describes the Riviere et al. baseline"),
-    ("unpolarized", "Unpolarized", "Ordinary unpolarized Fresnel in the unfiltered views"),
-)
-RESOLUTIONS = tuple((str(r), str(r), f"{r} x {r} texels per map") for r in (256, 512, 1024, 2048, 4096))
 LIGHTS_DEFAULT = "lights.json"
 MAPS_DEFAULT = "maps"
 
 #: model -> the core's reason for refusing it whatever the capture, or None (FitOptions.check, cached).
 REFUSED: dict[str, str | None] = {}
-
-
-class FACELIGHT_PG_fit_stage(bpy.types.PropertyGroup):
-    seconds: FloatProperty(name="Seconds")
-    depth: IntProperty(name="Depth", description="0: a stage of fit.json, 1: a part of the stage above")
-
-
-class FACELIGHT_PG_fit_record(bpy.types.PropertyGroup):
-    """The last fit of one model (`name`), from its fit.json."""
-
-    resolution: IntProperty(name="Resolution")
-    fit_error: FloatProperty(name="Fitted frames", precision=6, default=-1.0,
-                             description="fit_rel_rmse: relative RMSE of the re-rendered fitted frames")
-    holdout_error: FloatProperty(name="Held out", precision=6, default=-1.0,
-                                 description="holdout_rel_rmse: relative RMSE of the held-out frames (-1: none)")
-    holdout_frames: StringProperty(name="Held-out frames")
-    folder: StringProperty(name="Maps folder")
-    mtime: FloatProperty(name="Written", description="fit.json's modification time (s since the epoch)")
-
-
-class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
-    model: EnumProperty(name="Model", items=MODELS, default="polarized",
-                        description="Lighting model of the fit (docs: design.md, lighting models)")
-    resolution: EnumProperty(name="Resolution", items=RESOLUTIONS, default="512",
-                             description="Width and height of the fitted maps")
-    lights_path: StringProperty(name="Lights", subtype="FILE_PATH",
-                                description="lights.json to fit with (empty: the capture's lights.json)")
-    out_dir: StringProperty(name="Output", subtype="DIR_PATH",
-                            description="Folder the maps are written to (empty: the capture's maps/). "
-                                        "Replaced whole when the fit completes")
-    sss: BoolProperty(name="Subsurface Scattering", default=True,
-                      description="Model subsurface scattering in the fit")
-    estimate_roughness: BoolProperty(name="Estimate Roughness", default=True,  # the core's FitOptions default
-                                     description="Search the global specular roughness (0.2-0.8) at the coarsest "
-                                                 "level; off: use the value below")
-    roughness: FloatProperty(name="Roughness", default=0.45, min=0.05, max=1.0, precision=3,
-                             description="The fixed global specular roughness (GGX alpha = roughness^2)")
-    separation_fresnel: EnumProperty(
-        name="Fresnel", items=SEPARATION_FRESNEL, default="p",  # the core's FitOptions default
-        description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
-    apply_material: BoolProperty(name="Load Result", default=True,
-                                 description="Build the material from the fitted maps on the face mesh")
-    maps_dir: StringProperty(name="Maps", subtype="DIR_PATH",
-                             description="Maps folder Load Maps reads (empty: the fit's output folder)")
-    holdout: StringProperty(name="Hold Out",
-                            description="Frames left out of the fit and only scored (names, comma separated): "
-                                        "their re-render error is the held-out error")
-    # results (written by the operators, shown read-only in the panel)
-    running: BoolProperty(name="Running")
-    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
-    progress_text: StringProperty(name="Stage")
-    stages: CollectionProperty(type=FACELIGHT_PG_fit_stage)
-    total_seconds: FloatProperty(name="Fit time", unit="TIME_ABSOLUTE")
-    final_error: FloatProperty(name="Final error", precision=6)
-    error_label: StringProperty(name="Final error is", description="What the final error measures (from fit.json)")
-    holdout_error: FloatProperty(name="Held-out error", precision=6, default=-1.0,
-                                 description="Relative RMSE on held-out frames (-1: none held out)")
-    fitted_model: StringProperty(name="Fitted model")
-    fitted_resolution: IntProperty(name="Fitted resolution")
-    fitted_roughness: StringProperty(name="Roughness", description="The roughness of the fit (fit.json)")
-    peak_memory_mb: FloatProperty(name="Peak memory (MB)")
-    loaded_maps: StringProperty(name="Loaded maps", description="Maps folder the material shows")
-    material_summary: StringProperty(name="Material")
-    records: CollectionProperty(type=FACELIGHT_PG_fit_record, description="The last fit of each model")
 
 
 # --- helpers ----------------------------------------------------------------------------------------
@@ -502,5 +428,4 @@ class FACELIGHT_OT_load_maps(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance,
-           FACELIGHT_OT_cancel_fit, FACELIGHT_OT_load_maps)
+classes = (FACELIGHT_OT_fit_appearance, FACELIGHT_OT_cancel_fit, FACELIGHT_OT_load_maps)

@@ -1,4 +1,4 @@
-"""The lights step in Blender: the annotation state (`scene.facelight_lights`), corner detection,
+"""The lights step in Blender: the annotation state (`scene.facelight_lights`, props.py), corner detection,
 saving and loading the capture's annotations file, and reconstructing the LED bars as lights.
 
 Thin: each operator converts between the scene state and the core's documents and calls one
@@ -20,15 +20,7 @@ import time
 from pathlib import Path
 
 import bpy
-from bpy.props import (
-    BoolProperty,
-    CollectionProperty,
-    EnumProperty,
-    FloatProperty,
-    IntProperty,
-    PointerProperty,
-    StringProperty,
-)
+from bpy.props import IntProperty, StringProperty
 
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
@@ -44,87 +36,12 @@ from .status import DEFAULT_ANNOTATIONS, annotations_target, capture_info
 PENDING_LIGHTS = ".lights.reconstructing.json"
 
 
-_ENUM_CACHE: dict = {"bars": []}
-
-
-def _bar_items(self, context):
-    scene = getattr(context, "scene", None)
-    names = capture_info(scene.facelight.capture_path)["bars"] if scene else []
-    _ENUM_CACHE["bars"] = [(n, n, f"Annotate the corners of bar {n}") for n in names] or [("NONE", "No bars", "")]
-    return _ENUM_CACHE["bars"]
-
-
 def redraw_editors(context=None) -> None:
     wm = bpy.context.window_manager if context is None else context.window_manager
     for win in getattr(wm, "windows", ()):
         for area in win.screen.areas:
             if area.type in ("IMAGE_EDITOR", "VIEW_3D"):
                 area.tag_redraw()
-
-
-def _redraw(self, context):
-    redraw_editors(context)
-
-
-# --- the scene state --------------------------------------------------------------------------------
-class FACELIGHT_PG_quad(bpy.types.PropertyGroup):
-    """One bar's corners in one camera's mirror photo (OpenCV pixels, exact float64 as JSON)."""
-
-    camera: StringProperty(name="Camera")
-    bar: StringProperty(name="Bar")
-    data: StringProperty(name="Corners", description="JSON: 4 entries [u, v] or null (not placed yet)")
-    source: StringProperty(name="Source", description="clicked, detected or file")
-
-
-class FACELIGHT_PG_circle(bpy.types.PropertyGroup):
-    """The sphere's circle in one camera (kept from the annotations file or the detector)."""
-
-    camera: StringProperty(name="Camera")
-    data: StringProperty(name="Circle", description='JSON: {"center": [u, v], "radius": r}')
-
-
-class FACELIGHT_PG_bar_result(bpy.types.PropertyGroup):
-    residual_px: FloatProperty(name="Residual", description="RMS corner residual of the bar (pixels)")
-    outlier: BoolProperty(name="Outlier")
-    reason: StringProperty(name="Why flagged")
-    name_source: StringProperty(name="Named by")
-
-
-class FACELIGHT_PG_timing(bpy.types.PropertyGroup):
-    seconds: FloatProperty(name="Seconds")
-
-
-class FACELIGHT_PG_lights(bpy.types.PropertyGroup):
-    quads: CollectionProperty(type=FACELIGHT_PG_quad)
-    circles: CollectionProperty(type=FACELIGHT_PG_circle)
-    active_bar: EnumProperty(name="Bar", items=_bar_items, update=_redraw,
-                             description="Bar whose corners a click places")
-    snap: BoolProperty(name="Snap to Corner", default=True,
-                       description="Move a click to the sub-pixel corner of the bright reflection near it")
-    snap_radius: IntProperty(name="Snap Radius", default=7, min=3, max=30, subtype="PIXEL",
-                             description="Search window around a click (image pixels)")
-    show_overlay: BoolProperty(name="Show Annotations", default=True, update=_redraw)
-    show_reprojection: BoolProperty(name="Show Reconstruction", default=True, update=_redraw,
-                                    description="Draw the reconstructed bars' reflections (reprojected)")
-    dirty: BoolProperty(name="Unsaved Changes")
-    annotations_source: StringProperty(name="Annotations", default="- none yet")
-    base: StringProperty(name="Base", description="JSON of the annotations file as last loaded or saved: what a "
-                         "save merges the state's changes against (empty: the state started empty)")
-    base_file: StringProperty(name="Base File", description="The annotations file `base` was read from")
-    point_lights: BoolProperty(name="Point Lights", default=False,
-                               description="Also create each bar's point lights as POINT light objects")
-    use_outline: BoolProperty(name="Refine on Outlines", default=True,
-                              description="Stage 2: refine the bars against the reflections' outlines (slow)")
-    use_faces: BoolProperty(name="Intensities from Faces", default=True,
-                            description="Calibrate intensities on the cross-polarized face frames as well")
-    running: BoolProperty(name="Running")
-    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
-    progress_text: StringProperty(name="Stage")
-    lights_path: StringProperty(name="lights.json", subtype="FILE_PATH")
-    summary: StringProperty(name="Summary")
-    median_residual: FloatProperty(name="Median residual (px)")
-    bars: CollectionProperty(type=FACELIGHT_PG_bar_result)
-    timings: CollectionProperty(type=FACELIGHT_PG_timing)
 
 
 # --- helpers ----------------------------------------------------------------------------------------
@@ -536,6 +453,5 @@ class FACELIGHT_OT_load_lights(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (FACELIGHT_PG_quad, FACELIGHT_PG_circle, FACELIGHT_PG_bar_result, FACELIGHT_PG_timing, FACELIGHT_PG_lights,
-           FACELIGHT_OT_detect_corners, FACELIGHT_OT_save_annotations, FACELIGHT_OT_load_annotations,
+classes = (FACELIGHT_OT_detect_corners, FACELIGHT_OT_save_annotations, FACELIGHT_OT_load_annotations,
            FACELIGHT_OT_reconstruct_lights, FACELIGHT_OT_load_lights)

@@ -1,5 +1,8 @@
-"""Blender UI panels: the "FaceLight" tab of the 3D viewport and Image Editor sidebars."""
+"""Blender UI panels: the "FaceLight" tab of the 3D viewport and Image Editor sidebars.
 
-from . import capture
+`classes`: every panel in registration order, which is the order of the tabs' panels.
+"""
 
-classes = capture.classes
+from . import capture, fit, lights
+
+classes = (*capture.classes, *lights.classes, *fit.classes)

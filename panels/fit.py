@@ -11,8 +11,9 @@ import bpy
 
 from ..operators import compare as compare_ops
 from ..operators import status
-from ..operators.fit import JOBS, MODELS, lights_file, maps_folder, model_refusal, output_folder, why_not_fit
+from ..operators.fit import JOBS, lights_file, maps_folder, model_refusal, output_folder, why_not_fit
 from ..operators.progress import stage_label
+from ..operators.props import MODELS
 from .common import ViewPanel, draw_job, wrap, wrapped
 
 MODEL_NAMES = {value: name for value, name, _ in MODELS}
