@@ -396,6 +396,23 @@ def test_editor_place_drag_remove_undo(ext, tiny):
     assert ed.remove_nearest(100.0, 100.0, max_px=2.0) is None
 
 
+def test_editor_snaps_clicks_with_the_extensions_core(ext):
+    """The annotation tool snaps through the extension's own core (blender_render.core): a click
+    2 px off a box-filtered rectangle's corner lands on it; Shift (snap=False) keeps the click."""
+    import sys
+
+    cols, rows = np.arange(48), np.arange(40)
+    fu = np.clip(np.minimum(cols + 0.5, 31.6) - np.maximum(cols - 0.5, 20.3), 0.0, 1.0)
+    fv = np.clip(np.minimum(rows + 0.5, 28.2) - np.maximum(rows - 0.5, 14.7), 0.0, 1.0)
+    lum = 0.02 + 0.98 * np.outer(fv, fu)
+    state = bpy.context.scene.facelight_lights
+    ed = _sub("operators.annotate").AnnotationEditor(state, "cam00", ["bar06"], lum)
+    _, k, (u, v) = ed.place("bar06", 18.3, 12.7)
+    assert k == 0 and np.hypot(u - 20.3, v - 14.7) < 1e-6
+    assert ed.place("bar06", 33.1, 12.9, snap=False)[2] == (33.1, 12.9)
+    assert f"{PACKAGE}.facelight_addon.lights.corner_snap" in sys.modules
+
+
 # --- coordinates -----------------------------------------------------------------------------------------
 def test_view_pixel_conversion():
     ann = _sub("blender_render.annotation_overlay")
