@@ -1,5 +1,5 @@
-"""The appearance fit in Blender: the options and results (`scene.facelight_fit`, props.py), the fit itself
-(`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
+"""The appearance fit in Blender: the options and results (`scene.facelight_fit`, props.py), the fit
+itself (`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
 (`facelight.load_maps`).
 
 Thin: the fit is one call of the core's `fit.run_fit` in a worker thread that never touches bpy

@@ -1,5 +1,6 @@
-"""The lights step in Blender: the annotation state (`scene.facelight_lights`, props.py), corner detection,
-saving and loading the capture's annotations file, and reconstructing the LED bars as lights.
+"""The lights step in Blender: the annotation state (`scene.facelight_lights`, props.py), corner
+detection, saving and loading the capture's annotations file, and reconstructing the LED bars as
+lights.
 
 Thin: each operator converts between the scene state and the core's documents and calls one
 core function (`lights.detect.detect_corners`, `annotation_file.save_annotations`,
