@@ -1,5 +1,5 @@
-"""The appearance fit in Blender: the options and results (`scene.facelight_fit`), the fit itself
-(`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
+"""The appearance fit in Blender: the options and results (`scene.facelight_fit`, props.py), the fit
+itself (`facelight.fit_appearance`) and loading an existing maps folder onto the face mesh
 (`facelight.load_maps`).
 
 Thin: the fit is one call of the core's `fit.run_fit` in a worker thread that never touches bpy
@@ -18,93 +18,20 @@ import json
 from pathlib import Path
 
 import bpy
-from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import StringProperty
 
 from ..blender_render import fit_material
+from ..blender_render.core import module
 from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .progress import FitProgress
+from .props import MODELS
 
-MODELS = (
-    ("baseline", "Baseline", "Distant lights (the env map of lights.json), perfect polarization separation"),
-    ("positional", "Positional", "Near-field point lights, perfect polarization separation"),
-    ("polarized", "Polarized", "Near-field point lights, Mueller-calculus polarization"),
-    ("full", "Full", "Polarized plus indirect light (refused with the core's reason where it is not available)"),
-)
-SEPARATION_FRESNEL = (
-    ("p", "p-polarized", "The p-polarized Fresnel curve, as the paper describes the Riviere et al. baseline"),
-    ("unpolarized", "Unpolarized", "Ordinary unpolarized Fresnel in the unfiltered views"),
-)
-RESOLUTIONS = tuple((str(r), str(r), f"{r} x {r} texels per map") for r in (256, 512, 1024, 2048, 4096))
 LIGHTS_DEFAULT = "lights.json"
 MAPS_DEFAULT = "maps"
 
 #: model -> the core's reason for refusing it whatever the capture, or None (FitOptions.check, cached).
 REFUSED: dict[str, str | None] = {}
-
-
-class FACELIGHT_PG_fit_stage(bpy.types.PropertyGroup):
-    seconds: FloatProperty(name="Seconds")
-    depth: IntProperty(name="Depth", description="0: a stage of fit.json, 1: a part of the stage above")
-
-
-class FACELIGHT_PG_fit_record(bpy.types.PropertyGroup):
-    """The last fit of one model (`name`), from its fit.json."""
-
-    resolution: IntProperty(name="Resolution")
-    fit_error: FloatProperty(name="Fitted frames", precision=6, default=-1.0,
-                             description="fit_rel_rmse: relative RMSE of the re-rendered fitted frames")
-    holdout_error: FloatProperty(name="Held out", precision=6, default=-1.0,
-                                 description="holdout_rel_rmse: relative RMSE of the held-out frames (-1: none)")
-    holdout_frames: StringProperty(name="Held-out frames")
-    folder: StringProperty(name="Maps folder")
-    mtime: FloatProperty(name="Written", description="fit.json's modification time (s since the epoch)")
-
-
-class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
-    model: EnumProperty(name="Model", items=MODELS, default="polarized",
-                        description="Lighting model of the fit (docs: design.md, lighting models)")
-    resolution: EnumProperty(name="Resolution", items=RESOLUTIONS, default="512",
-                             description="Width and height of the fitted maps")
-    lights_path: StringProperty(name="Lights", subtype="FILE_PATH",
-                                description="lights.json to fit with (empty: the capture's lights.json)")
-    out_dir: StringProperty(name="Output", subtype="DIR_PATH",
-                            description="Folder the maps are written to (empty: the capture's maps/). "
-                                        "Replaced whole when the fit completes")
-    sss: BoolProperty(name="Subsurface Scattering", default=True,
-                      description="Model subsurface scattering in the fit")
-    estimate_roughness: BoolProperty(name="Estimate Roughness", default=True,  # the core's FitOptions default
-                                     description="Search the global specular roughness (0.2-0.8) at the coarsest "
-                                                 "level; off: use the value below")
-    roughness: FloatProperty(name="Roughness", default=0.45, min=0.05, max=1.0, precision=3,
-                             description="The fixed global specular roughness (GGX alpha = roughness^2)")
-    separation_fresnel: EnumProperty(
-        name="Fresnel", items=SEPARATION_FRESNEL, default="p",  # the core's FitOptions default
-        description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
-    apply_material: BoolProperty(name="Load Result", default=True,
-                                 description="Build the material from the fitted maps on the face mesh")
-    maps_dir: StringProperty(name="Maps", subtype="DIR_PATH",
-                             description="Maps folder Load Maps reads (empty: the fit's output folder)")
-    holdout: StringProperty(name="Hold Out",
-                            description="Frames left out of the fit and only scored (names, comma separated): "
-                                        "their re-render error is the held-out error")
-    # results (written by the operators, shown read-only in the panel)
-    running: BoolProperty(name="Running")
-    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
-    progress_text: StringProperty(name="Stage")
-    stages: CollectionProperty(type=FACELIGHT_PG_fit_stage)
-    total_seconds: FloatProperty(name="Fit time", unit="TIME_ABSOLUTE")
-    final_error: FloatProperty(name="Final error", precision=6)
-    error_label: StringProperty(name="Final error is", description="What the final error measures (from fit.json)")
-    holdout_error: FloatProperty(name="Held-out error", precision=6, default=-1.0,
-                                 description="Relative RMSE on held-out frames (-1: none held out)")
-    fitted_model: StringProperty(name="Fitted model")
-    fitted_resolution: IntProperty(name="Fitted resolution")
-    fitted_roughness: StringProperty(name="Roughness", description="The roughness of the fit (fit.json)")
-    peak_memory_mb: FloatProperty(name="Peak memory (MB)")
-    loaded_maps: StringProperty(name="Loaded maps", description="Maps folder the material shows")
-    material_summary: StringProperty(name="Material")
-    records: CollectionProperty(type=FACELIGHT_PG_fit_record, description="The last fit of each model")
 
 
 # --- helpers ----------------------------------------------------------------------------------------
@@ -267,6 +194,12 @@ def apply_maps(context, folder: Path) -> fit_material.MapsMaterial:
 
 
 # --- the fit ------------------------------------------------------------------------------------------
+def fit_core():
+    """The core's appearance fit (scipy, numba): imported on first use, never at registration; a build
+    without it raises FaceLightError "the appearance fit is not available in this build (...)"."""
+    return module("appearance.fit", "the appearance fit")
+
+
 class _Job(worker.Job):
     """One run_fit in a worker thread (the core checks `cancel` and stops, leaving the output folder
     as it was)."""
@@ -275,9 +208,7 @@ class _Job(worker.Job):
 
     def __init__(self, capture: str, lights: Path, options, out: Path, echo: bool = False):
         self.capture, self.lights, self.options, self.out = capture, lights, options, out
-        from ..facelight_addon.appearance.fit import levels_for
-
-        self.reader = FitProgress(levels_for(options.resolution, options.coarse_to_fine))
+        self.reader = FitProgress(fit_core().levels_for(options.resolution, options.coarse_to_fine))
         super().__init__(echo)
 
     def progress(self, fraction: float, message) -> None:  # called by the core (a Step), worker thread
@@ -287,23 +218,19 @@ class _Job(worker.Job):
         return progress.line()
 
     def work(self) -> tuple:  # worker thread: no bpy here
+        fit = fit_core()
         try:
-            from ..facelight_addon.appearance.fit import FitCancelled, run_fit
-        except ImportError as err:
-            raise FaceLightError(f"the appearance fit is not available in this build ({err})") from None
-        try:
-            return (run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
-                            cancel=self.cancel.is_set),)
-        except FitCancelled:
+            return (fit.run_fit(self.capture, self.lights, self.options, self.out, progress=self.progress,
+                                cancel=self.cancel.is_set),)
+        except fit.FitCancelled:
             raise worker.Cancelled() from None
 
 
 def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p", roughness=None,
                  holdout=()):
     """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; `holdout`:
-    frame names only scored; raises FaceLightError (or ImportError when the core has no fit)."""
-    from ..facelight_addon.appearance.fit import FitOptions
-
+    frame names only scored; raises FaceLightError (also when the build has no fit)."""
+    FitOptions = fit_core().FitOptions
     try:
         opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),
                           separation_fresnel=str(separation_fresnel),
@@ -324,8 +251,6 @@ def model_refusal(model: str) -> str | None:
             REFUSED[model] = None
         except FaceLightError as err:
             REFUSED[model] = _one_line(err)
-        except ImportError:
-            return None  # no core fit: the operator says so
     return REFUSED[model]
 
 
@@ -384,9 +309,6 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
         try:
             opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel,
                                 None if state.estimate_roughness else state.roughness, holdout_frames(state))
-        except ImportError as err:
-            self.report({"ERROR"}, f"The appearance fit is not available in this build ({err})")
-            return None
         except FaceLightError as err:
             self.report({"ERROR"}, f"Fit refused: {_one_line(err)}")
             return None
@@ -506,5 +428,4 @@ class FACELIGHT_OT_load_maps(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_OT_fit_appearance,
-           FACELIGHT_OT_cancel_fit, FACELIGHT_OT_load_maps)
+classes = (FACELIGHT_OT_fit_appearance, FACELIGHT_OT_cancel_fit, FACELIGHT_OT_load_maps)
