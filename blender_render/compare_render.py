@@ -56,6 +56,7 @@ write_png = module("io.png").write_png
 bar_emitters = module("lights.emitters").bar_emitters
 Lights = module("lights.model").Lights
 SPECULAR_SCALE = module("synth").SPECULAR_SCALE
+Stage, step = import_names("base.progress", "Stage", "step")
 compare = module("synth.compare")  # the step's pure half: inputs, composition, scores, records
 
 
@@ -138,8 +139,8 @@ def run_compare(capture: Path | str, out: Path | str | None = None, cameras: lis
                                    compare.rel_path(lights_path, cap.root), maps_source, maps_path, params, notes=notes)
 
     t0 = time.perf_counter()
-    progress(f"compare: building the scene ({cap.name}, frame {fr.name}, lights {lights_source}, "
-             f"maps {maps_source})")
+    progress(step(Stage.SCENE, f"compare: building the scene ({cap.name}, frame {fr.name}, lights {lights_source}, "
+                  f"maps {maps_source})", frame=fr.name))
     scene = sr.reset_scene()
     sr.deterministic_cycles(scene, samples, int(seed), *params["bounces"])
     mesh = load_obj(cap.path(cap.mesh))
@@ -172,7 +173,9 @@ def run_compare(capture: Path | str, out: Path | str | None = None, cameras: lis
                 head.data.materials[0] = mat
                 sr.set_passes(view_layer, geometry=(kind == "specular"))
                 view_layer.use_pass_uv = kind == "specular" and maps_arr.mask is not None
-                progress(f"compare: render {cam.name} {kind} ({cam.width}x{cam.height}, {samples} spp)")
+                progress(step(Stage.RENDER_DIFFUSE if kind == "diffuse" else Stage.RENDER_SPECULAR,
+                              f"compare: render {cam.name} {kind} ({cam.width}x{cam.height}, {samples} spp)",
+                              camera=cam.name, width=cam.width, height=cam.height, samples=int(samples)))
                 t1 = time.perf_counter()
                 paths[kind] = sr.render_to(scene, raw / f"{cam.name}_{kind}.exr", quiet=True)
                 times[f"render_{kind}"] = round(time.perf_counter() - t1, 3)
@@ -203,8 +206,9 @@ def run_compare(capture: Path | str, out: Path | str | None = None, cameras: lis
                                        seconds=times, settings=compare.record_settings(record), **m)
             record.cameras.append(res)
             written[(fr.name, cam.name)] = res.to_dict()
-            progress(f"compare: {cam.name}: RMSE {100 * res.rmse_rel:.1f} % of the photo mean, "
-                     f"bias {100 * res.bias_rel:+.1f} % ({times['total']:.1f} s)")
+            progress(step(Stage.COMPOSE, f"compare: {cam.name}: RMSE {100 * res.rmse_rel:.1f} % of the photo mean, "
+                          f"bias {100 * res.bias_rel:+.1f} % ({times['total']:.1f} s)", camera=cam.name,
+                          rmse_pct=100 * res.rmse_rel, bias_pct=100 * res.bias_rel, result=True))
         shutil.rmtree(raw, ignore_errors=True)
         results = compare.carry_over(out, tmp, written) + list(written.values())
         write_json_atomic(tmp / "compare.json", {"version": compare.COMPARE_VERSION, "capture": str(cap.root),

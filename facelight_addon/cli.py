@@ -180,7 +180,7 @@ def cmd_compare(args) -> int:
         lights=args.lights, maps=args.maps, samples=args.samples, progress=progress,
     )
     summary = getattr(record, "summary", None)
-    progress(summary() if callable(summary) else "done")
+    progress(Step(summary() if callable(summary) else "done", Stage.COMPOSE, done=True))
     return 0
 
 

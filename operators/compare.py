@@ -28,7 +28,7 @@ import bpy
 from ..facelight_addon.base.errors import FaceLightError
 from . import status, worker
 from .fit import lights_file, maps_folder
-from .progress import CompareProgress
+from .progress import CompareProgress, step_of_line
 from .props import show_image
 
 #: The extension's folder (holds facelight_addon/ and blender_render/).
@@ -99,8 +99,8 @@ class _Job(worker.Job):
                  echo: bool = False):
         self.capture, self.camera, self.frame = capture, camera, frame
         self.out = renders_folder(capture)
-        self.args = ["compare", capture, "--camera", camera, "--frame", frame, "--lights", str(lights),
-                     "--maps", str(maps), "--samples", str(int(samples)), "--out", str(self.out)]
+        self.args = ["--progress", "json", "compare", capture, "--camera", camera, "--frame", frame,
+                     "--lights", str(lights), "--maps", str(maps), "--samples", str(int(samples)), "--out", str(self.out)]
         self.reader = CompareProgress()
         self.proc = None
         self.temp_before = self._temps()
@@ -137,10 +137,9 @@ class _Job(worker.Job):
                 other = line.strip()  # a traceback's last line says what went wrong
             if line.startswith("facelight: error: "):
                 errors.append(line[len("facelight: error: "):])
-            elif line.startswith("facelight: "):
-                message = line[len("facelight: "):]
-                if message.startswith("compared "):
-                    summary = message
+            elif (message := step_of_line(line)) is not None:
+                if message.info.get("done"):
+                    summary = str(message)
                 self.post(self.reader.update(message))
         rc = self.proc.wait()
         if self.cancel.is_set():

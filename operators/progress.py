@@ -19,10 +19,11 @@ the same. No bpy here: the readers run in the worker thread.
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass
 
-from ..facelight_addon.base.progress import STAGE_WORDS, Stage
+from ..facelight_addon.base.progress import STAGE_WORDS, Stage, Step
 
 #: Stage id -> the words shown for it (the progress line and the panels' stage times)
 STAGES = {str(k): v for k, v in STAGE_WORDS.items()}
@@ -137,10 +138,9 @@ class CalibrateProgress:
 
 
 class CompareProgress:
-    """Reads the `compare` command's progress messages (run_compare's, one camera)."""
+    """Reads the `compare` command's progress steps (run_compare's, one camera; the child prints
+    them with `--progress json`, `step_of_line` turns each line back into a Step)."""
 
-    _RENDER = re.compile(r"compare: render (\S+) (diffuse|specular) \((\d+x\d+), (\d+) spp\)")
-    _RESULT = re.compile(r"compare: (\S+): RMSE ([0-9.]+) % of the photo mean, bias ([-+0-9.]+) %.*")
     #: Share of the run done when each stage starts (the two renders take nearly all of it).
     _AT = {"start": 0.0, "scene": 0.05, "render_diffuse": 0.1, "render_specular": 0.5, "compose": 0.9}
 
@@ -154,17 +154,38 @@ class CompareProgress:
     def start(self) -> Progress:
         return self._at("start", STAGES["start"])
 
-    def update(self, message: str) -> Progress:
-        text = message.strip()
-        if text.startswith("compare: building the scene"):
+    def update(self, message) -> Progress:
+        stage, info = getattr(message, "stage", None), getattr(message, "info", {}) or {}
+        if stage == Stage.SCENE:
             return self._at("scene", STAGES["scene"])
-        m = self._RENDER.fullmatch(text)
-        if m:
-            stage = f"render_{m.group(2)}"
-            return self._at(stage, f"{m.group(1)} {STAGES[stage]} ({m.group(3)}, {m.group(4)} samples)")
-        m = self._RESULT.fullmatch(text)
-        if m:
-            return self._at("compose", f"{m.group(1)}: RMSE {m.group(2)} %, bias {m.group(3)} %", 0.95)
-        if text.startswith("compared "):
+        if stage in (Stage.RENDER_DIFFUSE, Stage.RENDER_SPECULAR):
+            return self._at(str(stage), f"{info['camera']} {STAGES[stage]} ({info['width']}x{info['height']}, "
+                                        f"{info['samples']} samples)")
+        if stage == Stage.COMPOSE and info.get("done"):
             return self._at("compose", "done", 1.0)
-        return Progress(self.fraction, None, f"Comparing · {text}")
+        if stage == Stage.COMPOSE and "rmse_pct" in info:
+            return self._at("compose", f"{info['camera']}: RMSE {info['rmse_pct']:.1f} %, bias "
+                                       f"{info['bias_pct']:+.1f} %", 0.95)
+        return Progress(self.fraction, None, f"Comparing · {str(message).strip()}")
+
+
+PROGRESS_LINE = "facelight-progress "
+
+
+def step_of_line(line: str):
+    """A `--progress json` line of a child process as the Step it printed (None: not such a line)."""
+    if not line.startswith(PROGRESS_LINE):
+        return None
+    try:
+        doc = json.loads(line[len(PROGRESS_LINE):])
+    except ValueError:
+        return None
+    if not isinstance(doc, dict):
+        return None
+    stage = doc.pop("stage", None)
+    text = str(doc.pop("text", ""))
+    doc.pop("fraction", None)
+    try:
+        return Step(text, stage, **doc)
+    except ValueError:  # a stage this build does not know: the text alone
+        return Step(text)

@@ -146,11 +146,28 @@ def test_compare_after_fit(ext, tiny, capfd):
     assert "compare all_on/cam00" not in bpy.data.images and "render all_on/cam00" not in bpy.data.images
 
 
-def test_compare_progress_reads_the_messages(ext):
-    reader = _sub("operators.progress").CompareProgress()
+def test_compare_progress_reads_the_childs_json_steps(ext):
+    """The child prints each step as a `--progress json` line; the reader goes by its stage id and
+    figures (the text's wording plays no part)."""
+    import json as _json
+
+    progress = _sub("operators.progress")
+    reader = progress.CompareProgress()
     assert reader.start().text == "Comparing · starting Blender"
-    p = reader.update("compare: render cam01 specular (120x160, 32 spp)")
+
+    def line(stage, **info):
+        return "facelight-progress " + _json.dumps({"stage": stage, "text": "?", "fraction": None, **info})
+
+    p = reader.update(progress.step_of_line(line("render_specular", camera="cam01", width=120, height=160,
+                                                 samples=32)))
     assert (p.stage, p.text, p.fraction) == ("render_specular", "Comparing · cam01 specular render "
                                                                 "(120x160, 32 samples)", 0.5)
-    assert reader.update("compare: building the scene (x, frame all_on, lights given, maps given)").fraction == 0.5
+    assert reader.update(progress.step_of_line(line("scene"))).fraction == 0.5  # never back
+    p = reader.update(progress.step_of_line(line("compose", camera="cam01", rmse_pct=7.84, bias_pct=0.51,
+                                                 result=True)))
+    assert (p.text, p.fraction) == ("Comparing · cam01: RMSE 7.8 %, bias +0.5 %", 0.95)
+    assert reader.update(progress.step_of_line(line("compose", done=True))).fraction == 1.0
+    assert progress.step_of_line("facelight: error: x") is None
+    assert progress.step_of_line("facelight-progress {not json") is None
+    assert reader.update(progress.step_of_line(line("a_stage_from_a_newer_core"))).stage is None
     assert reader.update("something new").text == "Comparing · something new"

@@ -21,6 +21,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
+from blender_extension import PACKAGE
 from blender_extension import submodule as _sub
 
 from facelight_addon.lights.model import BarLight, Lights, Rectangle, load_lights  # noqa: E402
