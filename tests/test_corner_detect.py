@@ -520,7 +520,8 @@ def test_a_second_outline_over_a_bars_light_is_dropped():
     views is dropped there (a pair's merged outline otherwise clusters into an extra "bar" that
     takes a position name). Touching reflections (0 px overlap) and ones 0.2 px into each other
     (the sample's touching pairs reach -0.19 px) are both kept."""
-    from facelight_addon.lights.detect import DetectedBar, _drop_overlapping_quads
+    from facelight_addon.lights.detect import DetectedBar
+    from facelight_addon.lights.detect.overlaps import drop_overlapping_quads
 
     def strip(x0, width, y0=10.0, length=40.0):
         return np.array([[x0, y0], [x0 + width, y0], [x0 + width, y0 + length], [x0, y0 + length]])
@@ -533,7 +534,7 @@ def test_a_second_outline_over_a_bars_light_is_dropped():
     close = bar(["cam00", "cam01", "cam02"], strip(103.8, 2.0))  # 0.2 px into `touching`
     extra = bar(["cam00", "cam01"], strip(101.4, 2.4))  # 0.6 px into `strong`, 2 px into `touching`
     bars = [strong, touching, close, extra]
-    notes = _drop_overlapping_quads(bars)
+    notes = drop_overlapping_quads(bars)
     assert len(strong.corners) == 6 and len(touching.corners) == 6 and len(close.corners) == 3
     assert extra.corners == {} and set(extra.dropped) == {"cam00", "cam01"}
     assert "overlaps the quad of a bar seen in 6 views" in extra.dropped["cam00"] and len(notes) == 2
