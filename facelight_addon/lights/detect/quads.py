@@ -102,13 +102,9 @@ def thin_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
     return corners, np.full(4, rms), length * width
 
 
-def fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
-             valid: np.ndarray | None = None, state: dict | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-    """Corners (4, 2) (patch pixel coordinates, cyclic), side RMS (4,), blob area of one component.
-    `valid`: pixels free of other reflections (None: all); the end fits use only these (a pixel
-    next to the pair's other bar holds some of its light too). `state`, when given, receives the
-    background B, plateau P and the fitted outline polygon (patch coordinates) for the second,
-    joint pass over touching reflections (`_neighbour_coverage`)."""
+def _blob_outline(patch: np.ndarray, member: np.ndarray, opts: DetectOptions):
+    """A component's local background B (median of a ring around it), plateau P, its half-level
+    contour (points and outward normals, `iso_contour_points`) and its light's area in pixels."""
     ring = ndimage.binary_dilation(member, iterations=3) & ~ndimage.binary_dilation(member, iterations=1)
     B = float(np.median(patch[ring])) if ring.any() else 0.0
     vals = patch[member]
@@ -121,8 +117,13 @@ def fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
     if len(pts) < 16:
         raise Reject("outline too short")
     area = float(np.clip((patch - B) / (P - B), 0.0, 1.0)[ndimage.binary_dilation(member, iterations=2)].sum())
+    return B, P, pts, nrm, area
 
-    # frame: weighted principal axes of the component, bent centreline
+
+def _blob_frame(patch: np.ndarray, member: np.ndarray, B: float, pts: np.ndarray, nrm: np.ndarray):
+    """The component's frame: its light's mean m and weighted principal axes a (long) and b, the
+    contour points' coordinates (s, t) in it, and the contour's first split into the 4 sides
+    (long-, end+, long+, end-) by their normals against the bent centre line's tangent."""
     yy, xx = np.nonzero(member)
     w = np.clip(patch[yy, xx] - B, 0, None)
     pix = np.stack([xx, yy], axis=1).astype(np.float64)
@@ -140,80 +141,74 @@ def fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
     cT = ns * T[:, 0] + nt * T[:, 1]
     cB = -ns * T[:, 1] + nt * T[:, 0]
     groups = [cB < -_COS30, cT > _COS30, cB > _COS30, cT < -_COS30]  # long-, end+, long+, end-
+    return m, a, b, s, t, groups
 
-    def fit_sides(sel):
-        fits = []
-        for k, g in enumerate(sel):
-            if k % 2 == 0 and g.sum() < 6:
-                raise Reject("a long side of the outline has too few points (not a quadrilateral: merged, "
-                             "occluded or too small)")
-            if k % 2 == 1 and g.sum() < 2:
-                # a short end (a pointed tip on a sheared reflection): start from the outline's
-                # extreme; the pixel-model fit of the end (`_fit_end_model`) places it
-                fits.append((np.array([s.max() if k == 1 else s.min()]), 0.0, None))
-                continue
-            if k % 2 == 0:  # long side: t = f(s)
-                deg = opts.long_degree if np.ptp(s[g]) > 12 else min(opts.long_degree, 2 if np.ptp(s[g]) > 5 else 1)
-                fits.append(polyfit(s[g], t[g], deg))
-            else:  # end: s = g(t)
-                deg = opts.end_degree if np.ptp(t[g]) > 0.6 else 0
-                fits.append(polyfit(t[g], s[g], deg))
-        return fits
 
-    def corners_of(fits):
-        # corner k joins side k and side k+1 (cyclic): (long-, end+), (end+, long+), (long+, end-),
-        # (end-, long-); solve s = g(f(s)) by Newton for the 4 corners at once
-        lf = pad([fits[k if k % 2 == 0 else (k + 1) % 4][0] for k in range(4)])
-        ef = pad([fits[(k + 1) % 4 if k % 2 == 0 else k][0] for k in range(4)])
-        dl, de = pad([np.polyder(c) for c in lf]), pad([np.polyder(c) for c in ef])
-        ss = horner(ef, np.zeros(4))
-        for _ in range(30):
-            tt = horner(lf, ss)
-            ds = (ss - horner(ef, tt)) / (1.0 - horner(de, tt) * horner(dl, ss))
-            ss = ss - ds
-            if np.all(np.abs(ds) < 1e-10):
-                break
-        return np.stack([ss, horner(lf, ss)], axis=1)  # (s, t)
+def _fit_sides(s: np.ndarray, t: np.ndarray, sel: list, opts: DetectOptions) -> list:
+    """Each side's polynomial fit (`polyfit`: coefficients, RMS, inliers) to its contour points
+    `sel`: the long sides t = f(s), the ends s = g(t)."""
+    fits = []
+    for k, g in enumerate(sel):
+        if k % 2 == 0 and g.sum() < 6:
+            raise Reject("a long side of the outline has too few points (not a quadrilateral: merged, "
+                         "occluded or too small)")
+        if k % 2 == 1 and g.sum() < 2:
+            # a short end (a pointed tip on a sheared reflection): start from the outline's
+            # extreme; the pixel-model fit of the end (`_fit_end_model`) places it
+            fits.append((np.array([s.max() if k == 1 else s.min()]), 0.0, None))
+            continue
+        if k % 2 == 0:  # long side: t = f(s)
+            deg = opts.long_degree if np.ptp(s[g]) > 12 else min(opts.long_degree, 2 if np.ptp(s[g]) > 5 else 1)
+            fits.append(polyfit(s[g], t[g], deg))
+        else:  # end: s = g(t)
+            deg = opts.end_degree if np.ptp(t[g]) > 0.6 else 0
+            fits.append(polyfit(t[g], s[g], deg))
+    return fits
 
-    fits = fit_sides(groups)
-    cst = corners_of(fits)
-    for _ in range(2):
-        # reassign every contour point to the side it lies on, away from the corners
-        d_corner = np.min(np.hypot(s[:, None] - cst[None, :, 0], t[:, None] - cst[None, :, 1]), axis=1)
-        dist = np.stack([np.abs(t - np.polyval(fits[k][0], s)) if k % 2 == 0 else np.abs(s - np.polyval(fits[k][0], t))
-                         for k in range(4)], axis=1)
-        # a point belongs to a side only between that side's two corners
-        span = np.empty((len(s), 4), bool)
-        for k in range(4):
-            c0, c1 = cst[(k - 1) % 4], cst[k]
-            if k % 2 == 0:
-                lo, hi = sorted((c0[0], c1[0]))
-                span[:, k] = (s > lo) & (s < hi)
-            else:
-                lo, hi = sorted((c0[1], c1[1]))
-                span[:, k] = (t > lo) & (t < hi)
-        dist = np.where(span, dist, np.inf)
-        best = np.argmin(dist, axis=1)
-        near = dist[np.arange(len(s)), best] < 0.75
-        far_from_corner = d_corner > opts.corner_margin_px
-        unexplained = float(np.mean(~near & (d_corner > 2.0 * opts.corner_margin_px + 0.5)))
-        groups = [near & far_from_corner & (best == k) for k in range(4)]
-        fits = fit_sides(groups)
-        cst = corners_of(fits)
-    contour_rms = np.array([f[1] for f in fits])
-    fits, refined = _refine_sides_by_area(patch, B, P, m, a, b, fits, cst, [nrm[g] for g in groups], opts)
-    cst = corners_of(fits)
-    for k in (1, 3):  # ends: a short, sparse edge; fit its line to the pixels around it
-        fits[k] = _fit_end_model(patch, B, P, m, a, b, fits, k, max(opts.end_degree, 1), valid=valid)
-        refined[k] = True
-    cst = corners_of(fits)
-    rms = np.array([f[1] if r else c for f, r, c in zip(fits, refined, contour_rms)])
-    if unexplained > opts.max_unexplained:
-        raise Reject(f"{100 * unexplained:.0f}% of the outline lies on no side (not a quadrilateral: merged or "
-                     "occluded reflection)")
-    if rms.max() > opts.max_side_rms_px:
-        raise Reject(f"a side is not smooth (fit RMS {rms.max():.2f} px > {opts.max_side_rms_px} px)")
-    # area of the fitted curved quad (sides sampled between their corners) against the blob's
+
+def _side_corners(fits: list) -> np.ndarray:
+    """The 4 corners (s, t) where adjacent sides meet."""
+    # corner k joins side k and side k+1 (cyclic): (long-, end+), (end+, long+), (long+, end-),
+    # (end-, long-); solve s = g(f(s)) by Newton for the 4 corners at once
+    lf = pad([fits[k if k % 2 == 0 else (k + 1) % 4][0] for k in range(4)])
+    ef = pad([fits[(k + 1) % 4 if k % 2 == 0 else k][0] for k in range(4)])
+    dl, de = pad([np.polyder(c) for c in lf]), pad([np.polyder(c) for c in ef])
+    ss = horner(ef, np.zeros(4))
+    for _ in range(30):
+        tt = horner(lf, ss)
+        ds = (ss - horner(ef, tt)) / (1.0 - horner(de, tt) * horner(dl, ss))
+        ss = ss - ds
+        if np.all(np.abs(ds) < 1e-10):
+            break
+    return np.stack([ss, horner(lf, ss)], axis=1)  # (s, t)
+
+
+def _reassign_sides(s: np.ndarray, t: np.ndarray, fits: list, cst: np.ndarray, opts: DetectOptions):
+    """Every contour point given to the side it lies on, between that side's two corners and away
+    from the corners: the sides' new point sets, and the share of the outline on no side."""
+    d_corner = np.min(np.hypot(s[:, None] - cst[None, :, 0], t[:, None] - cst[None, :, 1]), axis=1)
+    dist = np.stack([np.abs(t - np.polyval(fits[k][0], s)) if k % 2 == 0 else np.abs(s - np.polyval(fits[k][0], t))
+                     for k in range(4)], axis=1)
+    # a point belongs to a side only between that side's two corners
+    span = np.empty((len(s), 4), bool)
+    for k in range(4):
+        c0, c1 = cst[(k - 1) % 4], cst[k]
+        if k % 2 == 0:
+            lo, hi = sorted((c0[0], c1[0]))
+            span[:, k] = (s > lo) & (s < hi)
+        else:
+            lo, hi = sorted((c0[1], c1[1]))
+            span[:, k] = (t > lo) & (t < hi)
+    dist = np.where(span, dist, np.inf)
+    best = np.argmin(dist, axis=1)
+    near = dist[np.arange(len(s)), best] < 0.75
+    far_from_corner = d_corner > opts.corner_margin_px
+    unexplained = float(np.mean(~near & (d_corner > 2.0 * opts.corner_margin_px + 0.5)))
+    return [near & far_from_corner & (best == k) for k in range(4)], unexplained
+
+
+def _quad_outline(fits: list, cst: np.ndarray) -> np.ndarray:
+    """The fitted curved quad's outline (s, t): each side sampled between its corners."""
     poly = []
     for k in range(4):
         c0, c1 = cst[(k - 1) % 4], cst[k]
@@ -223,7 +218,45 @@ def fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
         else:
             tt = np.linspace(c0[1], c1[1], 8)
             poly.append(np.stack([np.polyval(fits[k][0], tt), tt], axis=1))
-    poly = np.concatenate(poly)
+    return np.concatenate(poly)
+
+
+def fit_quad(patch: np.ndarray, member: np.ndarray, opts: DetectOptions,
+             valid: np.ndarray | None = None, state: dict | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Corners (4, 2) (patch pixel coordinates, cyclic), side RMS (4,), blob area of one component.
+    `valid`: pixels free of other reflections (None: all); the end fits use only these (a pixel
+    next to the pair's other bar holds some of its light too). `state`, when given, receives the
+    background B, plateau P and the fitted outline polygon (patch coordinates) for the second,
+    joint pass over touching reflections (`_neighbour_coverage`).
+
+    Steps: the half-level contour (`_blob_outline`) in the blob's frame (`_blob_frame`), split
+    into 4 sides fitted by polynomials (`_fit_sides`) that meet at the corners (`_side_corners`),
+    its points reassigned to the sides twice (`_reassign_sides`); the sides refined by exact
+    coverage samples (`_refine_sides_by_area`), the ends by a pixel model (`_fit_end_model`); the
+    fit rejected when the outline is not a clean quad or its area is not the blob's."""
+    B, P, pts, nrm, area = _blob_outline(patch, member, opts)
+    m, a, b, s, t, groups = _blob_frame(patch, member, B, pts, nrm)
+    fits = _fit_sides(s, t, groups, opts)
+    cst = _side_corners(fits)
+    for _ in range(2):
+        groups, unexplained = _reassign_sides(s, t, fits, cst, opts)
+        fits = _fit_sides(s, t, groups, opts)
+        cst = _side_corners(fits)
+    contour_rms = np.array([f[1] for f in fits])
+    fits, refined = _refine_sides_by_area(patch, B, P, m, a, b, fits, cst, [nrm[g] for g in groups], opts)
+    cst = _side_corners(fits)
+    for k in (1, 3):  # ends: a short, sparse edge; fit its line to the pixels around it
+        fits[k] = _fit_end_model(patch, B, P, m, a, b, fits, k, max(opts.end_degree, 1), valid=valid)
+        refined[k] = True
+    cst = _side_corners(fits)
+    rms = np.array([f[1] if r else c for f, r, c in zip(fits, refined, contour_rms)])
+    if unexplained > opts.max_unexplained:
+        raise Reject(f"{100 * unexplained:.0f}% of the outline lies on no side (not a quadrilateral: merged or "
+                     "occluded reflection)")
+    if rms.max() > opts.max_side_rms_px:
+        raise Reject(f"a side is not smooth (fit RMS {rms.max():.2f} px > {opts.max_side_rms_px} px)")
+    # area of the fitted curved quad (sides sampled between their corners) against the blob's
+    poly = _quad_outline(fits, cst)
     quad_area = 0.5 * abs(np.dot(poly[:, 0], np.roll(poly[:, 1], -1)) - np.dot(poly[:, 1], np.roll(poly[:, 0], -1)))
     if not quad_area > 0 or abs(area / quad_area - 1.0) > opts.max_area_mismatch:
         raise Reject(f"blob area {area:.0f} px disagrees with its fitted quad ({quad_area:.0f} px): merged or "
