@@ -16,8 +16,6 @@ from facelight_addon.lights.intensity import (
     FaceFitOptions,
     FaceView,
     IntensityCalibration,
-    _prior_matrix,
-    _regularized,
     apply_to_lights,
     calibrate_from_faces,
     calibrate_from_mirror,
@@ -26,6 +24,7 @@ from facelight_addon.lights.intensity import (
     entrance_transmission,
     point_positions,
 )
+from facelight_addon.lights.intensity.face_solver import _regularized, prior_matrix
 from facelight_addon.lights.model import Lights, Rectangle
 from facelight_addon.optics.polarization import specular_gains, specular_gains_jones
 from facelight_addon.testing.mirror_render import render_mirror_sphere
@@ -295,7 +294,7 @@ def test_reference_prior_keeps_the_reference_ratios():
     ref = np.array([1.0, 1.3, 0.7, 1.1])
     X = rng.normal(size=(60, B * L)) * np.repeat([1.0, 3.0, 0.5, 2.0], L)  # unequal bar weights
     H = X.T @ X
-    Qp = _prior_matrix(ref, [np.array([0, 1]), np.array([2, 3])], B, L)
+    Qp = prior_matrix(ref, [np.array([0, 1]), np.array([2, 3])], B, L)
     added = _regularized(H, np.zeros_like(H), B, L, 0.0, (Qp, 1.0)) - H
     np.testing.assert_allclose(added, added.T)
     I_ref = np.repeat(ref * np.array([2.0, 2.0, 0.5, 0.5]), L) / L  # each group scaled by its own factor
@@ -356,15 +355,15 @@ def test_face_samples_sit_at_their_block_centre(want_stride):
     even stride half a pixel up-left of the block's centre-right pixel. Half a pixel off, the
     shading gradient biased each frame by the side its light comes from (sample capture, GT bars:
     max error 3.7 %, left bars high and right bars low; 2.5 % once centred)."""
-    from facelight_addon.lights.intensity import _view_samples
+    from facelight_addon.lights.intensity.face_model import view_samples
 
     mesh = bumpy_head()
     cam = [c for c in rig_cameras(f=330.0, size=(84, 100)) if c.polarizer_angle_deg is not None][1]
     rc = RayCaster(mesh)
     hits = int(rc.intersect(*cam.rays(cam.pixel_grid())).hit.sum())
     target = int(hits / (want_stride + 0.5) ** 2)
-    uv, x, n, fn, to_cam, ok, stride, block = _view_samples(rc, mesh, mesh.vertex_normals(), cam, target,
-                                                            FaceFitOptions())
+    uv, x, n, fn, to_cam, ok, stride, block = view_samples(rc, mesh, mesh.vertex_normals(), cam, target,
+                                                           FaceFitOptions())
     assert stride == want_stride and ok.sum() > 20
     bu, bv = block[ok] % cam.width, block[ok] // cam.width  # the block's pixels
     centre = np.stack([bu.mean(axis=1), bv.mean(axis=1)], axis=1)
