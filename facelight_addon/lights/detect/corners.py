@@ -49,7 +49,8 @@ def _sphere_hint_check(sphere_hint, cameras):
 
 
 def detect_corners(images: dict, cameras: list[Camera], sphere_radius: float, bar_names: list[str], *,
-                   bar_sizes: list[tuple[float, float]] | None = None, sphere_hint=None, annotations: dict | None = None,
+                   bar_sizes: list[tuple[float, float]] | None = None, sphere_hint=None,
+                   annotations: dict | None = None,
                    identify: Callable[[np.ndarray], str | None] | None = None,
                    options: DetectOptions | None = None) -> DetectionResult:
     """Detect every bar's corners in the mirror photos `images` ({camera name: (H, W[, C]) array})

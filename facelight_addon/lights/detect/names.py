@@ -78,8 +78,8 @@ def names_by_position(dirs: np.ndarray, anchors: dict[int, str], bar_names: list
             continue
         cand = bar_names[a[1] + 1:b[1]]
         why = (f"only {len(between)} bars found between {a[2]} and {b[2]} of the position order for the "
-               f"{len(cand)} names {', '.join(cand)}: position order cannot say which bar is missing, so none is named; "
-               "annotate one of them")
+               f"{len(cand)} names {', '.join(cand)}: position order cannot say which bar is missing, so none is "
+               "named; annotate one of them")
         refused.update({i: why for i in between})
         warnings.append(why)
     return names, refused, warnings
@@ -113,7 +113,8 @@ def name_from_annotations(bars: list[DetectedBar], live: list[int], ann_corners:
             ang = np.array([angle(md, unit(bars[i].directions.mean(axis=0))) for i in live])
             j = int(np.argmin(ang))
             if ang[j] > gate:
-                warnings.append(f"annotation {cam}/{bname}: matches no detected bar (nearest {np.degrees(ang[j]):.1f} deg)")
+                warnings.append(f"annotation {cam}/{bname}: matches no detected bar "
+                                f"(nearest {np.degrees(ang[j]):.1f} deg)")
                 continue
             votes.setdefault(live[j], {}).setdefault(bname, 0)
             votes[live[j]][bname] += 1
@@ -131,7 +132,8 @@ def name_from_annotations(bars: list[DetectedBar], live: list[int], ann_corners:
             used[nm] = bi
             extra = {}
             if V[r_].sum() > V[r_, c_]:
-                extra["conflict"] = f"annotations also call it {', '.join(n for n in vb if votes[bi].get(n) and n != nm)}"
+                extra["conflict"] = ("annotations also call it "
+                                     f"{', '.join(n for n in vb if votes[bi].get(n) and n != nm)}")
             # corner order: adopt the annotation's when it is a consistent relabelling
             ra = ann_orders[(bi, nm)]
             dd = angle(bars[bi].directions[:, None, :], ra[None, :, :])
@@ -139,7 +141,8 @@ def name_from_annotations(bars: list[DetectedBar], live: list[int], ann_corners:
             if sorted(perm.tolist()) == [0, 1, 2, 3] and not np.array_equal(perm, np.arange(4)):
                 _reorder(bars[bi], perm)
                 bars[bi].corner_order = "annotation"
-                extra["corner_order_note"] = "the annotation's corner order differs from the rule; the annotation's is used"
+                extra["corner_order_note"] = ("the annotation's corner order differs from the rule; the annotation's "
+                                              "is used")
             report_bars_extra[bi] = extra
         for bname in vb:
             if bname not in used:

@@ -50,7 +50,8 @@ def centre_line(pix: np.ndarray, w: np.ndarray):
     a = evecs[:, 1]
     b = np.array([-a[1], a[0]])
     s, t = (pix - m) @ a, (pix - m) @ b
-    bend = np.polyfit(s, t, 2, w=np.sqrt(w)) if np.ptp(s) > 6 else np.array([0.0, np.polyfit(s, t, 1, w=np.sqrt(w))[0], 0.0])
+    bend = (np.polyfit(s, t, 2, w=np.sqrt(w)) if np.ptp(s) > 6
+            else np.array([0.0, np.polyfit(s, t, 1, w=np.sqrt(w))[0], 0.0]))
     dt = t - np.polyval(bend, s)
     return m, a, b, s, dt, bend, float(np.sqrt(np.sum(w * dt * dt) / w.sum()))
 

@@ -73,7 +73,8 @@ def detect_view(img: np.ndarray, cam: Camera | None = None, *, name: str | None 
     t0 = time.perf_counter()
     lum = _luminance(img, name)
     if cam is not None and lum.shape != (cam.height, cam.width):
-        raise FaceLightError(f"mirror image {name}: is {lum.shape[1]}x{lum.shape[0]}, camera is {cam.width}x{cam.height}")
+        raise FaceLightError(f"mirror image {name}: is {lum.shape[1]}x{lum.shape[0]}, "
+                             f"camera is {cam.width}x{cam.height}")
     ref = float(ndimage.median_filter(lum, size=3).max())
     if not ref > 0:
         raise FaceLightError(f"mirror image {name}: is black (no bar reflections)")

@@ -169,10 +169,12 @@ def combine_calibrations(mirror: IntensityCalibration, mirror_sigma: np.ndarray,
         rec.update({"faces_total": float((Tb[n] * scale).mean()), "disagreement_percent": 100.0 * dis,
                     "faces_sigma_relative": float(np.asarray(sig_b)[j]) if sig_b is not None else None})
         if n not in weights:
-            rec.update({"source": "mirror", "reason": f"the mirror and face calibrations disagree by {100 * dis:+.1f} % "
-                                                      f"(limit {100 * limit:g} %)"})
+            rec.update({"source": "mirror",
+                        "reason": f"the mirror and face calibrations disagree by {100 * dis:+.1f} % "
+                                  f"(limit {100 * limit:g} %)"})
             warnings.append(f"{n}: the mirror and face calibrations disagree by {100 * dis:+.1f} % (limit "
-                            f"{100 * limit:g} %): it keeps the mirror's intensities; check its face frames and geometry")
+                            f"{100 * limit:g} %): it keeps the mirror's intensities; check its face frames and "
+                            "geometry")
             choices[n] = rec
             continue
         factor, fb = weights[n]

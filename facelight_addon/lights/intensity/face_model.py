@@ -133,7 +133,8 @@ def view_samples(rc, mesh, vnormals, cam: Camera, target: int, opt: FaceFitOptio
     reach = 3.0 * foot[..., None] * (1.0 + np.hypot(du, dv).ravel() / 2.0)
     good_px = inside & full.hit[pv_c, pu_c] & (off < reach / np.maximum(view_cos, 0.1)[..., None])
     ok &= good_px.all(axis=-1)
-    inner = (du.ravel() >= lo + 1) & (du.ravel() < lo + 1 + stride) & (dv.ravel() >= lo + 1) & (dv.ravel() < lo + 1 + stride)
+    inner = ((du.ravel() >= lo + 1) & (du.ravel() < lo + 1 + stride) & (dv.ravel() >= lo + 1)
+             & (dv.ravel() < lo + 1 + stride))
     block = (pv_c * W + pu_c)[..., inner]
     return uv, x, n, fn, -d, ok, stride, block
 
