@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from facelight_addon.lights.decisions import LightDecision
+
 ROOT = Path(__file__).resolve().parents[1]
 LIGHTS_FIELDS = {"version", "sphere", "bars", "envmap"}
 BAR_FIELDS = {"name", "center", "width_axis", "height_axis", "normal", "width", "height", "points", "residual_px"}
@@ -83,6 +85,10 @@ def test_calibrate_end_to_end_with_previews(tiny):
         assert np.degrees(np.arccos(np.clip(np.dot(b["normal"], g["normal"]), -1, 1))) < 10.0
     # each bar's predicted errors; the bars whose tilt is mostly the prior's are named in a decision
     decisions = " ".join(lights["calibration"]["decisions"])
+    # every decision has its stable id beside it, in the same order; the same for the intensity record's
+    ids = lights["calibration"]["decision_ids"]
+    assert len(ids) == len(lights["calibration"]["decisions"]) and set(ids) <= set(LightDecision)
+    assert {LightDecision.CORNER_NOISE, LightDecision.DISTANT_BASELINE} <= set(ids)
     for b in lights["bars"]:
         u = b["uncertainty"]
         assert set(u) == {"corner_mm", "depth_mm", "lateral_mm", "normal_deg", "normal_data_only_deg",

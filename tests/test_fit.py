@@ -31,14 +31,14 @@ import numpy as np
 import pytest
 
 from facelight_addon.appearance import fit
-from facelight_addon.appearance.fit import photos as fit_photos
-from facelight_addon.appearance.fit.plan import Decision
-from facelight_addon.appearance.fit import plan as fit_plan
-from facelight_addon.appearance.fit import report as fit_report
-from facelight_addon.appearance.fit import texel_maps as fit_texel_maps
 from facelight_addon.appearance import solver as fs
 from facelight_addon.appearance import terms as ft
 from facelight_addon.appearance import texels as ts
+from facelight_addon.appearance.fit import photos as fit_photos
+from facelight_addon.appearance.fit import plan as fit_plan
+from facelight_addon.appearance.fit import report as fit_report
+from facelight_addon.appearance.fit import texel_maps as fit_texel_maps
+from facelight_addon.appearance.fit.plan import Decision
 from facelight_addon.base.errors import FaceLightError
 from facelight_addon.base.progress import Stage
 from facelight_addon.base.vectors import unit

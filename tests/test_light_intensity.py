@@ -132,7 +132,6 @@ def render_faces(mesh, cams, rects, names, frames, sub_I, sub, rng, noise=0.01, 
     (the paper's and synth's: s0 of the specular reflection of l into v, here by
     polarization.specular_gains_jones) or "normal" (entrance transmission at n·l)."""
     rc = RayCaster(mesh)
-    B = len(rects)
     pos = np.concatenate([r.sample_points(sub) for r in rects])
     pn = np.repeat(np.array([r.normal for r in rects]), sub, axis=0)
     I_flat = sub_I.reshape(-1, 3)

@@ -28,6 +28,8 @@ from ..base.errors import FaceLightError
 from ..base.progress import Stage, Step, step
 from ..io.capture import Capture, load_capture
 from ..io.exr import read_exr
+from .decisions import Decided, decision_ids
+from .decisions import LightDecision as D
 from .detect import detect_corners
 from .envmap import default_camera, envmap_from_mirror, frontal_axis
 from .intensity import BLUR_SPREAD, calibrate_capture
@@ -112,29 +114,34 @@ def geometry_from_annotations(capture: Capture, annotations: dict, images: dict 
     return fit, timings
 
 
-def geometry_decisions(fit: LightFitResult, opts: CalibrateOptions) -> list[str]:
+def geometry_decisions(fit: LightFitResult, opts: CalibrateOptions) -> list[Decided]:
     """What the geometry fit decided, in words for lights.json's `decisions`."""
-    out = [f"corner noise {fit.corner_sigma_px:.3g} px ({fit.corner_sigma_source}): the corners weigh by it"]
+    out = [Decided(D.CORNER_NOISE,
+                   f"corner noise {fit.corner_sigma_px:.3g} px ({fit.corner_sigma_source}): the corners weigh by it")]
     if fit.aim_point is None:
-        out.append("no normal prior: every bar's orientation from its corners (and outlines) alone")
+        out.append(Decided(D.NO_NORMAL_PRIOR,
+                           "no normal prior: every bar's orientation from its corners (and outlines) alone"))
     else:
         p = ", ".join(f"{v:.3f}" for v in fit.aim_point)
-        out.append(f"normal prior: {opts.fit.normal_prior_deg:g}° (standard deviation) about the direction to "
-                   f"({p}) m, {fit.aim_source}")
+        out.append(Decided(D.NORMAL_PRIOR, f"normal prior: {opts.fit.normal_prior_deg:g}° (standard deviation) about "
+                                           f"the direction to ({p}) m, {fit.aim_source}"))
         held = [n for n, e in fit.prior.items() if e["held_by_prior"]]
         if held:
-            out.append(f"the prior holds {len(held)} bar(s) the data alone leave free (they would move more than "
-                       f"10 cm or 10° without it): {', '.join(held)}")
+            out.append(Decided(D.PRIOR_HOLDS_BARS,
+                               f"the prior holds {len(held)} bar(s) the data alone leave free (they would move more "
+                               f"than 10 cm or 10° without it): {', '.join(held)}"))
     tilted = prior_tilted_bars(fit)
     if tilted:
-        out.append(f"the normal prior sets most of the tilt of {len(tilted)} bar(s) (over "
-                   f"{100 * PRIOR_HELD_SHARE:.0f} % of its information; their reflections are too thin or too "
-                   f"few to tilt them): {', '.join(tilted)}. Their normals are the prior's aim within "
-                   f"{opts.fit.normal_prior_deg:g}°; lights.json `uncertainty` gives each bar's predicted error")
+        out.append(Decided(D.PRIOR_SETS_TILT,
+                           f"the normal prior sets most of the tilt of {len(tilted)} bar(s) (over "
+                           f"{100 * PRIOR_HELD_SHARE:.0f} % of its information; their reflections are too thin or too "
+                           f"few to tilt them): {', '.join(tilted)}. Their normals are the prior's aim within "
+                           f"{opts.fit.normal_prior_deg:g}°; lights.json `uncertainty` gives each bar's predicted "
+                           "error"))
     dropped = (fit.outline or {}).get("dropped") or {}
     if dropped:
-        out.append(f"outline stage dropped for {len(dropped)} bar(s) whose corners it contradicted, corners-only "
-                   f"geometry there: {', '.join(dropped)}")
+        out.append(Decided(D.OUTLINE_DROPPED, f"outline stage dropped for {len(dropped)} bar(s) whose corners it "
+                                              f"contradicted, corners-only geometry there: {', '.join(dropped)}"))
     return out
 
 
@@ -162,17 +169,19 @@ def residual_outliers(residuals_px: dict[str, float], factor: float = RESIDUAL_O
                  for n, v in residuals_px.items() if float(v) > limit}
 
 
-def mirror_blur_decisions(mirror) -> list[str]:
+def mirror_blur_decisions(mirror) -> list[Decided]:
     """What calibration (a) did with each blurred view it used (its per-camera record)."""
     cams = (mirror.diagnostics or {}).get("cameras") or {}
     shared = sorted(n for n, d in cams.items() if d.get("shared_by") == "blurred coverage")
     out = []
     if shared:
         top = max(float(cams[n].get("blur_fitted_px") or 0.0) for n in shared)
-        out.append(f"mirror calibration (a) shared each pixel among the bars by their blurred coverage in "
-                   f"{', '.join(shared)} (blur up to {top:.2f} px, reaching {BLUR_SPREAD:g} x it further): by "
-                   "nearest ray a pair's blurred light was split up to 4-6 % wrong")
-    out += [f"mirror calibration (a), {n}: {d['blur_note']}" for n, d in sorted(cams.items()) if d.get("blur_note")]
+        out.append(Decided(D.MIRROR_BLURRED_SHARES, f"mirror calibration (a) shared each pixel among the bars by their "
+                           f"blurred coverage in {', '.join(shared)} (blur up to {top:.2f} px, reaching "
+                           f"{BLUR_SPREAD:g} x it further): by nearest ray a pair's blurred light was split up to "
+                           "4-6 % wrong"))
+    out += [Decided(D.MIRROR_BLUR_NOTE, f"mirror calibration (a), {n}: {d['blur_note']}")
+            for n, d in sorted(cams.items()) if d.get("blur_note")]
     return out
 
 
@@ -222,7 +231,8 @@ def _detected_corners(capture, images: dict, given: dict | None, out: Path, prog
         frame_naming = names_from_frames.to_dict()
         timings["naming_s"] = time.perf_counter() - t
     else:
-        decisions.append("no frame lights a subset of the bars: detected bars named by position order")
+        decisions.append(Decided(D.NAMED_BY_POSITION, "no frame lights a subset of the bars: detected bars named by "
+                                                      "position order"))
     annotations = detection.annotations
     naming = {bar.name: bar.naming for bar in detection.bars if bar.name}
     unplaced = [bar.unplaced for bar in detection.bars if bar.name is None and bar.unplaced]
@@ -235,8 +245,8 @@ def _detected_corners(capture, images: dict, given: dict | None, out: Path, prog
                                f"{unplaced[0]}")
     ann_out = out.parent / "annotations.detected.json"
     write_json_atomic(ann_out, annotations)
-    decisions.append(f"corners detected automatically; written to {ann_out.name} for review (the capture's own "
-                     "annotations file is never overwritten)")
+    decisions.append(Decided(D.CORNERS_DETECTED, f"corners detected automatically; written to {ann_out.name} for "
+                                                 "review (the capture's own annotations file is never overwritten)"))
     return annotations, naming, frame_naming, naming_warnings
 
 
@@ -254,7 +264,8 @@ def _intensities(capture, lights, fit, images: dict, opts: CalibrateOptions, dec
             raise
         # the face calibration needs enough lit, unshadowed samples per point: fall back to the
         # mirror calibration rather than fail the whole run, and say so
-        decisions.append(f"face calibration failed ({str(err)[:120]}); intensities from the mirror photo")
+        decisions.append(Decided(D.FACE_CALIBRATION_FAILED, f"face calibration failed ({str(err)[:120]}); "
+                                                            "intensities from the mirror photo"))
         warnings.append(f"the face calibration failed ({str(err)[:120]}): every bar keeps the mirror's intensities")
         report = calibrate_capture(capture, lights, points_per_bar=opts.points_per_bar, faces=False,
                                    mirror_images=images, blur_px=blur)
@@ -291,9 +302,10 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     timings.update(t_geo)
     decisions += geometry_decisions(fit, opts)
     if fit.skipped_bars:
-        decisions.append(f"bars never annotated or detected, left out: {', '.join(fit.skipped_bars)}")
+        decisions.append(Decided(D.BARS_LEFT_OUT, f"bars never annotated or detected, left out: "
+                                                  f"{', '.join(fit.skipped_bars)}"))
     if not opts.outline:
-        decisions.append("outline refinement switched off: geometry from corners only")
+        decisions.append(Decided(D.OUTLINES_OFF, "outline refinement switched off: geometry from corners only"))
     lights = lights_from_fit(fit, capture, opts.points_per_bar)
 
     t = time.perf_counter()
@@ -315,8 +327,8 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         warnings.insert(0, f"the outline stage contradicted the corners of {', '.join(dropped)}: those bars keep "
                            "their corners-only geometry (check their annotations and mirror photos)")
     if report.faces is None:
-        decisions.append("no face calibration (no cross-polarized frame that separates bars, or switched off): "
-                         "intensities from the mirror photo")
+        decisions.append(Decided(D.NO_FACE_CALIBRATION, "no face calibration (no cross-polarized frame that separates "
+                                                        "bars, or switched off): intensities from the mirror photo"))
     intensity = report.to_dict()
     for w in warnings:
         progress(Step(f"warning: {w}", None, warning=True))
@@ -330,7 +342,8 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
     lights.envmap = envmap_from_mirror(cam, images[cam.name], lights.sphere_center, lights.sphere_radius,
                                        opts.envmap_directions, axis=axis, info=info)
     timings["envmap_s"] = time.perf_counter() - t
-    decisions.append(f"distant baseline: {opts.envmap_directions} directions from {cam.name}'s mirror photo")
+    decisions.append(Decided(D.DISTANT_BASELINE, f"distant baseline: {opts.envmap_directions} directions from "
+                                                 f"{cam.name}'s mirror photo"))
 
     dropped = (fit.outline or {}).get("dropped") or {}
     for b in lights.bars:
@@ -360,6 +373,7 @@ def run_calibrate(capture_path, out=None, options: CalibrateOptions | None = Non
         "frame_naming": frame_naming,
         "timings_s": timings,
         "decisions": decisions,
+        "decision_ids": decision_ids(decisions),
         "warnings": warnings,
     }
     save_lights(lights, out)

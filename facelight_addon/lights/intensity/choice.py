@@ -12,6 +12,7 @@ import numpy as np
 from ...base.errors import FaceLightError
 from ...io.exr import read_exr
 from ...io.obj import load_obj
+from ..decisions import Decided, LightDecision, decision_ids
 from ..envmap import default_camera
 from ..model import Lights
 from .calibration import DEFAULT_POINTS, IntensityCalibration, apply_to_lights, compare
@@ -66,7 +67,8 @@ class IntensityReport:
         return {"chosen": self.chosen, "mirror": self.mirror.to_dict(),
                 "faces": self.faces.to_dict() if self.faces is not None else None,
                 "disagreement_percent": {k: v["percent"] for k, v in self.disagreement.items()},
-                "per_bar": self.choices, "warnings": list(self.warnings), "decisions": list(self.decisions)}
+                "per_bar": self.choices, "warnings": list(self.warnings), "decisions": list(self.decisions),
+                "decision_ids": decision_ids(self.decisions)}
 
 
 def _polarizer_axes(capture, lights: Lights, names):
@@ -221,14 +223,17 @@ def calibrate_intensities(lights: Lights, mirror_views: Sequence, plain_views: S
     if faces and face_views_of is not None and used:
         keep = [n for n in names if n in ident]
         if left:
-            decisions.append(f"face calibration (b) without frame(s) {', '.join(left)}: they light bars no other frame "
-                             f"separates ({len(names) - len(keep)} bars keep the mirror's intensities)")
+            decisions.append(Decided(LightDecision.FACE_FRAMES_LEFT_OUT,
+                                     f"face calibration (b) without frame(s) {', '.join(left)}: they light bars no "
+                                     f"other frame separates ({len(names) - len(keep)} bars keep the mirror's "
+                                     "intensities)"))
         opt = options or FaceFitOptions(points_per_bar=points_per_bar)
         face = calibrate_from_faces(mesh_of(), face_views_of([f for f, _ in used]), used, keep,
                                     [lights.bar(n).rect for n in keep], reference=_subset(mirror, keep), options=opt,
                                     polarizer_axes=polarizer_axes_of(keep) if polarizer_axes_of else None)
     elif faces and face_views_of is not None and frames:
-        decisions.append("face calibration (b) skipped: no face frame lights a subset of the bars")
+        decisions.append(Decided(LightDecision.FACE_CALIBRATION_SKIPPED,
+                                 "face calibration (b) skipped: no face frame lights a subset of the bars"))
     final, choices, warnings = combine_calibrations(mirror, sigma_a, face, ident, disagreement_limit)
     if face is not None:
         unident = [n for n in names if choices[n]["reason"].startswith("not identifiable")]
