@@ -20,4 +20,4 @@ extension:
 	@$(PY) tools/build_extension.py --out dist
 
 clean:
-	rm -rf dist wheels .pytest_cache
+	rm -rf dist wheels .pytest_cache tests/.pytest_cache
