@@ -259,3 +259,17 @@ def test_the_checks_catch_what_they_forbid(tmp_path):
                                                        f"{CORE}.b:3 imports bpy inside a function"]
     layers = [("low", [f"{CORE}.a"]), ("high", [f"{CORE}.b", f"{CORE}.c", CORE])]
     assert upward_imports(modules, imports, layers) == [f"{CORE}.a:1 (low) imports {CORE}.b (high)"]
+
+
+# --- named ids: each has its words in its one table ----------------------------------------------------
+def test_every_id_has_its_words_in_its_one_table():
+    """Plan decisions, progress stages and calibration decisions are matched by id; each id has
+    its words in the one table beside it, and no table holds words for an id that is gone."""
+    from facelight_addon.appearance.fit.plan import DECISION_TEXT, Decision
+    from facelight_addon.base.progress import STAGE_WORDS, Stage
+    from facelight_addon.lights.decisions import LIGHT_DECISIONS, LightDecision
+
+    for ids, table in ((Decision, DECISION_TEXT), (Stage, STAGE_WORDS), (LightDecision, LIGHT_DECISIONS)):
+        assert set(table) == set(ids), ids.__name__
+        assert all(isinstance(v, str) and v.strip() for v in table.values()), ids.__name__
+        assert len({str(i) for i in ids}) == len(ids)  # ids are unique strings
