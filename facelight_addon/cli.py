@@ -30,12 +30,18 @@ from .synth import run_synth
 PROGRESS_FORMAT = {"format": "text"}
 
 
+def _json_plain(value):
+    """A step's figure JSON cannot write as it is: a numpy scalar as its number, else its text."""
+    item = getattr(value, "item", None)
+    return item() if callable(item) else str(value)
+
+
 def progress(message, fraction: float | None = None) -> None:
     if PROGRESS_FORMAT["format"] == "json":
         doc = message.to_dict() if isinstance(message, Step) else {"stage": None, "text": str(message)}
         if fraction is not None:
             doc["fraction"] = round(float(fraction), 4)
-        print(f"facelight-progress {json.dumps(doc)}", file=sys.stderr, flush=True)
+        print(f"facelight-progress {json.dumps(doc, default=_json_plain)}", file=sys.stderr, flush=True)
         return
     text = str(message) if fraction is None else f"{100 * fraction:5.1f} % {message}"
     print(f"facelight: {text}", file=sys.stderr, flush=True)
