@@ -1126,8 +1126,8 @@ def test_noise_twin_needs_a_twin_and_held_out_frames(strip_master, tmp_path):
 # --- issue 12: the rho_s prior where no highlight is seen, the roughness estimated ----------------
 def _known_noise(monkeypatch, level):
     """The exact captures' photos are least-norm images the photo-noise measurement cannot read:
-    give the fit the noise that was added."""
-    monkeypatch.setattr(fit, "photo_noise", lambda img, band=16: float(level))
+    give the fit the noise that was added (in fit.photos, where frame_noise looks it up)."""
+    monkeypatch.setattr(fit_photos, "photo_noise", lambda img, band=16: float(level))
 
 
 def test_rho_s_never_saturates_where_no_highlight_reaches_a_camera(tiny_master, tmp_path, monkeypatch):
