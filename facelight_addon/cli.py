@@ -16,7 +16,7 @@ from .appearance.fit import FitOptions, run_fit
 from .base.atomic import write_json_atomic
 from .base.blender_side import import_blender_side
 from .base.errors import FaceLightError
-from .base.progress import Stage, Step
+from .base.progress import Stage, Step, json_line
 from .bench.fit import run_bench_fit
 from .bench.lights import run_bench_lights
 from .bench.lights_matrix import run_matrix
@@ -30,18 +30,9 @@ from .synth import run_synth
 PROGRESS_FORMAT = {"format": "text"}
 
 
-def _json_plain(value):
-    """A step's figure JSON cannot write as it is: a numpy scalar as its number, else its text."""
-    item = getattr(value, "item", None)
-    return item() if callable(item) else str(value)
-
-
 def progress(message, fraction: float | None = None) -> None:
     if PROGRESS_FORMAT["format"] == "json":
-        doc = message.to_dict() if isinstance(message, Step) else {"stage": None, "text": str(message)}
-        if fraction is not None:
-            doc["fraction"] = round(float(fraction), 4)
-        print(f"facelight-progress {json.dumps(doc, default=_json_plain)}", file=sys.stderr, flush=True)
+        print(json_line(message, fraction), file=sys.stderr, flush=True)
         return
     text = str(message) if fraction is None else f"{100 * fraction:5.1f} % {message}"
     print(f"facelight: {text}", file=sys.stderr, flush=True)

@@ -26,9 +26,10 @@ from pathlib import Path
 import bpy
 
 from ..facelight_addon.base.errors import FaceLightError
+from ..facelight_addon.base.progress import step_of_line
 from . import status, worker
 from .fit import lights_file, maps_folder
-from .progress import CompareProgress, step_of_line
+from .progress import CompareProgress
 from .props import show_image
 
 #: The extension's folder (holds facelight_addon/ and blender_render/).
@@ -100,7 +101,8 @@ class _Job(worker.Job):
         self.capture, self.camera, self.frame = capture, camera, frame
         self.out = renders_folder(capture)
         self.args = ["--progress", "json", "compare", capture, "--camera", camera, "--frame", frame,
-                     "--lights", str(lights), "--maps", str(maps), "--samples", str(int(samples)), "--out", str(self.out)]
+                     "--lights", str(lights), "--maps", str(maps), "--samples", str(int(samples)),
+                     "--out", str(self.out)]
         self.reader = CompareProgress()
         self.proc = None
         self.temp_before = self._temps()

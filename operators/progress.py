@@ -19,11 +19,10 @@ the same. No bpy here: the readers run in the worker thread.
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 
-from ..facelight_addon.base.progress import STAGE_WORDS, Stage, Step
+from ..facelight_addon.base.progress import STAGE_WORDS, Stage
 
 #: Stage id -> the words shown for it (the progress line and the panels' stage times)
 STAGES = {str(k): v for k, v in STAGE_WORDS.items()}
@@ -139,7 +138,7 @@ class CalibrateProgress:
 
 class CompareProgress:
     """Reads the `compare` command's progress steps (run_compare's, one camera; the child prints
-    them with `--progress json`, `step_of_line` turns each line back into a Step)."""
+    them with `--progress json`, the core's `step_of_line` turns each line back into a Step)."""
 
     #: Share of the run done when each stage starts (the two renders take nearly all of it).
     _AT = {"start": 0.0, "scene": 0.05, "render_diffuse": 0.1, "render_specular": 0.5, "compose": 0.9}
@@ -167,25 +166,3 @@ class CompareProgress:
             return self._at("compose", f"{info['camera']}: RMSE {info['rmse_pct']:.1f} %, bias "
                                        f"{info['bias_pct']:+.1f} %", 0.95)
         return Progress(self.fraction, None, f"Comparing · {str(message).strip()}")
-
-
-PROGRESS_LINE = "facelight-progress "
-
-
-def step_of_line(line: str):
-    """A `--progress json` line of a child process as the Step it printed (None: not such a line)."""
-    if not line.startswith(PROGRESS_LINE):
-        return None
-    try:
-        doc = json.loads(line[len(PROGRESS_LINE):])
-    except ValueError:
-        return None
-    if not isinstance(doc, dict):
-        return None
-    stage = doc.pop("stage", None)
-    text = str(doc.pop("text", ""))
-    doc.pop("fraction", None)
-    try:
-        return Step(text, stage, **doc)
-    except ValueError:  # a stage this build does not know: the text alone
-        return Step(text)

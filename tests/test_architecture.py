@@ -273,3 +273,17 @@ def test_every_id_has_its_words_in_its_one_table():
         assert set(table) == set(ids), ids.__name__
         assert all(isinstance(v, str) and v.strip() for v in table.values()), ids.__name__
         assert len({str(i) for i in ids}) == len(ids)  # ids are unique strings
+
+
+def test_a_step_survives_its_json_line():
+    """`--progress json` (cli) writes what the compare job reads back: one place for both ends."""
+    import numpy as np
+
+    from facelight_addon.base.progress import Stage, json_line, step, step_of_line
+
+    line = json_line(step(Stage.COMPOSE, "compare: cam00: RMSE 7.8 %", camera="cam00", rmse_pct=np.float32(7.5)), 0.95)
+    back = step_of_line(line)
+    assert (str(back), back.stage, back.info) == ("compare: cam00: RMSE 7.8 %", Stage.COMPOSE,
+                                                  {"camera": "cam00", "rmse_pct": 7.5})
+    plain = step_of_line(json_line("wrote x"))
+    assert str(plain) == "wrote x" and plain.stage is None

@@ -151,23 +151,25 @@ def test_compare_progress_reads_the_childs_json_steps(ext):
     figures (the text's wording plays no part)."""
     import json as _json
 
+    from facelight_addon.base.progress import JSON_LINE_PREFIX, step_of_line
+
     progress = _sub("operators.progress")
     reader = progress.CompareProgress()
     assert reader.start().text == "Comparing · starting Blender"
 
     def line(stage, **info):
-        return "facelight-progress " + _json.dumps({"stage": stage, "text": "?", "fraction": None, **info})
+        return JSON_LINE_PREFIX + _json.dumps({"stage": stage, "text": "?", "fraction": None, **info})
 
-    p = reader.update(progress.step_of_line(line("render_specular", camera="cam01", width=120, height=160,
+    p = reader.update(step_of_line(line("render_specular", camera="cam01", width=120, height=160,
                                                  samples=32)))
     assert (p.stage, p.text, p.fraction) == ("render_specular", "Comparing · cam01 specular render "
                                                                 "(120x160, 32 samples)", 0.5)
-    assert reader.update(progress.step_of_line(line("scene"))).fraction == 0.5  # never back
-    p = reader.update(progress.step_of_line(line("compose", camera="cam01", rmse_pct=7.84, bias_pct=0.51,
+    assert reader.update(step_of_line(line("scene"))).fraction == 0.5  # never back
+    p = reader.update(step_of_line(line("compose", camera="cam01", rmse_pct=7.84, bias_pct=0.51,
                                                  result=True)))
     assert (p.text, p.fraction) == ("Comparing · cam01: RMSE 7.8 %, bias +0.5 %", 0.95)
-    assert reader.update(progress.step_of_line(line("compose", done=True))).fraction == 1.0
-    assert progress.step_of_line("facelight: error: x") is None
-    assert progress.step_of_line("facelight-progress {not json") is None
-    assert reader.update(progress.step_of_line(line("a_stage_from_a_newer_core"))).stage is None
+    assert reader.update(step_of_line(line("compose", done=True))).fraction == 1.0
+    assert step_of_line("facelight: error: x") is None
+    assert step_of_line("facelight-progress {not json") is None
+    assert reader.update(step_of_line(line("a_stage_from_a_newer_core"))).stage is None
     assert reader.update("something new").text == "Comparing · something new"

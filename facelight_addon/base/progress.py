@@ -9,6 +9,7 @@ names fit.json's `stages` and lights.json's `calibration.timings_s` use for the 
 
 from __future__ import annotations
 
+import json
 from enum import StrEnum
 
 
@@ -103,3 +104,41 @@ def restep(message, text: str, **more) -> Step:
     info = dict(getattr(message, "info", {}) or {})
     info.update(more)
     return Step(text, stage, **info)
+
+
+#: how a `--progress json` line starts: then one JSON object (stage, text, fraction, figures)
+JSON_LINE_PREFIX = "facelight-progress "
+
+
+def _json_plain(value):
+    """A figure JSON cannot write as it is: a numpy scalar as its number, else its text."""
+    item = getattr(value, "item", None)
+    return item() if callable(item) else str(value)
+
+
+def json_line(message, fraction: float | None = None) -> str:
+    """A progress message as a `--progress json` line (a plain str: its text, stage null)."""
+    doc = message.to_dict() if isinstance(message, Step) else {"stage": None, "text": str(message)}
+    if fraction is not None:
+        doc["fraction"] = round(float(fraction), 4)
+    return JSON_LINE_PREFIX + json.dumps(doc, default=_json_plain)
+
+
+def step_of_line(line: str) -> Step | None:
+    """The Step a `--progress json` line holds (None: not such a line). A stage this build does not
+    know gives the text alone."""
+    if not line.startswith(JSON_LINE_PREFIX):
+        return None
+    try:
+        doc = json.loads(line[len(JSON_LINE_PREFIX):])
+    except ValueError:
+        return None
+    if not isinstance(doc, dict):
+        return None
+    stage = doc.pop("stage", None)
+    text = str(doc.pop("text", ""))
+    doc.pop("fraction", None)
+    try:
+        return Step(text, stage, **doc)
+    except ValueError:
+        return Step(text)
