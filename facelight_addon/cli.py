@@ -93,7 +93,9 @@ def cmd_fit(args) -> int:
                       normal_prior_deg=None if args.normal_prior_deg == 0 else args.normal_prior_deg, alternate=args.alternate,
                       fresnel_per_light=not args.fresnel_per_bar, separation_fresnel=args.separation_fresnel,
                       specular_smoothness=args.specular_smoothness, albedo_smoothness=args.albedo_smoothness,
-                      noise_twin=args.noise_twin,
+                      noise_twin=args.noise_twin, indirect_rays=args.indirect_rays,
+                      indirect_threshold=args.indirect_threshold, indirect_refreshes=args.indirect_refreshes,
+                      indirect_bounces=args.indirect_bounces, indirect_normals=args.indirect_normals,
                       specular_prior_sigma=None if args.specular_prior_sigma == 0 else args.specular_prior_sigma)
     opts.roughness = _roughness_arg(args.roughness)
     state = {"last": -1.0}
@@ -219,6 +221,18 @@ def _add_fit_parser(sub) -> None:
     p.add_argument("--alternate", action="store_true",
                    help="alternate the smooth linear solve of albedo and rho_s with LM on the normals only "
                         "(default: LM on normals and values together, then the smooth linear solve)")
+    p.add_argument("--indirect-rays", type=int, default=FitOptions.indirect_rays,
+                   help=f"full: rays per texel of the texture-space indirect light ({FitOptions.indirect_rays})")
+    p.add_argument("--indirect-threshold", type=float, default=FitOptions.indirect_threshold,
+                   help="full: only texels whose openness (the share of the hemisphere that sees no mesh) is below "
+                        f"this shoot rays ({FitOptions.indirect_threshold:g}; 1: every texel)")
+    p.add_argument("--indirect-refreshes", type=int, default=FitOptions.indirect_refreshes,
+                   help=f"full: refreshes of the indirect light between solves ({FitOptions.indirect_refreshes})")
+    p.add_argument("--indirect-bounces", type=int, default=FitOptions.indirect_bounces,
+                   help=f"full: bounces of indirect light ({FitOptions.indirect_bounces}; 2 adds the sources' own)")
+    p.add_argument("--indirect-normals", action="store_true",
+                   help="full: let the indirect pass move the normals too (default: albedo and rho_s only, as in "
+                        "the paper)")
     p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
     p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
     p.set_defaults(func=cmd_fit)

@@ -26,6 +26,7 @@ class Stage(StrEnum):
     TERMS = "terms"
     SPECULAR_REEXPAND = "specular_reexpand"
     SOLVE = "solve"
+    INDIRECT = "indirect"  # the full model's indirect pass (its samples and solves)
     WRITE = "write"
     TOTAL = "total"
     # the light reconstruction (lights.json calibration.timings_s, without "_s")
@@ -58,6 +59,7 @@ STAGE_WORDS: dict[Stage, str] = {
     Stage.TERMS: "lighting terms",
     Stage.SPECULAR_REEXPAND: "re-expansion",
     Stage.SOLVE: "solving",
+    Stage.INDIRECT: "indirect light",
     Stage.WRITE: "writing maps",
     Stage.TOTAL: "total",
     Stage.DETECT: "corner detection",

@@ -76,13 +76,27 @@ class FitOptions:
     # score the held-out frames against the synthetic capture's noise twin too: their re-render
     # errors with the photos' Monte Carlo noise removed (facelight_addon.synth's docstring)
     noise_twin: bool = False
+    # the full model's texture-space indirect light (appearance.indirect, fit.indirect_pass): rays per
+    # texel, the openness below which a texel shoots them (1: every texel), the refreshes of the
+    # indirect light between the pass's solves, the bounces (2: the sources' own indirect light
+    # too), whether the pass moves the normals too (the paper's: albedo and rho_s only), the seed
+    indirect_rays: int = 16
+    indirect_threshold: float = 0.9
+    indirect_refreshes: int = 2
+    indirect_bounces: int = 1
+    indirect_normals: bool = False
+    indirect_seed: int = 0
 
     def check(self) -> None:
         if self.model not in MODELS:
             raise FaceLightError(f"unknown model {self.model!r} (expected one of {', '.join(MODELS)})")
-        if self.model == "full":
-            raise FaceLightError("model 'full' needs texture-space indirect illumination, which this version "
-                                 "does not have yet; use baseline, positional or polarized")
+        for name, lo in (("indirect_rays", 1), ("indirect_refreshes", 1), ("indirect_bounces", 1)):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
+                raise FaceLightError(f"{name} must be an integer >= {lo} (got {v!r})")
+        t = self.indirect_threshold
+        if not (isinstance(t, (int, float)) and np.isfinite(t) and 0 < t <= 1):
+            raise FaceLightError(f"indirect_threshold must be an openness in (0, 1] (1: every texel; got {t!r})")
         ts.check_resolution(self.resolution)
         if self.separation_fresnel not in rf.SEPARATION_FRESNELS:
             raise FaceLightError(f"separation_fresnel must be 'unpolarized' or 'p' (got {self.separation_fresnel!r})")

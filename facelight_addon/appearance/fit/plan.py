@@ -53,6 +53,9 @@ class Decision(StrEnum):
     SHADOW_REUSE = "shadow_reuse"
     SHADOW_EVERY_RAY = "shadow_every_ray"
     SHADOW_RAYS = "shadow_rays"
+    # the full model
+    INDIRECT_CONCAVITIES = "indirect_concavities"
+    INDIRECT_EVERY_TEXEL = "indirect_every_texel"
 
 
 #: id -> the decision in words, as fit.json's `decision` (`str.format` fields filled by `decide`)
@@ -86,6 +89,9 @@ DECISION_TEXT: dict[Decision, str] = {
     Decision.SHADOW_REUSE: "finer levels: shadow rays only near the coarser level's shadows and horizons",
     Decision.SHADOW_EVERY_RAY: "finer levels: every shadow ray (shadow_reuse off)",
     Decision.SHADOW_RAYS: "shadow rays only above the horizon and in front of the bar",
+    Decision.INDIRECT_CONCAVITIES: "indirect light in the concavities only: {texels} of {observed} texels "
+                                   "(openness < {threshold:g}) shoot {rays} rays each",
+    Decision.INDIRECT_EVERY_TEXEL: "indirect light at every texel: {texels} texels shoot {rays} rays each",
 }
 
 
@@ -303,3 +309,32 @@ def specular_prior_decision(plan, opts, prior, sigma, share):
         decide(plan, Decision.NO_SPECULAR_PRIOR,
                why + f"; {100 * share:.1f} % of the texels are unobserved (pooled information < 1 / {sigma:g}^2) "
                      "and keep the data's unregularised value")
+
+
+def indirect_decision(plan, stats):
+    """The full model's indirect pass: how many texels shot rays, and why the others did not."""
+    words = {"texels": stats["texels"], "observed": stats["observed_texels"], "threshold": stats["threshold"],
+             "rays": stats["rays_per_texel"]}
+    counts = {k: stats.get(k, 0) for k in ("rays", "hits", "left_mesh", "below_surface", "own_triangle", "back_face",
+                                            "off_chart", "sources", "sources_known")}
+    common = dict(texels=stats["texels"], observed_texels=stats["observed_texels"], threshold=stats["threshold"],
+                  refreshes=stats["refreshes"], bounces=stats["bounces"], normals=stats["normals"],
+                  specular_albedo=round(stats["specular_albedo"], 5), rays=counts,
+                  seconds=round(stats["seconds"]["samples"] + stats["seconds"]["pass"], 3))
+    reason_tail = (f"the albedo and rho_s of those texels solved again after the normals with the light their "
+                   f"{stats['rays_per_texel']} fixed rays bring from the current maps, {stats['refreshes']} "
+                   f"refreshes (Jacobi), {stats['bounces']} bounce(s); rays that leave the mesh carry nothing "
+                   f"(the studio is dark apart from the bars)")
+    if stats["threshold"] >= 1.0:
+        decide(plan, Decision.INDIRECT_EVERY_TEXEL, "indirect_threshold 1: " + reason_tail, words, **common)
+        return
+    skipped = stats["observed_texels"] - stats["texels"]
+    share = 100.0 * skipped / max(stats["observed_texels"], 1)
+    decide(plan, Decision.INDIRECT_CONCAVITIES,
+           f"a texel whose hemisphere is more open than {stats['threshold']:g} (the cosine-weighted share that sees "
+           f"no mesh, {OPENNESS_WORDS}) receives little light from the face: the paper's \"indirect illumination "
+           f"only in face concavities\" (threshold measured in docs/fit.md); " + reason_tail, words,
+           saving=f"{skipped} texels ({share:.1f} %) shoot no rays and are not solved again", **common)
+
+
+OPENNESS_WORDS = "measured with 32 occlusion rays per texel at the first level"

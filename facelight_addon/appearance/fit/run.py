@@ -24,10 +24,11 @@ from .. import solver as fs
 from .. import specular as fsp
 from .. import terms as ft
 from .. import texels as ts
+from .indirect_pass import IndirectPass, measure_openness
 from .maps import write_maps
 from .options import COARSEST, FitCancelled, FitOptions, FitResult, levels_for
 from .photos import Photos, frame_noise, load_twin_photos, sample_photos, tile_observations, views_per_texel
-from .plan import input_decisions, noise_decision, noise_twin_decision, plan_lights, work_decisions
+from .plan import indirect_decision, input_decisions, noise_decision, noise_twin_decision, plan_lights, work_decisions
 from .report import ERROR_CELLS, StageClock, accumulate_errors, error_cell, fit_report, merge_history, specular_report
 from .texel_maps import (
     SurelyLit,
@@ -87,6 +88,8 @@ class FitRun:
     spec_prior: object = None
     frame_scale: np.ndarray | None = None  # the first tile's (every tile's noise weights use it)
     noise: np.ndarray | None = None  # (V, F) relative photo noise
+    openness: tuple | None = None  # (geometry, openness) of the first level's texels (the full model)
+    indirect_stats: dict | None = None  # the final level's indirect pass (the full model)
     iterations: list = field(default_factory=list)
     level_stats: list = field(default_factory=list)
 
@@ -180,6 +183,12 @@ class LevelFit:
         self.level_ref = None  # the first tile's data weights scale every tile's smoothness
         self.sopt = self._solver_options()
         self.spec_info = np.zeros(geom.n_texels)  # each texel's rho_s information, pooled (the final level's)
+        self.indirect = None
+        if opts.model == "full":  # the indirect pass at the final level; the openness once, at the first
+            if run.openness is None:
+                run.openness = measure_openness(self)
+            if self.last:
+                self.indirect = IndirectPass(self)
 
     def _start_maps(self):
         """The maps the level starts from (the coarser level's, sampled at these texels; flat at
@@ -227,10 +236,12 @@ class LevelFit:
                                 specular_smoothness=opts.specular_smoothness * smooth_scale,
                                 **prior_options(self.run.spec_prior))
 
-    def prepare(self, tex) -> PreparedTile:
+    def prepare(self, tex, normals=None) -> PreparedTile:
         """Shadow rays, photo samples, lighting terms and the first specular expansion of a tile
-        (run in a worker thread for the next tile while this one is solved)."""
+        (run in a worker thread for the next tile while this one is solved), about the level's
+        starting normals or `normals` (n, 3) (the indirect pass: the fitted ones)."""
         run, opts, geom = self.run, self.run.opts, self.geom
+        n0 = self.normal0[tex] if normals is None else normals
         sec = {}
         t = time.perf_counter()
         shadow, rays = None, (0, 0, 0)
@@ -254,13 +265,13 @@ class LevelFit:
         sec["photos"] = time.perf_counter() - t
         t = time.perf_counter()
         # run.model is read here, at each call: the tiles after the specular pass use its roughness
-        terms = ft.build_terms(geom.position[tex], self.normal0[tex], ot, ov, run.views, run.ls, run.model,
+        terms = ft.build_terms(geom.position[tex], n0, ot, ov, run.views, run.ls, run.model,
                                run.fresnel, shadow, cancel=run.check_cancel)
         del shadow
         if self.kappa is not None:
             terms.M *= self.kappa[tex][terms.obs_texel][..., None].astype(np.float32)
         hint = geom.tangent[tex].astype(np.float64)
-        ft.expand_specular(terms, run.ls, self.normal0[tex], hint, run.model.lobe, cancel=run.check_cancel)
+        ft.expand_specular(terms, run.ls, n0, hint, run.model.lobe, cancel=run.check_cancel)
         sec["terms"] = time.perf_counter() - t
         return PreparedTile(terms, ot, ov, ow, y, valid, twin, hint, rays, sec)
 
@@ -315,7 +326,7 @@ class LevelFit:
         run.model = replace(run.model, lobe=rf.make_lobe(opts.lobe, run.spec_est.roughness))
         self.sopt = replace(self.sopt, **prior_options(run.spec_prior))
 
-    def _count(self, packed):
+    def count_prepared(self, packed):
         stats, terms = self.stats, packed.terms
         for name, v in packed.seconds.items():
             stats["seconds"][name] += v
@@ -334,7 +345,7 @@ class LevelFit:
         run, opts, geom, stats = self.run, self.run.opts, self.geom, self.stats
         n_levels, R, li = len(run.levels), self.R, self.li
         terms, hint = packed.terms, packed.hint
-        self._count(packed)
+        self.count_prepared(packed)
         t = time.perf_counter()
         if run.frame_scale is None:
             run.frame_scale = frame_scales(packed.y, packed.valid)
@@ -391,16 +402,28 @@ class LevelFit:
         self.level_iters.append(state.history)
         self.normal[tex], self.albedo[tex], self.rho_s[tex] = fs.normal_of(terms, state.ab)[0], state.albedo, \
             state.rho_s
+        valid, twin = packed.valid, packed.twin
+        if self.indirect is not None:  # its sources' radiance; the pass scores its own texels
+            self.indirect.record(tex, terms, self.normal[tex])
+            keep = self.indirect.error_mask(tex, terms)[:, None]
+            valid = valid & keep
+            twin = None if twin is None else (twin[0], twin[1] & keep)
         enough = np.add.reduceat((terms.w.sum(axis=1) > 0).astype(np.int64), terms.texel_start[:-1]) >= opts.min_views
         self.solved[tex] = enough & sig
         if self.last:  # the report scores the final level only
-            accumulate_errors(terms, state, packed.valid, self.sums, error_cell(geom, tex), packed.twin, run.twin_cols)
+            accumulate_errors(terms, state, valid, self.sums, error_cell(geom, tex), twin, run.twin_cols)
         stats["spec_pairs"] = stats.get("spec_pairs", 0) + int(terms.stats.get("spec_pairs", 0))
 
     def finish(self):
         """Unobserved or unlit texels take the mesh normal and the nearest solved texel's albedo;
         the maps and surely-lit pairs go on to the next level, the stats into the run."""
         run, geom, stats = self.run, self.geom, self.stats
+        if self.indirect is not None:
+            self.indirect.run()
+            stats["indirect"] = self.indirect.stats
+            stats["seconds"]["indirect"] = self.indirect.stats["seconds"]["samples"] + \
+                self.indirect.stats["seconds"]["pass"]
+            run.indirect_stats = self.indirect.stats
         self.normal = np.where(self.solved[:, None], self.normal, geom.normal)
         self.albedo = fill_nearest(geom, self.albedo, self.solved)
         self.rho_s = fill_nearest(geom, self.rho_s, self.solved)
@@ -440,6 +463,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         level.finish()
     if run.noise is not None:
         noise_decision(run.plan, opts, run.noise, run.frames)
+    if run.indirect_stats is not None:
+        indirect_decision(run.plan, run.indirect_stats)
     check_cancel()
     spec_doc, confidence = specular_report(opts, run.spec_est, run.spec_prior, run.prior_on, level.spec_info,
                                            level.solved, run.plan, run.levels[0])
