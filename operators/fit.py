@@ -227,14 +227,18 @@ class _Job(worker.Job):
 
 
 def make_options(model: str, resolution: int, sss: bool, separation_fresnel: str = "p", roughness=None,
-                 holdout=()):
+                 holdout=(), indirect_rays=None, indirect_threshold=None):
     """The core's FitOptions, checked; `roughness` None estimates it, a number fixes it; `holdout`:
-    frame names only scored; raises FaceLightError (also when the build has no fit)."""
+    frame names only scored; the full model's rays and openness threshold (None: the core's
+    defaults); raises FaceLightError (also when the build has no fit)."""
     FitOptions = fit_core().FitOptions
+    extra = {k: v for k, v in (("indirect_rays", None if indirect_rays is None else int(indirect_rays)),
+                               ("indirect_threshold", None if indirect_threshold is None else float(indirect_threshold)))
+             if v is not None}
     try:
         opts = FitOptions(model=model, resolution=int(resolution), sss=bool(sss),
                           separation_fresnel=str(separation_fresnel),
-                          roughness=None if roughness is None else float(roughness), holdout=list(holdout))
+                          roughness=None if roughness is None else float(roughness), holdout=list(holdout), **extra)
     except (TypeError, ValueError) as err:
         raise FaceLightError(str(err).splitlines()[0] if str(err) else type(err).__name__) from None
     check = getattr(opts, "check", None)
@@ -308,7 +312,8 @@ class FACELIGHT_OT_fit_appearance(worker.JobOperator, bpy.types.Operator):
         out = output_folder(state, capture)
         try:
             opts = make_options(state.model, int(state.resolution), state.sss, state.separation_fresnel,
-                                None if state.estimate_roughness else state.roughness, holdout_frames(state))
+                                None if state.estimate_roughness else state.roughness, holdout_frames(state),
+                                state.indirect_rays, state.indirect_threshold)
         except FaceLightError as err:
             self.report({"ERROR"}, f"Fit refused: {_one_line(err)}")
             return None

@@ -79,6 +79,9 @@ class FitProgress:
         elif stage == Stage.TERMS and "tile" in info:
             self.tile = f"tile {info['tile']} of {info['tiles']}"
             detail = f"{self.tile} · {STAGES[stage]}"
+        elif stage == Stage.INDIRECT:
+            self.tile = f"tile {info['tile']} of {info['tiles']}"
+            detail = f"{STAGES[stage]}, {self.tile} ({info['texels']} concave texels)"
         elif stage == Stage.SOLVE:
             pass_no, it = int(info.get("outer", 0)) + 1, int(info["iteration"])
             step = f"solving, pass {pass_no} iteration {it}" if pass_no > 1 else f"solving, iteration {it}"

@@ -170,7 +170,7 @@ MODELS = (
     ("baseline", "Baseline", "Distant lights (the env map of lights.json), perfect polarization separation"),
     ("positional", "Positional", "Near-field point lights, perfect polarization separation"),
     ("polarized", "Polarized", "Near-field point lights, Mueller-calculus polarization"),
-    ("full", "Full", "Polarized plus indirect light (refused with the core's reason where it is not available)"),
+    ("full", "Full", "Polarized plus texture-space indirect light in the face's concavities"),
 )
 SEPARATION_FRESNEL = (
     ("p", "p-polarized", "The p-polarized Fresnel curve, as the paper describes the Riviere et al. baseline"),
@@ -217,6 +217,13 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
     separation_fresnel: EnumProperty(
         name="Fresnel", items=SEPARATION_FRESNEL, default="p",  # the core's FitOptions default
         description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
+    # the full model's indirect light (the core's FitOptions defaults)
+    indirect_rays: IntProperty(name="Indirect Rays", default=16, min=1, soft_max=256,
+                               description="Full: fixed rays per concave texel that gather the light the face sends "
+                                           "itself")
+    indirect_threshold: FloatProperty(name="Openness Below", default=0.9, min=0.05, max=1.0, precision=2,
+                                      description="Full: only texels whose hemisphere is less open than this (the "
+                                                  "share that sees no mesh) shoot rays; 1: every texel")
     apply_material: BoolProperty(name="Load Result", default=True,
                                  description="Build the material from the fitted maps on the face mesh")
     maps_dir: StringProperty(name="Maps", subtype="DIR_PATH",

@@ -84,6 +84,9 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         col.prop(state, "resolution", text="Texels")
         if state.model in ("baseline", "positional"):  # the separation model's Fresnel curve
             col.prop(state, "separation_fresnel")
+        if state.model == "full":  # the indirect light's rays and where they are shot
+            col.prop(state, "indirect_rays")
+            col.prop(state, "indirect_threshold")
         col.prop(state, "sss")
         col.prop(state, "estimate_roughness")
         if not state.estimate_roughness:

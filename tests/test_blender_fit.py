@@ -357,31 +357,27 @@ def test_cancel_keeps_earlier_maps(ext, tiny):
 
 
 @needs_fit
-def test_full_model_refused_with_reason(ext, tiny):
-    """'full' is listed; where the core refuses it (FitOptions.check), the Fit button is greyed out
-    with the core's reason, and calling the operator anyway gives that reason in one line."""
+def test_full_model_runs_with_its_indirect_light(ext, tiny, capfd):
+    """'Full' fits: the panel's rays and openness threshold reach the core (fit.json's plan), the
+    progress line names the indirect pass, and the maps are written and loaded."""
     fit_ops = _sub("operators.fit")
-    from facelight_addon.appearance.fit import FitOptions
-    from facelight_addon.base.errors import FaceLightError
-
-    _fit_state(tiny, model="full")
-    try:
-        FitOptions(model="full").check()
-    except FaceLightError as err:
-        reason = str(err)
-    else:
-        pytest.skip("the core fits the full model")
-    assert fit_ops.model_refusal("full") == " ".join(reason.split())
-    assert not bpy.ops.facelight.fit_appearance.poll()
-    with pytest.raises(RuntimeError) as excinfo:
-        bpy.ops.facelight.fit_appearance()
-    text = _error_text(excinfo)
-    assert "Model 'full' is refused: " + " ".join(reason.split()) in text and "Traceback" not in text
-    assert not (tiny / "maps").exists()
-    for model in ("baseline", "positional", "polarized"):
+    for model in ("baseline", "positional", "polarized", "full"):
         assert fit_ops.model_refusal(model) is None
-    bpy.context.scene.facelight_fit.model = "polarized"
+    state = _fit_state(tiny, model="full")
+    state.indirect_rays, state.indirect_threshold = 8, 0.95
     assert bpy.ops.facelight.fit_appearance.poll()
+    assert bpy.ops.facelight.fit_appearance() == {"FINISHED"}
+    lines = [ln for ln in capfd.readouterr().out.splitlines() if ln.startswith("facelight: Fitting")]
+    assert any(re.search(r"indirect light, tile 1 of 1 \(\d+ concave texels\)", ln) for ln in lines), lines[-5:]
+    report = json.loads((tiny / "maps" / "fit.json").read_text())
+    entry = next(p for p in report["plan"] if p["id"] == "indirect_concavities")
+    assert entry["threshold"] == pytest.approx(0.95) and "8 rays each" in entry["decision"]
+    assert entry["texels"] > 0
+    assert state.fitted_model == "full"
+    check_material(_face(), tiny / "maps", **{k: report.get("model_params", {}).get(k, d)
+                                             for k, d in (("roughness", 0.45), ("ior", 1.4))})
+    with pytest.raises(Exception, match="indirect_rays"):
+        fit_ops.make_options("full", 256, False, indirect_rays=0)
 
 
 @needs_fit
