@@ -96,6 +96,7 @@ def cmd_fit(args) -> int:
                       noise_twin=args.noise_twin, indirect_rays=args.indirect_rays,
                       indirect_threshold=args.indirect_threshold, indirect_refreshes=args.indirect_refreshes,
                       indirect_bounces=args.indirect_bounces, indirect_normals=args.indirect_normals,
+                      sss_scale=_sss_scale_arg(args.sss_scale),
                       specular_prior_sigma=None if args.specular_prior_sigma == 0 else args.specular_prior_sigma)
     opts.roughness = _roughness_arg(args.roughness)
     state = {"last": -1.0}
@@ -126,6 +127,16 @@ def _roughness_arg(text: str):
         return float(text)
     except ValueError:
         raise FaceLightError(f"--roughness must be a number in (0, 1] or 'estimate' (got {text!r})") from None
+
+
+def _sss_scale_arg(text: str):
+    """--sss-scale: "estimate" (None: fit.sss_scale searches it) or a positive number (fixed)."""
+    if text is None or str(text).strip().lower() == "estimate":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise FaceLightError(f"--sss-scale must be a positive number or 'estimate' (got {text!r})") from None
 
 
 def _specular_summary(r: dict) -> str:
@@ -196,6 +207,9 @@ def _add_fit_parser(sub) -> None:
     p.add_argument("--holdout", default="", help="comma-separated frames to leave out of the fit and score")
     p.add_argument("--frames", default=None, help="comma-separated frames to fit (default: all not held out)")
     p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
+    p.add_argument("--sss-scale", default="estimate",
+                   help="the subsurface profile's scale (its distances times this; 1: d'Eon and Luebke's measured "
+                        "skin); 'estimate' (the default) searches it over 1/4..4 at the coarsest level")
     p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
     p.add_argument("--roughness", default="estimate",
                    help="global specular roughness (GGX alpha = r^2): a number in (0, 1] fixes it; 'estimate' "

@@ -381,6 +381,37 @@ def test_full_model_runs_with_its_indirect_light(ext, tiny, capfd):
 
 
 @needs_fit
+def test_cancel_in_the_indirect_pass_keeps_earlier_maps(ext, tiny):
+    """Esc while the full model's indirect pass runs (cancel asked at its first progress step)
+    stops the fit there and leaves the earlier maps byte for byte."""
+    fit_ops = _sub("operators.fit")
+    from facelight_addon.base.progress import Stage
+
+    _fit_state(tiny, model="full")
+    maps = tiny / "maps"
+    shutil.copytree(tiny / "gt", maps)
+    before = _tree_digest(maps)
+    job = fit_ops._Job(str(tiny), tiny / "gt" / "lights.json", fit_ops.make_options("full", 256, False), maps)
+    seen = threading.Event()
+    orig = job.progress
+
+    def progress(fraction, message):
+        orig(fraction, message)
+        if getattr(message, "stage", None) == Stage.INDIRECT:
+            seen.set()
+            job.cancel.set()
+
+    job.progress = progress
+    job.thread.start()
+    job.thread.join(timeout=600)
+    events = []
+    while not job.events.empty():
+        events.append(job.events.get())
+    assert seen.is_set() and events[-1] == ("cancelled",), events[-1:]
+    assert _tree_digest(maps) == before
+
+
+@needs_fit
 def test_separation_fresnel_reaches_the_core(ext, tiny):
     """The panel's Fresnel choice (baseline and positional) becomes FitOptions.separation_fresnel;
     an unknown value is refused in one line by the core's check."""

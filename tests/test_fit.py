@@ -843,8 +843,13 @@ def bad_inputs(tiny_master, tmp_path_factory):
         "missing lights.json": (dict(options=_fast()), [], "lights"),
         "unknown holdout": (dict(lights_path=lights, options=_fast(holdout=["nope"])),
                             ["--lights", lights, "--holdout", "nope"], "nope"),
-        "model full": (dict(lights_path=lights, options=_fast(model="full")), ["--lights", lights, "--model", "full"],
-                       "full"),
+        "indirect rays 0": (dict(lights_path=lights, options=_fast(model="full", indirect_rays=0)),
+                            ["--lights", lights, "--model", "full", "--indirect-rays", "0"], "indirect_rays"),
+        "indirect threshold 0": (dict(lights_path=lights, options=_fast(model="full", indirect_threshold=0.0)),
+                                 ["--lights", lights, "--model", "full", "--indirect-threshold", "0"],
+                                 "indirect_threshold"),
+        "sss scale negative": (dict(lights_path=lights, options=_fast(sss_scale=-1.0)),
+                               ["--lights", lights, "--sss-scale", "-1"], "sss_scale"),
         "resolution 100": (dict(lights_path=lights, options=_fast(resolution=100)),
                            ["--lights", lights, "--resolution", "100"], "100"),
         "baseline without envmap": (dict(lights_path=str(work / "noenv.json"), options=_fast(model="baseline")),
@@ -860,7 +865,8 @@ def bad_inputs(tiny_master, tmp_path_factory):
     }
 
 
-CASES = ["missing lights.json", "unknown holdout", "model full", "resolution 100", "baseline without envmap",
+CASES = ["missing lights.json", "unknown holdout", "indirect rays 0", "indirect threshold 0", "sss scale negative",
+         "resolution 100", "baseline without envmap",
          "negative normal prior", "roughness above 1", "roughness not a number", "negative specular prior"]
 
 

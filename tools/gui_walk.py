@@ -19,7 +19,7 @@ annotation tool, the modal jobs with their progress bars and Esc are the real on
  4. annotate  cam00's mirror photo in an Image Editor, zoomed on one corner of a bar; the tool:
               X removes that corner, a click (Snap off) places it again, Return finishes
  5. lights    Reconstruct Lights (saves the changed corner first, merged into the file)
- 6. fit       Fit Appearance, polarized, 256²
+ 6. fit       Fit Appearance, full (polarized + indirect light), 256²
  7. compare   Render Comparison for cam00, all_on: photo | render | error in an Image Editor
 
 WORK/walk.json records each step (ok, seconds, what it found); Blender quits when done, exit
@@ -304,7 +304,7 @@ def step_lights():
 def step_fit():
     view = area_of("VIEW_3D")
     state = bpy.context.scene.facelight_fit
-    state.model, state.resolution = "polarized", "256"
+    state.model, state.resolution = "full", "256"  # the full model: polarized plus indirect light
     scroll_sidebar(view, 26)  # down to the Appearance panel's Fit button
     yield 1.0
     with override(view):

@@ -60,19 +60,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
+from ..appearance import indirect as ind
 from ..appearance.fit import FitOptions, run_fit
 from ..appearance.fit.plan import Decision
+from ..appearance.fit.texel_maps import sample_coarser_map
 from ..appearance.texels import bake, check_resolution
 from ..base.atomic import write_json_atomic, write_text_atomic
 from ..base.errors import FaceLightError
+from ..geometry.raycast import RayCaster
 from ..io.capture import load_capture
 from ..io.exr import read_exr
 from ..io.obj import load_obj
 from .common import CORE_DIR, REPO_ROOT, default_capture_path, parse_list, table_cell
 
 HOLDOUT = ("pair03", "pair07", "pair11", "pair15")
-MODELS = ("baseline", "positional", "polarized")
+MODELS = ("baseline", "positional", "polarized", "full")
 TARGET_RES = 512
 GB = 1e9
 FIT_SOURCES = tuple(f"appearance/fit/{m}.py" for m in ("__init__", "options", "photos", "texel_maps", "weights", "plan",
@@ -81,7 +85,8 @@ FIT_SOURCES = tuple(f"appearance/fit/{m}.py" for m in ("__init__", "options", "p
     "appearance/texels/bake.py", "appearance/texels/visibility.py", "appearance/texels/shadows.py",
     "appearance/texels/sampling.py",
     "appearance/specular_kernel.py", "optics/reflectance.py", "optics/polarization.py", "geometry/raycast.py",
-    "optics/sss.py")  # relative to facelight_addon/
+    "optics/sss.py", "appearance/indirect/__init__.py", "appearance/indirect/samples.py",
+    "appearance/indirect/radiance.py", "appearance/fit/indirect_pass.py")  # relative to facelight_addon/
 #: switchable work-saving decisions: key -> (the plan decision it switches (fit.json plan `id`), FitOptions
 #: overrides, label)
 PLAN_CHECKS = {
@@ -167,11 +172,13 @@ def area_average(img, R, weight=None):
     return (out if img.ndim == 3 else out[..., 0]), den / (k * k)
 
 
-def map_errors(fit: dict, gt: dict, mesh_normal=None) -> dict:
+def map_errors(fit: dict, gt: dict, mesh_normal=None, openness=None) -> dict:
     """Errors of fitted maps against ground truth (dicts of diffuse, specular, normal, mask images;
     gt at its own resolution, area-averaged here). `mesh_normal` (R, R, 3): the mesh's own
     normals, scored over the same texels (the fit's starting point and prior: a fit that adds
-    nothing scores the same)."""
+    nothing scores the same). `openness` (R, R): the texels' openness; the albedo RMSE is also
+    given over the concave texels (openness < CONCAVE_OPENNESS) and the open ones, and the albedo
+    error's high-frequency energy (`high_frequency_rms`)."""
     R = fit["diffuse"].shape[0]
     gmask = gt.get("mask")
     gmask = np.ones(gt["diffuse"].shape[:2]) if gmask is None else (np.asarray(gmask) > 0.5).astype(np.float64)
@@ -196,6 +203,13 @@ def map_errors(fit: dict, gt: dict, mesh_normal=None) -> dict:
     out["albedo_scale_factors_rgb"] = [float(v) for v in factors]
     out["albedo_rmse_scale_corrected"] = rmse
     out["albedo_gt_mean_rgb"] = [float(v) for v in gd.mean(axis=0)]
+    out["albedo_high_frequency_rms"] = high_frequency_rms(np.asarray(fit["diffuse"], np.float64)[..., :3] - d, sel)
+    if openness is not None:
+        op = np.asarray(openness, np.float64)[sel]
+        for name, part in (("concave", op < CONCAVE_OPENNESS), ("open", op >= CONCAVE_OPENNESS)):
+            out[f"{name}_texels"] = int(part.sum())
+            out[f"albedo_rmse_{name}"] = float(np.sqrt(np.mean((fd[part] - gd[part]) ** 2))) if part.any() else None
+            out[f"albedo_bias_{name}"] = float(np.mean(fd[part] - gd[part])) if part.any() else None
     out["specular_rel_error"] = float(np.mean(np.abs(fs_ - gs)) / max(float(np.mean(gs)), 1e-300))
     out["specular_bias"] = float(np.mean(fs_) / max(float(np.mean(gs)), 1e-300) - 1.0)
     out["specular_gt_mean"] = float(np.mean(gs))
@@ -206,6 +220,43 @@ def map_errors(fit: dict, gt: dict, mesh_normal=None) -> dict:
     if mesh_normal is not None:
         out["mesh_normal_mean_deg"] = float(np.mean(angles_deg(np.asarray(mesh_normal, np.float64)[sel], gn)))
     return out
+
+
+#: texels below this openness count as concave in the benchmark's split (issue 15's definition: nose
+#: sides, eye sockets, under the chin, mouth corners)
+CONCAVE_OPENNESS = 0.8
+#: the Gaussian (texels) whose blur the high-frequency part of an error map is taken against
+HIGH_FREQUENCY_SIGMA = 2.0
+
+
+def high_frequency_rms(err, sel) -> float:
+    """RMS over `sel` (R, R) of err (R, R, C) minus its Gaussian blur (sigma HIGH_FREQUENCY_SIGMA
+    texels, normalized over `sel`): the texel-to-texel noise of an error map (the sampling noise of
+    indirect light, paper Fig. 8), without its smooth part."""
+    m = sel.astype(np.float64)
+    den = gaussian_filter(m, HIGH_FREQUENCY_SIGMA)
+    e = np.where(sel[..., None], err, 0.0)
+    blur = np.stack([gaussian_filter(e[..., c], HIGH_FREQUENCY_SIGMA) for c in range(e.shape[2])], -1)
+    hf = e - blur / np.maximum(den, 1e-12)[..., None]
+    return float(np.sqrt(np.mean(hf[sel] ** 2)))
+
+
+_OPENNESS: dict = {}
+
+
+def openness_image(capture, R, rays: int = 64, base: int = 256) -> np.ndarray:
+    """(R, R) each texel's openness (appearance.indirect.openness: 64 rays per texel of a 256^2
+    bake, bilinear to R; cached per capture and R): the split of the map errors into concave and
+    open texels, the same for every model and resolution."""
+    key = (str(capture.root), int(R))
+    if key not in _OPENNESS:
+        mesh = load_obj(capture.path(capture.mesh))
+        g0 = bake(mesh, base)
+        op = ind.openness(g0, RayCaster(mesh), np.arange(g0.n_texels), rays, seed=0)
+        geom = g0 if R == base else bake(mesh, int(R))
+        vals = op if R == base else np.clip(sample_coarser_map(g0, op[:, None], geom)[:, 0], 0.0, 1.0)
+        _OPENNESS[key] = geom.to_image(vals, fill=1.0)
+    return _OPENNESS[key]
 
 
 def scale_corrected_rmse(fit, gt) -> tuple[np.ndarray, float]:
@@ -397,6 +448,22 @@ class BenchFitRecord:
               "Cells: the re-render residuals and photo values summed over 1/32 x 1/32 cells of the UV map before "
               "the RMS, so the photos' per-pixel noise averages out and a light model's low-frequency shading "
               "error stays."]
+        if any(e.get("albedo_rmse_concave") is not None for e in (r.get("errors", {}) for r in self.rows)):
+            L += ["", f"Concavities (openness < {CONCAVE_OPENNESS:g}: the cosine-weighted share of a texel's "
+                  "hemisphere that sees no mesh, 64 rays per texel of a 256² bake) and open skin; the albedo "
+                  f"error's high-frequency RMS (the error minus its Gaussian blur of {HIGH_FREQUENCY_SIGMA:g} "
+                  "texels: the texel-to-texel noise); the fit's subsurface profile scale (fit.json sss_scale) "
+                  "and its indirect pass (texels that shot rays, seconds):", "",
+                  "| model | R | SSS | concave texels | albedo RMSE concave | bias concave | albedo RMSE open "
+                  "| bias open | albedo high-frequency RMS | SSS scale | indirect texels | indirect s |",
+                  "|" + "---|" * 12]
+            for r in self.rows:
+                e, ind_ = r.get("errors", {}), r.get("indirect") or {}
+                L.append(f"| {r['model']} | {r['resolution']} | {_on(r.get('sss'))} | {e.get('concave_texels', '–')} "
+                         f"| {_f(e.get('albedo_rmse_concave'), '{:.4f}')} | {_f(e.get('albedo_bias_concave'), '{:+.4f}')} "
+                         f"| {_f(e.get('albedo_rmse_open'), '{:.4f}')} | {_f(e.get('albedo_bias_open'), '{:+.4f}')} "
+                         f"| {_f(e.get('albedo_high_frequency_rms'), '{:.4f}')} | {_f(r.get('sss_scale'), '{:.3f}')} "
+                         f"| {ind_.get('texels', '–')} | {_f(ind_.get('seconds'), '{:.1f}')} |")
         if any(r.get("sources_differ") for r in self.rows + self.plan_checks):
             L += ["", f"\\* the fit sources ({', '.join(FIT_SOURCES)}) differed from that commit's "
                   "when the run was made (uncommitted changes)."]
@@ -643,7 +710,7 @@ def stage_seconds(report) -> dict:
     return out
 
 
-def _row(key, model, R, info, gt, upper, lower, mesh_normal=None):
+def _row(key, model, R, info, gt, upper, lower, mesh_normal=None, openness=None):
     rep = info["report"]
     row = {"key": key, "model": model, "resolution": R, "commit": info.get("commit"),
            "sources": info.get("sources"), "reused": bool(info.get("reused")),
@@ -680,7 +747,13 @@ def _row(key, model, R, info, gt, upper, lower, mesh_normal=None):
         held = [noise[n] for n, f in frames.items() if not f.get("fit") and n in noise]
         row["rerender"]["holdout_photo_noise"] = float(np.sqrt(np.mean(np.square(held)))) if held else None
         row["rerender"]["photo_noise"] = dict(noise)
-    row["errors"] = map_errors(read_maps(Path(info["argv"][-1])), gt, mesh_normal)
+    row["errors"] = map_errors(read_maps(Path(info["argv"][-1])), gt, mesh_normal, openness)
+    row["sss_scale"] = (rep.get("sss_scale") or {}).get("value")
+    ind_ = next((st.get("indirect") for st in rep.get("level_stats", []) if st.get("indirect")), None)
+    if ind_:
+        row["indirect"] = {"texels": ind_.get("texels"), "observed_texels": ind_.get("observed_texels"),
+                           "threshold": ind_.get("threshold"), "rays_per_texel": ind_.get("rays_per_texel"),
+                           "seconds": sum(ind_.get("seconds", {}).get(k, 0.0) for k in ("samples", "pass"))}
     return row
 
 
@@ -780,6 +853,7 @@ def targets(rows) -> list:
         t = None if r is None else r.get("total_seconds")
         add(f"polarized {R}² ≤ {lim:.0f} s", f"polarized {R}²" + ("" if r else " (not run)"),
             "–" if t is None else f"{t:.1f} s", None if t is None else t <= lim)
+    full_targets(rows, add)
     peaks = [(r["model"], r["peak_memory_bytes"]) for r in rows if r["resolution"] == 1024 and r.get("peak_memory_bytes")]
     if peaks:
         m, v = max(peaks, key=lambda x: x[1])
@@ -788,6 +862,48 @@ def targets(rows) -> list:
     else:
         add("peak memory ≤ 6 GB at 1024²", "1024² not run", "–", None)
     return out
+
+
+#: "does not raise" the open skin's albedo RMSE: within this of polarized's (the third digit)
+OPEN_SKIN_TOLERANCE = 5e-4
+
+
+def full_targets(rows, add) -> None:
+    """Issue 15's targets for the full model against polarized at each resolution both ran: the
+    concave texels' albedo RMSE >= 30 % lower, the open skin's not higher (OPEN_SKIN_TOLERANCE),
+    the held-out re-render error lower (with the photos' noise removed when there is a twin), and
+    at 512^2 and 1024^2 <= 20 % more fit time and <= 25 % more peak memory."""
+    both = sorted({r["resolution"] for r in rows if r["model"] == "full"} &
+                  {r["resolution"] for r in rows if r["model"] == "polarized"})
+    if not both:
+        add("full lowers the concave texels' albedo RMSE by ≥ 30 % against polarized", "not run", "–", None)
+        return
+    for R in both:
+        pz, fu = _pick(rows, "polarized", R), _pick(rows, "full", R)
+        a, b = pz["errors"].get("albedo_rmse_concave"), fu["errors"].get("albedo_rmse_concave")
+        gain = None if a is None or b is None or a <= 0 else (a - b) / a
+        add("full lowers the concave texels' albedo RMSE by ≥ 30 % against polarized", f"{R}²",
+            "–" if gain is None else f"polarized {a:.4f}, full {b:.4f}: {100 * gain:.1f} % lower",
+            None if gain is None else gain >= 0.30)
+        a, b = pz["errors"].get("albedo_rmse_open"), fu["errors"].get("albedo_rmse_open")
+        add("full does not raise the open skin's albedo RMSE", f"{R}²",
+            "–" if a is None or b is None else f"polarized {a:.4f}, full {b:.4f}",
+            None if a is None or b is None else b <= a + OPEN_SKIN_TOLERANCE)
+        what = "holdout_denoised" if pz["rerender"].get("holdout_denoised") is not None else "holdout"
+        a, b = pz["rerender"].get(what), fu["rerender"].get(what)
+        add("full lowers the held-out re-render error" + (", photo noise removed" if what.endswith("denoised") else ""),
+            f"{R}²", "–" if a is None or b is None else f"polarized {100 * a:.3f} %, full {100 * b:.3f} %",
+            None if a is None or b is None else b < a)
+        if R in (512, 1024):
+            ta, tb = pz.get("total_seconds"), fu.get("total_seconds")
+            add("full costs ≤ 20 % more fit time than polarized", f"{R}²",
+                "–" if not ta or not tb else f"polarized {ta:.1f} s, full {tb:.1f} s: {100 * (tb / ta - 1):+.1f} %",
+                None if not ta or not tb else tb <= 1.2 * ta)
+            ma, mb = pz.get("peak_memory_bytes"), fu.get("peak_memory_bytes")
+            add("full costs ≤ 25 % more peak memory than polarized", f"{R}²",
+                "–" if not ma or not mb else f"polarized {_gib(ma):.2f} GiB, full {_gib(mb):.2f} GiB: "
+                                            f"{100 * (mb / ma - 1):+.1f} %",
+                None if not ma or not mb else mb <= 1.25 * ma)
 
 
 # --- plot -------------------------------------------------------------------------------------
@@ -966,7 +1082,8 @@ def run_bench_fit(args, progress=lambda m: None) -> BenchFitRecord:
             continue
         if check is None:
             try:
-                rec.rows.append(dict(_row(key, m, R, info, gt, upper, lower, mesh_normal_image(capture, R)),
+                rec.rows.append(dict(_row(key, m, R, info, gt, upper, lower, mesh_normal_image(capture, R),
+                                         openness_image(capture, R)),
                                      sss=sss))
             except FaceLightError as err:
                 rec.failures.append({"key": key, "error": f"scoring: {err}"})

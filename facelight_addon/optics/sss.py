@@ -60,6 +60,14 @@ class DiffusionProfile:
         w = self.weights
         return (w * self.variances_mm2[:, None]).sum(0) / np.maximum(w.sum(0), 1e-300)
 
+    def scaled(self, scale: float) -> "DiffusionProfile":
+        """The profile with every distance times `scale` (variances times scale^2): one global
+        scattering length for a subject whose skin scatters further or less far than d'Eon and
+        Luebke's measured profile."""
+        if not (np.isfinite(scale) and scale > 0):
+            raise FaceLightError(f"sss: the profile's scale must be a positive number (got {scale!r})")
+        return DiffusionProfile(self.variances_mm2 * float(scale) ** 2, self.weights)
+
 
 SKIN = DiffusionProfile(SKIN_VARIANCES_MM2, SKIN_WEIGHTS_RGB)
 

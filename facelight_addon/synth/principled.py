@@ -7,12 +7,17 @@ random-walk subsurface scattering. Nothing of FaceLight's (1 - s0) composition i
 unpolarized photos: each is Cycles's Combined pass. Cycles cannot polarize, so a cross-polarized view's
 photo is made from the diffuse and glossy passes of the same render:
 
-    photo = 0.5 * diffuse + x * glossy,   diffuse = DiffCol (DiffDir + DiffInd), glossy likewise
+    photo = 0.5 * DiffCol (DiffDir + DiffInd) + GlossCol (x * GlossDir + 0.5 * GlossInd)
 
 0.5: an ideal linear analyzer on depolarized light (the diffuse passes hold the subsurface light in
 bpy 5.0.1: tests/test_cycles_units.py); x: the analyzer's leak of the bars' polarized specular light
 relative to Cycles's unpolarized Fresnel, per pixel, from compose.pair_factors (the one FaceLight
-factor left in these photos).
+factor left in these photos). Glossy Indirect is the specular reflection of light that bounced off
+the face first, depolarized by that diffuse bounce: the analyzer passes half of it, as of the
+diffuse (the paper treats indirect light as depolarized; glossy-glossy paths of the bars' own
+polarized light are the small rest). Before this split every glossy part got x (a few per cent):
+the cross-polarized views kept a few per cent instead of half of the specular reflection of the
+face's own light, which the unfiltered views (Combined) hold whole.
 
 Every pair frame is a render of its own (only that pair's bars on): light groups give only
 Combined passes, and a cross-polarized view needs each pair's diffuse and glossy parts. The all-on
@@ -82,25 +87,29 @@ def render_seeds(seed: int, twin_seed: int | None, n_pairs: int) -> dict:
 def cross_polarized_photo(cam: Camera, passes: dict[str, np.ndarray], bars, roughness: float, ior: float,
                           points_per_bar: int) -> np.ndarray:
     """(H, W, 3) photo of a cross-polarized view from one render's passes (module docstring):
-    0.5 * diffuse + x * glossy, x the analyzer leak of `bars` at each covered pixel."""
+    0.5 * diffuse + GlossCol (x GlossDir + 0.5 GlossInd), x the analyzer leak of `bars` at each
+    covered pixel."""
 
     diffuse = _pass_product(passes, DIFFUSE_PASSES)
     glossy = _pass_product(passes, GLOSSY_PASSES)
+    glossy_indirect = _pass_product(passes, GLOSSY_PASSES, direct=False)
     alpha = passes["alpha"]
     H, W = alpha.shape
     geom = pixel_geometry(cam, passes["Position"], passes["Normal"], alpha)
     analyzer = analyzer_axis_world(cam.world_to_camera, cam.polarizer_angle_deg)
     leak = pair_factors(geom, bars, roughness, ior, analyzer, points_per_bar).specular_analyzed
     img = ideal_analyzer_diffuse * (diffuse + glossy)  # uncovered pixels: nothing rendered there
-    img[geom.index] = ideal_analyzer_diffuse * diffuse[geom.index] + glossy[geom.index] * leak[:, None]
+    gi = geom.index
+    img[gi] = (ideal_analyzer_diffuse * (diffuse[gi] + glossy_indirect[gi])
+               + (glossy[gi] - glossy_indirect[gi]) * leak[:, None])
     return img.reshape(H, W, 3)
 
 
-def _pass_product(passes, names) -> np.ndarray:
-    """Color x (Direct + Indirect), flattened to (N, 3) float64: Cycles stores light passes
-    divided by their colour pass."""
-    col, direct, indirect = (passes[n].reshape(-1, 3).astype(np.float64) for n in names)
-    return col * (direct + indirect)
+def _pass_product(passes, names, direct: bool = True) -> np.ndarray:
+    """Color x (Direct + Indirect) (`direct` False: Color x Indirect), flattened to (N, 3) float64:
+    Cycles stores light passes divided by their colour pass."""
+    col, dir_, indirect = (passes[n].reshape(-1, 3).astype(np.float64) for n in names)
+    return col * (dir_ + indirect) if direct else col * indirect
 
 
 def read_render(path: Path, cross: bool, read_layers) -> dict[str, np.ndarray]:

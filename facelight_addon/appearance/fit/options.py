@@ -39,6 +39,9 @@ class FitOptions:
     # units; None: no prior (rho_s unregularised where no highlight is seen)
     specular_prior_sigma: float | None = fsp.SPECULAR_PRIOR_SIGMA
     specular_texels: int = 8192  # the seeded subset of the coarsest level's texels the specular pass uses
+    # the subsurface profile's scale (optics.sss.DiffusionProfile.scaled): None searches it at the
+    # first level (fit.sss_scale), a number fixes it (1: d'Eon and Luebke's measured profile)
+    sss_scale: float | None = None
     ior: float = 1.4
     lobe: str = "ggx"
     shadow_samples: int = 1
@@ -94,6 +97,9 @@ class FitOptions:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
                 raise FaceLightError(f"{name} must be an integer >= {lo} (got {v!r})")
+        v = self.sss_scale
+        if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+            raise FaceLightError(f"sss_scale must be a positive number, or unset to search it (got {v!r})")
         t = self.indirect_threshold
         if not (isinstance(t, (int, float)) and np.isfinite(t) and 0 < t <= 1):
             raise FaceLightError(f"indirect_threshold must be an openness in (0, 1] (1: every texel; got {t!r})")

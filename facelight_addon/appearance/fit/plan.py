@@ -34,6 +34,9 @@ class Decision(StrEnum):
     FRAMES = "frames"
     SSS_ON = "sss_on"
     SSS_OFF = "sss_off"
+    SSS_SCALE_ESTIMATED = "sss_scale_estimated"
+    SSS_SCALE_FIXED = "sss_scale_fixed"
+    SSS_NONE_FITS_BETTER = "sss_none_fits_better"
     NOISE_TWIN = "noise_twin"
     NOISE_WEIGHTS = "noise_weights"
     ROUGHNESS_ESTIMATED = "roughness_estimated"
@@ -70,6 +73,9 @@ DECISION_TEXT: dict[Decision, str] = {
     Decision.FRAMES: "frames",
     Decision.SSS_ON: "subsurface scattering on",
     Decision.SSS_OFF: "subsurface scattering off",
+    Decision.SSS_SCALE_ESTIMATED: "subsurface profile scaled by {scale:.3f}",
+    Decision.SSS_SCALE_FIXED: "subsurface profile scale fixed: {scale:g}",
+    Decision.SSS_NONE_FITS_BETTER: "subsurface scattering dropped: no scattering fits the photos better",
     Decision.NOISE_TWIN: "held-out frames scored against the noise twin too",
     Decision.NOISE_WEIGHTS: "frames weighted by their photos' noise",
     Decision.ROUGHNESS_ESTIMATED: "roughness estimated: {roughness:.4f} +- {sigma}",
@@ -338,3 +344,22 @@ def indirect_decision(plan, stats):
 
 
 OPENNESS_WORDS = "measured with 32 occlusion rays per texel at the first level"
+
+
+def sss_scale_decision(plan, scale):
+    """The subsurface profile's scale: searched (and what it gained against no scattering) or fixed."""
+    if not scale.estimated:
+        decide(plan, Decision.SSS_SCALE_FIXED, "--sss-scale", {"scale": scale.value}, scale=scale.value)
+        return
+    fields = dict(scale=scale.value, texels=scale.texels, cost_without_sss=scale.cost_without,
+                  cost_best=scale.cost_best, candidates=len(scale.candidates), seconds=round(scale.seconds, 3))
+    if scale.value <= 0:
+        decide(plan, Decision.SSS_NONE_FITS_BETTER,
+               f"the profile's scale searched over 1/4..4 on {scale.texels} texels of the first level: no scale "
+               f"fitted the fit frames better than no scattering (chi^2 {scale.cost_without:.1f} against "
+               f"{scale.cost_best:.1f} at best)", **fields)
+        return
+    decide(plan, Decision.SSS_SCALE_ESTIMATED,
+           f"one global factor on d'Eon and Luebke's profile distances, searched over 1/4..4 (and 0) on "
+           f"{scale.texels} texels of the first level: chi^2 {scale.cost_best:.1f} against {scale.cost_without:.1f} "
+           f"without scattering", {"scale": scale.value}, **fields)

@@ -28,16 +28,25 @@ from .indirect_pass import IndirectPass, measure_openness
 from .maps import write_maps
 from .options import COARSEST, FitCancelled, FitOptions, FitResult, levels_for
 from .photos import Photos, frame_noise, load_twin_photos, sample_photos, tile_observations, views_per_texel
-from .plan import indirect_decision, input_decisions, noise_decision, noise_twin_decision, plan_lights, work_decisions
+from .plan import (
+    indirect_decision,
+    input_decisions,
+    noise_decision,
+    noise_twin_decision,
+    plan_lights,
+    sss_scale_decision,
+    work_decisions,
+)
 from .report import ERROR_CELLS, StageClock, accumulate_errors, error_cell, fit_report, merge_history, specular_report
+from .sss_scale import SSSScale, kappa_for, search_sss_scale
 from .texel_maps import (
     SurelyLit,
     fill_nearest,
     neighbour_values_mean,
     sample_coarser_map,
-    sss_ratio,
     tile_boundary,
     tile_neighbours,
+    unshadowed_irradiance,
 )
 from .weights import (
     PreparedTile,
@@ -90,6 +99,7 @@ class FitRun:
     noise: np.ndarray | None = None  # (V, F) relative photo noise
     openness: tuple | None = None  # (geometry, openness) of the first level's texels (the full model)
     indirect_stats: dict | None = None  # the final level's indirect pass (the full model)
+    sss_scale: SSSScale | None = None  # the subsurface profile's scale (searched at the first level)
     iterations: list = field(default_factory=list)
     level_stats: list = field(default_factory=list)
 
@@ -172,12 +182,18 @@ class LevelFit:
                                                         "terms": 0.0, "specular_reexpand": 0.0, "solve": 0.0}}
         self.level_iters = []
         self.kappa = None
+        self.E = None  # the unshadowed irradiance maps the SSS ratio scatters (kept for the scale search)
         # keep this level's surely-lit pairs for the next one (when it may skip rays by them)
         self.lit_now = (SurelyLit(geom, run.ls.n_lights) if opts.shadow_reuse and opts.shadow_samples > 0
                         and not self.last else None)
         if opts.sss:
             t = time.perf_counter()
-            self.kappa = sss_ratio(geom, run.ls, self.normal0, observed, len(run.frames))
+            self.E = unshadowed_irradiance(geom, run.ls, self.normal0, observed, len(run.frames))
+            if run.sss_scale is None and opts.sss_scale is not None:
+                run.sss_scale = SSSScale(float(opts.sss_scale), False)
+            self.kappa = kappa_for(geom, self.E, 1.0 if run.sss_scale is None else run.sss_scale.value)
+            if run.sss_scale is not None:
+                self.E = None
             self.stats["seconds"]["sss"] = time.perf_counter() - t
         self.tiles = [observed[s:s + opts.tile_texels] for s in range(0, observed.size, opts.tile_texels)]
         self.level_ref = None  # the first tile's data weights scale every tile's smoothness
@@ -281,7 +297,7 @@ class LevelFit:
         run, opts = self.run, self.run.opts
         n_levels, R, li = len(run.levels), self.R, self.li
         spec_sub = None
-        if li == 0 and (opts.roughness is None or run.prior_on):  # a seeded subset of the level's texels
+        if li == 0 and (opts.roughness is None or run.prior_on or self.E is not None):  # a seeded subset
             rng = np.random.default_rng(0)
             spec_sub = np.sort(rng.choice(self.observed, min(opts.specular_texels, self.observed.size), replace=False))
         tiles = self.tiles
@@ -325,6 +341,10 @@ class LevelFit:
                                                      run.prior_on, run.check_cancel, run.say)
         run.model = replace(run.model, lobe=rf.make_lobe(opts.lobe, run.spec_est.roughness))
         self.sopt = replace(self.sopt, **prior_options(run.spec_prior))
+        if self.E is not None:  # the subsurface profile's scale, at the roughness found
+            run.sss_scale = search_sss_scale(self, packed, spec_sub, self.kappa, opts, self.sopt, run.check_cancel)
+            self.kappa = kappa_for(self.geom, self.E, run.sss_scale.value)
+            self.E = None
 
     def count_prepared(self, packed):
         stats, terms = self.stats, packed.terms
@@ -465,6 +485,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
         noise_decision(run.plan, opts, run.noise, run.frames)
     if run.indirect_stats is not None:
         indirect_decision(run.plan, run.indirect_stats)
+    if run.sss_scale is not None:
+        sss_scale_decision(run.plan, run.sss_scale)
     check_cancel()
     spec_doc, confidence = specular_report(opts, run.spec_est, run.spec_prior, run.prior_on, level.spec_info,
                                            level.solved, run.plan, run.levels[0])
@@ -472,6 +494,8 @@ def run_fit(capture_path, lights_path=None, options: FitOptions | None = None, o
                         run.frame_names, run.fit_mask)
     report["model_params"]["roughness"] = spec_doc["roughness"]["value"]
     report.update(spec_doc)
+    if run.sss_scale is not None:
+        report["sss_scale"] = run.sss_scale.to_dict()
     t = time.perf_counter()
     maps = write_maps(out_dir, level.geom, level.normal, level.albedo, level.rho_s, level.solved, report, clock, t,
                       confidence)

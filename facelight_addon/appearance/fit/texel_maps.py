@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from ...optics.sss import TextureSSS
+from ...optics.sss import SKIN, TextureSSS
 from .. import texels as ts
 
 
@@ -69,12 +69,9 @@ def fill_nearest(geom, values, have):
     return out
 
 
-def sss_ratio(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
-    """kappa (N, F, 3): the ratio of each frame's scattered to unscattered diffuse irradiance at
-    the texels (sss.TextureSSS on the irradiance of the starting normals, shadows left out). The
-    fit multiplies its diffuse terms by it: rho_d * S(E) / E * E = rho_d * S(E), the
-    post-scatter albedo model of docs/model.md, as a fixed point refreshed at each level."""
-
+def unshadowed_irradiance(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
+    """(N, F, 3) each frame's diffuse irradiance at the observed texels from their starting
+    normals, shadows left out (0 elsewhere): what `sss_ratio` scatters."""
     E = np.zeros((geom.n_texels, n_frames, 3))
     memberf = ls.member.astype(np.float64)
     step = max(1, chunk // max(ls.n_lights, 1))
@@ -83,9 +80,17 @@ def sss_ratio(geom, ls, normal0, observed, n_frames, chunk=1 << 20):
         l, Ej = ls.lights.incident(geom.position[ti])
         c = np.maximum(np.einsum("tjk,tk->tj", l, normal0[ti]), 0.0)
         E[ti] = np.matmul(memberf, np.asarray(Ej) * c[..., None])
-    op = TextureSSS(geom.to_image(geom.stretch.astype(np.float64), fill=1.0), geom.mask_image())
+    return E
+
+
+def sss_ratio(geom, E, profile=SKIN):
+    """kappa (N, F, 3): the ratio of each frame's scattered to unscattered diffuse irradiance E
+    (`unshadowed_irradiance`) at the texels (sss.TextureSSS with `profile`). The fit multiplies
+    its diffuse terms by it: rho_d * S(E) / E * E = rho_d * S(E), the post-scatter albedo model
+    of docs/model.md, as a fixed point refreshed at each level."""
+    op = TextureSSS(geom.to_image(geom.stretch.astype(np.float64), fill=1.0), geom.mask_image(), profile=profile)
     kappa = np.ones_like(E)
-    for f in range(n_frames):
+    for f in range(E.shape[1]):
         blurred = geom.from_image(op.apply(geom.to_image(E[:, f])))
         ref = np.maximum(E[:, f], 1e-6 * max(float(E[:, f].max()), 1e-300))
         kappa[:, f] = np.clip(np.where(E[:, f] > 0, blurred / ref, 1.0), 0.25, 4.0)
