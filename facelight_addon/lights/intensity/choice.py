@@ -103,7 +103,9 @@ def combine_calibrations(mirror: IntensityCalibration, mirror_sigma: np.ndarray,
       from the photos' noise (diagnostics["bar_covariance_relative"]) without each component's
       scale direction (only the reference sets those). A pair lit only together is tied in (b): its
       split is weakly seen, its sum well, and the joint weighting keeps the sum from (b) and the
-      split from (a). The points keep (b)'s profile along the bar.
+      split from (a). Along the bar the points keep (a)'s profile (the mirror images the bar's
+      radiance along its length; the faces' profile is their shading's, which interreflection
+      and subsurface light skew), scaled to the combined totals.
     Returns (the combined calibration, per-bar records, warnings)."""
     names = list(mirror.names)
     inten = mirror.intensities.copy()
@@ -180,7 +182,12 @@ def combine_calibrations(mirror: IntensityCalibration, mirror_sigma: np.ndarray,
             choices[n] = rec
             continue
         factor, fb = weights[n]
-        inten[b] = faces.intensities[j] * scale * factor
+        # the joint totals (per channel), along the bar the mirror's profile: the sphere images the
+        # bar's radiance along its length directly, the faces see it through their shading only (on
+        # a Cycles principled-sss capture their 10-point profiles ran from 0 to 1.7x a uniform bar's,
+        # interreflection and subsurface light read as light from one end)
+        total = (faces.intensities[j] * scale * factor).sum(axis=0)
+        inten[b] = mirror.intensities[b] * (total / np.maximum(mirror.intensities[b].sum(axis=0), 1e-300))
         rec.update({"source": "faces" if fb >= 0.99 else "mirror" if fb <= 0.01 else "combined",
                     "faces_weight": fb, "total": float(inten[b].sum(axis=0).mean()),
                     "reason": f"both, by their uncertainties (the faces' share {fb:.2f})"})
