@@ -35,6 +35,8 @@ from facelight_addon.appearance import solver as fs
 from facelight_addon.appearance import terms as ft
 from facelight_addon.appearance import texels as ts
 from facelight_addon.appearance.fit import photos as fit_photos
+from facelight_addon.appearance.fit.sss_scale import kappa_for
+from facelight_addon.appearance.fit.texel_maps import unshadowed_irradiance
 from facelight_addon.appearance.fit import plan as fit_plan
 from facelight_addon.appearance.fit import report as fit_report
 from facelight_addon.appearance.fit import texel_maps as fit_texel_maps
@@ -325,7 +327,8 @@ def test_outer_loop_converges_on_every_well_lit_texel(head):
 SCALE = 4  # camera resolution factor of the exact capture
 
 
-def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed=0, facing=0.6, mesh_normals=False):
+def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed=0, facing=0.6, mesh_normals=False,
+                        sss_scale=None):
     """A capture whose photos are FaceLight's own model: the frontal patch of the tiny head
     (z in 0.01..0.05 m, faces turned to the cameras: cosine to them above `facing`), the
     cameras at 4x resolution, one frame per bar, and photos P (per camera and frame) solved so
@@ -336,6 +339,8 @@ def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed
     frame's median value per sample (seeded): the fit's noise model (fit with `_known_noise`, the
     photo-noise measurement cannot read such photos). `mesh_normals`: the true normals are the
     mesh's (written to gt/normal.exr): no normal detail for the normal prior to hold back.
+    `sss_scale`: the diffuse scattered as the fit models it at that profile scale (the SSS ratio
+    of the unshadowed irradiance at the mesh normals, fit.sss_scale.kappa_for), at the bake R.
 
     Returns the bake, the observed texels, the truth, which texels the frames determine and each
     observed texel's `highlight`: its brightest specular light over its observations and frames,
@@ -397,6 +402,9 @@ def _make_exact_capture(src, dst, roughness=0.45, specular=None, noise=0.0, seed
     ft.expand_specular(terms, ls, gt["normal"][obs], geom.tangent[obs].astype(np.float64), model.lobe)
     D, S = fs.evaluate(terms, np.zeros((obs.size, 2)))
     Dd = gt["diffuse"][obs][ot][:, None, :] * D
+    if sss_scale is not None:
+        E = unshadowed_irradiance(geom, ls, geom.normal, obs, len(cap.frames))
+        Dd = Dd * kappa_for(geom, E, sss_scale)[obs][ot]
     Ss = gt["specular"][obs][ot][:, None, None] * S
     Y = Dd + Ss
     scale = np.array([np.median(Y[:, f].mean(axis=1)[Y[:, f].mean(axis=1) > 0]) for f in range(Y.shape[1])])
@@ -473,6 +481,31 @@ def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_captur
     assert np.percentile(np.abs(alb).max(axis=1), 99) <= 1e-4
     assert np.median(np.abs(spec)) <= 1e-4
     assert ex["result"].report["fit_rel_rmse"] < 0.01
+
+
+@pytest.mark.slow
+def test_sss_scale_search_follows_the_photos_profile_scale(tiny_master, tmp_path, monkeypatch):
+    """Photos made by the fit's own model with its SSS at a profile scale of 0.5 and of 2 (1 %
+    noise, the tiny head's frontal half): the first level's search prefers scattering to none,
+    and a larger scale in the photos gives a larger scale found. It is biased low (0.25 and 1.29
+    when this was written: each candidate's solve lets the normals and albedo take part of the
+    scattering's pattern), which docs/fit.md states."""
+    found = {}
+    for true_scale in (0.5, 2.0):
+        ex = _make_exact_capture(tiny_master, tmp_path / f"sss{true_scale}", noise=0.01, sss_scale=true_scale,
+                                 facing=0.0)
+        _known_noise(monkeypatch, 0.01)
+        dst = ex["dir"]
+        res = fit.run_fit(dst, dst / "gt/lights.json", _options(resolution=R, sss=True, roughness=0.45), dst / "maps")
+        doc = res.report["sss_scale"]
+        print(f"sss scale {true_scale}: found {doc['value']:.3f}; chi2 {doc['cost_best']:.1f} against "
+              f"{doc['cost_without_sss']:.1f} without; {len(doc['candidates'])} candidates, {doc['seconds']:.1f} s")
+        assert doc["estimated"] and doc["value"] > 0
+        assert doc["cost_best"] < doc["cost_without_sss"]
+        assert any(p["id"] == "sss_scale_estimated" for p in res.report["plan"])
+        found[true_scale] = doc["value"]
+    assert found[2.0] > 3.0 * found[0.5]
+    assert 0.5 < found[2.0] < 2.5
 
 
 def test_run_fit_on_forward_model_photos_meets_the_exactness_bounds(exact_capture):

@@ -86,7 +86,8 @@ FIT_SOURCES = tuple(f"appearance/fit/{m}.py" for m in ("__init__", "options", "p
     "appearance/texels/sampling.py",
     "appearance/specular_kernel.py", "optics/reflectance.py", "optics/polarization.py", "geometry/raycast.py",
     "optics/sss.py", "appearance/indirect/__init__.py", "appearance/indirect/samples.py",
-    "appearance/indirect/radiance.py", "appearance/fit/indirect_pass.py")  # relative to facelight_addon/
+    "appearance/indirect/radiance.py", "appearance/fit/indirect_pass.py",
+    "appearance/fit/sss_scale.py")  # relative to facelight_addon/
 #: switchable work-saving decisions: key -> (the plan decision it switches (fit.json plan `id`), FitOptions
 #: overrides, label)
 PLAN_CHECKS = {
