@@ -495,9 +495,10 @@ def test_principled_capture_validates_and_records_its_route(principled_run):
 
 def test_principled_photos_are_cycles_passes(principled_run):
     """Unpolarized photos are the Combined pass of their own render (to half-float rounding); a
-    cross-polarized photo is 0.5 x its render's diffuse passes + the analyzer leak x its glossy
-    passes, the leak from compose.pair_factors at the render's Position/Normal; the diffuse and
-    glossy passes add up to Combined (the subsurface light is inside the diffuse ones)."""
+    cross-polarized photo is 0.5 x its render's diffuse passes + the analyzer leak x its Glossy
+    Direct + 0.5 x its Glossy Indirect (the face's own light, depolarized by its diffuse bounce),
+    the leak from compose.pair_factors at the render's Position/Normal; the diffuse and glossy
+    passes add up to Combined (the subsurface light is inside the diffuse ones)."""
     from facelight_addon.io.capture import load_capture
     from facelight_addon.io.exr import read_exr
     from facelight_addon.optics.polarization import analyzer_axis_world
@@ -524,11 +525,14 @@ def test_principled_photos_are_cycles_passes(principled_run):
             bars = rig.bars if frame == "all_on" else rig.bars_of_pair(frame)
             leak = compose.pair_factors(geom, bars, 0.45, 1.4, analyzer_axis_world(cam.world_to_camera, 90.0),
                                         4).specular_analyzed
+            gi = _raw_part(path, "Glossy Color") * _raw_part(path, "Glossy Indirect")
+            gd = (g - gi).reshape(-1, 3)
             want = 0.5 * (d + g).reshape(-1, 3)
-            want[geom.index] = 0.5 * d.reshape(-1, 3)[geom.index] + g.reshape(-1, 3)[geom.index] * leak[:, None]
+            want[geom.index] = (0.5 * (d.reshape(-1, 3)[geom.index] + gi.reshape(-1, 3)[geom.index])
+                                + gd[geom.index] * leak[:, None])
             np.testing.assert_allclose(photo, want.reshape(photo.shape), rtol=1e-3, atol=1e-5)
-            # the analyzer passes only a weak share of the glossy light (0.5 would be no polarization at all)
-            share = float((photo - 0.5 * d).sum() / g.sum())
+            # the analyzer passes only a weak share of the bars' glossy light (0.5 would be no polarization)
+            share = float((photo - 0.5 * (d + gi)).sum() / gd.sum())
             print(f"{cam.name} {frame}: glossy share of Combined {g.sum() / combined.sum():.3f}, leak {share:.3f}")
             assert 0.0 <= share < 0.25 and g.sum() > 0.01 * combined.sum()
     assert principled.DIFFUSE_PASSES[0] == "Diffuse Color"

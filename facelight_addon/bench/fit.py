@@ -916,12 +916,17 @@ def plot(rows, path: Path, title: str) -> Path | None:
     import matplotlib.ticker  # noqa: F401
 
     denoised = any(r["rerender"].get("holdout_denoised") is not None for r in rows)
-    fig, axes = plt.subplots(1, 3 if denoised else 2, figsize=(16 if denoised else 11, 4.2))
+    concave = any(r["errors"].get("albedo_rmse_concave") is not None for r in rows)
+    n = 2 + denoised + concave
+    fig, axes = plt.subplots(1, n, figsize=(5.4 * n, 4.2))
     panels = [(axes[0], lambda r: _pct(r["rerender"].get("holdout"))),
               (axes[1], lambda r: r["errors"].get("albedo_rmse"))]
     if denoised:
         panels.append((axes[2], lambda r: _pct(r["rerender"].get("holdout_denoised"))))
-    marks = {"baseline": ("o", "tab:gray"), "positional": ("s", "tab:blue"), "polarized": ("^", "tab:red")}
+    if concave:
+        panels.append((axes[-1], lambda r: r["errors"].get("albedo_rmse_concave")))
+    marks = {"baseline": ("o", "tab:gray"), "positional": ("s", "tab:blue"), "polarized": ("^", "tab:red"),
+             "full": ("D", "tab:green")}
     for model, sss in dict.fromkeys((r["model"], bool(r.get("sss"))) for r in rows):
         rs = sorted((r for r in rows if r["model"] == model and bool(r.get("sss")) == sss and r.get("total_seconds")),
                     key=lambda r: r["resolution"])
@@ -947,6 +952,8 @@ def plot(rows, path: Path, title: str) -> Path | None:
     axes[1].set_ylabel("diffuse albedo RMSE")
     if denoised:
         axes[2].set_ylabel("held-out re-render rel. RMSE, photo noise removed (%)")
+    if concave:
+        axes[-1].set_ylabel(f"diffuse albedo RMSE, concave texels (openness < {CONCAVE_OPENNESS:g})")
     for ax in axes:
         ax.set_xlabel("fit run time (s)")
         if ts and max(ts) > 8 * min(ts):  # log time axis only when the times span a decade
