@@ -218,7 +218,7 @@ class FACELIGHT_PG_fit(bpy.types.PropertyGroup):
         name="Fresnel", items=SEPARATION_FRESNEL, default="p",  # the core's FitOptions default
         description="Baseline and Positional: the Fresnel curve of the views without an analyzer")
     # the full model's indirect light (the core's FitOptions defaults)
-    indirect_rays: IntProperty(name="Indirect Rays", default=16, min=1, soft_max=256,
+    indirect_rays: IntProperty(name="Indirect Rays", default=64, min=1, soft_max=256,
                                description="Full: fixed rays per concave texel that gather the light the face sends "
                                            "itself")
     indirect_threshold: FloatProperty(name="Openness Below", default=0.9, min=0.05, max=1.0, precision=2,

@@ -207,6 +207,8 @@ def map_errors(fit: dict, gt: dict, mesh_normal=None, openness=None) -> dict:
     out["albedo_high_frequency_rms"] = high_frequency_rms(np.asarray(fit["diffuse"], np.float64)[..., :3] - d, sel)
     if openness is not None:
         op = np.asarray(openness, np.float64)[sel]
+        out["albedo_high_frequency_rms_concave"] = high_frequency_rms(
+            np.asarray(fit["diffuse"], np.float64)[..., :3] - d, sel & (np.asarray(openness) < CONCAVE_OPENNESS))
         for name, part in (("concave", op < CONCAVE_OPENNESS), ("open", op >= CONCAVE_OPENNESS)):
             out[f"{name}_texels"] = int(part.sum())
             out[f"albedo_rmse_{name}"] = float(np.sqrt(np.mean((fd[part] - gd[part]) ** 2))) if part.any() else None

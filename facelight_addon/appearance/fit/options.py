@@ -83,7 +83,7 @@ class FitOptions:
     # texel, the openness below which a texel shoots them (1: every texel), the refreshes of the
     # indirect light between the pass's solves, the bounces (2: the sources' own indirect light
     # too), whether the pass moves the normals too (the paper's: albedo and rho_s only), the seed
-    indirect_rays: int = 16
+    indirect_rays: int = 64
     indirect_threshold: float = 0.9
     indirect_refreshes: int = 2
     indirect_bounces: int = 1
