@@ -244,9 +244,9 @@ def _add_fit_parser(sub) -> None:
                    help=f"full: refreshes of the indirect light between solves ({FitOptions.indirect_refreshes})")
     p.add_argument("--indirect-bounces", type=int, default=FitOptions.indirect_bounces,
                    help=f"full: bounces of indirect light ({FitOptions.indirect_bounces}; 2 adds the sources' own)")
-    p.add_argument("--indirect-normals", action="store_true",
-                   help="full: let the indirect pass move the normals too (default: albedo and rho_s only, as in "
-                        "the paper)")
+    p.add_argument("--no-indirect-normals", dest="indirect_normals", action="store_false",
+                   help="full: the indirect pass solves albedo and rho_s only, as the paper does (default: it moves "
+                        "the normals too, measured better: docs/fit.md)")
     p.add_argument("--specular-smoothness", type=float, default=10.0, help="first-difference penalty on rho_s (10)")
     p.add_argument("--albedo-smoothness", type=float, default=0.1, help="first-difference penalty on albedo (0.1)")
     p.set_defaults(func=cmd_fit)

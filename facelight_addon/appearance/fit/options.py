@@ -82,12 +82,13 @@ class FitOptions:
     # the full model's texture-space indirect light (appearance.indirect, fit.indirect_pass): rays per
     # texel, the openness below which a texel shoots them (1: every texel), the refreshes of the
     # indirect light between the pass's solves, the bounces (2: the sources' own indirect light
-    # too), whether the pass moves the normals too (the paper's: albedo and rho_s only), the seed
+    # too), whether the pass moves the normals too (the paper solves albedo and rho_s only; with the
+    # normals the concavities' normals came out 0.4-0.8 deg better, docs/fit.md), the seed
     indirect_rays: int = 64
     indirect_threshold: float = 0.9
     indirect_refreshes: int = 2
     indirect_bounces: int = 1
-    indirect_normals: bool = False
+    indirect_normals: bool = True
     indirect_seed: int = 0
 
     def check(self) -> None:
