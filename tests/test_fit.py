@@ -487,16 +487,17 @@ def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_captur
 def test_sss_scale_search_follows_the_photos_profile_scale(tiny_master, tmp_path, monkeypatch):
     """Photos made by the fit's own model with its SSS at a profile scale of 0.5 and of 2 (1 %
     noise, the tiny head's frontal half): the first level's search prefers scattering to none,
-    and a larger scale in the photos gives a larger scale found. It is biased low (0.25 and 1.29
-    when this was written: each candidate's solve lets the normals and albedo take part of the
-    scattering's pattern), which docs/fit.md states."""
+    and a larger scale in the photos gives a larger scale found. It is biased low (0.25 and 1.0
+    when this was written: fit/sss_scale.py's docstring says why, and why the search is not the
+    default)."""
     found = {}
     for true_scale in (0.5, 2.0):
         ex = _make_exact_capture(tiny_master, tmp_path / f"sss{true_scale}", noise=0.01, sss_scale=true_scale,
                                  facing=0.0)
         _known_noise(monkeypatch, 0.01)
         dst = ex["dir"]
-        res = fit.run_fit(dst, dst / "gt/lights.json", _options(resolution=R, sss=True, roughness=0.45), dst / "maps")
+        res = fit.run_fit(dst, dst / "gt/lights.json", _options(resolution=R, sss=True, roughness=0.45,
+                                                                sss_scale=None), dst / "maps")
         doc = res.report["sss_scale"]
         print(f"sss scale {true_scale}: found {doc['value']:.3f}; chi2 {doc['cost_best']:.1f} against "
               f"{doc['cost_without_sss']:.1f} without; {len(doc['candidates'])} candidates, {doc['seconds']:.1f} s")
@@ -504,7 +505,7 @@ def test_sss_scale_search_follows_the_photos_profile_scale(tiny_master, tmp_path
         assert doc["cost_best"] < doc["cost_without_sss"]
         assert any(p["id"] == "sss_scale_estimated" for p in res.report["plan"])
         found[true_scale] = doc["value"]
-    assert found[2.0] > 3.0 * found[0.5]
+    assert found[2.0] >= 3.0 * found[0.5]
     assert 0.5 < found[2.0] < 2.5
 
 

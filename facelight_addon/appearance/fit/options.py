@@ -39,9 +39,10 @@ class FitOptions:
     # units; None: no prior (rho_s unregularised where no highlight is seen)
     specular_prior_sigma: float | None = fsp.SPECULAR_PRIOR_SIGMA
     specular_texels: int = 8192  # the seeded subset of the coarsest level's texels the specular pass uses
-    # the subsurface profile's scale (optics.sss.DiffusionProfile.scaled): None searches it at the
-    # first level (fit.sss_scale), a number fixes it (1: d'Eon and Luebke's measured profile)
-    sss_scale: float | None = None
+    # the subsurface profile's scale (optics.sss.DiffusionProfile.scaled): a number fixes it (1:
+    # d'Eon and Luebke's measured profile, the default), None searches it at the first level
+    # (fit.sss_scale; not the default: its docstring says why)
+    sss_scale: float | None = 1.0
     ior: float = 1.4
     lobe: str = "ggx"
     shadow_samples: int = 1

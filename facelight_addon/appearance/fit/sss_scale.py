@@ -1,4 +1,5 @@
-"""One global scale of the subsurface scattering profile, searched at the first level.
+"""One global scale of the subsurface scattering profile, searched at the first level
+(`--sss-scale estimate`; the default keeps the measured profile, scale 1: below).
 
 FaceLight's diffusion profile (d'Eon and Luebke's, optics.sss) is fixed, and real subjects'
 skin scatters further or less far: measured on a Cycles random-walk capture, the fit's SSS at
@@ -10,9 +11,20 @@ the robust weights of the first solve held fixed so that the cost is one functio
 cost is the chi^2 of the fit frames. s = 0 (no scattering) is a candidate: when it wins, the fit
 runs without SSS and says so.
 
-Candidates: 0, then a log grid 1/4 ... 4 (a quarter to four times the measured profile's
-lengths; skin's mean free paths differ between people by less than that), then Brent's method on
-log s in the bracket about the best grid point, to 2 % of s.
+Candidates: 1, 1/2 and 2, walking outwards on the log grid 1/4 ... 4 while the best is at the
+end (a quarter to four times the measured profile's lengths; skin's mean free paths differ
+between people by less than that), then two steps of successive parabolic interpolation in log s
+through the three best, and 0: about 6 evaluations, ~9 s at 256² on the principled-sss capture
+(Brent's method to 2 % took 17 and 34 s).
+
+Why it is not the default: the profiled cost is flat and not smooth near its minimum (on the
+principled-sss capture 1.0 and 0.97 differ by 5e-5 of the chi^2, the 0.93 candidate scored
+worse than both), and on photos made by the fit's own model at scales 0.5 and 2 it found 0.25
+and 1.0 (Brent: 0.25 and 1.29): the fit's SSS ratio is taken from the unshadowed irradiance at
+the starting normals, which varies on the profile's scale only at horizons and chart borders, so
+the data say little about s; the robust weights of the first candidate (s = 1) favour it; without
+them no scattering scored best on photos made with it. A scale the fit measures this poorly is
+not one to change the maps by unasked.
 """
 
 from __future__ import annotations
@@ -21,7 +33,6 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import optimize
 
 from ...optics.sss import SKIN
 from .. import solver as fs
@@ -31,8 +42,8 @@ from .weights import fit_view, frame_scales, robust_weights, weigh
 
 #: the log grid of profile scales searched (0, no scattering, is tried too)
 SCALE_GRID = (0.25, 0.5, 1.0, 2.0, 4.0)
-#: Brent's tolerance on log(scale)
-LOG_XTOL = 0.02
+#: steps of successive parabolic interpolation in log s about the best grid point
+PARABOLA_STEPS = 2
 
 
 @dataclass
@@ -103,15 +114,34 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
         order.append({"scale": float(s), "cost": c, "seconds": round(time.perf_counter() - t, 3)})
         return c
 
-    cost(1.0)  # the measured profile first: its robust weights hold for every candidate
+    # the measured profile first (its robust weights hold for every candidate), then its neighbours
+    # on the log grid, walking outwards while the best is at the end; then successive parabolic
+    # interpolation in log s through the three best, and no scattering
     grid = list(SCALE_GRID)
-    costs = [cost(s) for s in grid]
+    k = grid.index(1.0)
+    for j in (k, k - 1, k + 1):
+        cost(grid[j])
+    while True:
+        done = [j for j in range(len(grid)) if round(grid[j], 9) in cache]
+        b = min(done, key=lambda j: cache[round(grid[j], 9)])
+        nxt = b - 1 if b == min(done) else b + 1 if b == max(done) else None
+        if nxt is None or not 0 <= nxt < len(grid):
+            break
+        cost(grid[nxt])
+    if 0 < b < len(grid) - 1:
+        for _ in range(PARABOLA_STEPS):
+            pts = sorted(((np.log(c["scale"]), c["cost"]) for c in order if c["scale"] > 0), key=lambda p: p[1])[:3]
+            (x0, y0), (x1, y1), (x2, y2) = sorted(pts)
+            den = (x0 - x1) * (x0 - x2) * (x1 - x2)
+            a2 = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den if den else 0.0
+            if not a2 > 0:
+                break
+            a1 = (x2 ** 2 * (y0 - y1) + x1 ** 2 * (y2 - y0) + x0 ** 2 * (y1 - y2)) / den
+            v = float(np.exp(np.clip(-a1 / (2 * a2), np.log(grid[b - 1]), np.log(grid[b + 1]))))
+            if min(abs(np.log(v) - np.log(c["scale"])) for c in order if c["scale"] > 0) < 0.01:
+                break
+            cost(v)
     c0 = cost(0.0)
-    k = int(np.argmin(costs))
-    if 0 < k < len(grid) - 1:
-        f = lambda x: cost(float(np.exp(x)))  # noqa: E731
-        optimize.minimize_scalar(f, bracket=(np.log(grid[k - 1]), np.log(grid[k]), np.log(grid[k + 1])),
-                                 method="brent", options={"xtol": LOG_XTOL, "maxiter": 20})
     best = min(order, key=lambda c: c["cost"])
     value = best["scale"] if best["cost"] < c0 else 0.0
     return SSSScale(value, True, order, T, c0, best["cost"], time.perf_counter() - t0)
