@@ -346,7 +346,7 @@ class LevelFit:
             self.kappa = kappa_for(self.geom, self.E, run.sss_scale.value)
             self.E = None
 
-    def count_prepared(self, packed):
+    def _count(self, packed):
         stats, terms = self.stats, packed.terms
         for name, v in packed.seconds.items():
             stats["seconds"][name] += v
@@ -365,7 +365,7 @@ class LevelFit:
         run, opts, geom, stats = self.run, self.run.opts, self.geom, self.stats
         n_levels, R, li = len(run.levels), self.R, self.li
         terms, hint = packed.terms, packed.hint
-        self.count_prepared(packed)
+        self._count(packed)
         t = time.perf_counter()
         if run.frame_scale is None:
             run.frame_scale = frame_scales(packed.y, packed.valid)
