@@ -327,7 +327,8 @@ def indirect_decision(plan, stats):
                   refreshes=stats["refreshes"], bounces=stats["bounces"], normals=stats["normals"],
                   specular_albedo=round(stats["specular_albedo"], 5), rays=counts,
                   seconds=round(stats["seconds"]["samples"] + stats["seconds"]["pass"], 3))
-    reason_tail = (f"the albedo and rho_s of those texels solved again after the normals with the light their "
+    solved = "the normals, albedo and rho_s" if stats["normals"] else "the albedo and rho_s"
+    reason_tail = (f"{solved} of those texels solved again after the level's direct fit with the light their "
                    f"{stats['rays_per_texel']} fixed rays bring from the current maps, {stats['refreshes']} "
                    f"refreshes (Jacobi), {stats['bounces']} bounce(s); rays that leave the mesh carry nothing "
                    f"(the studio is dark apart from the bars)")
@@ -349,7 +350,9 @@ OPENNESS_WORDS = "measured with 32 occlusion rays per texel at the first level"
 def sss_scale_decision(plan, scale):
     """The subsurface profile's scale: searched (and what it gained against no scattering) or fixed."""
     if not scale.estimated:
-        decide(plan, Decision.SSS_SCALE_FIXED, "--sss-scale", {"scale": scale.value}, scale=scale.value)
+        why = ("the measured profile (d'Eon and Luebke's; --sss-scale estimate searches a scale, not the default: "
+               "fit/sss_scale.py)" if scale.value == 1.0 else "--sss-scale")
+        decide(plan, Decision.SSS_SCALE_FIXED, why, {"scale": scale.value}, scale=scale.value)
         return
     fields = dict(scale=scale.value, texels=scale.texels, cost_without_sss=scale.cost_without,
                   cost_best=scale.cost_best, candidates=len(scale.candidates), seconds=round(scale.seconds, 3))
