@@ -59,7 +59,7 @@ class IndirectPass:
         self.row_of = np.full(geom.n_texels, -1, np.int64)
         self.row_of[chosen] = np.arange(len(chosen))
         self.sources = ind.SourceRadiance(self.samples, geom.n_texels, len(run.frames))
-        self.a_s = ind.specular_albedo(run.model.lobe, run.model.ior)
+        self.a_s = ind.specular_albedo(run.model.lobe, run.model.ior)  # again in run(): the roughness found
         self.e = np.zeros((len(chosen), len(run.frames), 3), np.float32)  # each sampled texel's indirect / pi
         self.cross = np.array([v.analyzer is not None for v in run.views])
         self.stats = {"threshold": float(thr), "rays_per_texel": int(opts.indirect_rays),
@@ -95,6 +95,8 @@ class IndirectPass:
         run, opts = level.run, level.run.opts
         t0 = time.perf_counter()
         chosen = self.samples.texels
+        # a one-level fit made the samples before its specular pass: the lobe of the roughness found
+        self.a_s = self.stats["specular_albedo"] = ind.specular_albedo(run.model.lobe, run.model.ior)
         tiles = [chosen[s:s + opts.tile_texels] for s in range(0, chosen.size, opts.tile_texels)]
         for k, tex in enumerate(tiles):
             run.check_cancel()
