@@ -96,9 +96,9 @@ def cmd_fit(args) -> int:
                       noise_twin=args.noise_twin, indirect_rays=args.indirect_rays,
                       indirect_threshold=args.indirect_threshold, indirect_refreshes=args.indirect_refreshes,
                       indirect_bounces=args.indirect_bounces, indirect_normals=args.indirect_normals,
-                      sss_scale=_sss_scale_arg(args.sss_scale),
+                      sss_scale=_number_or_estimate(args.sss_scale, "--sss-scale", "a positive number"),
                       specular_prior_sigma=None if args.specular_prior_sigma == 0 else args.specular_prior_sigma)
-    opts.roughness = _roughness_arg(args.roughness)
+    opts.roughness = _number_or_estimate(args.roughness, "--roughness", "a number in (0, 1]")
     state = {"last": -1.0}
 
     def report(fraction, message):  # every tile and bake, else every 2 %
@@ -119,24 +119,15 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def _roughness_arg(text: str):
-    """--roughness: "estimate" (None: appearance.specular searches it) or a number in (0, 1] (fixed)."""
+def _number_or_estimate(text, flag: str, expected: str):
+    """--roughness, --sss-scale: "estimate" (None: the fit searches the value) or a number (fixed;
+    FitOptions.check tests its range). `expected` says which numbers, for the error."""
     if text is None or str(text).strip().lower() == "estimate":
         return None
     try:
         return float(text)
     except ValueError:
-        raise FaceLightError(f"--roughness must be a number in (0, 1] or 'estimate' (got {text!r})") from None
-
-
-def _sss_scale_arg(text: str):
-    """--sss-scale: "estimate" (None: fit.sss_scale searches it) or a positive number (fixed)."""
-    if text is None or str(text).strip().lower() == "estimate":
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        raise FaceLightError(f"--sss-scale must be a positive number or 'estimate' (got {text!r})") from None
+        raise FaceLightError(f"{flag} must be {expected} or 'estimate' (got {text!r})") from None
 
 
 def _specular_summary(r: dict) -> str:

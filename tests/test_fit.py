@@ -35,12 +35,12 @@ from facelight_addon.appearance import solver as fs
 from facelight_addon.appearance import terms as ft
 from facelight_addon.appearance import texels as ts
 from facelight_addon.appearance.fit import photos as fit_photos
-from facelight_addon.appearance.fit.sss_scale import kappa_for
-from facelight_addon.appearance.fit.texel_maps import unshadowed_irradiance
 from facelight_addon.appearance.fit import plan as fit_plan
 from facelight_addon.appearance.fit import report as fit_report
 from facelight_addon.appearance.fit import texel_maps as fit_texel_maps
 from facelight_addon.appearance.fit.plan import Decision
+from facelight_addon.appearance.fit.sss_scale import kappa_for
+from facelight_addon.appearance.fit.texel_maps import unshadowed_irradiance
 from facelight_addon.base.errors import FaceLightError
 from facelight_addon.base.progress import Stage
 from facelight_addon.base.vectors import unit
@@ -1250,7 +1250,10 @@ def test_roughness_fixed_by_the_option_and_the_cli(strip_master, tmp_path):
     assert est["value"] == 0.3 and not est["estimated"] and est["candidates"] == []
     assert res.report["model_params"]["roughness"] == 0.3
     assert [p["decision"] for p in res.report["plan"] if p["id"] == Decision.ROUGHNESS_FIXED] == ["roughness fixed: 0.3"]
-    from facelight_addon.cli import _roughness_arg, build_parser
+    from facelight_addon.cli import _number_or_estimate, build_parser
 
-    assert _roughness_arg(build_parser().parse_args(["fit", "x"]).roughness) is None
-    assert _roughness_arg(build_parser().parse_args(["fit", "x", "--roughness", "0.35"]).roughness) == 0.35
+    def rough(args):
+        return _number_or_estimate(build_parser().parse_args(args).roughness, "--roughness", "a number in (0, 1]")
+
+    assert rough(["fit", "x"]) is None
+    assert rough(["fit", "x", "--roughness", "0.35"]) == 0.35
