@@ -37,7 +37,7 @@ from ..base.progress import Stage, Step
 from ..base.vectors import unit
 from .terms import Terms
 
-__all__ = ["SolverOptions", "SolverState", "evaluate", "normal_of", "coordinates_of", "neighbour_mean", "solve_texels",
+__all__ = ["SolverOptions", "SolverState", "diffuse_shading", "evaluate", "normal_of", "coordinates_of", "neighbour_mean", "solve_texels",
            "solve_albedo", "specular_information", "rho_s_information"]
 
 
@@ -100,18 +100,24 @@ def coordinates_of(terms: Terms, normal):
     return np.stack([np.einsum("ij,ij->i", normal, terms.t1) / c, np.einsum("ij,ij->i", normal, terms.t2) / c], 1)
 
 
+def diffuse_shading(M, normals) -> np.ndarray:
+    """max(M n, 0) (O, F, 3) float32 of diffuse matrices M (O, F, 3, 3) at one normal per row
+    (O, 3), over the few columns elementwise (no (O, F, 3, 3) temporary)."""
+    nf = np.asarray(normals).astype(np.float32)
+    D = M[..., 0] * nf[:, None, None, 0]
+    D += M[..., 1] * nf[:, None, None, 1]
+    D += M[..., 2] * nf[:, None, None, 2]
+    np.maximum(D, np.float32(0.0), out=D)
+    return D
+
+
 def evaluate(terms: Terms, ab):
     """Diffuse shading D (O, F, 3) and specular S (O, F, 3) at coordinates `ab` (T, 2), float32
     like the terms (the re-render errors and the robust weights; the solver itself works on the
     moments): D = max(M n, 0), S = max(S0 + SG (a, b), 0), elementwise over the few columns."""
     n = normal_of(terms, ab)[0]
     ti = terms.obs_texel
-    nf = n[ti].astype(np.float32)
-    M = terms.M
-    D = M[..., 0] * nf[:, None, None, 0]
-    D += M[..., 1] * nf[:, None, None, 1]
-    D += M[..., 2] * nf[:, None, None, 2]
-    np.maximum(D, np.float32(0.0), out=D)
+    D = diffuse_shading(terms.M, n[ti])
     a = np.asarray(ab, np.float64)[ti].astype(np.float32)
     S = terms.SG[..., 0] * a[:, None, None, 0]
     S += terms.SG[..., 1] * a[:, None, None, 1]

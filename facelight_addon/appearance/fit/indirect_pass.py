@@ -59,13 +59,13 @@ class IndirectPass:
         self.row_of = np.full(geom.n_texels, -1, np.int64)
         self.row_of[chosen] = np.arange(len(chosen))
         self.sources = ind.SourceRadiance(self.samples, geom.n_texels, len(run.frames))
-        self.a_s = ind.specular_albedo(run.model.lobe, run.model.ior)  # again in run(): the roughness found
+        self.a_s = None  # the lobe's a_s, in run(): the roughness is known there (a one-level fit finds it later)
         self.e = np.zeros((len(chosen), len(run.frames), 3), np.float32)  # each sampled texel's indirect / pi
         self.cross = np.array([v.analyzer is not None for v in run.views])
         self.stats = {"threshold": float(thr), "rays_per_texel": int(opts.indirect_rays),
                       "texels": int(len(chosen)), "observed_texels": int(level.observed.size),
                       "openness_mean": float(op[level.observed].mean()) if level.observed.size else 1.0,
-                      "specular_albedo": self.a_s, "refreshes": int(opts.indirect_refreshes),
+                      "openness_rays": OPENNESS_RAYS, "refreshes": int(opts.indirect_refreshes),
                       "bounces": int(opts.indirect_bounces), "normals": bool(opts.indirect_normals),
                       **{k: v for k, v in self.samples.stats.items() if k != "seconds"},
                       "samples_bytes": self.samples.nbytes() + self.sources.irr.nbytes + self.e.nbytes,
@@ -95,7 +95,6 @@ class IndirectPass:
         run, opts = level.run, level.run.opts
         t0 = time.perf_counter()
         chosen = self.samples.texels
-        # a one-level fit made the samples before its specular pass: the lobe of the roughness found
         self.a_s = self.stats["specular_albedo"] = ind.specular_albedo(run.model.lobe, run.model.ior)
         tiles = [chosen[s:s + opts.tile_texels] for s in range(0, chosen.size, opts.tile_texels)]
         for k, tex in enumerate(tiles):

@@ -339,12 +339,10 @@ def indirect_decision(plan, stats):
     share = 100.0 * skipped / max(stats["observed_texels"], 1)
     decide(plan, Decision.INDIRECT_CONCAVITIES,
            f"a texel whose hemisphere is more open than {stats['threshold']:g} (the cosine-weighted share that sees "
-           f"no mesh, {OPENNESS_WORDS}) receives little light from the face: the paper's \"indirect illumination "
+           f"no mesh, measured with {stats['openness_rays']} occlusion rays per texel at the first level) receives little light from the face: the paper's \"indirect illumination "
            f"only in face concavities\" (threshold measured in docs/fit.md); " + reason_tail, words,
            saving=f"{skipped} texels ({share:.1f} %) shoot no rays and are not solved again", **common)
 
-
-OPENNESS_WORDS = "measured with 32 occlusion rays per texel at the first level"
 
 
 def sss_scale_decision(plan, scale):

@@ -42,6 +42,7 @@ from scipy import sparse
 
 from ...base.vectors import unit
 from ...optics.polarization import fresnel_unpolarized
+from ..solver import diffuse_shading
 from .samples import MIN_COS, IndirectSamples
 
 #: the largest shading-to-sampling cosine ratio a sample gets (grazing samples of a tilted normal)
@@ -100,10 +101,7 @@ class SourceRadiance:
         if keep.size == 0:
             return
         ot = terms.obs_texel[keep]
-        n = np.asarray(normal, np.float64)[ot].astype(np.float32)
-        M = terms.M[keep]
-        D = M[..., 0] * n[:, None, None, 0] + M[..., 1] * n[:, None, None, 1] + M[..., 2] * n[:, None, None, 2]
-        np.maximum(D, 0.0, out=D)
+        D = diffuse_shading(terms.M[keep], np.asarray(normal)[ot])
         D /= np.asarray(c_view, np.float32)[terms.obs_view[keep]][:, None, None]
         T, F = len(loc), D.shape[1]
         by_texel = sparse.csr_matrix((np.ones(len(keep)), (ot, np.arange(len(keep)))), shape=(T, len(keep)))
