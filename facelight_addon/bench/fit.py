@@ -244,22 +244,11 @@ def high_frequency_rms(err, sel) -> float:
     return float(np.sqrt(np.mean(hf[sel] ** 2)))
 
 
-_OPENNESS: dict = {}
-
-
 def openness_image(capture, R, rays: int = 64, base: int = 256) -> np.ndarray:
     """(R, R) each texel's openness (appearance.indirect.openness: 64 rays per texel of a 256^2
     bake, bilinear to R; cached per capture and R): the split of the map errors into concave and
     open texels, the same for every model and resolution."""
-    key = (str(capture.root), int(R))
-    if key not in _OPENNESS:
-        mesh = load_obj(capture.path(capture.mesh))
-        g0 = bake(mesh, base)
-        op = ind.openness(g0, RayCaster(mesh), np.arange(g0.n_texels), rays, seed=0)
-        geom = g0 if R == base else bake(mesh, int(R))
-        vals = op if R == base else np.clip(sample_coarser_map(g0, op[:, None], geom)[:, 0], 0.0, 1.0)
-        _OPENNESS[key] = geom.to_image(vals, fill=1.0)
-    return _OPENNESS[key]
+    return _texel_images(capture, R, rays, base)[1]
 
 
 def scale_corrected_rmse(fit, gt) -> tuple[np.ndarray, float]:
@@ -272,17 +261,30 @@ def scale_corrected_rmse(fit, gt) -> tuple[np.ndarray, float]:
     return k, float(np.sqrt(np.mean((k * f - g) ** 2)))
 
 
-_MESH_NORMALS: dict = {}
+_TEXEL_IMAGES: dict = {}
+_BASE_OPENNESS: dict = {}
 
 
 def mesh_normal_image(capture, R) -> np.ndarray:
     """(R, R, 3) the mesh's interpolated normals baked at R (cached per capture and R)."""
+    return _texel_images(capture, R)[0]
 
-    key = (str(capture.root), int(R))
-    if key not in _MESH_NORMALS:
-        geom = bake(load_obj(capture.path(capture.mesh)), int(R))
-        _MESH_NORMALS[key] = geom.to_image(geom.normal)
-    return _MESH_NORMALS[key]
+
+def _texel_images(capture, R, rays: int = 64, base: int = 256) -> tuple:
+    """(mesh normals (R, R, 3), openness (R, R)) from one bake at R, the openness measured once per
+    capture on a `base`^2 bake (mesh_normal_image, openness_image)."""
+    key = (str(capture.root), int(R), int(rays), int(base))
+    if key not in _TEXEL_IMAGES:
+        mesh = load_obj(capture.path(capture.mesh))
+        bkey = (str(capture.root), int(rays), int(base))
+        if bkey not in _BASE_OPENNESS:
+            g0 = bake(mesh, base)
+            _BASE_OPENNESS[bkey] = (g0, ind.openness(g0, RayCaster(mesh), np.arange(g0.n_texels), rays, seed=0))
+        g0, op = _BASE_OPENNESS[bkey]
+        geom = g0 if R == base else bake(mesh, int(R))
+        vals = op if R == base else np.clip(sample_coarser_map(g0, op[:, None], geom)[:, 0], 0.0, 1.0)
+        _TEXEL_IMAGES[key] = (geom.to_image(geom.normal), geom.to_image(vals, fill=1.0))
+    return _TEXEL_IMAGES[key]
 
 
 def angles_deg(a, b):
