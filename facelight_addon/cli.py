@@ -200,7 +200,8 @@ def _add_fit_parser(sub) -> None:
     p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
     p.add_argument("--sss-scale", default="1",
                    help="the subsurface profile's scale (its distances times this; 1, the default: d'Eon and "
-                        "Luebke's measured skin); 'estimate' searches it over 1/4..4 at the coarsest level")
+                        "Luebke's measured skin); 'estimate' searches it over 1/4..4 at the coarsest level, "
+                        "scored on the --holdout frames")
     p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
     p.add_argument("--roughness", default="estimate",
                    help="global specular roughness (GGX alpha = r^2): a number in (0, 1] fixes it; 'estimate' "

@@ -486,27 +486,30 @@ def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_captur
 @pytest.mark.slow
 def test_sss_scale_search_follows_the_photos_profile_scale(tiny_master, tmp_path, monkeypatch):
     """Photos made by the fit's own model with its SSS at a profile scale of 0.5 and of 2 (1 %
-    noise, the tiny head's frontal half): the first level's search prefers scattering to none,
-    and a larger scale in the photos gives a larger scale found. It is biased low (0.25 and 1.0
-    when this was written: fit/sss_scale.py's docstring says why, and why the search is not the
-    default)."""
+    noise, the tiny head's frontal half, one of its 4 bars held out): the search scored on the
+    held-out frame moves the right way from the measured profile, with evidence (the paired test),
+    and finds the larger scale within 30 %. It is biased low (0 and 1.46 when this was written:
+    docs/fit.md, "Subsurface scale")."""
     found = {}
     for true_scale in (0.5, 2.0):
         ex = _make_exact_capture(tiny_master, tmp_path / f"sss{true_scale}", noise=0.01, sss_scale=true_scale,
                                  facing=0.0)
         _known_noise(monkeypatch, 0.01)
         dst = ex["dir"]
+        names = [f["name"] for f in json.loads((dst / "capture.json").read_text())["frames"]]
         res = fit.run_fit(dst, dst / "gt/lights.json", _options(resolution=R, sss=True, roughness=0.45,
-                                                                sss_scale=None), dst / "maps")
+                                                                sss_scale=None, holdout=names[-1:]), dst / "maps")
         doc = res.report["sss_scale"]
-        print(f"sss scale {true_scale}: found {doc['value']:.3f}; chi2 {doc['cost_best']:.1f} against "
-              f"{doc['cost_without_sss']:.1f} without; {len(doc['candidates'])} candidates, {doc['seconds']:.1f} s")
-        assert doc["estimated"] and doc["value"] > 0
-        assert doc["cost_best"] < doc["cost_without_sss"]
-        assert any(p["id"] == "sss_scale_estimated" for p in res.report["plan"])
+        print(f"sss scale {true_scale}: found {doc['value']:.3f} (best {doc['best_scale']:.3f}, z {doc['z']}); "
+              f"score {doc['cost_best']:.1f} against {doc['cost_without_sss']:.1f} without; "
+              f"{[(round(c['scale'], 3), round(c['cost'], 1)) for c in doc['candidates']]}, {doc['seconds']:.1f} s")
+        assert doc["estimated"] and doc["scored_on"] == "held-out frames"
+        assert doc["cost_best"] <= doc["cost_without_sss"]
+        assert any(p["id"] in ("sss_scale_estimated", "sss_none_fits_better") for p in res.report["plan"])
+        assert doc["taken"] and doc["z"] < -2.0
         found[true_scale] = doc["value"]
-    assert found[2.0] >= 3.0 * found[0.5]
-    assert 0.5 < found[2.0] < 2.5
+    assert found[0.5] < 1.0 < found[2.0]
+    assert 1.4 <= found[2.0] <= 2.6
 
 
 def test_run_fit_on_forward_model_photos_meets_the_exactness_bounds(exact_capture):

@@ -353,14 +353,21 @@ def sss_scale_decision(plan, scale):
         decide(plan, Decision.SSS_SCALE_FIXED, why, {"scale": scale.value}, scale=scale.value)
         return
     fields = dict(scale=scale.value, texels=scale.texels, cost_without_sss=scale.cost_without,
-                  cost_best=scale.cost_best, candidates=len(scale.candidates), seconds=round(scale.seconds, 3))
-    if scale.value <= 0:
+                  cost_best=scale.cost_best, candidates=len(scale.candidates), seconds=round(scale.seconds, 3),
+                  scored_on=scale.scored_on, best_scale=scale.best_scale, z=scale.z, taken=scale.taken)
+    where = (f"searched over 1/4..4 (and 0) on {scale.texels} texels of the first level, scored by the robust "
+             f"cost of the {scale.scored_on}")
+    test = (f"the best, {scale.best_scale:.3g}, beat the measured profile by {-scale.z:.1f} standard errors of the "
+            f"per-texel differences" if scale.z is not None else "")
+    if not scale.taken:
+        decide(plan, Decision.SSS_SCALE_ESTIMATED,
+               f"kept the measured profile (scale 1): {where}; {test}, and a scale replaces it only beyond "
+               f"{scale.to_dict()['evidence_sigmas']:g} (the photos do not tell the scale apart)", {"scale": scale.value}, **fields)
+    elif scale.value <= 0:
         decide(plan, Decision.SSS_NONE_FITS_BETTER,
-               f"the profile's scale searched over 1/4..4 on {scale.texels} texels of the first level: no scale "
-               f"fitted the fit frames better than no scattering (chi^2 {scale.cost_without:.1f} against "
-               f"{scale.cost_best:.1f} at best)", **fields)
-        return
-    decide(plan, Decision.SSS_SCALE_ESTIMATED,
-           f"one global factor on d'Eon and Luebke's profile distances, searched over 1/4..4 (and 0) on "
-           f"{scale.texels} texels of the first level: chi^2 {scale.cost_best:.1f} against {scale.cost_without:.1f} "
-           f"without scattering", {"scale": scale.value}, **fields)
+               f"no scattering: {where}; {test} (score {scale.cost_without:.1f} without scattering)", **fields)
+    else:
+        decide(plan, Decision.SSS_SCALE_ESTIMATED,
+               f"one global factor on d'Eon and Luebke's profile distances, {where}; {test} (score "
+               f"{scale.cost_best:.1f} against {scale.cost_without:.1f} without scattering)", {"scale": scale.value},
+               **fields)

@@ -2,29 +2,31 @@
 (`--sss-scale estimate`; the default keeps the measured profile, scale 1: below).
 
 FaceLight's diffusion profile (d'Eon and Luebke's, optics.sss) is fixed, and real subjects'
-skin scatters further or less far: measured on a Cycles random-walk capture, the fit's SSS at
-the fixed profile did no better than no SSS (issue 15). So the fit searches one factor s on the
-profile's distances (variances times s^2) on the specular pass's seeded subset of texels, after
-the roughness: each candidate scatters the level's irradiance maps with the scaled profile, puts
-the ratio into the subset's diffuse terms and solves the subset (LM on albedo, rho_s and normals,
-the robust weights of the first solve held fixed so that the cost is one function of s); the
-cost is the chi^2 of the fit frames. s = 0 (no scattering) is a candidate: when it wins, the fit
-runs without SSS and says so.
+skin scatters further or less far. So the fit can search one factor s on the profile's
+distances (variances times s^2) on the specular pass's seeded subset of texels, after the
+roughness: each candidate scatters the level's irradiance maps with the scaled profile, puts the
+ratio into the subset's diffuse terms and solves the subset on the fit frames (LM on albedo, rho_s
+and normals, the robust weights of the first solve held fixed so that the cost is one function
+of s). s = 0 (no scattering) is a candidate.
+
+Scored on the held-out frames. A candidate's fit-frame chi^2 rewards any freedom the maps can use
+to absorb a model error (on photos of the fit's own model at scales 0.5 and 2 it chose 0.25 and
+1.0), so each candidate is scored by how well its maps predict the frames the solve did not see:
+the robust (Cauchy, `robust` noise sigmas) cost of the held-out frames' residuals (there it
+chose 0 and 1.46: still low, docs/fit.md says why). Without held-out frames the fit frames'
+robust cost is all there is, and the plan says so.
+
+Leaving the measured profile needs evidence. The best candidate replaces s = 1 only when its
+per-texel score beats s = 1's by more than twice the standard error of the paired per-texel
+differences (a z-test over the subset's texels, about 2 sigma): on the principled-sss capture
+(Cycles random-walk SSS) the held-out errors at s = 0, 1 and 2 differ in the fifth digit, and a
+search that moved the maps on such a difference would be fitting noise. The plan records the
+candidates, the scores and the test.
 
 Candidates: 1, 1/2 and 2, walking outwards on the log grid 1/4 ... 4 while the best is at the
 end (a quarter to four times the measured profile's lengths; skin's mean free paths differ
 between people by less than that), then two steps of successive parabolic interpolation in log s
-through the three best, and 0: about 6 evaluations, ~9 s at 256² on the principled-sss capture
-(Brent's method to 2 % took 17 and 34 s).
-
-Why it is not the default: the profiled cost is flat and not smooth near its minimum (on the
-principled-sss capture 1.0 and 0.97 differ by 5e-5 of the chi^2, the 0.93 candidate scored
-worse than both), and on photos made by the fit's own model at scales 0.5 and 2 it found 0.25
-and 1.0 (Brent: 0.25 and 1.29): the fit's SSS ratio is taken from the unshadowed irradiance at
-the starting normals, which varies on the profile's scale only at horizons and chart borders, so
-the data say little about s; the robust weights of the first candidate (s = 1) favour it; without
-them no scattering scored best on photos made with it. A scale the fit measures this poorly is
-not one to change the maps by unasked.
+through the three best, and 0: about 6 evaluations, ~9 s at 256^2.
 """
 
 from __future__ import annotations
@@ -38,12 +40,15 @@ from ...optics.sss import SKIN
 from .. import solver as fs
 from .. import terms as ft
 from .texel_maps import sss_ratio
-from .weights import fit_view, frame_scales, robust_weights, weigh
+from .weights import fit_view, frame_scales, rerender, robust_weights, weigh
 
 #: the log grid of profile scales searched (0, no scattering, is tried too)
 SCALE_GRID = (0.25, 0.5, 1.0, 2.0, 4.0)
 #: steps of successive parabolic interpolation in log s about the best grid point
 PARABOLA_STEPS = 2
+#: standard errors of the paired per-texel score differences by which a scale must beat the
+#: measured profile's (scale 1) to replace it (one-sided, about 2 sigma)
+EVIDENCE_SIGMAS = 2.0
 
 
 @dataclass
@@ -58,16 +63,33 @@ class SSSScale:
     cost_without: float | None = None
     cost_best: float | None = None
     seconds: float = 0.0
+    scored_on: str = "held-out frames"  # or "fit frames" (a fit without held-out frames)
+    best_scale: float | None = None  # the lowest-scoring candidate, whether or not it was taken
+    z: float | None = None  # its paired per-texel score difference against scale 1, in standard errors
+    taken: bool = False  # it passed the evidence test (else the measured profile was kept)
 
     def to_dict(self) -> dict:
         return {"value": self.value, "estimated": self.estimated, "texels": self.texels,
                 "candidates": self.candidates, "cost_without_sss": self.cost_without, "cost_best": self.cost_best,
-                "seconds": round(self.seconds, 3)}
+                "scored_on": self.scored_on, "best_scale": self.best_scale,
+                "z": None if self.z is None else round(self.z, 3), "evidence_sigmas": EVIDENCE_SIGMAS,
+                "taken": self.taken, "seconds": round(self.seconds, 3)}
 
 
 def kappa_for(geom, E, scale: float):
     """The SSS ratio of the irradiance maps E at a profile scale (None: no scattering)."""
     return None if scale <= 0 else sss_ratio(geom, E, SKIN.scaled(scale))
+
+
+def _texel_scores(terms, state, weight, noise_abs, c, T):
+    """(T,) each texel's robust score of its observations' residuals: sum over frames of
+    weight * 3 c^2 log(1 + q / (3 c^2)), q = sum over colours (r / sigma)^2 (plain chi^2, q, for c = 0)."""
+    r = rerender(terms, state)
+    r -= terms.y
+    q = np.einsum("ofc,ofc->of", r, r, dtype=np.float64) / np.maximum(noise_abs, 1e-300) ** 2
+    if c > 0:
+        q = 3.0 * c * c * np.log1p(q / (3.0 * c * c))
+    return np.bincount(terms.obs_texel, weights=(weight * q).sum(axis=1), minlength=T)
 
 
 def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel) -> SSSScale:
@@ -80,16 +102,30 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
     base_w, noise_abs = weigh(terms, packed.y, packed.valid, packed.obs_weight, packed.obs_view, run.noise,
                               frame_scales(packed.y, packed.valid), run.fit_mask)
     fi = np.flatnonzero(run.fit_mask)
-    tf = fit_view(terms, fi)
+    hi = np.flatnonzero(~run.fit_mask)
     ot = terms.obs_texel
-    M_plain = np.array(tf.M, copy=True)
+    M_plain = np.array(terms.M, copy=True)
     if kappa_now is not None:
-        M_plain /= kappa_now[texels][ot][:, fi][..., None].astype(np.float32)
+        M_plain /= kappa_now[texels][ot][..., None].astype(np.float32)
+    tf = fit_view(terms, fi)
+    th = fit_view(terms, hi) if hi.size else None
+    scored = th if th is not None else tf
+    cols = hi if hi.size else fi
+    score_w = np.where(packed.valid[:, cols], packed.obs_weight[:, None], 0.0)  # the score divides by sigma^2
     prior = level.normal0[texels]
     sopt_s = replace(sopt, tolerance=0.0, specular_prior_mean=None, specular_prior_weight=0.0)
     T = len(texels)
-    fixed_w = {}
-    cache, order = {}, []
+    cache, per_texel, order = {}, {}, []
+
+    def solve(k, w):
+        tf.M = M_plain[:, fi] if k is None else M_plain[:, fi] * k[texels][ot][:, fi][..., None].astype(np.float32)
+        if th is not None:
+            th.M = M_plain[:, hi] if k is None else M_plain[:, hi] * k[texels][ot][:, hi][..., None].astype(np.float32)
+        state = fs.SolverState(np.zeros((T, 2)), np.full((T, 3), 0.5), np.full(T, 0.5), [])
+        tf.w = w
+        fs.solve_texels(tf, state, sopt_s, prior=prior, moments=fs.data_moments(tf), cancel=check_cancel,
+                        label="sss scale")
+        return state
 
     def cost(s):
         key = round(float(s), 9)
@@ -98,23 +134,16 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
         t = time.perf_counter()
         check_cancel()
         k = kappa_for(level.geom, level.E, s)
-        tf.M = M_plain if k is None else M_plain * k[texels][ot][:, fi][..., None].astype(np.float32)
-        state = fs.SolverState(np.zeros((T, 2)), np.full((T, 3), 0.5), np.full(T, 0.5), [])
-        tf.w = fixed_w.get("w", base_w[:, fi])
-        Z = fs.data_moments(tf)
-        fs.solve_texels(tf, state, sopt_s, prior=prior, moments=Z, cancel=check_cancel, label=f"sss scale {s:.3f}")
-        if "w" not in fixed_w and opts.robust > 0:  # the first solve's robust weights, for every candidate
-            fixed_w["w"] = robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
-            tf.w = fixed_w["w"]
-            state = fs.SolverState(np.zeros((T, 2)), np.full((T, 3), 0.5), np.full(T, 0.5), [])
-            Z = fs.data_moments(tf)
-            fs.solve_texels(tf, state, sopt_s, prior=prior, moments=Z, cancel=check_cancel, label=f"sss scale {s:.3f}")
-        c = float(state.history[-1]["cost"])
+        state = solve(k, base_w[:, fi])
+        if opts.robust > 0:  # the candidate's own robust weights (the score does not use them)
+            state = solve(k, robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust))
+        per_texel[key] = _texel_scores(scored, state, score_w, noise_abs[:, cols], opts.robust, T)
+        c = float(per_texel[key].sum())
         cache[key] = c
         order.append({"scale": float(s), "cost": c, "seconds": round(time.perf_counter() - t, 3)})
         return c
 
-    # the measured profile first (its robust weights hold for every candidate), then its neighbours
+    # the measured profile first, then its neighbours
     # on the log grid, walking outwards while the best is at the end; then successive parabolic
     # interpolation in log s through the three best, and no scattering
     grid = list(SCALE_GRID)
@@ -143,5 +172,9 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
             cost(v)
     c0 = cost(0.0)
     best = min(order, key=lambda c: c["cost"])
-    value = best["scale"] if best["cost"] < c0 else 0.0
-    return SSSScale(value, True, order, T, c0, best["cost"], time.perf_counter() - t0)
+    d = per_texel[round(best["scale"], 9)] - per_texel[1.0]
+    se = float(np.std(d) / np.sqrt(max(T, 1)))
+    z = float(d.mean() / se) if se > 0 else 0.0
+    taken = best["scale"] != 1.0 and z < -EVIDENCE_SIGMAS
+    return SSSScale(best["scale"] if taken else 1.0, True, order, T, c0, best["cost"], time.perf_counter() - t0,
+                    "held-out frames" if hi.size else "fit frames", best["scale"], z, taken)
