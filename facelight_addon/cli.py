@@ -96,7 +96,8 @@ def cmd_fit(args) -> int:
                       noise_twin=args.noise_twin, indirect_rays=args.indirect_rays,
                       indirect_threshold=args.indirect_threshold, indirect_refreshes=args.indirect_refreshes,
                       indirect_bounces=args.indirect_bounces, indirect_normals=args.indirect_normals,
-                      sss_scale=_number_or_estimate(args.sss_scale, "--sss-scale", "a positive number"),
+                      sss_scale=("auto" if str(args.sss_scale).strip().lower() == "auto" else
+                                 _number_or_estimate(args.sss_scale, "--sss-scale", "a positive number, 'auto'")),
                       specular_prior_sigma=None if args.specular_prior_sigma == 0 else args.specular_prior_sigma)
     opts.roughness = _number_or_estimate(args.roughness, "--roughness", "a number in (0, 1]")
     state = {"last": -1.0}
@@ -114,7 +115,7 @@ def cmd_fit(args) -> int:
              + (f"{100 * r['holdout_rel_rmse']:.1f} % (held out), " if r["holdout_rel_rmse"] is not None else "")
              + (f"{100 * r['holdout_rel_rmse_denoised']:.1f} % (held out, photo noise removed), "
                 if r.get("holdout_rel_rmse_denoised") is not None else "")
-             + _specular_summary(r)
+             + _specular_summary(r) + _sss_summary(r)
              + f"{r['total_seconds']:.1f} s, peak {r['peak_memory_bytes'] / 2**30:.2f} GiB; wrote {result.out_dir}")
     return 0
 
@@ -128,6 +129,16 @@ def _number_or_estimate(text, flag: str, expected: str):
         return float(text)
     except ValueError:
         raise FaceLightError(f"{flag} must be {expected} or 'estimate' (got {text!r})") from None
+
+
+def _sss_summary(r: dict) -> str:
+    """The CLI's words for a searched subsurface scale ('' when fixed or off)."""
+    d = r.get("sss_scale") or {}
+    if not d.get("estimated"):
+        return ""
+    best = d.get("best_scale")
+    kept = "" if d.get("taken") or best in (None, 1.0) else f"; {best:.3g} scored best, without evidence"
+    return f"SSS scale {d['value']:.3g} (searched on the {d.get('scored_on')}{kept}, {d.get('seconds', 0):.1f} s), "
 
 
 def _specular_summary(r: dict) -> str:
@@ -198,10 +209,10 @@ def _add_fit_parser(sub) -> None:
     p.add_argument("--holdout", default="", help="comma-separated frames to leave out of the fit and score")
     p.add_argument("--frames", default=None, help="comma-separated frames to fit (default: all not held out)")
     p.add_argument("--no-sss", action="store_true", help="switch subsurface scattering off")
-    p.add_argument("--sss-scale", default="1",
-                   help="the subsurface profile's scale (its distances times this; 1, the default: d'Eon and "
-                        "Luebke's measured skin); 'estimate' searches it over 1/4..4 at the coarsest level, "
-                        "scored on the --holdout frames")
+    p.add_argument("--sss-scale", default="auto",
+                   help="the subsurface profile's scale (its distances times this; 1: d'Eon and Luebke's measured "
+                        "skin); 'estimate' searches it over 1/4..4 and 0 at the coarsest level, scored on the "
+                        "--holdout frames; 'auto' (default): estimate when frames are held out, else 1")
     p.add_argument("--shadow-samples", type=int, default=1, help="shadow rays per light point (0: no shadows)")
     p.add_argument("--roughness", default="estimate",
                    help="global specular roughness (GGX alpha = r^2): a number in (0, 1] fixes it; 'estimate' "

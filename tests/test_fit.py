@@ -487,9 +487,8 @@ def test_run_fit_on_forward_model_photos_is_exact_almost_everywhere(exact_captur
 def test_sss_scale_search_follows_the_photos_profile_scale(tiny_master, tmp_path, monkeypatch):
     """Photos made by the fit's own model with its SSS at a profile scale of 0.5 and of 2 (1 %
     noise, the tiny head's frontal half, one of its 4 bars held out): the search scored on the
-    held-out frame moves the right way from the measured profile, with evidence (the paired test),
-    and finds the larger scale within 30 %. It is biased low (0 and 1.46 when this was written:
-    docs/fit.md, "Subsurface scale")."""
+    held-out frame finds each within 15 %, with evidence (the paired test against scale 1). Both
+    came out exact when this was written (docs/fit.md, "Subsurface scale")."""
     found = {}
     for true_scale in (0.5, 2.0):
         ex = _make_exact_capture(tiny_master, tmp_path / f"sss{true_scale}", noise=0.01, sss_scale=true_scale,
@@ -508,8 +507,8 @@ def test_sss_scale_search_follows_the_photos_profile_scale(tiny_master, tmp_path
         assert any(p["id"] in ("sss_scale_estimated", "sss_none_fits_better") for p in res.report["plan"])
         assert doc["taken"] and doc["z"] < -2.0
         found[true_scale] = doc["value"]
-    assert found[0.5] < 1.0 < found[2.0]
-    assert 1.4 <= found[2.0] <= 2.6
+    for true_scale, value in found.items():
+        assert abs(np.log(value / true_scale)) <= np.log(1.15)
 
 
 def test_run_fit_on_forward_model_photos_meets_the_exactness_bounds(exact_capture):

@@ -40,9 +40,10 @@ class FitOptions:
     specular_prior_sigma: float | None = fsp.SPECULAR_PRIOR_SIGMA
     specular_texels: int = 8192  # the seeded subset of the coarsest level's texels the specular pass uses
     # the subsurface profile's scale (optics.sss.DiffusionProfile.scaled): a number fixes it (1:
-    # d'Eon and Luebke's measured profile, the default), None searches it at the first level
-    # (fit.sss_scale; not the default: its docstring says why)
-    sss_scale: float | None = 1.0
+    # d'Eon and Luebke's measured profile), "estimate" (or None) searches it at the first level
+    # (fit.sss_scale), "auto" (the default) searches it when frames are held out to score it on,
+    # else keeps 1 (scored on the fit frames the search is less exact: fit.sss_scale)
+    sss_scale: float | str | None = "auto"
     ior: float = 1.4
     lobe: str = "ggx"
     shadow_samples: int = 1
@@ -100,8 +101,9 @@ class FitOptions:
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
                 raise FaceLightError(f"{name} must be an integer >= {lo} (got {v!r})")
         v = self.sss_scale
-        if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-            raise FaceLightError(f"sss_scale must be a positive number, or unset to search it (got {v!r})")
+        if v not in (None, "auto", "estimate") and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                         and np.isfinite(v) and v > 0):
+            raise FaceLightError(f"sss_scale must be a positive number, 'estimate' or 'auto' (got {v!r})")
         t = self.indirect_threshold
         if not (isinstance(t, (int, float)) and np.isfinite(t) and 0 < t <= 1):
             raise FaceLightError(f"indirect_threshold must be an openness in (0, 1] (1: every texel; got {t!r})")

@@ -348,9 +348,7 @@ def indirect_decision(plan, stats):
 def sss_scale_decision(plan, scale):
     """The subsurface profile's scale: searched (and what it gained against no scattering) or fixed."""
     if not scale.estimated:
-        why = ("the measured profile (d'Eon and Luebke's; --sss-scale estimate searches a scale, not the default: "
-               "fit/sss_scale.py)" if scale.value == 1.0 else "--sss-scale")
-        decide(plan, Decision.SSS_SCALE_FIXED, why, {"scale": scale.value}, scale=scale.value)
+        decide(plan, Decision.SSS_SCALE_FIXED, scale.why or "--sss-scale", {"scale": scale.value}, scale=scale.value)
         return
     fields = dict(scale=scale.value, texels=scale.texels, cost_without_sss=scale.cost_without,
                   cost_best=scale.cost_best, candidates=len(scale.candidates), seconds=round(scale.seconds, 3),

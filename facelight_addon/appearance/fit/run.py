@@ -38,7 +38,7 @@ from .plan import (
     work_decisions,
 )
 from .report import ERROR_CELLS, StageClock, accumulate_errors, error_cell, fit_report, merge_history, specular_report
-from .sss_scale import SSSScale, kappa_for, search_sss_scale
+from .sss_scale import SSSScale, fixed_scale, kappa_for, search_sss_scale
 from .texel_maps import (
     SurelyLit,
     fill_nearest,
@@ -189,8 +189,8 @@ class LevelFit:
         if opts.sss:
             t = time.perf_counter()
             self.E = unshadowed_irradiance(geom, run.ls, self.normal0, observed, len(run.frames))
-            if run.sss_scale is None and opts.sss_scale is not None:
-                run.sss_scale = SSSScale(float(opts.sss_scale), False)
+            if run.sss_scale is None:
+                run.sss_scale = fixed_scale(opts, run.fit_mask)
             self.kappa = kappa_for(geom, self.E, 1.0 if run.sss_scale is None else run.sss_scale.value)
             if run.sss_scale is not None:
                 self.E = None

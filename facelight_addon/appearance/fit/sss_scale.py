@@ -1,32 +1,30 @@
 """One global scale of the subsurface scattering profile, searched at the first level
-(`--sss-scale estimate`; the default keeps the measured profile, scale 1: below).
+(`--sss-scale estimate`, and `auto`, the default, when frames are held out).
 
 FaceLight's diffusion profile (d'Eon and Luebke's, optics.sss) is fixed, and real subjects'
-skin scatters further or less far. So the fit can search one factor s on the profile's
-distances (variances times s^2) on the specular pass's seeded subset of texels, after the
-roughness: each candidate scatters the level's irradiance maps with the scaled profile, puts the
-ratio into the subset's diffuse terms and solves the subset on the fit frames (LM on albedo, rho_s
-and normals, the robust weights of the first solve held fixed so that the cost is one function
-of s). s = 0 (no scattering) is a candidate.
+skin scatters further or less far. So the fit searches one factor s on the profile's distances
+(variances times s^2) on the specular pass's seeded subset of texels, after the roughness: each
+candidate scatters the level's irradiance maps with the scaled profile, puts the ratio into the
+subset's diffuse terms and solves the subset on the fit frames as the tiles do (LM on albedo,
+rho_s and normals, then again with the specular re-expanded about the normals found and the
+candidate's robust weights). s = 0 (no scattering) is a candidate.
 
-Scored on the held-out frames. A candidate's fit-frame chi^2 rewards any freedom the maps can use
-to absorb a model error (on photos of the fit's own model at scales 0.5 and 2 it chose 0.25 and
-1.0), so each candidate is scored by how well its maps predict the frames the solve did not see:
-the robust (Cauchy, `robust` noise sigmas) cost of the held-out frames' residuals (there it
-chose 0 and 1.46: still low, docs/fit.md says why). Without held-out frames the fit frames'
-robust cost is all there is, and the plan says so.
-
-Leaving the measured profile needs evidence. The best candidate replaces s = 1 only when its
-per-texel score beats s = 1's by more than twice the standard error of the paired per-texel
-differences (a z-test over the subset's texels, about 2 sigma): on the principled-sss capture
-(Cycles random-walk SSS) the held-out errors at s = 0, 1 and 2 differ in the fifth digit, and a
-search that moved the maps on such a difference would be fitting noise. The plan records the
-candidates, the scores and the test.
+- **Scored on the held-out frames**: the robust (Cauchy, `robust` noise sigmas) cost of the
+  residuals of the frames the solve did not see. On photos of the fit's own model at scales 0.5
+  and 2 it finds 0.5 and 2.0; scored on the fit frames (all there is when none is held out) it
+  finds 0.37 and 2.0, as a fit-frame cost rewards freedom that absorbs a model error. So `auto`
+  searches only when frames are held out, and keeps 1 otherwise.
+- **The re-expansion matters**: with the specular linearized only about the mesh normals, the
+  normals' error outweighed the scattering and the same photos gave 0 and 1.46.
+- **Leaving the measured profile needs evidence**: the best candidate replaces s = 1 only when its
+  per-texel score beats s = 1's by more than EVIDENCE_SIGMAS standard errors of the paired
+  per-texel differences (a one-sided z-test over the subset's texels). On the principled-sss
+  capture (Cycles random-walk SSS) the best is 1 itself, the scores of 0.5 ... 2 within 0.07 %.
 
 Candidates: 1, 1/2 and 2, walking outwards on the log grid 1/4 ... 4 while the best is at the
 end (a quarter to four times the measured profile's lengths; skin's mean free paths differ
 between people by less than that), then two steps of successive parabolic interpolation in log s
-through the three best, and 0: about 6 evaluations, ~9 s at 256^2.
+through the three best, and 0: 5-7 evaluations, ~10 s at 256^2 on the principled-sss capture.
 """
 
 from __future__ import annotations
@@ -49,6 +47,8 @@ PARABOLA_STEPS = 2
 #: standard errors of the paired per-texel score differences by which a scale must beat the
 #: measured profile's (scale 1) to replace it (one-sided, about 2 sigma)
 EVIDENCE_SIGMAS = 2.0
+#: specular expansions of each candidate's solve (the first about the starting normals)
+SOLVE_EXPANSIONS = 2
 
 
 @dataclass
@@ -63,17 +63,32 @@ class SSSScale:
     cost_without: float | None = None
     cost_best: float | None = None
     seconds: float = 0.0
-    scored_on: str = "held-out frames"  # or "fit frames" (a fit without held-out frames)
+    scored_on: str | None = None  # searched: "held-out frames", or "fit frames" (none held out)
     best_scale: float | None = None  # the lowest-scoring candidate, whether or not it was taken
     z: float | None = None  # its paired per-texel score difference against scale 1, in standard errors
     taken: bool = False  # it passed the evidence test (else the measured profile was kept)
+    why: str = ""  # a fixed scale: why this one
 
     def to_dict(self) -> dict:
         return {"value": self.value, "estimated": self.estimated, "texels": self.texels,
                 "candidates": self.candidates, "cost_without_sss": self.cost_without, "cost_best": self.cost_best,
                 "scored_on": self.scored_on, "best_scale": self.best_scale,
                 "z": None if self.z is None else round(self.z, 3), "evidence_sigmas": EVIDENCE_SIGMAS,
-                "taken": self.taken, "seconds": round(self.seconds, 3)}
+                "taken": self.taken, "why": self.why, "seconds": round(self.seconds, 3)}
+
+
+def fixed_scale(opts, fit_mask) -> SSSScale | None:
+    """The scale the options fix (with the reason), or None: search it."""
+    v = opts.sss_scale
+    if v is None or v == "estimate":
+        return None
+    if v == "auto":
+        if (~np.asarray(fit_mask, bool)).any():
+            return None
+        return SSSScale(1.0, False, why="the measured profile (d'Eon and Luebke's): --sss-scale auto searches a "
+                                        "scale only when frames are held out to score it on (--holdout)")
+    why = ("the measured profile (d'Eon and Luebke's), --sss-scale 1" if float(v) == 1.0 else "--sss-scale")
+    return SSSScale(float(v), False, why=why)
 
 
 def kappa_for(geom, E, scale: float):
@@ -107,9 +122,7 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
     M_plain = np.array(terms.M, copy=True)
     if kappa_now is not None:
         M_plain /= kappa_now[texels][ot][..., None].astype(np.float32)
-    tf = fit_view(terms, fi)
-    th = fit_view(terms, hi) if hi.size else None
-    scored = th if th is not None else tf
+    base_expansion = (terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG)
     cols = hi if hi.size else fi
     score_w = np.where(packed.valid[:, cols], packed.obs_weight[:, None], 0.0)  # the score divides by sigma^2
     prior = level.normal0[texels]
@@ -117,15 +130,32 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
     T = len(texels)
     cache, per_texel, order = {}, {}, []
 
-    def solve(k, w):
-        tf.M = M_plain[:, fi] if k is None else M_plain[:, fi] * k[texels][ot][:, fi][..., None].astype(np.float32)
-        if th is not None:
-            th.M = M_plain[:, hi] if k is None else M_plain[:, hi] * k[texels][ot][:, hi][..., None].astype(np.float32)
+    def view(frames, k):
+        v = fit_view(terms, frames)
+        v.M = M_plain[:, frames] if k is None else M_plain[:, frames] * k[texels][ot][:, frames][..., None].astype(
+            np.float32)
+        return v
+
+    def solve(k):
+        """The subset's maps at the ratio k: LM from the starting normals' expansion with the noise
+        weights, then SOLVE_EXPANSIONS - 1 times re-expanded about the normals found, with the
+        candidate's robust weights (the tiles' outer iterations)."""
+        terms.n_e, terms.t1, terms.t2, terms.S0, terms.SG = base_expansion
         state = fs.SolverState(np.zeros((T, 2)), np.full((T, 3), 0.5), np.full(T, 0.5), [])
-        tf.w = w
-        fs.solve_texels(tf, state, sopt_s, prior=prior, moments=fs.data_moments(tf), cancel=check_cancel,
-                        label="sss scale")
-        return state
+        tf = view(fi, k)
+        w = base_w[:, fi]
+        for o in range(SOLVE_EXPANSIONS):
+            if o:
+                n_now = fs.normal_of(tf, state.ab)[0]
+                ft.expand_specular(terms, run.ls, n_now, packed.hint, run.model.lobe, cancel=check_cancel)
+                state.ab = np.zeros((T, 2))
+                tf = view(fi, k)
+                if opts.robust > 0:
+                    w = robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust)
+            tf.w = w
+            fs.solve_texels(tf, state, sopt_s, prior=prior, moments=fs.data_moments(tf), cancel=check_cancel,
+                            label="sss scale")
+        return state, (view(hi, k) if hi.size else tf)
 
     def cost(s):
         key = round(float(s), 9)
@@ -133,10 +163,7 @@ def search_sss_scale(level, packed, texels, kappa_now, opts, sopt, check_cancel)
             return cache[key]
         t = time.perf_counter()
         check_cancel()
-        k = kappa_for(level.geom, level.E, s)
-        state = solve(k, base_w[:, fi])
-        if opts.robust > 0:  # the candidate's own robust weights (the score does not use them)
-            state = solve(k, robust_weights(tf, state, base_w[:, fi], noise_abs[:, fi], opts.robust))
+        state, scored = solve(kappa_for(level.geom, level.E, s))
         per_texel[key] = _texel_scores(scored, state, score_w, noise_abs[:, cols], opts.robust, T)
         c = float(per_texel[key].sum())
         cache[key] = c
