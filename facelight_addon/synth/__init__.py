@@ -34,6 +34,7 @@ are not FaceLight's model, to check what the fit's defaults do on a capture rend
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -102,11 +103,11 @@ class SynthRecord:
         return asdict(self)
 
 
-def _write_maps(folder: Path, maps) -> dict[str, str]:
+def _write_maps(folder: Path, maps, half: bool = False) -> dict[str, str]:
     rel = {}
     for key, arr in (("diffuse", maps.diffuse), ("specular", maps.specular), ("normal", maps.normal),
                      ("normal_tangent", maps.normal_tangent), ("mask", maps.mask)):
-        write_exr(folder / "gt" / f"{key}.exr", arr)
+        write_exr(folder / "gt" / f"{key}.exr", arr, half=half)
         rel[key] = f"gt/{key}.exr"
     return rel
 
@@ -138,11 +139,16 @@ def _capture_document(rig, writer: "_PhotoWriter", map_rel: dict, params: dict, 
 
 def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
               progress: Callable[[str], None] | None = None, keep_raw: bool = False,
-              noise_twin: bool = True, skin: str = "facelight", roughness: float = ROUGHNESS) -> SynthRecord:
+              noise_twin: bool = True, skin: str = "facelight", roughness: float = ROUGHNESS,
+              subsurface_scale: float = 1.0, render_cameras: list[str] | None = None) -> SynthRecord:
     """Render a synthetic capture into `out` (replaced whole). See the module docstring; without
     `noise_twin` one face render per camera, the all-on photo the sum of the pair photos (skin
     "facelight"; "principled-sss" renders all-on on its own either way, synth.principled).
-    `roughness`: Principled's Roughness (GGX alpha = roughness^2), recorded in ground_truth.params."""
+    `roughness`: Principled's Roughness (GGX alpha = roughness^2), recorded in ground_truth.params.
+    `subsurface_scale`: Principled's Subsurface Scale on skin's mean free paths (principled-sss
+    only): a subject whose skin scatters further (> 1) or less far. `render_cameras` (the
+    determinism check of a committed capture, tests/test_sample.py): render only these cameras,
+    so `out` lacks the other cameras' photos and is no complete capture."""
 
     progress = progress or (lambda s: None)
     p: Preset = get_preset(preset)
@@ -150,6 +156,11 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
     if seed < 0:
         raise FaceLightError(f"seed must be >= 0 (got {seed})")
     skin, roughness = check_skin(skin), check_roughness(roughness)
+    if not (np.isfinite(subsurface_scale) and subsurface_scale > 0):
+        raise FaceLightError(f"synth: the subsurface scale must be a positive number (got {subsurface_scale!r})")
+    if subsurface_scale != 1.0 and skin != "principled-sss":
+        raise FaceLightError("synth: --subsurface-scale needs --skin principled-sss (FaceLight's own skin renders "
+                             "no subsurface scattering)")
     out = Path(out)
     render_mod = import_blender_side("blender_render.synth_render", "synth")  # fail early without bpy
     seconds: dict[str, float] = {}
@@ -173,7 +184,7 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
             _, rendered = principled.specular_level(gt_maps.specular, SPECULAR_SCALE)
             clipped = int(np.count_nonzero(rendered != gt_maps.specular))
             gt_maps = replace(gt_maps, specular=rendered)
-        map_rel = _write_maps(tmp, gt_maps)
+        map_rel = _write_maps(tmp, gt_maps, half=p.truth_half)
         step("maps", t0)
 
         t0 = time.perf_counter()
@@ -186,14 +197,16 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
         raw_dir = tmp / ".raw"
         pair_names = [name for name, _ in rig.pairs]
         twin_seed = seed + TWIN_SEED_OFFSET if noise_twin else None
-        spec = SceneSpec(mesh=mesh, maps=gt_maps, rig=rig, roughness=roughness, ior=IOR,
+        render_rig = rig if render_cameras is None else dataclasses.replace(
+            rig, cameras=[c for c in rig.cameras if c.name in set(render_cameras)])
+        spec = SceneSpec(mesh=mesh, maps=gt_maps, rig=render_rig, roughness=roughness, ior=IOR,
                          specular_scale=SPECULAR_SCALE,
                          settings=RenderSettings(samples=p.samples, mirror_samples=p.mirror_samples, seed=seed,
                                                  max_bounces=p.max_bounces, diffuse_bounces=p.diffuse_bounces,
                                                  glossy_bounces=p.glossy_bounces, twin_seed=twin_seed,
                                                  pair_samples=p.pair_samples),
                          out_dir=raw_dir, pair_names=pair_names, skin=skin,
-                         subsurface=principled.skin_subsurface() if skin == "principled-sss" else None)
+                         subsurface=principled.skin_subsurface(subsurface_scale) if skin == "principled-sss" else None)
         writer = _PhotoWriter(tmp, pair_names, keep_raw)
         compose = _PrincipledPhotos(rig, roughness, p.bar_points_for_ratio) if skin == "principled-sss" else \
             _ComponentPhotos(rig, roughness, p.bar_points_for_ratio)

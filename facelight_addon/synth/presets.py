@@ -29,10 +29,14 @@ class Preset:
     # to_dict, which ground_truth.params records for the facelight route as it always was; the
     # principled-sss params add it.
     pair_samples: int = 8
+    # the ground-truth maps as half floats (the embedded sample, to keep the repository small:
+    # 11 bits of mantissa, a normal to ~0.05 degrees); not in to_dict, as pair_samples
+    truth_half: bool = False
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d.pop("pair_samples")
+        d.pop("truth_half")
         return d
 
 
@@ -51,6 +55,11 @@ PRESETS = {
     # 78 px), rendered in ~15 min on 2 cores with one render per view and frame
     "bench": Preset("bench", 192, 256, ALL_TRIPLETS, ALL_PAIRS, 1024, (220, 130), 78.0, 64, 64, 200_000, 4,
                     pair_samples=8),
+    # the embedded sample (sample_scenes/studio_small, committed): the bench's image size, all 12
+    # cameras (4 cross-polarized), 8 of the 16 pairs (every azimuth, the elevations alternating:
+    # 16 bars), ground truth at 512^2 in half floats; rendered with --skin principled-sss
+    "small": Preset("small", 192, 256, ALL_TRIPLETS, (0, 9, 2, 11, 4, 13, 6, 15), 512, (160, 96), 78.0, 64, 64,
+                    200_000, 4, pair_samples=8, truth_half=True),
     # full resolution (not rendered in tests)
     "studio": Preset("studio", 1536, 2048, ALL_TRIPLETS, ALL_PAIRS, 2048, (360, 220), 620.0, 128, 32, 400_000, 8,
                      pair_samples=16),

@@ -53,14 +53,14 @@ DIFFUSE_PASSES = ("Diffuse Color", "Diffuse Direct", "Diffuse Indirect")
 GLOSSY_PASSES = ("Glossy Color", "Glossy Direct", "Glossy Indirect")
 
 
-def skin_subsurface() -> Subsurface:
+def skin_subsurface(scale: float = 1.0) -> Subsurface:
     """Random-walk SSS with skin's mean free paths: radius = 1 / (sigma_a + sigma_s') of Jensen's
-    skin1 per channel, (1.295, 0.952, 0.671) mm, in metres (Subsurface Scale 1). RANDOM_WALK_SKIN
+    skin1 per channel, (1.295, 0.952, 0.671) mm, in metres, times Subsurface Scale `scale`. RANDOM_WALK_SKIN
     ("designed for skin shading") takes its boundary IOR from Subsurface IOR (skin's 1.4), not from
     the IOR the Specular IOR Level adjusts per texel; isotropic phase (the coefficients are the
     reduced ones)."""
     radius = tuple(float(MM / (a + s)) for a, s in zip(JENSEN_SKIN1_SIGMA_A_PER_MM, JENSEN_SKIN1_SIGMA_S_PER_MM))
-    return Subsurface(method="RANDOM_WALK_SKIN", weight=1.0, radius_m=radius, scale=1.0, ior=SKIN_IOR,
+    return Subsurface(method="RANDOM_WALK_SKIN", weight=1.0, radius_m=radius, scale=float(scale), ior=SKIN_IOR,
                       anisotropy=0.0)
 
 
