@@ -23,6 +23,7 @@ from .bench.lights_matrix import run_matrix
 from .io.cameras import load_cameras
 from .io.capture import count_errors, validate_capture
 from .lights.calibrate import CalibrateOptions, run_calibrate
+from .report import write_report
 from .synth import run_synth
 
 #: how progress is printed: "text" (a line a person reads) or "json" (`--progress json`: one JSON object
@@ -66,7 +67,8 @@ def cmd_validate(args) -> int:
 
 def cmd_synth(args) -> int:
     record = run_synth(Path(args.out), preset=args.preset, seed=args.seed, progress=progress,
-                       noise_twin=not args.no_noise_twin, skin=args.skin, roughness=args.roughness)
+                       noise_twin=not args.no_noise_twin, skin=args.skin, roughness=args.roughness,
+                       subsurface_scale=args.subsurface_scale)
     summary = getattr(record, "summary", None)
     progress(summary() if callable(summary) else f"wrote {args.out}")
     return 0
@@ -196,6 +198,17 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    res = write_report(args.capture, out=args.out, fits=args.fits, lights=args.lights, renders=args.renders,
+                       progress=progress)
+    doc = res.doc
+    best = [f for f in doc["fits"] if f.get("holdout_rel_rmse") is not None]
+    line = ", ".join(f"{f['name']} {100 * f['holdout_rel_rmse']:.2f} %" for f in best)
+    progress(f"report: {res.index} ({len(doc['fits'])} fits" + (f"; held-out error {line}" if line else "")
+             + f"; {res.seconds:.1f} s)")
+    return 0
+
+
 def _add_fit_parser(sub) -> None:
     """`fit`: its options (docs/fit.md)."""
     p = sub.add_parser("fit", help="fit the appearance maps (diffuse, specular, normals) by inverse rendering",
@@ -299,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="render a synthetic capture with ground truth in Cycles",
                        description="Procedural head, ground-truth maps, the paper's rig, rendered by Cycles.")
     p.add_argument("out", help="output capture folder (replaced atomically)")
-    p.add_argument("--preset", default="tiny", choices=("tiny", "sample", "bench", "studio"))
+    p.add_argument("--preset", default="tiny", choices=("tiny", "small", "sample", "bench", "studio"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-noise-twin", action="store_true",
                    help="one face render per camera (half the render time): no noise twin (gt/twin, for fit "
@@ -312,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--roughness", type=float, default=0.45,
                    help="Principled Roughness of the skin (GGX alpha = roughness^2; default 0.45), in "
                         "ground_truth.params")
+    p.add_argument("--subsurface-scale", type=float, default=1.0,
+                   help="principled-sss: Principled's Subsurface Scale on skin's mean free paths (default 1; 2: "
+                        "a subject whose skin scatters twice as far), in ground_truth.params")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("calibrate", help="reconstruct the LED bars as near-field lights (lights.json)",
@@ -358,6 +374,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--maps", default=None, help="maps folder (default: CAPTURE/maps, else ground truth)")
     p.add_argument("--samples", type=int, default=32, help="Cycles samples per pixel")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("report", help="write the report a person reads (index.html, report.md, report.json)",
+                       description="Gather a capture's lights, fits (CAPTURE/maps and CAPTURE/maps_*) and Cycles "
+                                   "compare into CAPTURE/report/: a static index.html with its images, report.md "
+                                   "and report.json (docs/report.md).")
+    p.add_argument("capture")
+    p.add_argument("--out", default=None, help="report folder (default CAPTURE/report; replaced atomically)")
+    p.add_argument("--fits", action="append", default=None,
+                   help="a fit folder beyond CAPTURE/maps and CAPTURE/maps_* (repeatable)")
+    p.add_argument("--lights", default=None, help="lights.json (default CAPTURE/lights.json)")
+    p.add_argument("--renders", default=None, help="the compare folder (default CAPTURE/renders)")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

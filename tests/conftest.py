@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from cli_helpers import report_cli, report_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 # Blender (the bpy module) reads and writes its user folder on import: give the test run its
@@ -71,3 +72,17 @@ def ext():
     finally:
         if hasattr(bpy.types.Scene, "facelight"):
             mod.unregister()
+
+
+@pytest.fixture(scope="session")
+def reported(tiny_master, tmp_path_factory):
+    """The tiny capture through calibrate --preview, positional (maps_positional/) and polarized
+    (maps/) fits at 256^2 holding pair12 out, a compare of the held-out frame, then report."""
+    cap = tmp_path_factory.mktemp("report") / "tiny"
+    shutil.copytree(tiny_master, cap)
+    report_ok(report_cli("calibrate", cap, "--preview"))
+    for model, out in (("positional", cap / "maps_positional"), ("polarized", cap / "maps")):
+        report_ok(report_cli("fit", cap, "--model", model, "--resolution", 256, "--holdout", "pair12", "--out", out))
+    report_ok(report_cli("compare", cap, "--frame", "pair12", "--samples", 8))
+    proc = report_ok(report_cli("report", cap))
+    return cap, proc

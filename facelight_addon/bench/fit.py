@@ -248,7 +248,7 @@ def openness_image(capture, R, rays: int = 64, base: int = 256) -> np.ndarray:
     """(R, R) each texel's openness (appearance.indirect.openness: 64 rays per texel of a 256^2
     bake, bilinear to R; cached per capture and R): the split of the map errors into concave and
     open texels, the same for every model and resolution."""
-    return _texel_images(capture, R, rays, base)[1]
+    return texel_images(capture, R, rays, base)[1]
 
 
 def scale_corrected_rmse(fit, gt) -> tuple[np.ndarray, float]:
@@ -267,10 +267,10 @@ _BASE_OPENNESS: dict = {}
 
 def mesh_normal_image(capture, R) -> np.ndarray:
     """(R, R, 3) the mesh's interpolated normals baked at R (cached per capture and R)."""
-    return _texel_images(capture, R)[0]
+    return texel_images(capture, R)[0]
 
 
-def _texel_images(capture, R, rays: int = 64, base: int = 256) -> tuple:
+def texel_images(capture, R, rays: int = 64, base: int = 256) -> tuple:
     """(mesh normals (R, R, 3), openness (R, R)) from one bake at R, the openness measured once per
     capture on a `base`^2 bake (mesh_normal_image, openness_image)."""
     key = (str(capture.root), int(R), int(rays), int(base))

@@ -257,7 +257,7 @@ def srgb(x: np.ndarray) -> np.ndarray:
 
 
 #: A blue - white - red diverging map (display sRGB values at t = -1, -0.5, 0, 0.5, 1).
-_DIVERGING = np.array([[0.16, 0.28, 0.62], [0.50, 0.66, 0.88], [0.96, 0.96, 0.96], [0.93, 0.56, 0.42],
+DIVERGING_STOPS = np.array([[0.16, 0.28, 0.62], [0.50, 0.66, 0.88], [0.96, 0.96, 0.96], [0.93, 0.56, 0.42],
                        [0.66, 0.09, 0.13]])
 
 
@@ -266,7 +266,7 @@ def diverging(t: np.ndarray) -> np.ndarray:
     x = (np.clip(t, -1.0, 1.0) + 1.0) * 2.0  # 0 .. 4
     i = np.minimum(np.floor(x).astype(int), 3)
     f = (x - i)[..., None]
-    return _DIVERGING[i] * (1 - f) + _DIVERGING[i + 1] * f
+    return DIVERGING_STOPS[i] * (1 - f) + DIVERGING_STOPS[i + 1] * f
 
 
 def compare_panels(photo: np.ndarray, render: np.ndarray, face: np.ndarray, gap: int = 2):
