@@ -3,6 +3,7 @@
 `classes`: every class of the package in registration order, the PropertyGroups (props.py) first.
 """
 
-from . import annotate, capture, compare, fit, lights, props
+from . import annotate, capture, compare, fit, lights, props, report
 
-classes = (*props.classes, *capture.classes, *lights.classes, *annotate.classes, *fit.classes, *compare.classes)
+classes = (*props.classes, *capture.classes, *lights.classes, *annotate.classes, *fit.classes, *compare.classes,
+           *report.classes)

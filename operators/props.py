@@ -277,9 +277,23 @@ class FACELIGHT_PG_compare(bpy.types.PropertyGroup):
     image: StringProperty(name="Image", description="Name of the loaded comparison image")
 
 
+class FACELIGHT_PG_report(bpy.types.PropertyGroup):
+    open_browser: BoolProperty(name="Open in Browser", default=True,
+                               description="Open index.html in the system browser when the report is written")
+    # results
+    running: BoolProperty(name="Running")
+    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
+    progress_text: StringProperty(name="Progress text")
+    index: StringProperty(name="Report", subtype="FILE_PATH", description="index.html of the last report")
+    fits: IntProperty(name="Fits", description="Fits in the last report")
+    seconds: FloatProperty(name="Seconds")
+
+
 #: Registration order: the groups a Pointer- or CollectionProperty points to before the group holding it.
 classes = (FACELIGHT_PG_capture, FACELIGHT_PG_quad, FACELIGHT_PG_circle, FACELIGHT_PG_bar_result, FACELIGHT_PG_timing,
-           FACELIGHT_PG_lights, FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_PG_compare)
+           FACELIGHT_PG_lights, FACELIGHT_PG_fit_stage, FACELIGHT_PG_fit_record, FACELIGHT_PG_fit, FACELIGHT_PG_compare,
+           FACELIGHT_PG_report)
 #: The Scene's pointers to the groups, attached by register() in this order (and removed in reverse).
 SCENE_PROPERTIES = (("facelight", FACELIGHT_PG_capture), ("facelight_lights", FACELIGHT_PG_lights),
-                    ("facelight_fit", FACELIGHT_PG_fit), ("facelight_compare", FACELIGHT_PG_compare))
+                    ("facelight_fit", FACELIGHT_PG_fit), ("facelight_compare", FACELIGHT_PG_compare),
+                    ("facelight_report", FACELIGHT_PG_report))

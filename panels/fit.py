@@ -10,6 +10,7 @@ from pathlib import Path
 import bpy
 
 from ..operators import compare as compare_ops
+from ..operators import report as report_ops
 from ..operators import status
 from ..operators.fit import JOBS, lights_file, maps_folder, model_refusal, output_folder, why_not_fit
 from ..operators.progress import stage_label
@@ -114,6 +115,7 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
         self.draw_models(layout, state)
         self.draw_load(layout, state, capture)
         self.draw_compare(layout, context)
+        self.draw_report(layout, context)
 
     @staticmethod
     def draw_compare(layout, context):
@@ -135,6 +137,23 @@ class FACELIGHT_PT_fit(ViewPanel, bpy.types.Panel):
                 row = box.split(factor=RESULT_SPLIT)
                 row.label(text=label)
                 row.label(text=value)
+
+    @staticmethod
+    def draw_report(layout, context):
+        """Write Report (progress while it runs), where it goes, Open Report."""
+        state = context.scene.facelight_report
+        capture = context.scene.facelight.capture_path
+        box = layout.box()
+        box.label(text="Report", icon="TEXT")
+        box.prop(state, "open_browser")
+        draw_job(box, state, report_ops.JOBS, "facelight.write_report", "URL", "report",
+                 why=report_ops.why_not_report(context))
+        if not state.running:
+            folder = report_ops.report_folder(capture)
+            has = (folder / "index.html").is_file()
+            box.label(text=f"{folder.name}/index.html (capture)" + ("" if has else ": none yet"),
+                      icon="CHECKMARK" if has else "BLANK1")
+            box.operator("facelight.open_report", icon="WORLD")
 
     @staticmethod
     def draw_result(layout, state):

@@ -346,8 +346,29 @@ def step_compare():
             "windows": len(bpy.context.window_manager.windows), "shot": shot("08_compare")}
 
 
+def step_report():
+    """Write Report from the panel's Report box (the browser it opens is none in the chroot: the
+    call must not fail for it), then the box with the report's path."""
+    view = area_of("VIEW_3D")
+    state = bpy.context.scene.facelight_report
+    state.open_browser = True
+    focus()
+    scroll_sidebar(view, 60)  # down to the Report box below the comparison
+    yield 1.0
+    with override(view):
+        assert bpy.ops.facelight.write_report("INVOKE_DEFAULT") == {"RUNNING_MODAL"}
+    running_shot, seconds = yield from wait_job(state, "09_report", 0.5, 300)
+    yield 2.0
+    index = CAPTURE / "report" / "index.html"
+    doc = json.loads((CAPTURE / "report" / "report.json").read_text()) if index.is_file() else {}
+    return {"running_shot": running_shot, "seconds": round(seconds, 1), "progress_text": state.progress_text,
+            "index": state.index, "exists": index.is_file(), "fits": len(doc.get("fits", [])),
+            "shot": shot("09_report")}
+
+
 STEPS = [("install", step_install), ("browser", step_browser), ("detect", step_detect),
-         ("annotate", step_annotate), ("lights", step_lights), ("fit", step_fit), ("compare", step_compare)]
+         ("annotate", step_annotate), ("lights", step_lights), ("fit", step_fit), ("compare", step_compare),
+         ("report", step_report)]
 
 
 def checks(name: str, found: dict) -> list[str]:
@@ -366,6 +387,9 @@ def checks(name: str, found: dict) -> list[str]:
         bad.append("no maps")
     if name == "compare" and not (found["rmse_rel"] >= 0 and any(n.startswith("compare ") for n in found["shown"])):
         bad.append("no comparison shown in an Image Editor")
+    if name == "report" and not (found["exists"] and found["index"] == str(CAPTURE / "report" / "index.html")
+                                 and found["fits"] >= 1):
+        bad.append("no report written, or the panel does not know where it is")
     return bad
 
 
