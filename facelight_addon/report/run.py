@@ -161,5 +161,4 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
         write_json_atomic(tmp / "report.json", doc)
         write_text_atomic(tmp / "report.md", page.markdown_page(doc))
         write_text_atomic(tmp / "index.html", page.html_page(doc))
-    say(f"report: {len(rows)} fits, {'a' if cmp_ else 'no'} compare; wrote {out / 'index.html'}")
     return ReportResult(out, doc, time.perf_counter() - t0)
