@@ -23,7 +23,7 @@ nav a { margin-right: 14px; } .small { font-size: 12px; color: #555; }
 .maps { display: flex; flex-wrap: wrap; gap: 12px; } .maps figure { margin: 0; text-align: center; font-size: 12px; }
 img { image-rendering: auto; max-width: 100%; } .ok { color: #217a21; } .weak { color: #b36b00; }
 .fallback { color: #b3001b; font-weight: bold; } details { margin: 4px 0 12px; }
-.previews img { width: 220px; } .maps img { width: 256px; } .maps.plots img { width: auto; }
+.maps img { width: 256px; } .maps.previews img { width: 140px; } .maps.plots img { width: auto; }
 """
 
 
