@@ -17,6 +17,7 @@ from .base.atomic import write_json_atomic
 from .base.blender_side import import_blender_side
 from .base.errors import FaceLightError
 from .base.progress import Stage, Step, json_line
+from .batch import run_batch
 from .bench.fit import run_bench_fit
 from .bench.lights import run_bench_lights
 from .bench.lights_matrix import run_matrix
@@ -209,6 +210,15 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_batch(args) -> int:
+    res = run_batch(args.manifest, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                    retries=args.retries, progress=progress)
+    c = res.summary["counts"]
+    progress(f"batch: {c['done']} done, {c['skipped']} skipped (unchanged), {c['failed']} failed, {c['not run']} "
+             f"not run; {res.summary['seconds']:.1f} s; wrote {res.out_dir / 'batch.json'}")
+    return 1 if c["failed"] else 0
+
+
 def _add_fit_parser(sub) -> None:
     """`fit`: its options (docs/fit.md)."""
     p = sub.add_parser("fit", help="fit the appearance maps (diffuse, specular, normals) by inverse rendering",
@@ -386,6 +396,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lights", default=None, help="lights.json (default CAPTURE/lights.json)")
     p.add_argument("--renders", default=None, help="the compare folder (default CAPTURE/renders)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("batch", help="run a manifest's captures through the pipeline on Dask distributed",
+                       description="Validate, calibrate (or share a day's calibration), fit, compare and report many "
+                                   "captures as Dask task chains: resumable by content hash, retried, logged per "
+                                   "step, summarized in OUT/batch.json (docs/batch.md).")
+    p.add_argument("manifest", help="the manifest (JSON or TOML)")
+    p.add_argument("--scheduler", default="local",
+                   help="'local' (a LocalCluster on this machine, the default) or a scheduler's address tcp://HOST:PORT")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local workers (default: the cores, fewer when the largest fit's memory peak does not fit)")
+    p.add_argument("--retries", type=int, default=2, help="retries of a failed step before it is marked failed")
+    p.add_argument("--out", default=None, help="the batch folder (default: beside the manifest, batch/)")
+    p.set_defaults(func=cmd_batch)
     return parser
 
 

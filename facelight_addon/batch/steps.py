@@ -1,0 +1,148 @@
+"""One batch step: the command line's own command in a child process, with its threads pinned,
+its log in a file, its peak memory measured, and a record of the content hash of its inputs, so
+that a re-run skips a step whose outputs exist and whose inputs have not changed.
+
+A step is a plain function of plain data (`run_step(step: dict)`), so a Dask worker anywhere
+runs it; it raises StepFailed (which Dask retries) when the command fails."""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .. import __version__
+from ..base.atomic import write_json_atomic, write_text_atomic
+
+#: the core's package folder's parent: the child process imports facelight_addon from there
+PACKAGE_ROOT = Path(__file__).resolve().parents[2]
+#: what a batch writes into a capture-sized folder, left out of the capture's content hash
+OUTPUT_NAMES = ("maps", "renders", "report", "preview", "lights.json")
+THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+class StepFailed(Exception):
+    """A step's command failed: `step` its id, `message` the key error line (picklable)."""
+
+    def __init__(self, step: str, message: str):
+        super().__init__(f"{step}: {message}")
+        self.step, self.message = step, message
+
+    def __reduce__(self):
+        return (StepFailed, (self.step, self.message))
+
+
+def content_hash(path: Path, skip_outputs: bool = False) -> str:
+    """sha256 over a file's bytes, or a folder's files (relative paths and bytes, sorted; a
+    capture's own outputs left out with `skip_outputs`); "missing" when there is nothing."""
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_file():
+        files = [path]
+        base = path.parent
+    elif path.is_dir():
+        base = path
+        files = []
+        for p in sorted(path.rglob("*")):
+            rel = p.relative_to(path).parts
+            if not p.is_file() or any(part.startswith(".") for part in rel):
+                continue
+            if skip_outputs and (rel[0] in OUTPUT_NAMES or rel[0].startswith("maps_")):
+                continue
+            files.append(p)
+    else:
+        return "missing"
+    for p in files:
+        h.update(str(p.relative_to(base)).encode() + b"\0")
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def inputs_hash(step: dict) -> str:
+    """The hash of everything a step's result depends on: its command's arguments (its output
+    paths left out), FaceLight's version, and the content of each input path."""
+    contents = {k: content_hash(Path(v), skip_outputs=(k == "capture")) for k, v in sorted(step["inputs"].items())}
+    doc = {"step": step["kind"], "args": step["args_key"], "version": __version__, "inputs": contents}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def _die_with_parent():  # the child is killed with its worker (Linux: prctl PR_SET_PDEATHSIG)
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
+
+
+def command(step: dict) -> list[str]:
+    """The child's command line: this Python running the CLI, or (inside Blender, whose
+    executable is not a Python) Blender in the background running the same CLI."""
+    args = list(step["argv"])
+    exe = Path(sys.executable).name.lower()
+    if exe.startswith("blender"):
+        expr = (f"import sys; sys.path.insert(0, {str(PACKAGE_ROOT)!r}); from facelight_addon.cli import main; "
+                f"sys.exit(main({args!r}))")
+        return [sys.executable, "--background", "--factory-startup", "--python-exit-code", "1", "--python-expr", expr]
+    return [sys.executable, "-m", "facelight_addon", *args]
+
+
+def _key_error(log: Path) -> str:
+    lines = log.read_text(errors="replace").splitlines() if log.is_file() else []
+    errs = [ln for ln in lines if ln.startswith("facelight: error:")]
+    if errs:
+        return errs[-1].removeprefix("facelight: error: ")
+    tail = [ln for ln in lines if ln.strip()]
+    return tail[-1][:300] if tail else "no output"
+
+
+def run_step(step: dict, *upstream) -> dict:
+    """Run one step (or skip it: outputs there, inputs unchanged). `upstream`: the results of
+    the steps it depends on (Dask passes them once they are done; their content is read from
+    disk by the hash). Returns {id, status, seconds, peak_rss_bytes, threads, log, ...}."""
+    t0 = time.perf_counter()
+    record_path = Path(step["record"])
+    outputs = [Path(p) for p in step["outputs"]]
+    key = inputs_hash(step)
+    if record_path.is_file():
+        try:
+            rec = json.loads(record_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            rec = {}
+        if rec.get("inputs_hash") == key and all(p.exists() for p in outputs):
+            return {**rec, "status": "skipped", "why": "outputs exist and the inputs' content hash is unchanged",
+                    "seconds": round(time.perf_counter() - t0, 3), "ran_seconds": rec.get("seconds")}
+    log = Path(step["log"])
+    log.parent.mkdir(parents=True, exist_ok=True)
+    for p in outputs:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PACKAGE_ROOT), os.environ.get("PYTHONPATH", "")]))
+    for v in THREAD_VARIABLES:
+        env[v] = str(step["threads"])
+    with open(log, "w") as f:
+        f.write(f"# {' '.join(command(step))}\n# threads {step['threads']}\n")
+        f.flush()
+        proc = subprocess.Popen(command(step), stdout=f, stderr=subprocess.STDOUT, env=env, cwd=str(PACKAGE_ROOT),
+                                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise StepFailed(step["id"], f"exit {proc.returncode}: {_key_error(log)} (log {log})")
+    if step.get("log_output"):  # a command that writes nothing itself (validate): its output is its result
+        write_text_atomic(step["log_output"], log.read_text())
+    missing = [str(p) for p in outputs if not p.exists()]
+    if missing:
+        raise StepFailed(step["id"], f"finished without writing {missing[0]} (log {log})")
+    rec = {"id": step["id"], "status": "done", "inputs_hash": key, "seconds": round(seconds, 3),
+           "peak_rss_bytes": int(usage.ru_maxrss) * 1024, "threads": step["threads"], "log": str(log),
+           "outputs": [str(p) for p in outputs], "host": os.uname().nodename,
+           "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    write_json_atomic(record_path, rec)
+    return rec
