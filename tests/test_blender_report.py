@@ -1,6 +1,7 @@
 """The report in Blender (the PyPI bpy module): Write Report on a loaded capture runs the core's
 `report` and records where index.html is; the fit folders the panel knows go into it; Open Report
-opens index.html's file URL (the system browser's launch is the one thing replaced); the panel's report box and its reasons for being greyed out."""
+opens index.html's file URL (the system browser's launch is the one thing replaced); Write Report
+is greyed out, with the reason, while there is nothing to report."""
 
 from __future__ import annotations
 

@@ -28,7 +28,8 @@ global.author = {
     t.addCommand = (c) => t.commands.push(c); t.addDependency = (d) => t.deps.push(d.name); return t; },
   Command: (kind, params) => ({kind, params}),
 };
-vm.runInThisContext(fs.readFileSync(process.argv[2], "utf8") + "\\nglobalThis.compileJob = compileJob; globalThis.JOB_TYPE = JOB_TYPE;");
+vm.runInThisContext(fs.readFileSync(process.argv[2], "utf8")
+                    + "\\nglobalThis.compileJob = compileJob; globalThis.JOB_TYPE = JOB_TYPE;");
 const job = {settings: JSON.parse(process.argv[3]), addTask: (t) => tasks.push(t)};
 try { compileJob(job); } catch (e) { console.log(JSON.stringify({error: String(e)})); process.exit(0); }
 console.log(JSON.stringify({tasks: tasks.map((t) => ({name: t.name, type: t.type, deps: t.deps,

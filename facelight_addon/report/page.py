@@ -310,7 +310,8 @@ def markdown_page(doc: dict) -> str:
                         if f.get("holdout_rel_rmse_denoised") is not None else ""),
                      fmt(f["total_seconds"], "s"), fmt(f["peak_memory_bytes"], "gib")]
                     + ([fmt(t.get("albedo_rmse"), "f4"), fmt(t.get("albedo_rmse_concave"), "f4"),
-                        fmt(t.get("specular_rel_error"), "pct"), fmt(t.get("normal_mean_deg"), "deg")] if truth else []))
+                        fmt(t.get("specular_rel_error"), "pct"), fmt(t.get("normal_mean_deg"), "deg")]
+                       if truth else []))
     out += _md_table(head, rows)
     for f in doc["fits"]:
         out += [f"### {f['name']}", ""] + [f"![{k}]({v})" for k, v in (f.get("images") or {}).items()] + [""]

@@ -39,12 +39,14 @@ def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
 
 def _marker(shape: str, x: float, y: float, colour: str, r: float = 4.5) -> str:
     if shape == "square":
-        return f"<rect x='{_num(x - r)}' y='{_num(y - r)}' width='{_num(2 * r)}' height='{_num(2 * r)}' fill='{colour}'/>"
+        return (f"<rect x='{_num(x - r)}' y='{_num(y - r)}' width='{_num(2 * r)}' height='{_num(2 * r)}' "
+                f"fill='{colour}'/>")
     if shape == "triangle":
         pts = f"{_num(x)},{_num(y - r * 1.2)} {_num(x - r)},{_num(y + r)} {_num(x + r)},{_num(y + r)}"
         return f"<polygon points='{pts}' fill='{colour}'/>"
     if shape == "diamond":
-        pts = f"{_num(x)},{_num(y - r * 1.3)} {_num(x + r)},{_num(y)} {_num(x)},{_num(y + r * 1.3)} {_num(x - r)},{_num(y)}"
+        pts = (f"{_num(x)},{_num(y - r * 1.3)} {_num(x + r)},{_num(y)} {_num(x)},{_num(y + r * 1.3)} "
+               f"{_num(x - r)},{_num(y)}")
         return f"<polygon points='{pts}' fill='{colour}'/>"
     return f"<circle cx='{_num(x)}' cy='{_num(y)}' r='{_num(r)}' fill='{colour}'/>"
 

@@ -355,12 +355,18 @@ def sss_scale_decision(plan, scale):
                   scored_on=scale.scored_on, best_scale=scale.best_scale, z=scale.z, taken=scale.taken)
     where = (f"searched over 1/4..4 (and 0) on {scale.texels} texels of the first level, scored by the robust "
              f"cost of the {scale.scored_on}")
-    test = (f"the best, {scale.best_scale:.3g}, beat the measured profile by {-scale.z:.1f} standard errors of the "
-            f"per-texel differences" if scale.z is not None else "")
+    if scale.best_scale in (None, 1.0):
+        test = "the measured profile scored best"
+    else:
+        test = (f"the best, {scale.best_scale:.3g}, beat the measured profile by {-(scale.z or 0.0):.1f} standard "
+                f"errors of the per-texel differences")
     if not scale.taken:
+        limit = scale.to_dict()["evidence_sigmas"]
         decide(plan, Decision.SSS_SCALE_ESTIMATED,
-               f"kept the measured profile (scale 1): {where}; {test}, and a scale replaces it only beyond "
-               f"{scale.to_dict()['evidence_sigmas']:g} (the photos do not tell the scale apart)", {"scale": scale.value}, **fields)
+               f"kept the measured profile (scale 1): {where}; {test}"
+               + ("" if scale.best_scale in (None, 1.0) else
+                  f", and a scale replaces it only beyond {limit:g} (the photos do not tell the scales apart)"),
+               {"scale": scale.value}, **fields)
     elif scale.value <= 0:
         decide(plan, Decision.SSS_NONE_FITS_BETTER,
                f"no scattering: {where}; {test} (score {scale.cost_without:.1f} without scattering)", **fields)
