@@ -89,7 +89,10 @@ def command(step: dict) -> list[str]:
     if exe.startswith("blender"):
         expr = (f"import sys; sys.path.insert(0, {str(PACKAGE_ROOT)!r}); from facelight_addon.cli import main; "
                 f"sys.exit(main({args!r}))")
-        return [sys.executable, "--background", "--factory-startup", "--python-exit-code", "1", "--python-expr", expr]
+        # --python-use-system-env: Blender's Python then reads PYTHONPATH (the checkout, the
+        # extension's wheels) as the worker's did
+        return [sys.executable, "--background", "--factory-startup", "--python-use-system-env", "--python-exit-code",
+                "1", "--python-expr", expr]
     return [sys.executable, "-m", "facelight_addon", *args]
 
 
