@@ -164,6 +164,12 @@ def _lights_of(c: CaptureSpec, out: Path, m: Manifest, steps, add, last) -> tupl
     return [sid], lj
 
 
+def _bar(done: int, total: int, width: int = 20) -> str:
+    """[#######-------------] 7/20: the progress bar of the step lines (futures as they complete)."""
+    k = int(round(width * done / max(total, 1)))
+    return f"[{'#' * k}{'-' * (width - k)}] {done}/{total}"
+
+
 def run_batch(manifest_path, out=None, scheduler: str | None = None, workers: int | None = None,
               retries: int = 2, progress: Callable[[str], None] | None = None, cluster_kwargs=None) -> BatchResult:
     say = progress or (lambda m: None)
@@ -208,7 +214,7 @@ def run_batch(manifest_path, out=None, scheduler: str | None = None, workers: in
             if fut.status == "finished":
                 r = fut.result()
                 results[sid] = r
-                say(f"batch: [{done}/{len(steps)}] {sid}: {r['status']}"
+                say(f"batch: {_bar(done, len(steps))} {sid}: {r['status']}"
                     + (f" in {r['seconds']:.1f} s" if r["status"] == "done" else ""))
             else:
                 exc = fut.exception()
@@ -217,7 +223,7 @@ def run_batch(manifest_path, out=None, scheduler: str | None = None, workers: in
                 else:
                     msg = exc.message if isinstance(exc, StepFailed) else f"{type(exc).__name__}: {exc}"
                     results[sid] = {"id": sid, "status": "failed", "error": msg, "retries": retries}
-                say(f"batch: [{done}/{len(steps)}] {sid}: {results[sid]['status']}"
+                say(f"batch: {_bar(done, len(steps))} {sid}: {results[sid]['status']}"
                     f" ({results[sid].get('error') or results[sid].get('why')})")
     finally:
         client.close()
