@@ -34,7 +34,6 @@ are not FaceLight's model, to check what the fit's defaults do on a capture rend
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -197,7 +196,7 @@ def run_synth(out: Path | str, preset: str = "tiny", seed: int = 0,
         raw_dir = tmp / ".raw"
         pair_names = [name for name, _ in rig.pairs]
         twin_seed = seed + TWIN_SEED_OFFSET if noise_twin else None
-        render_rig = rig if render_cameras is None else dataclasses.replace(
+        render_rig = rig if render_cameras is None else replace(
             rig, cameras=[c for c in rig.cameras if c.name in set(render_cameras)])
         spec = SceneSpec(mesh=mesh, maps=gt_maps, rig=render_rig, roughness=roughness, ior=IOR,
                          specular_scale=SPECULAR_SCALE,
