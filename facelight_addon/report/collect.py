@@ -14,7 +14,6 @@ import numpy as np
 
 from ..base.errors import FaceLightError
 from ..bench import fit as bench_fit
-from ..io.obj import load_obj
 
 #: a fit's last LM iteration lowering its cost by more than this share counts as not converged
 CONVERGED_SHARE = 1e-3
@@ -43,10 +42,9 @@ def find_fits(root: Path, extra: list | None = None) -> list[Path]:
     return found
 
 
-def capture_summary(cap) -> dict:
+def capture_summary(cap, mesh) -> dict:
     cams = [{"name": c.name, "width": int(c.width), "height": int(c.height),
              "cross_polarized": c.polarizer_angle_deg is not None} for c in cap.cameras]
-    mesh = load_obj(cap.path(cap.mesh))
     frames = [{"name": f.name, "lights_on": "all" if f.lights_on == "all" else len(f.lights_on)} for f in cap.frames]
     gt = cap.ground_truth or None
     params = (gt or {}).get("params") or {}
@@ -146,7 +144,8 @@ def _convergence(fit: dict) -> list[dict]:
     return out
 
 
-def fit_section(folder: Path, name: str, gt, cap, texel_cache: dict) -> dict:
+def fit_section(folder: Path, name: str, maps: dict, gt, cap, texel_cache: dict) -> dict:
+    """One fit's row of report.json from its fit.json and its `maps` (bench.fit.read_maps)."""
     fit = read_json(folder / "fit.json", "fit.json")
     spec = fit.get("specular_prior") or {}
     rough = fit.get("roughness") or {}
@@ -170,7 +169,6 @@ def fit_section(folder: Path, name: str, gt, cap, texel_cache: dict) -> dict:
         if R not in texel_cache:
             texel_cache[R] = bench_fit.texel_images(cap, R)
         mesh_normal, openness = texel_cache[R]
-        maps = bench_fit.read_maps(folder)
         if maps["diffuse"].shape[0] != R:
             raise FaceLightError(f"report: the maps are {maps['diffuse'].shape[0]}^2, fit.json says {R}^2",
                                  str(folder / "diffuse.exr"))

@@ -34,13 +34,12 @@ class ReportResult:
         return self.out_dir / "index.html"
 
 
-def _rig_figure(cap, lights: dict) -> str:
+def _rig_figure(cap, mesh, lights: dict) -> str:
     cams = []
     for c in cap.cameras:
         R, t = c.R, c.t
         cams.append({"name": c.name, "position": (-R.T @ t).tolist(), "forward": (R.T @ [0.0, 0.0, 1.0]).tolist(),
                      "up": (-R.T @ [0.0, 1.0, 0.0]).tolist(), "cross": c.polarizer_angle_deg is not None})
-    mesh = load_obj(cap.path(cap.mesh))
     v = np.asarray(mesh.vertices, float)
     head = {"center": v.mean(axis=0).tolist(), "radius": 0.5 * float(np.max(v.max(axis=0) - v.min(axis=0)))}
     bars = [{"name": b["name"], "corners": b["corners"], "flagged": b["held_by_prior"] or b["outlier"]}
@@ -88,17 +87,18 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
         raise FaceLightError("report: no lights.json there", str(lights_path))
     folders = collect.find_fits(root, fits)
     gt = bench_fit.read_gt(cap) if (cap.ground_truth or {}).get("maps") else None
+    mesh = load_obj(cap.path(cap.mesh))
     with atomic_dir(out) as tmp:
         img = tmp / "images"
         img.mkdir()
         doc = {"version": __version__, "generated": datetime.datetime.now(datetime.timezone.utc).strftime(
-            "%Y-%m-%d %H:%M UTC"), "capture": collect.capture_summary(cap),
+            "%Y-%m-%d %H:%M UTC"), "capture": collect.capture_summary(cap, mesh),
             "display": {"specular_max": images.SPECULAR_DISPLAY_MAX, "albedo_error": images.ALBEDO_ERROR_DISPLAY},
             "figures": {}}
         say("report: lights")
         L = doc["lights"] = collect.lights_section(cap, lights_path if lights_path.is_file() else None)
         if L is not None:
-            (img / "rig.svg").write_text(_rig_figure(cap, L))
+            (img / "rig.svg").write_text(_rig_figure(cap, mesh, L))
             doc["figures"]["rig"] = ["images/rig.svg"]
             names = [b["name"] for b in L["bars"]]
             flag = [b["held_by_prior"] or b["outlier"] for b in L["bars"]]
@@ -118,8 +118,8 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
         rows, cache = [], {}
         for i, folder in enumerate(folders):
             say(f"report: fit {folder.name}")
-            row = collect.fit_section(folder, folder.name, gt, cap, cache)
             maps = bench_fit.read_maps(folder)
+            row = collect.fit_section(folder, folder.name, maps, gt, cap, cache)
             stem = f"fit{i}_{folder.name}"
             row["images"] = {k: f"images/{v}" for k, v in images.map_images(maps, img, stem).items()}
             if gt is not None:
@@ -131,10 +131,7 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
                                  f["resolution"] or 0, f["name"]))
         doc["fits"] = rows
         if gt is not None:
-            truth = {"diffuse": gt["diffuse"], "specular": gt["specular"], "normal": gt["normal"],
-                     "mask": gt["mask"]}
-            doc["figures"]["truth_maps"] = {k: f"images/{v}" for k, v in images.map_images(truth, img,
-                                                                                         "truth").items()}
+            doc["figures"]["truth_maps"] = {k: f"images/{v}" for k, v in images.map_images(gt, img, "truth").items()}
         figs = []
         for stem, text in _error_vs_time(rows) if rows else []:
             (img / f"error_vs_time_{stem}.svg").write_text(text)
