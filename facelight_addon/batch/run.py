@@ -86,35 +86,35 @@ def plan_workers(manifest: Manifest, out: Path, requested: int | None, cores: in
             ("cores" if (requested or cores) > cores else "request")}
 
 
-def build_steps(m: Manifest, out: Path, threads: int) -> tuple[list[dict], dict]:
+def build_steps(m: Manifest, out: Path, threads: int) -> list[dict]:
     """Every step as plain data, with the ids of the steps it depends on."""
     steps, order = {}, []
 
-    def add(sid, kind, argv, inputs, outputs, deps, args_key, capture, memory):
+    def add(sid, kind, argv, inputs, outputs, deps, args_key, capture) -> dict:
         steps[sid] = {"id": sid, "kind": kind, "argv": [str(a) for a in argv], "inputs": {k: str(v) for k, v in
                                                                                             inputs.items()},
                       "outputs": [str(p) for p in outputs], "deps": deps, "args_key": args_key,
                       "record": str(out / (capture or "_lights") / ".batch" / f"{sid.replace('/', '.')}.json"),
                       "log": str(out / "logs" / f"{sid.replace('/', '.')}.log"), "threads": threads,
-                      "capture": capture, "memory": memory}
+                      "capture": capture}
         order.append(sid)
+        return steps[sid]
 
     used_shared = {c.lights for c in m.captures if c.lights in m.lights}
     for name in sorted(used_shared):
         s = m.lights[name]
         lj = out / "_lights" / name / "lights.json"
         add(f"_lights/{name}/calibrate", "calibrate", ["calibrate", s.capture, "--out", lj], {"capture": s.capture},
-            [lj], [], {"shared": name}, None, OTHER_PEAK_BYTES)
+            [lj], [], {"shared": name}, None)
     for c in m.captures:
         cdir = out / c.name
         last = []
         if "validate" in c.steps:
             sid = f"{c.name}/validate"
             add(sid, "validate", ["validate", c.path], {"capture": c.path}, [cdir / "validate.txt"], [],
-                {}, c.name, OTHER_PEAK_BYTES)
-            steps[sid]["log_output"] = str(cdir / "validate.txt")
+                {}, c.name)["log_output"] = str(cdir / "validate.txt")
             last = [sid]
-        lights_dep, lights = _lights_of(c, out, m, steps, add, last)
+        lights_dep, lights = _lights_of(c, out, m, add, last)
         fit_dirs = []
         for f in c.fits if "fit" in c.steps else ():
             fd = cdir / f"maps_{f.key}"
@@ -122,8 +122,7 @@ def build_steps(m: Manifest, out: Path, threads: int) -> tuple[list[dict], dict]
             if f.holdout:
                 argv += ["--holdout", ",".join(f.holdout)]
             add(f"{c.name}/fit_{f.key}", "fit", argv, {"capture": c.path, "lights": lights}, [fd / "fit.json"],
-                lights_dep, {"model": f.model, "resolution": f.resolution, "holdout": list(f.holdout)}, c.name,
-                FIT_PEAK_BYTES.get(f.resolution, FIT_PEAK_BYTES[4096]))
+                lights_dep, {"model": f.model, "resolution": f.resolution, "holdout": list(f.holdout)}, c.name)
             fit_dirs.append((f"{c.name}/fit_{f.key}", fd))
         renders = cdir / "renders"
         if "compare" in c.steps and fit_dirs:
@@ -133,7 +132,7 @@ def build_steps(m: Manifest, out: Path, threads: int) -> tuple[list[dict], dict]
                 argv += ["--frame", c.compare_frame]
             add(f"{c.name}/compare", "compare", argv, {"capture": c.path, "lights": lights, "maps": fit_dirs[0][1]},
                 [renders / "compare.json"], [fit_dirs[0][0]], {"frame": c.compare_frame, "samples": c.samples},
-                c.name, OTHER_PEAK_BYTES)
+                c.name)
         if "report" in c.steps:
             argv = ["report", c.path, "--out", cdir / "report", "--lights", lights]
             inputs = {"capture": c.path, "lights": lights}
@@ -145,12 +144,11 @@ def build_steps(m: Manifest, out: Path, threads: int) -> tuple[list[dict], dict]
                 argv += ["--renders", renders]
                 inputs["compare"] = renders / "compare.json"
                 deps.append(f"{c.name}/compare")
-            add(f"{c.name}/report", "report", argv, inputs, [cdir / "report" / "index.html"], deps, {}, c.name,
-                OTHER_PEAK_BYTES)
-    return [steps[s] for s in order], steps
+            add(f"{c.name}/report", "report", argv, inputs, [cdir / "report" / "index.html"], deps, {}, c.name)
+    return [steps[s] for s in order]
 
 
-def _lights_of(c: CaptureSpec, out: Path, m: Manifest, steps, add, last) -> tuple[list[str], Path]:
+def _lights_of(c: CaptureSpec, out: Path, m: Manifest, add, last) -> tuple[list[str], Path]:
     if c.lights in m.lights:
         return [f"_lights/{c.lights}/calibrate"], out / "_lights" / c.lights / "lights.json"
     if c.lights != "calibrate":
@@ -159,8 +157,7 @@ def _lights_of(c: CaptureSpec, out: Path, m: Manifest, steps, add, last) -> tupl
     if "calibrate" not in c.steps:
         return [], lj
     sid = f"{c.name}/calibrate"
-    add(sid, "calibrate", ["calibrate", c.path, "--out", lj], {"capture": c.path}, [lj], list(last), {}, c.name,
-        OTHER_PEAK_BYTES)
+    add(sid, "calibrate", ["calibrate", c.path, "--out", lj], {"capture": c.path}, [lj], list(last), {}, c.name)
     return [sid], lj
 
 
@@ -183,7 +180,7 @@ def run_batch(manifest_path, out=None, scheduler: str | None = None, workers: in
                                  str(c.path))
     cores = os.cpu_count() or 1
     plan = plan_workers(m, out, workers, cores)
-    steps, _ = build_steps(m, out, plan["threads_per_step"])
+    steps = build_steps(m, out, plan["threads_per_step"])
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
