@@ -38,32 +38,47 @@ class StepFailed(Exception):
         return (StepFailed, (self.step, self.message))
 
 
+#: content hashes this process has computed, by path and the files' (name, size, mtime): every
+#: step of a capture hashes the capture, and a worker runs several of them
+_HASHES: dict = {}
+
+
+def _hashed_files(path: Path, skip_outputs: bool) -> tuple[Path, list[Path]]:
+    """(base, files) a content hash reads: the file itself, or a folder's files sorted (hidden ones
+    and, with `skip_outputs`, a capture's own outputs left out)."""
+    if path.is_file():
+        return path.parent, [path]
+    files = []
+    for p in sorted(path.rglob("*")):
+        rel = p.relative_to(path).parts
+        if not p.is_file() or any(part.startswith(".") for part in rel):
+            continue
+        if skip_outputs and (rel[0] in OUTPUT_NAMES or rel[0].startswith("maps_")):
+            continue
+        files.append(p)
+    return path, files
+
+
 def content_hash(path: Path, skip_outputs: bool = False) -> str:
     """sha256 over a file's bytes, or a folder's files (relative paths and bytes, sorted; a
-    capture's own outputs left out with `skip_outputs`); "missing" when there is nothing."""
+    capture's own outputs left out with `skip_outputs`); "missing" when there is nothing. Read
+    once per process while the files' sizes and modification times stay the same."""
     path = Path(path)
-    h = hashlib.sha256()
-    if path.is_file():
-        files = [path]
-        base = path.parent
-    elif path.is_dir():
-        base = path
-        files = []
-        for p in sorted(path.rglob("*")):
-            rel = p.relative_to(path).parts
-            if not p.is_file() or any(part.startswith(".") for part in rel):
-                continue
-            if skip_outputs and (rel[0] in OUTPUT_NAMES or rel[0].startswith("maps_")):
-                continue
-            files.append(p)
-    else:
+    if not (path.is_file() or path.is_dir()):
         return "missing"
+    base, files = _hashed_files(path, skip_outputs)
+    signature = tuple((str(p), st.st_size, st.st_mtime_ns) for p, st in ((p, p.stat()) for p in files))
+    key = (str(path.resolve()), skip_outputs, signature)
+    if key in _HASHES:
+        return _HASHES[key]
+    h = hashlib.sha256()
     for p in files:
         h.update(str(p.relative_to(base)).encode() + b"\0")
         with open(p, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
-    return h.hexdigest()
+    _HASHES[key] = h.hexdigest()
+    return _HASHES[key]
 
 
 def inputs_hash(step: dict) -> str:
