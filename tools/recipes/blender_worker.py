@@ -17,7 +17,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # Blender runs this file as a script
+from recipe_log import script_args  # noqa: E402
+
+argv = script_args()
 if not argv:
     print("blender_worker: usage: ... -- tcp://HOST:PORT [--name NAME]", file=sys.stderr)
     sys.exit(2)

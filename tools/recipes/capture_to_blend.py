@@ -16,21 +16,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-import time
 from pathlib import Path
 
 import bpy
 
-T0 = time.monotonic()
-
-
-def say(msg: str) -> None:
-    print(f"recipe [{time.monotonic() - T0:6.1f} s] {msg}", flush=True)
-
-
-def fail(msg: str) -> None:
-    print(f"recipe: FAILED: {msg}", file=sys.stderr, flush=True)
-    sys.exit(1)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # Blender runs this file as a script
+from recipe_log import fail, say, script_args  # noqa: E402
 
 
 def extension_core():
@@ -50,7 +41,7 @@ def extension_core():
 
 
 def main():
-    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+    argv = script_args()
     ap = argparse.ArgumentParser(prog="capture_to_blend.py")
     ap.add_argument("capture")
     ap.add_argument("blend")
