@@ -32,6 +32,16 @@ def at_texels(geom, img):
     return ts.bilinear(im.astype(np.float64), pix)[0]
 
 
+def truth_at_texels(geom, capture_path) -> tuple:
+    """(albedo (N, 3), rho_s (N,), unit normals (N, 3)): a synthetic capture's ground-truth maps,
+    bilinear at the bake's texels."""
+    gt = bf.read_gt(load_capture(capture_path))
+    alb = at_texels(geom, gt["diffuse"][..., :3])
+    rhos = at_texels(geom, gt["specular"] if gt["specular"].ndim == 2 else gt["specular"][..., 0])[:, 0]
+    nrm = at_texels(geom, gt["normal"][..., :3])
+    return alb, rhos, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("capture")
@@ -45,11 +55,7 @@ def main(argv=None):
     run = fr.load_run(a.capture, a.lights, opts, StageClock(), lambda f, m: None, lambda: None)
     lv = fr.LevelFit(run, 0)
     geom, ip = lv.geom, lv.indirect
-    gt = bf.read_gt(load_capture(a.capture))
-    alb = at_texels(geom, gt["diffuse"][..., :3])
-    rhos = at_texels(geom, gt["specular"] if gt["specular"].ndim == 2 else gt["specular"][..., 0])[:, 0]
-    nrm = at_texels(geom, gt["normal"][..., :3])
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    alb, rhos, nrm = truth_at_texels(geom, a.capture)
     for s in range(0, lv.observed.size, opts.tile_texels):
         tex = lv.observed[s:s + opts.tile_texels]
         ip.record(tex, lv.prepare(tex, normals=nrm[tex]).terms, nrm[tex])

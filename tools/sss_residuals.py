@@ -25,12 +25,10 @@ from facelight_addon.appearance.fit import FitOptions
 from facelight_addon.appearance.fit import run as fr
 from facelight_addon.appearance.fit.report import StageClock
 from facelight_addon.appearance.fit.texel_maps import sss_ratio, unshadowed_irradiance
-from facelight_addon.bench import fit as bf
-from facelight_addon.io.capture import load_capture
 from facelight_addon.optics.sss import SKIN, TextureSSS
 
 sys.path.insert(0, str(Path(__file__).parent))
-from indirect_share import at_texels as sample  # noqa: E402  (tools/, beside this file)
+from indirect_share import truth_at_texels  # noqa: E402  (tools/, beside this file)
 
 SCALES = (0.25, 0.5, 1.0, 2.0, 4.0)
 EDGE = 0.05
@@ -48,11 +46,7 @@ def main(argv=None):
     run = fr.load_run(a.capture, a.lights, opts, StageClock(), lambda f, m: None, lambda: None)
     lv = fr.LevelFit(run, 0)
     geom, ip = lv.geom, lv.indirect
-    gt = bf.read_gt(load_capture(a.capture))
-    alb = sample(geom, gt["diffuse"][..., :3])
-    rhos = sample(geom, gt["specular"] if gt["specular"].ndim == 2 else gt["specular"][..., 0])[:, 0]
-    nrm = sample(geom, gt["normal"][..., :3])
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    alb, rhos, nrm = truth_at_texels(geom, a.capture)
     cv = np.asarray(run.fresnel.c_view, np.float32)
     F = len(run.frames)
     E_shadowed = np.zeros((geom.n_texels, F, 3))
