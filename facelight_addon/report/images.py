@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..bench.fit import area_average
 from ..io.png import write_png
 from ..synth.compare import diverging, srgb
 
@@ -66,14 +67,7 @@ def albedo_error_image(maps: dict, truth_diffuse: np.ndarray, out: Path, name: s
     """The fit's albedo minus the truth's (area-averaged to the fit's resolution), mean over RGB,
     as a diverging image at +-ALBEDO_ERROR_DISPLAY."""
     fit = _rgb(maps["diffuse"])
-    R = fit.shape[0]
-    g = _rgb(truth_diffuse)
-    f = g.shape[0] // R
-    if f > 1:
-        g = g[:R * f, :R * f].reshape(R, f, R, f, 3).mean(axis=(1, 3))
-    elif g.shape[0] != R:
-        idx = (np.arange(R) * g.shape[0] / R).astype(int)
-        g = g[idx][:, idx]
+    g, _ = area_average(_rgb(truth_diffuse), fit.shape[0])  # as map_errors scores it
     err = diverging((fit - g).mean(axis=2) / ALBEDO_ERROR_DISPLAY)
     img = np.where(_mask(maps)[..., None], err, MASKED)
     write_png(out / name, downsample(img))
