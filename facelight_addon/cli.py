@@ -99,8 +99,8 @@ def cmd_fit(args) -> int:
                       noise_twin=args.noise_twin, indirect_rays=args.indirect_rays,
                       indirect_threshold=args.indirect_threshold, indirect_refreshes=args.indirect_refreshes,
                       indirect_bounces=args.indirect_bounces, indirect_normals=args.indirect_normals,
-                      sss_scale=("auto" if str(args.sss_scale).strip().lower() == "auto" else
-                                 _number_or_estimate(args.sss_scale, "--sss-scale", "a positive number, 'auto'")),
+                      sss_scale=_number_or_estimate(args.sss_scale, "--sss-scale", "a positive number",
+                                                    {"auto": "auto", "estimate": None}),
                       specular_prior_sigma=None if args.specular_prior_sigma == 0 else args.specular_prior_sigma)
     opts.roughness = _number_or_estimate(args.roughness, "--roughness", "a number in (0, 1]")
     state = {"last": -1.0}
@@ -123,15 +123,19 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def _number_or_estimate(text, flag: str, expected: str):
-    """--roughness, --sss-scale: "estimate" (None: the fit searches the value) or a number (fixed;
-    FitOptions.check tests its range). `expected` says which numbers, for the error."""
-    if text is None or str(text).strip().lower() == "estimate":
-        return None
+def _number_or_estimate(text, flag: str, expected: str, keywords: dict | None = None):
+    """--roughness, --sss-scale: a keyword (`keywords`: word -> option value; by default
+    "estimate" -> None, the fit searches the value) or a number (fixed; FitOptions.check tests its
+    range). `expected` says which numbers, for the error."""
+    keywords = {"estimate": None} if keywords is None else keywords
+    word = "estimate" if text is None else str(text).strip().lower()
+    if word in keywords:
+        return keywords[word]
     try:
         return float(text)
     except ValueError:
-        raise FaceLightError(f"{flag} must be {expected} or 'estimate' (got {text!r})") from None
+        *head, last = [f"'{k}'" for k in keywords]
+        raise FaceLightError(f"{flag} must be {', '.join([expected, *head])} or {last} (got {text!r})") from None
 
 
 def _sss_summary(r: dict) -> str:
