@@ -53,6 +53,7 @@ from .core import module
 
 FaceLightError = module("base.errors").FaceLightError
 exr_info = module("io.exr").exr_info
+capture_relpath = module("base.paths").capture_relpath
 
 #: Map files of a maps folder: role -> (file name, required, colour space: "linear" or "data").
 MAPS = {
@@ -126,7 +127,7 @@ def _ground_truth_params(folder: Path) -> dict | None:
             gt = doc.get("ground_truth") or {}
             maps = gt.get("maps") or {}
             diffuse = maps.get("diffuse")
-            if diffuse and (cap.parent / diffuse).resolve().parent == folder:
+            if diffuse and (cap.parent / capture_relpath(diffuse).as_posix()).resolve().parent == folder:
                 return gt.get("params") or {}
         except (OSError, ValueError, AttributeError, TypeError):
             continue

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import bpy
 
+from ..facelight_addon.base.paths import BadPath, capture_relpath
 from ..facelight_addon.io.capture import CAPTURE_FILE
 
 LIGHTS_FILE = "lights.json"
@@ -36,6 +37,15 @@ DEFAULT_ANNOTATIONS = "mirror/annotations.json"
 
 # --- the capture's names, read cheaply (no validation) for menus ------------------------------------
 _INFO_CACHE: dict = {}
+
+
+def _relpath(value) -> str | None:
+    """A capture-relative path from capture.json in its `/` form (`\\` read as `/`), None if invalid
+    (the import refuses that capture and says why)."""
+    try:
+        return capture_relpath(value).as_posix()
+    except BadPath:
+        return None
 
 
 def capture_info(path: str) -> dict:
@@ -57,7 +67,8 @@ def capture_info(path: str) -> dict:
         info = {"bars": [b["name"] for b in doc.get("bars", [])],
                 "sizes": {b["name"]: (b["width"], b["height"]) for b in doc.get("bars", [])},
                 "cameras": {c["name"]: c for c in doc.get("cameras", [])},
-                "annotations": ms.get("annotations"), "mirror": dict(ms.get("images") or {})}
+                "annotations": _relpath(ms.get("annotations")),
+                "mirror": {cam: _relpath(rel) for cam, rel in (ms.get("images") or {}).items()}}
     except (OSError, ValueError, KeyError, TypeError):
         info = {"bars": [], "sizes": {}, "cameras": {}, "annotations": None, "mirror": {}}
     _INFO_CACHE[path] = (mtime, info)

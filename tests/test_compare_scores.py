@@ -88,5 +88,5 @@ def test_mask_at_takes_the_nearest_texel_with_row_0_at_the_top():
 
 
 def test_rel_path_inside_and_outside_the_root(tmp_path):
-    assert rel_path(tmp_path / "gt" / "lights.json", tmp_path) == str(Path("gt") / "lights.json")
+    assert rel_path(tmp_path / "gt" / "lights.json", tmp_path) == "gt/lights.json"  # "/" on every OS
     assert rel_path(Path("/elsewhere/lights.json"), tmp_path) == "/elsewhere/lights.json"

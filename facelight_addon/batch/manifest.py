@@ -16,6 +16,10 @@ is refused with one line naming the file and the entry (`captures[2].fits[0].mod
     path = "captures/take02"
     lights = "day1"
     fits = [{model = "full", resolution = 512}]
+
+Folder and file paths are relative to the manifest or absolute, and read as this OS reads them;
+on Linux and macOS a `\\` is the separator it is on Windows, and a Windows drive or UNC path is
+refused (base.paths.foreign_path: the manifest may come from a Windows machine).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from pathlib import Path
 
 from ..appearance.fit.options import MODELS
 from ..base.errors import FaceLightError
+from ..base.paths import BadPath, foreign_path
 
 STEPS = ("validate", "calibrate", "fit", "compare", "report")
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -89,6 +94,14 @@ def _read(path: Path) -> dict:
     return doc
 
 
+def _local(path, where: str, base: Path, value: str) -> Path:
+    """A path of the manifest, resolved against its folder (`foreign_path`)."""
+    try:
+        return (base / foreign_path(value)).resolve()
+    except BadPath as e:
+        raise _bad(path, where, str(e)) from None
+
+
 def _fits(path, where, value, holdout) -> tuple[FitSpec, ...]:
     if not isinstance(value, list) or not value:
         raise _bad(path, where, "must be a non-empty list of {model, resolution}")
@@ -138,7 +151,7 @@ def load_manifest(path) -> Manifest:
             raise _bad(path, f"{w}.capture", "the capture whose mirror photos calibrate it")
         if s["name"] in m.lights:
             raise _bad(path, f"{w}.name", f"{s['name']!r} is defined twice")
-        m.lights[s["name"]] = SharedLights(s["name"], (base / s["capture"]).resolve())
+        m.lights[s["name"]] = SharedLights(s["name"], _local(path, f"{w}.capture", base, s["capture"]))
     caps = doc.get("captures")
     if not isinstance(caps, list) or not caps:
         raise _bad(path, "captures", "must be a non-empty list")
@@ -152,7 +165,7 @@ def load_manifest(path) -> Manifest:
             raise _bad(path, f"{w}.{sorted(unknown)[0]}", "unknown field")
         if not isinstance(c.get("path"), str) or not c["path"]:
             raise _bad(path, f"{w}.path", "the capture folder (relative to the manifest)")
-        cpath = (base / c["path"]).resolve()
+        cpath = _local(path, f"{w}.path", base, c["path"])
         name = c.get("name", cpath.name)
         if not isinstance(name, str) or not NAME.match(name):
             raise _bad(path, f"{w}.name", f"{name!r}: letters, digits, _ . - only")
@@ -167,7 +180,7 @@ def load_manifest(path) -> Manifest:
         if not isinstance(lights, str):
             raise _bad(path, f"{w}.lights", "'calibrate', a shared calibration's name or a lights.json path")
         if lights != "calibrate" and lights not in m.lights:
-            lp = (base / lights).resolve()
+            lp = _local(path, f"{w}.lights", base, lights)
             if not lp.is_file():
                 raise _bad(path, f"{w}.lights", f"{lights!r} is neither a shared calibration "
                                                 f"({', '.join(m.lights) or 'none defined'}) nor a lights.json file")

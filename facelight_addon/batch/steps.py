@@ -73,7 +73,7 @@ def content_hash(path: Path, skip_outputs: bool = False) -> str:
         return _HASHES[key]
     h = hashlib.sha256()
     for p in files:
-        h.update(str(p.relative_to(base)).encode() + b"\0")
+        h.update(p.relative_to(base).as_posix().encode() + b"\0")  # the same hash on every OS
         with open(p, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)

@@ -7,17 +7,19 @@ one line (file, JSON path, what is wrong, what was expected); it never raises on
 
 from __future__ import annotations
 
+import copy
 import difflib
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..base.atomic import write_json_atomic
 from ..base.errors import FaceLightError
+from ..base.paths import BadPath, capture_relpath, native_path, windows_warnings
 from ..geometry.camera import Camera
 from ..io.obj import load_obj
 from . import exr
@@ -88,7 +90,11 @@ class Capture:
         return self.root.name
 
     def path(self, rel: str) -> Path:
-        return self.root / rel
+        """The capture's file `rel` (capture-relative, `/` or `\\`) as this OS opens it (base.paths)."""
+        try:
+            return Path(native_path(self.root, rel))
+        except BadPath as err:
+            raise FaceLightError(f"the path {err}", str(self.root / CAPTURE_FILE)) from None
 
     def camera(self, name: str) -> Camera:
         for c in self.cameras:
@@ -253,6 +259,7 @@ class _Checker:
         self.refs = refs if refs is not None else References()
         self.absent: set[str] = set()  # paths of fields reported missing or misspelt
         self.misspelt: dict[str, str] = {}  # path of the field meant -> the misspelt key found instead
+        self.paths: dict[str, tuple[str, str]] = {}  # casefolded file path -> (JSON path, path) first naming it
 
     def error(self, path: str, message: str, expected: str | None = None, structural: bool = False,
               cause: str | None = None) -> None:
@@ -371,21 +378,26 @@ class _Checker:
                     return None
         return np.asarray(value, dtype=np.float64)
 
-    def relpath(self, path: str, value: Any) -> bool:
-        """Paths stay inside the capture folder: relative, POSIX separators, no '..' out of it."""
+    def relpath(self, path: str, value: Any) -> str | None:
+        """A path to a file inside the capture folder (base.paths.capture_relpath: `/` or `\\`, no
+        absolute path, no '..' out of it, no name Windows reads as another file): its normalised
+        `/` form, or None after an error. Names Windows refuses, and two paths that differ only in
+        case (one file on Windows and macOS, two on Linux), are warnings."""
         if not self.string(path, value):
-            return False
-        p = PurePosixPath(value.replace("\\", "/"))
-        if p.is_absolute() or (len(value) > 1 and value[1] == ":"):
-            self.error(path, f"is an absolute path {value!r}", "a path relative to the capture folder")
-            return False
-        depth = 0
-        for part in p.parts:
-            depth += -1 if part == ".." else (0 if part == "." else 1)
-            if depth < 0:
-                self.error(path, f"leads out of the capture folder: {value!r}", "a path inside the capture folder")
-                return False
-        return True
+            return None
+        try:
+            rel = capture_relpath(value)
+        except BadPath as err:
+            self.error(path, err.message, err.expected)
+            return None
+        for message in windows_warnings(rel):
+            self.warn(path, message)
+        posix = rel.as_posix()
+        other = self.paths.setdefault(posix.casefold(), (path, posix))
+        if other[1] != posix:
+            self.warn(path, f"{posix!r} and {other[1]!r} ({other[0]}) differ only in case: one file on Windows "
+                            "and macOS, two on Linux")
+        return posix
 
 
 # --- validation ------------------------------------------------------------------------------
@@ -483,8 +495,8 @@ def _check_image_map(ck: _Checker, path: str, images: Any, cameras: dict[str, di
         names = sorted(ck.refs.names.get("camera", ()))
         if not ck.refer(f"{path}.{cam}", cam, "camera", f"one of {names[:6]}" if names else "a camera of the capture"):
             continue
-        if ck.relpath(f"{path}.{cam}", rel):
-            files.append((f"{path}.{cam}", rel, cameras.get(cam)))
+        if posix := ck.relpath(f"{path}.{cam}", rel):
+            files.append((f"{path}.{cam}", posix, cameras.get(cam)))
 
 
 def _check_lights_on(ck: _Checker, path: str, value: Any) -> None:
@@ -569,7 +581,8 @@ def validate_annotations(path: Path, cameras: dict[str, dict], bar_names: set[st
 
 def _check_file(root: Path, label: str, json_path: str, rel: str, camera: dict | None, deep: bool,
                 kind: str) -> list[Problem]:
-    p = root / rel
+    """`rel`: a path `_Checker.relpath` returned."""
+    p = Path(native_path(root, rel))
     if not p.is_file():
         return [Problem(label, json_path, f"file {rel!r} not found", "an existing file")]
     if kind != "image":
@@ -613,11 +626,10 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
         if "images" in ms:
             _check_image_map(ck, "mirror_sphere.images", ms["images"], cameras, files)
         ann = ms.get("annotations")
-        if ann is not None and ck.relpath("mirror_sphere.annotations", ann):
-            annotations_rel = ann
+        if ann is not None:
+            annotations_rel = ck.relpath("mirror_sphere.annotations", ann)
 
-    mesh = doc.get("mesh")
-    mesh_ok = ck.relpath("mesh", mesh)
+    mesh = ck.relpath("mesh", doc.get("mesh"))
 
     frames = doc.get("frames")
     if not isinstance(frames, list) or not frames:
@@ -639,13 +651,13 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
 
     gt = doc.get("ground_truth")
     if gt is not None and ck.obj("ground_truth", gt, ("lights", "maps"), ("params", "noise_twin")):
-        if ck.relpath("ground_truth.lights", gt.get("lights")):
-            other_files.append(("ground_truth.lights", gt["lights"]))
+        if lights := ck.relpath("ground_truth.lights", gt.get("lights")):
+            other_files.append(("ground_truth.lights", lights))
         maps = gt.get("maps")
         if isinstance(maps, dict):
             for k, rel in maps.items():
-                if ck.relpath(f"ground_truth.maps.{k}", rel):
-                    files.append((f"ground_truth.maps.{k}", rel, None))
+                if posix := ck.relpath(f"ground_truth.maps.{k}", rel):
+                    files.append((f"ground_truth.maps.{k}", posix, None))
         else:
             ck.error("ground_truth.maps", f"is {_describe(maps)}", "an object of map paths")
         if gt.get("params") is not None and not isinstance(gt.get("params"), dict):
@@ -669,8 +681,8 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
         problems += _check_file(root, label, json_path, rel, cam, deep, "image")
     for json_path, rel in other_files:
         problems += _check_file(root, label, json_path, rel, None, deep, "other")
-    if mesh_ok:
-        mp = root / mesh
+    if mesh is not None:
+        mp = Path(native_path(root, mesh))
         if not mp.is_file():
             problems.append(Problem(label, "mesh", f"file {mesh!r} not found", "an OBJ file"))
         else:
@@ -680,9 +692,9 @@ def validate_document(doc: Any, root: Path, label: str, deep: bool = True, check
             except FaceLightError as err:
                 problems.append(Problem(label, "mesh", str(err)))
     if annotations_rel is not None:
-        ap = root / annotations_rel
+        ap = Path(native_path(root, annotations_rel))
         if ap.is_file():
-            problems += validate_annotations(ap, cameras, bar_names, label=str(ap), refs=ck.refs)
+            problems += validate_annotations(ap, cameras, bar_names, label=str(root / annotations_rel), refs=ck.refs)
         else:
             problems.append(Problem(label, "mirror_sphere.annotations", f"file {annotations_rel!r} not found",
                                     "an existing annotations file, or null"))
@@ -707,7 +719,32 @@ def validate_capture(path: str | Path, deep: bool = True) -> list[Problem]:
     return validate_document(doc, f.parent, label, deep=deep)
 
 
+def _posix_paths(doc: dict) -> dict:
+    """A copy of a valid capture document with every path in its normalised `/` form: what
+    `Capture` holds and `save_capture` writes, whichever OS or tool wrote the paths."""
+    doc = copy.deepcopy(doc)
+
+    def fix(images: dict) -> dict:
+        return {k: capture_relpath(v).as_posix() for k, v in images.items()}
+
+    doc["mesh"] = capture_relpath(doc["mesh"]).as_posix()
+    ms = doc.get("mirror_sphere")
+    if ms:
+        ms["images"] = fix(ms["images"])
+        if ms.get("annotations") is not None:
+            ms["annotations"] = capture_relpath(ms["annotations"]).as_posix()
+    for f in doc["frames"]:
+        f["images"] = fix(f["images"])
+    gt = doc.get("ground_truth")
+    if gt:
+        gt["lights"], gt["maps"] = capture_relpath(gt["lights"]).as_posix(), fix(gt["maps"])
+        if gt.get("noise_twin"):
+            gt["noise_twin"]["images"] = {n: fix(i) for n, i in gt["noise_twin"]["images"].items()}
+    return doc
+
+
 def _build(doc: dict, root: Path, problems: list[Problem]) -> Capture:
+    doc = _posix_paths(doc)
     cams = [
         Camera(
             name=c["name"], width=c["width"], height=c["height"], K=c["K"],
@@ -736,11 +773,12 @@ def load_capture(path: str | Path, deep: bool = False) -> Capture:
 
 
 def save_capture(data: dict | Capture, folder: str | Path) -> Path:
-    """Write capture.json atomically (after checking the document's structure, not its files)."""
+    """Write capture.json atomically (after checking the document's structure, not its files),
+    every path `/`-separated whichever OS runs this."""
     folder = Path(folder)
     doc = data.to_dict() if isinstance(data, Capture) else data
     label = str(folder / CAPTURE_FILE)
     errors = [p for p in validate_document(doc, folder, label, check_files=False) if p.severity == "error"]
     if errors:
         raise CaptureInvalid(errors)
-    return write_json_atomic(folder / CAPTURE_FILE, doc)
+    return write_json_atomic(folder / CAPTURE_FILE, _posix_paths(doc))

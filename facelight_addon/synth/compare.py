@@ -115,9 +115,10 @@ class Maps:
 
 
 def rel_path(path: Path, root: Path) -> str:
-    """`path` relative to `root` when inside it, else as given."""
+    """`path` relative to `root` when inside it (`/`-separated, as compare.json records it on every
+    OS), else as given."""
     try:
-        return str(Path(path).resolve().relative_to(root.resolve()))
+        return Path(path).resolve().relative_to(root.resolve()).as_posix()
     except ValueError:
         return str(path)
 
