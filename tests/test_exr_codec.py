@@ -274,43 +274,49 @@ def test_builtin_backend_writes_deterministic_bytes(tmp_path, monkeypatch):
     np.testing.assert_array_equal(exr.read_exr(p, "id", dtype=None), ids)
 
 
-class _FakeApp:
-    def __init__(self, binary_path):
-        self.binary_path = binary_path
-
-
-class _FakeBpy:
-    def __init__(self, binary_path):
-        self.app = _FakeApp(binary_path)
-
-
-def test_detection_of_a_real_blender(monkeypatch):
+def test_no_clash_in_plain_python_and_the_bpy_module(monkeypatch):
+    """Python loads extension modules (the binding, the bpy module's libraries) RTLD_LOCAL: no
+    OpenEXR core in the global symbol scope, so the binding is used."""
     monkeypatch.delenv(exr.BACKEND_ENV, raising=False)
-    monkeypatch.setitem(sys.modules, "bpy", _FakeBpy(""))                 # the PyPI bpy module
-    assert not exr.in_real_blender() and exr.backend() == "openexr"
-    monkeypatch.setitem(sys.modules, "bpy", _FakeBpy("/usr/bin/blender"))  # a Blender executable
-    assert exr.in_real_blender() and exr.backend() == "builtin"
-    monkeypatch.setenv(exr.BACKEND_ENV, "openexr")                         # forced
-    assert exr.backend() == "openexr"
+    assert exr.loaded_openexr_core() is None and exr.openexr_clash() is None
+    assert exr.backend() == "openexr" and exr.backend_reason().startswith("openexr: no other OpenEXR core")
+    assert exr.loaded_openexr_core(platform="win32") is None  # a DLL's imports cannot be taken over
 
 
-def test_inside_blender_the_binding_is_never_imported(tmp_path):
-    code = f"""
-import sys, types
-bpy = types.ModuleType("bpy"); bpy.app = types.SimpleNamespace(binary_path="/usr/bin/blender")
-sys.modules["bpy"] = bpy
+CLASH_SCRIPT = r"""
+import ctypes, importlib.util, json, sys
 import numpy as np
 from facelight_addon.io import exr
-p = exr.write_exr({str(tmp_path / 'b.exr')!r}, np.ones((4, 5, 3), np.float32))
-assert exr.read_exr(p).shape == (4, 5, 3) and exr.exr_info(p).compression == "ZIP"
-exr.check_image(p)
-print("OpenEXR imported:", "OpenEXR" in sys.modules, exr.backend())
+# what a Blender that links OpenEXR does: an OpenEXR core in the global symbol scope. The binding's
+# own library loaded RTLD_GLOBAL (not imported as a module) exports the real exr_* symbols.
+ctypes.CDLL(importlib.util.find_spec("OpenEXR").origin, mode=ctypes.RTLD_GLOBAL)
+res = {"loaded": exr.loaded_openexr_core(), "same_version_clash": exr.openexr_clash()}
+exr._binding_version = lambda: "9.9.9"  # a binding of another version than the loaded core
+res["clash"] = exr.openexr_clash()
+res["backend"] = exr.backend()
+p = exr.write_exr(sys.argv[1], np.ones((4, 5, 3), np.float32))
+res["roundtrip"] = exr.read_exr(p).shape == (4, 5, 3) and exr.exr_info(p).compression == "ZIP"
+res["binding_imported"] = "OpenEXR" in sys.modules
+print(json.dumps(res))
 """
+
+
+def test_a_loaded_openexr_core_of_another_version_is_found_by_symbol(tmp_path):
+    """The clash is found by the exr_get_library_version symbol and its version, in a child
+    process: the same version is no clash; another version selects the built-in codec, and the
+    binding is then never imported."""
     env = {k: v for k, v in os.environ.items() if k != exr.BACKEND_ENV}
     env["PYTHONPATH"] = str(ROOT)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=60, check=True).stdout
-    assert "OpenEXR imported: False builtin" in out
+    out = subprocess.run([sys.executable, "-c", CLASH_SCRIPT, str(tmp_path / "b.exr")], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout.splitlines()[-1])
+    from importlib.metadata import version
+
+    assert res["loaded"] == version("OpenEXR")            # read through the symbol, 3.5.3
+    assert res["same_version_clash"] is None
+    assert "OpenEXR core 3.5.3" in res["clash"] and "9.9.9" in res["clash"]
+    assert res["backend"] == "builtin" and res["roundtrip"] and not res["binding_imported"]
 
 
 # --- the real Blender 4.3 -------------------------------------------------------------------------
@@ -323,7 +329,8 @@ work = sys.argv[sys.argv.index("--") + 1]
 sys.path.insert(0, os.path.join(work, "repo"))
 from facelight_addon.io import exr
 res = {"binary_path": bpy.app.binary_path, "version": bpy.app.version_string,
-       "backend": exr.backend(), "openexr_imported": "OpenEXR" in sys.modules}
+       "backend": exr.backend(), "backend_reason": exr.backend_reason(),
+       "loaded_core": exr.loaded_openexr_core(), "openexr_imported": "OpenEXR" in sys.modules}
 h, w = 13, 21
 y, x = np.mgrid[0:h, 0:w]
 rgba = np.stack([x / w, y / h, (x * y) % 7 / 7.0, np.ones((h, w))], -1).astype(np.float32)  # A = 1: no premultiply
@@ -401,6 +408,9 @@ def test_core_exr_module_inside_real_blender(tmp_path):
     res = json.loads(lines[-1].split(" ", 1)[1])
     print(json.dumps(res, indent=1))
     assert res["binary_path"] and res["backend"] == "builtin" and not res["openexr_imported"]
+    # found by symbol: Debian's Blender 4.3 links the system OpenEXR 3.1 (not the binding's 3.5)
+    assert res["loaded_core"] and res["loaded_core"].startswith("3.") and res["loaded_core"] != "3.5.3", res
+    assert "OpenEXR core" in res["backend_reason"], res
     assert res["core_roundtrip"] and res["core_check"] == [] and res["blender_reads_core"]
     assert res["render_default_codec"] == "ZIP"
     assert res["files"]["image.save default"]["compression"] == "NO"

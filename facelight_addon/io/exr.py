@@ -1,9 +1,11 @@
 """OpenEXR images in and out: the one place FaceLight touches the OpenEXR binding.
 
 Two backends (docs/exr.md): the OpenEXR binding, normally, and the built-in numpy + zlib codec
-(`exr_codec`) inside a real Blender executable, whose own OpenEXR library clashes with the
-binding's, or when FACELIGHT_EXR_BACKEND=builtin (=openexr forces the binding). `backend()` says
-which one is in use; the binding is imported only when it is the one used.
+(`exr_codec`) where the process already holds another OpenEXR core library in its global symbol
+scope (a Blender that links its own OpenEXR: the binding's calls would bind to it; found by
+symbol and version, `openexr_clash()`), or when FACELIGHT_EXR_BACKEND=builtin (=openexr forces
+the binding). `backend()` says which one is in use; the binding is imported only when it is the
+one used.
 
 Conventions (docs/exr.md): arrays are (H, W) or (H, W, C), row 0 = top row of the image (the
 smallest y of the data window), linear values. Bad files raise FaceLightError with a one-line
@@ -22,10 +24,12 @@ Two things about the OpenEXR 3.5 Python binding shape this module:
 
 from __future__ import annotations
 
+import ctypes
 import os
 import struct
 import sys
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -40,7 +44,7 @@ _exr_missing = False   # set when importing it failed
 
 __all__ = [
     "ExrInfo", "NonFinite", "exr_info", "read_exr", "write_exr", "list_layers", "nonfinite_report",
-    "check_image", "HALF_MAX", "backend",
+    "check_image", "HALF_MAX", "backend", "backend_reason", "openexr_clash", "loaded_openexr_core",
 ]
 
 HALF_MAX = 65504.0
@@ -94,15 +98,50 @@ def _err(path, message: str) -> FaceLightError:
 BACKEND_ENV = "FACELIGHT_EXR_BACKEND"
 
 
-def in_real_blender() -> bool:
-    """True inside a Blender executable (not the bpy module): bpy is already imported and has a
-    binary path. Only looks at sys.modules, so it never imports bpy itself."""
-    bpy = sys.modules.get("bpy")
-    app = getattr(bpy, "app", None)
+def loaded_openexr_core(platform: str = sys.platform) -> str | None:
+    """The version ("3.1.5") of an OpenEXR core library already in this process's global symbol
+    scope, found by its `exr_get_library_version` symbol; None when there is none.
+
+    Linux and macOS: dlsym over the global scope (the executable and what it links, and libraries
+    loaded RTLD_GLOBAL). Python loads extension modules RTLD_LOCAL, so the binding's own copy is
+    not seen here, nor the libraries of the bpy module. Windows: None, since a DLL's imports bind
+    to the DLL it names, so another OpenEXR in the process cannot take the binding's calls."""
+    if platform.startswith("win"):
+        return None
     try:
-        return bool(getattr(app, "binary_path", ""))
-    except Exception:  # noqa: BLE001 - a half-initialised bpy: treat as not Blender
-        return False
+        fn = ctypes.CDLL(None).exr_get_library_version
+    except (OSError, AttributeError):
+        return None
+    fn.restype = None
+    fn.argtypes = [ctypes.POINTER(ctypes.c_int)] * 3 + [ctypes.POINTER(ctypes.c_char_p)]
+    major, minor, patch, extra = ctypes.c_int(), ctypes.c_int(), ctypes.c_int(), ctypes.c_char_p()
+    fn(ctypes.byref(major), ctypes.byref(minor), ctypes.byref(patch), ctypes.byref(extra))
+    tail = (extra.value or b"").decode("ascii", "replace")
+    return f"{major.value}.{minor.value}.{patch.value}{tail}"
+
+
+def _binding_version() -> str | None:
+    """The installed binding's version, from its metadata: without importing it."""
+    try:
+        return metadata.version("OpenEXR")
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def openexr_clash() -> str | None:
+    """Why the binding must not be used in this process, or None. It must not when another OpenEXR
+    core of a different version is in the global symbol scope: the binding exports its own exr_*
+    functions with default visibility, so the dynamic linker binds its calls to the loaded copy
+    (in Debian's Blender 4.3, OpenEXR 3.1 under the binding's 3.5: writes fail, then segfault,
+    and reading a Blender-written file crashes). The same version is the same code: no clash."""
+    loaded = loaded_openexr_core()
+    if loaded is None:
+        return None
+    mine = _binding_version()
+    if mine is not None and loaded.split("-")[0] == mine.split("+")[0]:
+        return None
+    return (f"this process already holds OpenEXR core {loaded} in its global symbol scope and the "
+            f"binding is {mine or 'of unknown version'}: the binding's calls would bind to the loaded copy")
 
 
 def _load_binding() -> bool:
@@ -119,16 +158,30 @@ def _load_binding() -> bool:
 
 def backend() -> str:
     """'openexr' (the binding) or 'builtin' (exr_codec), chosen at each call: the environment
-    variable FACELIGHT_EXR_BACKEND (builtin | openexr) if set, else 'builtin' inside a real
-    Blender executable or when the binding cannot be imported, else 'openexr'."""
+    variable FACELIGHT_EXR_BACKEND (builtin | openexr) if set, else 'builtin' when the process
+    holds a clashing OpenEXR (`openexr_clash`, a dlsym: checked before the binding is imported)
+    or the binding cannot be imported, else 'openexr'."""
+    return _choose()[0]
+
+
+def backend_reason() -> str:
+    """One line on why backend() chose what it did (for logs and the smoke test)."""
+    which, why = _choose()
+    return f"{which}: {why}"
+
+
+def _choose() -> tuple[str, str]:
     forced = os.environ.get(BACKEND_ENV, "").strip().lower()
     if forced in ("builtin", "openexr"):
-        return forced
+        return forced, f"forced by {BACKEND_ENV}"
     if forced:
         raise FaceLightError(f"{BACKEND_ENV}={forced!r} is not a backend (use builtin or openexr)")
-    if in_real_blender() or not _load_binding():
-        return "builtin"
-    return "openexr"
+    clash = openexr_clash()
+    if clash:
+        return "builtin", clash
+    if not _load_binding():
+        return "builtin", "the OpenEXR binding is not installed"
+    return "openexr", "no other OpenEXR core in the global symbol scope"
 
 
 def _require_binding(path):
