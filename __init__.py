@@ -5,6 +5,8 @@ panels in panels/, the science in facelight_addon/ (no bpy) and the scene buildi
 blender_render/.
 """
 
+import os
+
 import bpy
 
 from . import operators, panels
@@ -19,7 +21,21 @@ def menu_import(self, context):
                          text="FaceLight Capture (capture.json)")
 
 
+# facelight_addon.appearance.specular_kernel.CACHE_DIR_ENV (not imported here: that imports numba)
+NUMBA_CACHE_DIR_ENV = "FACELIGHT_NUMBA_CACHE_DIR"
+
+
+def _numba_cache_in_user_folder():
+    """numba's disk cache of the fit's kernel goes to this extension's user folder: the extension's
+    own folder may be read-only (a system repository) and is replaced whole on update. A folder
+    the user or a pipeline set stays."""
+    if __package__.startswith("bl_ext."):  # installed as an extension (not the test suite's add-on)
+        os.environ.setdefault(NUMBA_CACHE_DIR_ENV,
+                              bpy.utils.extension_path_user(__package__, path="numba", create=True))
+
+
 def register():
+    _numba_cache_in_user_folder()
     _register_classes()
     for name, group in props.SCENE_PROPERTIES:
         setattr(bpy.types.Scene, name, bpy.props.PointerProperty(type=group))

@@ -174,3 +174,35 @@ def test_kernel_survives_a_disk_cache_written_under_another_package_name(tmp_pat
                             text=True)
     assert second.returncode == 0, second.stderr
     assert float(second.stdout.split()[0]) < 1e-9
+
+
+@pytest.mark.slow
+def test_kernel_cache_goes_to_the_folder_the_extension_names(tmp_path):
+    """FACELIGHT_NUMBA_CACHE_DIR (the extension sets it to its user folder): the kernel's disk cache
+    is written there and not beside the module (an installed extension's folder may be read-only),
+    numba's own CACHE_DIR is left as it was, and a second process loads the cache instead of
+    compiling. On a private copy of the core package."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("numba")
+    core = Path(ft.__file__).parents[1]
+    shutil.copytree(core, tmp_path / "pkg", ignore=shutil.ignore_patterns("__pycache__"))
+    cache = tmp_path / "user" / "numba"
+    env = {k: v for k, v in __import__("os").environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["FACELIGHT_NUMBA_CACHE_DIR"] = str(cache)
+    run = ("import time; from numba.core import config; from pkg.appearance import specular_kernel as k; "
+           "t = time.monotonic(); d = k.self_check(); "
+           "print(d, k.cache_dir(), repr(config.CACHE_DIR), len(k._compiled().stats.cache_hits), time.monotonic() - t)")
+    outs = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", run], cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        outs.append(r.stdout.split())
+    assert float(outs[0][0]) < 1e-6 and outs[0][1] == str(cache)
+    assert outs[0][2] == "''", "numba's global CACHE_DIR was left changed"
+    assert list(cache.rglob("*_expand_range*.nbi")), "no kernel cache in FACELIGHT_NUMBA_CACHE_DIR"
+    assert not list((tmp_path / "pkg").rglob("*.nbi")), "numba wrote a cache beside the module"
+    assert int(outs[1][3]) > 0, f"the second process compiled afresh: {outs}"

@@ -7,16 +7,24 @@ the sums into frames run over each light class's own frames only. The result is 
 (`appearance.terms._specular_chunk` and its frame sums) in float64 arithmetic, stored as float32; the
 test suite checks the two agree. Without numba (`available()` False) the fit uses the numpy path.
 
-Compiled on first use (~4-5 s) and cached on disk (numba's `cache=True`: in `__pycache__` beside
-the module, or numba's user cache directory where that is read-only), so later processes load it
-(~0.5 s). No numba threads: the callers' thread pool runs texel ranges concurrently (`nogil`), as
-it does the numpy path's chunks, and numba's own thread pool could not be entered from two
-threads at once (the fit prepares the next tile while it solves this one).
+Compiled on first use (~4-5 s) and cached on disk, so later processes load it (~0.5 s). The
+cache is numba's `cache=True`: in the folder FACELIGHT_NUMBA_CACHE_DIR names when it is set (the
+extension sets it to its user folder, `bpy.utils.extension_path_user`: an installed extension's
+own folder may be read-only, and is replaced on update), else in `__pycache__` beside the module,
+or numba's user cache directory where that is read-only. The dispatchers are made at the first
+call, not at import, so that folder is the one in force then; numba's global CACHE_DIR is set only
+while they are made, so another add-on's numba cache stays where it was.
+
+No numba threads: the callers' thread pool runs texel ranges concurrently (`nogil`), as it does
+the numpy path's chunks, and numba's own thread pool could not be entered from two threads at
+once (the fit prepares the next tile while it solves this one).
 """
 
 from __future__ import annotations
 
 import math
+import os
+import threading
 
 import numpy as np
 
@@ -27,7 +35,9 @@ try:  # optional: the numpy path stands in where numba is not installed
 except ImportError:  # pragma: no cover - exercised where numba is absent
     numba = None
 
-__all__ = ["available", "lobe_kind", "light_classes", "expand_range", "self_check"]
+__all__ = ["available", "lobe_kind", "light_classes", "expand_range", "self_check", "cache_dir", "CACHE_DIR_ENV"]
+
+CACHE_DIR_ENV = "FACELIGHT_NUMBA_CACHE_DIR"
 
 _INV_PI = 1.0 / math.pi
 _INV_SQRT_PI = 1.0 / math.sqrt(math.pi)
@@ -191,33 +201,62 @@ def _expand_range(t_lo, t_hi, texel_start, L, E, gain, gain_idx, col, cls, cls_s
                         SG[o, f, q, 1] += acc[m, 2, q]
 
 
-if numba is not None:
-    _distribution = numba.njit(inline="always", cache=True, fastmath=FASTMATH)(_distribution)
-    _smith = numba.njit(inline="always", cache=True, fastmath=FASTMATH)(_smith)
-    _pairs = numba.njit(inline="always", cache=True, fastmath=FASTMATH)(_pairs)
-    _expand_range_compiled = numba.njit(nogil=True, cache=True, fastmath=FASTMATH)(_expand_range)
-else:  # pragma: no cover
-    _expand_range_compiled = None
+_expand_range_compiled = None  # the dispatcher, made by _compiled() at the first call
+_compile_lock = threading.Lock()
+_cache_dir_used: str | None = None
+
+
+def cache_dir() -> str | None:
+    """The folder numba's disk cache of this kernel uses: FACELIGHT_NUMBA_CACHE_DIR's once the
+    kernel is made under it, None for numba's own choice (or before the first call)."""
+    return _cache_dir_used
+
+
+def _compiled():
+    """The kernel's dispatcher, made at the first call (texel ranges call it from several threads
+    at once, hence the lock), its disk cache in FACELIGHT_NUMBA_CACHE_DIR when that is set."""
+    global _expand_range_compiled, _distribution, _smith, _pairs, _cache_dir_used
+    if _expand_range_compiled is not None:
+        return _expand_range_compiled
+    with _compile_lock:
+        if _expand_range_compiled is None:
+            from numba.core import config
+
+            folder = os.environ.get(CACHE_DIR_ENV, "").strip() or None
+            before = config.CACHE_DIR
+            try:
+                if folder:
+                    os.makedirs(folder, exist_ok=True)
+                    config.CACHE_DIR = folder  # read when each dispatcher picks its cache locator
+                jit = numba.njit(inline="always", cache=True, fastmath=FASTMATH)
+                _distribution, _smith, _pairs = jit(_distribution), jit(_smith), jit(_pairs)
+                kernel = numba.njit(nogil=True, cache=True, fastmath=FASTMATH)(_expand_range)
+            finally:
+                config.CACHE_DIR = before
+            _cache_dir_used = folder
+            _expand_range_compiled = kernel
+    return _expand_range_compiled
 
 
 def expand_range(t_lo, t_hi, arrays) -> None:
     """Run the compiled kernel over texels t_lo..t_hi-1; `arrays` as appearance.terms prepares them."""
+    kernel = _compiled()
     try:
-        _expand_range_compiled(t_lo, t_hi, *arrays)
+        kernel(t_lo, t_hi, *arrays)
     except ModuleNotFoundError:
         # numba's disk cache (in __pycache__, keyed by this file) holds an overload pickled under
         # another package name the same files were imported as (the Blender extension tests load
         # the repository as `facelight_under_test`): compile afresh without the disk cache
-        if _expand_range_compiled.overloads or not _drop_disk_cache():
+        if kernel.overloads or not _drop_disk_cache():
             raise
-        _expand_range_compiled(t_lo, t_hi, *arrays)
+        kernel(t_lo, t_hi, *arrays)
 
 
 def _drop_disk_cache() -> bool:
     """Stop every kernel dispatcher of this module from reading or writing numba's disk cache."""
     from numba.core.caching import NullCache
 
-    dispatchers = [d for d in (_distribution, _smith, _pairs, _expand_range_compiled) if hasattr(d, "_cache")]
+    dispatchers = [d for d in (_distribution, _smith, _pairs, _compiled()) if hasattr(d, "_cache")]
     for d in dispatchers:
         d._cache = NullCache()
     return bool(dispatchers)
@@ -253,7 +292,7 @@ def self_check(seed: int = 0) -> float:
         if compiled:
             expand_range(0, T, [*args, S0, SG])
         else:
-            _expand_range_compiled.py_func(0, T, *args, S0, SG)
+            _compiled().py_func(0, T, *args, S0, SG)
         out.append((S0, SG))
     scale = float(np.abs(out[1][0]).max())
     if not scale > 0:
