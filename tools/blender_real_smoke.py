@@ -158,7 +158,26 @@ def check_install() -> None:
     if not diff < 1e-6:
         fail(f"numba's compiled specular kernel differs from its plain-Python run by {diff:.3g}")
     say(f"numba compiles the specular kernel ({time.monotonic() - t:.1f} s) and agrees with plain Python ({diff:.1g})")
-    openexr_probe(site_packages(ext_local))
+    check_numba_cache(mod, kernel)
+    openexr_probe(site_packages(ext_local), mod)
+
+
+def check_numba_cache(mod, kernel) -> None:
+    """The kernel's numba cache is in the extension's user folder, and nothing is cached in the
+    extension's own (possibly read-only) folder."""
+    import glob
+
+    user = bpy.utils.extension_path_user(mod.__name__, path="numba")
+    if os.environ.get("FACELIGHT_NUMBA_CACHE_DIR") != user or kernel.cache_dir() != user:
+        fail(f"the kernel's numba cache is {kernel.cache_dir()!r}, not the extension's user folder {user}")
+    cached = glob.glob(os.path.join(user, "**", "*.nbi"), recursive=True)
+    if not cached:
+        fail(f"numba cached nothing in {user}")
+    inside = glob.glob(os.path.join(os.path.dirname(mod.__file__), "**", "*.nbi"), recursive=True)
+    if inside:
+        fail(f"numba cached {len(inside)} files inside the extension's own folder, e.g. {inside[0]}")
+    say(f"numba's cache: {len(cached)} index files in {user}, none in the extension's folder")
+    print(f"SMOKE_NUMBA_CACHE={user}", flush=True)
 
 
 def site_packages(ext_local: str) -> str:
@@ -192,7 +211,7 @@ print("OPENEXR_PROBE", "OK" if np.array_equal(back, px) else "WRONG PIXELS", flu
 }
 
 
-def openexr_probe(site: str) -> None:
+def openexr_probe(site: str, mod) -> None:
     """Read a Blender-written EXR, and write+read one, with the bundled OpenEXR binding.
 
     Each probe runs in a child process (a child Blender in a real Blender, a child Python that
@@ -232,6 +251,16 @@ def openexr_probe(site: str) -> None:
         print(f"SMOKE_OPENEXR_{name.upper()}={'ok' if result == 'OK' else 'failed'}", flush=True)
     if failed and ARGS.strict_openexr:
         fail(f"the bundled OpenEXR binding failed to {' and '.join(failed)} an EXR in this Blender")
+    # the core's own detection (by symbol and version, no probing) must agree with the probes
+    import importlib
+
+    core_exr = importlib.import_module(mod.__name__ + ".facelight_addon.io.exr")
+    clash = core_exr.openexr_clash()
+    print(f"SMOKE_OPENEXR_CLASH={'yes' if clash else 'no'}", flush=True)
+    say(f"the core's backend here: {core_exr.backend_reason()}")
+    if bool(clash) != bool(failed):
+        fail(f"the core's clash detection ({clash or 'no clash'}) disagrees with the probes "
+             f"({'failed: ' + ', '.join(failed) if failed else 'both OK'})")
 
 
 def render_capture(capture: str) -> None:
@@ -305,8 +334,8 @@ def render_capture(capture: str) -> None:
     mine = core_exr.read_exr(out, channels=["R", "G", "B", "A"][: img.channels])
     backend = core_exr.backend()
     if mine.shape != px.shape or not np.array_equal(mine.astype(np.float64), px):
-        fail(f"facelight_addon.io.exr ({backend}) read {out} differently from Blender "
-             f"(max difference {np.nanmax(np.abs(mine - px)) if mine.shape == px.shape else 'shape ' + str(mine.shape)})")
+        diff = np.nanmax(np.abs(mine - px)) if mine.shape == px.shape else "shape " + str(mine.shape)
+        fail(f"facelight_addon.io.exr ({backend}) read {out} differently from Blender (max difference {diff})")
     print(f"SMOKE_CORE_EXR=ok:{backend}", flush=True)
     say(f"facelight_addon.io.exr ({backend}) reads the render exactly as Blender does")
     rgb = px[..., :3]

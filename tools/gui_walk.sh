@@ -45,7 +45,7 @@ rm -rf "$work" "$work.dist"
 mkdir -p "$work"
 if [[ -z $zip ]]; then  # the checkout as it is (an older zip in dist/ would walk older code)
   "$py" tools/build_extension.py --out "$work.dist" | tail -1
-  zip=$(ls -t "$work.dist"/facelight-*.zip | head -1)
+  zip=$(ls -t "$work.dist"/facelight-*-linux_x64.zip | head -1)
 fi
 "$py" -m facelight_addon synth "$work/tiny" --preset tiny --seed 0 2>&1 | tail -1
 rc=0
