@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -286,3 +287,52 @@ def test_atomic_outputs_keep_previous_on_failure(tmp_path):
         (d / "b.txt").write_text("third")
     assert sorted(p.name for p in maps.iterdir()) == ["b.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lights.json", "maps"]
+
+
+def test_atomic_dir_puts_the_old_folder_back_when_the_new_cannot_move_in(tmp_path, monkeypatch):
+    """The rename of the new folder fails (on Windows: another process holds a file in it): the
+    earlier folder is moved back whole, and no temporary folder is left beside it."""
+    from facelight_addon.base import atomic
+
+    maps = tmp_path / "maps"
+    with atomic_dir(maps) as d:
+        (d / "a.txt").write_text("first")
+    real = os.replace
+
+    def refuse_new(src, dst):
+        if str(src).endswith(".tmp"):
+            raise PermissionError(13, "The process cannot access the file", str(src))
+        real(src, dst)
+
+    monkeypatch.setattr(atomic.os, "replace", refuse_new)
+    with pytest.raises(PermissionError):
+        with atomic_dir(maps) as d:
+            (d / "a.txt").write_text("second")
+    monkeypatch.setattr(atomic.os, "replace", real)
+    assert (maps / "a.txt").read_text() == "first"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["maps"]
+
+
+def test_replace_retries_a_sharing_violation_on_windows_only(tmp_path, monkeypatch):
+    from facelight_addon.base import atomic
+
+    calls = []
+    real = os.replace
+
+    def busy_twice(src, dst):
+        calls.append(src)
+        if len(calls) <= 2:
+            raise PermissionError(13, "The process cannot access the file", str(src))
+        real(src, dst)
+
+    (tmp_path / "a").write_text("x")
+    monkeypatch.setattr(atomic.os, "replace", busy_twice)
+    monkeypatch.setattr(atomic, "_WINDOWS", True)
+    monkeypatch.setattr(atomic.time, "sleep", lambda s: None)
+    atomic.replace(tmp_path / "a", tmp_path / "b")
+    assert len(calls) == 3 and (tmp_path / "b").read_text() == "x"
+    calls.clear()
+    monkeypatch.setattr(atomic, "_WINDOWS", False)  # a real permission problem: no retry
+    with pytest.raises(PermissionError):
+        atomic.replace(tmp_path / "b", tmp_path / "c")
+    assert len(calls) == 1

@@ -79,7 +79,7 @@ def _bad(path, where: str, what: str) -> FaceLightError:
 
 def _read(path: Path) -> dict:
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise FaceLightError("batch manifest: no such file", str(path)) from None
     except (OSError, UnicodeDecodeError) as e:

@@ -63,7 +63,7 @@ def measured_peak(out: Path, R: int) -> tuple[float, str]:
     peaks = []
     for p in out.glob(f"*/maps_*_{R}/fit.json"):
         try:
-            peaks.append(float(json.loads(p.read_text()).get("peak_memory_bytes") or 0))
+            peaks.append(float(json.loads(p.read_text(encoding="utf-8")).get("peak_memory_bytes") or 0))
         except (OSError, ValueError):
             continue
     if peaks and max(peaks) > 0:

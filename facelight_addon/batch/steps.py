@@ -130,7 +130,7 @@ def run_step(step: dict, *upstream) -> dict:
     key = inputs_hash(step)
     if record_path.is_file():
         try:
-            rec = json.loads(record_path.read_text())
+            rec = json.loads(record_path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
             rec = {}
         if rec.get("inputs_hash") == key and all(p.exists() for p in outputs):
@@ -143,7 +143,7 @@ def run_step(step: dict, *upstream) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PACKAGE_ROOT), os.environ.get("PYTHONPATH", "")]))
     for v in THREAD_VARIABLES:
         env[v] = str(step["threads"])
-    with open(log, "w") as f:
+    with open(log, "w", encoding="utf-8") as f:
         f.write(f"# {' '.join(command(step))}\n# threads {step['threads']}\n")
         f.flush()
         proc = subprocess.Popen(command(step), stdout=f, stderr=subprocess.STDOUT, env=env, cwd=str(PACKAGE_ROOT),
@@ -154,7 +154,7 @@ def run_step(step: dict, *upstream) -> dict:
     if proc.returncode != 0:
         raise StepFailed(step["id"], f"exit {proc.returncode}: {_key_error(log)} (log {log})")
     if step.get("log_output"):  # a command that writes nothing itself (validate): its output is its result
-        write_text_atomic(step["log_output"], log.read_text())
+        write_text_atomic(step["log_output"], log.read_text(encoding="utf-8"))
     missing = [str(p) for p in outputs if not p.exists()]
     if missing:
         raise StepFailed(step["id"], f"finished without writing {missing[0]} (log {log})")

@@ -239,7 +239,7 @@ def save_annotations(path: str | Path, edited: dict, base: dict | None, cameras:
         raise FaceLightError(f"annotations not saved: {label}: a corner or circle is not a finite number") from None
     backup = None
     with atomic_path(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8", newline="\n")
         problems = validate_annotations(tmp, cameras, set(bar_names), label=label)
         errors = [p for p in problems if p.severity == "error"]
         if errors:

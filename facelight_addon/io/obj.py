@@ -104,5 +104,5 @@ def write_obj(path: str | Path, mesh: Mesh, header: str = "FaceLight mesh") -> P
     t = mesh.face_uvs + 1
     lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(f.tolist(), t.tolist())]
     with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8", newline="\n")
     return path

@@ -23,7 +23,7 @@ BAR_CONDITION_WARN = 1e4
 
 def read_json(path: Path, what: str) -> dict:
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise FaceLightError(f"report: no {what}", str(path)) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

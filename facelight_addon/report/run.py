@@ -98,16 +98,16 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
         say("report: lights")
         L = doc["lights"] = collect.lights_section(cap, lights_path if lights_path.is_file() else None)
         if L is not None:
-            (img / "rig.svg").write_text(_rig_figure(cap, mesh, L))
+            (img / "rig.svg").write_text(encoding="utf-8", newline="\n", data=_rig_figure(cap, mesh, L))
             doc["figures"]["rig"] = ["images/rig.svg"]
             names = [b["name"] for b in L["bars"]]
             flag = [b["held_by_prior"] or b["outlier"] for b in L["bars"]]
-            (img / "bar_residuals.svg").write_text(svg.bar_chart(
+            (img / "bar_residuals.svg").write_text(encoding="utf-8", newline="\n", data=svg.bar_chart(
                 names, [b["residual_px"] for b in L["bars"]], "corner residual (px)",
                 "per-bar reprojection residual (red: held by the prior or an outlier)", flag))
             doc["figures"]["bar_residuals"] = ["images/bar_residuals.svg"]
             if L.get("ground_truth"):
-                (img / "bar_truth.svg").write_text(svg.bar_chart(
+                (img / "bar_truth.svg").write_text(encoding="utf-8", newline="\n", data=svg.bar_chart(
                     names, [b.get("truth_centre_mm") for b in L["bars"]], "centre error (mm)",
                     "per-bar centre error against the ground truth", flag))
                 doc["figures"]["bar_residuals"].append("images/bar_truth.svg")
@@ -134,7 +134,7 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
             doc["figures"]["truth_maps"] = {k: f"images/{v}" for k, v in images.map_images(gt, img, "truth").items()}
         figs = []
         for stem, text in _error_vs_time(rows) if rows else []:
-            (img / f"error_vs_time_{stem}.svg").write_text(text)
+            (img / f"error_vs_time_{stem}.svg").write_text(encoding="utf-8", newline="\n", data=text)
             figs.append(f"images/error_vs_time_{stem}.svg")
         doc["figures"]["error_vs_time"] = figs
         say("report: compare")
@@ -148,7 +148,7 @@ def write_report(capture, out=None, fits=None, lights=None, renders=None,
                     shutil.copy2(src, img / f"compare_{i}.png")
                     r["image"] = f"images/compare_{i}.png"
                 scale = r.get("error_scale") or 1.0
-                (img / f"compare_{i}_colour_bar.svg").write_text(svg.colour_bar(
+                (img / f"compare_{i}_colour_bar.svg").write_text(encoding="utf-8", newline="\n", data=svg.colour_bar(
                     DIVERGING_STOPS, -scale, scale,
                     f"render minus photo luminance (photo units); full colour at ±"
                     f"{100 * (r.get('error_scale_rel') or 0):.0f} % of the photo's mean"))
