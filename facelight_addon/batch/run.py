@@ -28,6 +28,7 @@ from typing import Callable
 
 from ..base.atomic import write_json_atomic
 from ..base.errors import FaceLightError
+from ..base.process import physical_memory_bytes
 from .manifest import CaptureSpec, Manifest, load_manifest
 from .steps import StepFailed, run_step
 
@@ -52,10 +53,8 @@ class BatchResult:
 
 
 def total_memory() -> int:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 8 * 2 ** 30
+    """The machine's memory; 8 GiB when the OS does not say (a modest machine: fewer workers)."""
+    return physical_memory_bytes() or 8 * 2 ** 30
 
 
 def measured_peak(out: Path, R: int) -> tuple[float, str]:

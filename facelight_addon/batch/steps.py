@@ -11,6 +11,7 @@ import ctypes
 import hashlib
 import json
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -19,6 +20,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..base.atomic import write_json_atomic, write_text_atomic
+from ..base.process import wait_with_peak
 
 #: the core's package folder's parent: the child process imports facelight_addon from there
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]
@@ -148,19 +150,18 @@ def run_step(step: dict, *upstream) -> dict:
         f.flush()
         proc = subprocess.Popen(command(step), stdout=f, stderr=subprocess.STDOUT, env=env, cwd=str(PACKAGE_ROOT),
                                 preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        _, peak = wait_with_peak(proc)
     seconds = time.perf_counter() - t0
     if proc.returncode != 0:
         raise StepFailed(step["id"], f"exit {proc.returncode}: {_key_error(log)} (log {log})")
     if step.get("log_output"):  # a command that writes nothing itself (validate): its output is its result
-        write_text_atomic(step["log_output"], log.read_text(encoding="utf-8"))
+        write_text_atomic(step["log_output"], log.read_text(encoding="utf-8", errors="replace"))
     missing = [str(p) for p in outputs if not p.exists()]
     if missing:
         raise StepFailed(step["id"], f"finished without writing {missing[0]} (log {log})")
     rec = {"id": step["id"], "status": "done", "inputs_hash": key, "seconds": round(seconds, 3),
-           "peak_rss_bytes": int(usage.ru_maxrss) * 1024, "threads": step["threads"], "log": str(log),
-           "outputs": [str(p) for p in outputs], "host": os.uname().nodename,
+           "peak_rss_bytes": peak, "threads": step["threads"], "log": str(log),
+           "outputs": [str(p) for p in outputs], "host": platform.node(),
            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json_atomic(record_path, rec)
     return rec

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import resource
 import time
 from dataclasses import asdict
 
 import numpy as np
 from scipy import sparse
 
+from ...base.process import peak_rss_bytes
 from .. import specular as fsp
 from .plan import level_work_decisions, roughness_decision, specular_prior_decision
 from .weights import rerender
@@ -27,7 +27,7 @@ class StageClock:
 
 
 def peak_bytes() -> int:
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    return peak_rss_bytes()
 
 
 def specular_report(opts, est, prior, prior_on, information, solved, plan, R0):
