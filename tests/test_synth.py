@@ -629,15 +629,28 @@ def test_principled_sss_blurs_a_shadow_edge():
     assert widths["principled-sss"][0] > widths["principled-sss"][2]
 
 
-@pytest.mark.parametrize("binding", [True, False], ids=["OpenEXR", "builtin"])
-def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, binding):
+class _BindingMustNotBeUsed:
+    def __getattr__(self, name):
+        raise AssertionError(f"OpenEXR.{name} used although the backend is the built-in codec")
+
+
+@pytest.mark.parametrize("mode", ["OpenEXR", "missing", "clash"])
+def test_read_layers_reads_blender_4_single_part(tmp_path, monkeypatch, mode):
     """Blender 4.x writes a multilayer render as one part holding every layer's channels
-    ("ViewLayer.Combined_lg00.R"); read_layers reads it, with or without the OpenEXR binding, and a
-    one-channel layer keeps its channel axis (the coverage alpha)."""
+    ("ViewLayer.Combined_lg00.R"); read_layers reads it with the OpenEXR binding, without it, and
+    where it is installed but clashes (the backend says builtin: the binding is never touched), and
+    a one-channel layer keeps its channel axis (the coverage alpha)."""
+    from facelight_addon.io import exr
     from facelight_addon.io.exr import read_layers, write_exr
 
-    if not binding:
-        monkeypatch.setitem(sys.modules, "OpenEXR", None)  # as inside a Blender without the binding
+    monkeypatch.delenv(exr.BACKEND_ENV, raising=False)
+    if mode == "missing":  # as inside a Blender without the binding
+        monkeypatch.setitem(sys.modules, "OpenEXR", None)
+        monkeypatch.setattr(exr, "_exr", None)
+        monkeypatch.setattr(exr, "_exr_missing", True)
+    elif mode == "clash":
+        monkeypatch.setattr(exr, "openexr_clash", lambda: "a test's clash")
+        monkeypatch.setattr(exr, "_exr", _BindingMustNotBeUsed())
     rng = np.random.default_rng(3)
     lg = rng.random((5, 7, 3), dtype=np.float32)
     alpha = rng.random((5, 7), dtype=np.float32)

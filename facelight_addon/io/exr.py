@@ -456,17 +456,13 @@ def read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict
     decodes the whole file for each part it returns, and a raw render has one part per light
     group. Blender 5.0 writes each layer as its own part; Blender 4.x writes one part that holds
     every layer's channels ("ViewLayer.Combined_lg00.R"): both are read. Without the OpenEXR
-    binding, part by part through read_exr. A one-channel layer keeps its channel axis."""
-    try:
-        import OpenEXR
-    except ImportError:  # pragma: no cover - without the binding, fall back part by part
-        OpenEXR = None
-
-    if OpenEXR is None:
+    binding, or where it clashes (backend() is 'builtin'), part by part through read_exr. A
+    one-channel layer keeps its channel axis."""
+    if backend() != "openexr":
         single = exr_info(path).parts == 1
         out = {name: read_exr(path, list(channels), part=0 if single else name, layer=name) for name in layers}
         return {name: a[..., None] if a.ndim == 2 else a for name, a in out.items()}  # one channel: (H, W, 1)
-    f = OpenEXR.File(str(path), separate_channels=True)
+    f = _exr.File(str(path), separate_channels=True)
     parts = {part.name(): part for part in f.parts}
     out = {}
     for name in layers:
