@@ -19,6 +19,8 @@ from facelight_addon.base.paths import (
     MAX_PATH,
     BadPath,
     capture_relpath,
+    file_name_problem,
+    file_url,
     foreign_path,
     native_path,
     windows_long_path,
@@ -237,3 +239,83 @@ def test_case_only_difference_and_windows_names_are_warnings(windows_capture):
     assert any("frames[0].images.camB: warning: has 'cam?B.exr', with '?'" in w for w in warnings), warnings
     with pytest.raises(FaceLightError, match="the path is an absolute path"):
         load_capture(make_capture(windows_capture.parent / "plain")).path("/etc/passwd")
+
+
+# --- names that become file names ------------------------------------------------------------------
+@pytest.mark.parametrize("name,reason", [
+    ("cam:01", "':'"), ("a/b", "path separator"), ("a\\b", "path separator"), ("cam?", "'?'"),
+    ("CON", "device name"), ("aux.take", "device name"), ("cam01.", "dot"), ("cam01 ", "space"), ("..", "not a file"),
+])
+def test_names_that_cannot_be_file_names_everywhere(name, reason):
+    assert reason in file_name_problem(name)
+
+
+@pytest.mark.parametrize("name", ["cam01", "Cam-01_left", "pair 03", "all.on", "COM0", "console"])
+def test_ordinary_names_are_file_names(name):
+    assert file_name_problem(name) is None
+
+
+@pytest.mark.parametrize("field,index,value,message", [
+    ("cameras", 1, "cam:B", "':', which Windows refuses"),
+    ("cameras", 1, "CAMA", "'CAMA' and 'camA' differ only in case"),
+    ("frames", 1, "AUX", "a device name on Windows"),
+])
+def test_camera_and_frame_names_must_be_file_names_everywhere(master, tmp_path, field, index, value, message):
+    """Renders and previews are named after cameras and frames: a name Windows cannot hold, or two
+    names that differ only in case (one file on Windows and macOS), are errors."""
+    cap = tmp_path / "cap"
+    shutil.copytree(master, cap)
+    f = cap / "capture.json"
+    doc = json.loads(f.read_text())
+    doc[field][index]["name"] = value
+    f.write_text(json.dumps(doc))
+    errors = [str(p) for p in validate_capture(cap) if p.severity == "error"]
+    hits = [e for e in errors if e.startswith(f"{f}: {field}[{index}].name: ")]
+    assert hits and message in hits[0], errors
+
+
+def test_batch_names_differing_only_in_case_are_refused(tmp_path):
+    for take in ("take01", "Take01"):
+        (tmp_path / take).mkdir()
+    m = tmp_path / "manifest.json"
+    m.write_text(json.dumps({"captures": [{"path": "take01"}, {"path": "Take01"}]}))
+    with pytest.raises(FaceLightError, match=r"captures\[1\]\.name: 'Take01' is used twice .*ignoring case"):
+        load_manifest(m)
+    m.write_text(json.dumps({"captures": [{"path": "take01", "name": "aux"}]}))
+    with pytest.raises(FaceLightError, match=r"captures\[0\]\.name: .*device name"):
+        load_manifest(m)
+
+
+def test_windows_long_path_margin_covers_a_temporary_sibling():
+    """atomic.py writes `.NAME.XXXXXXXX.tmp` beside NAME: with a margin the prefix comes early enough
+    for that sibling too; without one a path just under MAX_PATH stays as it is."""
+    path = "C:\\" + "d" * (MAX_PATH - 20) + "\\maps.exr"
+    assert len(path) < MAX_PATH and windows_long_path(path) == path
+    assert windows_long_path(path, margin=16) == "\\\\?\\" + path
+
+
+@pytest.mark.parametrize("path,windows,url", [
+    ("/home/artist/cap/report/index.html", False, "file:///home/artist/cap/report/index.html"),
+    ("C:\\Users\\a b\\report\\index.html", True, "file:///C:/Users/a%20b/report/index.html"),
+    ("\\\\?\\C:\\Users\\artist\\report\\index.html", True, "file:///C:/Users/artist/report/index.html"),
+    ("\\\\?\\UNC\\server\\share\\report\\index.html", True, "file://server/share/report/index.html"),
+    ("\\\\server\\share\\report\\index.html", True, "file://server/share/report/index.html"),
+])
+def test_file_url_opens_in_a_browser(path, windows, url):
+    """The report's URL: never `file://%3F/...` from a long-path prefix."""
+    assert file_url(path, windows=windows) == url
+
+
+def test_the_cli_never_fails_on_a_stream_in_a_code_page(tmp_path):
+    """Windows writes a redirected stdout in the code page (cp1252), which cannot hold the
+    validator's 'RᵀR − I': the CLI writes escapes instead of raising UnicodeEncodeError."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from facelight_addon.cli import _streams_never_fail; _streams_never_fail(); "
+            "print('|R\\u1d40R \\u2212 I| = 0.2, 3\\u00b0')")
+    env = dict(os.environ, PYTHONIOENCODING="cp1252", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=60)
+    assert r.returncode == 0, r.stderr.decode(errors="replace")
+    assert r.stdout.strip() == b"|R\\u1d40R \\u2212 I| = 0.2, 3\xb0"

@@ -29,7 +29,7 @@ from __future__ import annotations
 import ntpath
 import os
 import re
-from pathlib import PurePosixPath
+from pathlib import PurePosixPath, PureWindowsPath
 
 #: Win32's MAX_PATH, the terminating NUL included: a path this long or longer opens only with the
 #: `\\?\` prefix, unless the registry's LongPathsEnabled is set and the program opts in (not ours to set).
@@ -106,22 +106,54 @@ def windows_warnings(rel: PurePosixPath) -> list[str]:
             for name in rel.parts if (bad := sorted(set(name) & WINDOWS_INVALID))]
 
 
+def file_name_problem(name: str) -> str | None:
+    """Why `name` cannot be one file name on every OS, or None. FaceLight names outputs after
+    cameras and frames (`renders/FRAME/CAMERA.exr`, `preview/CAMERA.png`) and batch folders after
+    captures, so these names must be file names everywhere: no separator (a subfolder), none of
+    the characters Windows refuses, and none of the names it reads as another file."""
+    if name in (".", ".."):
+        return f"{name!r} is not a file name"
+    if "/" in name or "\\" in name:
+        return f"{name!r} has a path separator (it would make a subfolder of its outputs)"
+    if bad := sorted(set(name) & (WINDOWS_INVALID | {":"})):
+        return f"{name!r} has {bad[0]!r}, which Windows refuses in file names"
+    try:
+        _check_name(name, name)
+    except BadPath as err:
+        return err.message
+    return None
+
+
 def _windows_absolute(path: str) -> bool:
     """A drive or UNC path with its root (`C:\\x`, `\\\\server\\share\\x`): not `C:x`, not `\\x`."""
     drive, rest = ntpath.splitdrive(path)
     return bool(drive) and rest[:1] in ("\\", "/")
 
 
-def windows_long_path(path: str) -> str:
-    """An absolute Windows path that opens whatever its length: MAX_PATH or longer gets the `\\\\?\\`
-    prefix (`\\\\?\\UNC\\server\\share\\...` for a UNC path), normalised first since the prefix turns
+def windows_long_path(path: str, margin: int = 0) -> str:
+    """An absolute Windows path that opens whatever its length: MAX_PATH or longer (less `margin`,
+    the characters a caller will append: a temporary name) gets the `\\\\?\\` prefix
+    (`\\\\?\\UNC\\server\\share\\...` for a UNC path), normalised first since the prefix turns
     Win32's normalisation off (no `/`, `.` or `..` is read then). Shorter or relative paths, and
     prefixed ones, are returned as they are."""
     prefixed = path.replace("/", "\\").startswith(("\\\\?\\", "\\\\.\\"))
-    if len(path) < MAX_PATH or prefixed or not _windows_absolute(path):
+    if len(path) + margin < MAX_PATH or prefixed or not _windows_absolute(path):
         return path
     full = ntpath.normpath(path)
     return "\\\\?\\UNC\\" + full[2:] if full.startswith("\\\\") else "\\\\?\\" + full
+
+
+def file_url(path: str, windows: bool = os.name == "nt") -> str:
+    """The file:// URL of an absolute path, as a browser opens it. A Windows path loses its long
+    path prefix first (`\\\\?\\C:\\...` -> `C:\\...`, `\\\\?\\UNC\\server\\...` -> `\\\\server\\...`):
+    no browser reads `file://%3F/C%3A/...`."""
+    if not windows:
+        return PurePosixPath(path).as_uri()
+    if path.startswith("\\\\?\\UNC\\"):
+        path = "\\\\" + path[8:]
+    elif path.startswith("\\\\?\\"):
+        path = path[4:]
+    return PureWindowsPath(path).as_uri()
 
 
 def native_path(root: str | os.PathLike, rel: str | PurePosixPath, flavour=os.path) -> str:

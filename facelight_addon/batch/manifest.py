@@ -32,7 +32,7 @@ from pathlib import Path
 
 from ..appearance.fit.options import MODELS
 from ..base.errors import FaceLightError
-from ..base.paths import BadPath, foreign_path
+from ..base.paths import BadPath, file_name_problem, foreign_path
 
 STEPS = ("validate", "calibrate", "fit", "compare", "report")
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -149,8 +149,11 @@ def load_manifest(path) -> Manifest:
             raise _bad(path, f"{w}.name", "each shared calibration needs a name (letters, digits, _ . -)")
         if not isinstance(s.get("capture"), str):
             raise _bad(path, f"{w}.capture", "the capture whose mirror photos calibrate it")
-        if s["name"] in m.lights:
-            raise _bad(path, f"{w}.name", f"{s['name']!r} is defined twice")
+        if problem := file_name_problem(s["name"]):  # its calibration gets a folder of that name
+            raise _bad(path, f"{w}.name", problem)
+        if any(n.casefold() == s["name"].casefold() for n in m.lights):
+            raise _bad(path, f"{w}.name", f"{s['name']!r} is defined twice (names are compared ignoring case: "
+                                          "one folder on Windows and macOS)")
         m.lights[s["name"]] = SharedLights(s["name"], _local(path, f"{w}.capture", base, s["capture"]))
     caps = doc.get("captures")
     if not isinstance(caps, list) or not caps:
@@ -169,9 +172,12 @@ def load_manifest(path) -> Manifest:
         name = c.get("name", cpath.name)
         if not isinstance(name, str) or not NAME.match(name):
             raise _bad(path, f"{w}.name", f"{name!r}: letters, digits, _ . - only")
-        if name in names:
-            raise _bad(path, f"{w}.name", f"{name!r} is used twice (name the captures)")
-        names.add(name)
+        if problem := file_name_problem(name):  # OUT/NAME is its folder
+            raise _bad(path, f"{w}.name", problem)
+        if name.casefold() in names:
+            raise _bad(path, f"{w}.name", f"{name!r} is used twice (name the captures; names are compared "
+                                          "ignoring case: one folder on Windows and macOS)")
+        names.add(name.casefold())
         steps = c.get("steps", d.get("steps", list(STEPS)))
         if not isinstance(steps, list) or not steps or any(s not in STEPS for s in steps):
             bad = next((s for s in steps if s not in STEPS), steps) if isinstance(steps, list) else steps

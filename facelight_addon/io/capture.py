@@ -19,7 +19,7 @@ import numpy as np
 
 from ..base.atomic import write_json_atomic
 from ..base.errors import FaceLightError
-from ..base.paths import BadPath, capture_relpath, native_path, windows_warnings
+from ..base.paths import BadPath, capture_relpath, file_name_problem, native_path, windows_warnings
 from ..geometry.camera import Camera
 from ..io.obj import load_obj
 from . import exr
@@ -328,11 +328,22 @@ class _Checker:
         return True
 
     def unique_name(self, path: str, value: Any, seen: set, what: str) -> bool:
-        """A non-empty string not used by another `what` (camera, bar, frame); adds it to `seen`."""
+        """A non-empty string not used by another `what` (camera, bar, frame); adds it to `seen`.
+        Outputs are named after these names, so each must be a file name on every OS
+        (base.paths.file_name_problem), and unique also when case is ignored: "Cam1" and "cam1"
+        would be one output file on Windows and macOS."""
         if not self.string(path, value):
             return False
         if value in seen:
             self.error(path, f"{value!r} is used by another {what}", f"unique {what} names")
+            return False
+        if problem := file_name_problem(value):
+            self.error(path, problem, f"a {what} name that is a file name on every OS")
+            return False
+        other = next((n for n in seen if n.casefold() == value.casefold()), None)
+        if other is not None:
+            self.error(path, f"{value!r} and {other!r} differ only in case: their outputs would be one file "
+                             "on Windows and macOS", f"{what} names unique whatever their case")
             return False
         seen.add(value)
         return True
