@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ from .appearance.fit import FitOptions, run_fit
 from .base.atomic import write_json_atomic
 from .base.blender_side import import_blender_side
 from .base.errors import FaceLightError
+from .base.process import PARENT_ENV, exit_with_parent
 from .base.progress import Stage, Step, json_line
 from .batch import run_batch
 from .bench.fit import run_bench_fit
@@ -416,7 +418,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _streams_never_fail() -> None:
+    """Where stdout or stderr is not UTF-8 (Windows writes a redirected stream in the code page),
+    a character it cannot hold ("|RᵀR − I|", "°") is written as an escape instead of raising."""
+    for stream in (sys.stdout, sys.stderr):
+        encoding = (getattr(stream, "encoding", "") or "").lower().replace("-", "")
+        if encoding != "utf8" and hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+
+
 def main(argv: list[str] | None = None) -> int:
+    _streams_never_fail()
+    parent = os.environ.get(PARENT_ENV, "")
+    if parent.isdigit():  # a batch step: stop with the worker that started it (base.process)
+        exit_with_parent(int(parent))
     parser = build_parser()
     args = parser.parse_args(argv)
     PROGRESS_FORMAT["format"] = args.progress

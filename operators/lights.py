@@ -26,6 +26,7 @@ from bpy.props import IntProperty, StringProperty
 from ..blender_render import annotation_overlay as overlay
 from ..blender_render import images as photos
 from ..blender_render import lights_scene
+from ..facelight_addon.base import atomic
 from ..facelight_addon.base.errors import FaceLightError
 from ..facelight_addon.io import annotation_file
 from ..facelight_addon.io.capture import CAPTURE_FILE, load_capture, validate_annotations
@@ -393,7 +394,7 @@ class FACELIGHT_OT_reconstruct_lights(worker.JobOperator, bpy.types.Operator):
     def finish(self, context, job, record, outlines) -> set:
         path = Path(job.capture_path)
         final = path / "lights.json"
-        os.replace(job.out, final)
+        atomic.replace(job.out, final)  # retried on Windows while a scanner holds the new file
         built = apply_lights(context, record.lights, str(final), outlines, record.geometry.outliers)
         state = context.scene.facelight_lights
         state.summary = record.summary().replace(str(job.out), str(final))

@@ -12,6 +12,7 @@ import bpy
 
 from ..blender_render.core import module
 from ..facelight_addon.base.errors import FaceLightError
+from ..facelight_addon.base.paths import file_url
 from . import status, worker
 from .fit import lights_file, redraw
 
@@ -65,8 +66,9 @@ JOBS = worker.Jobs(on_reap=redraw)
 
 
 def report_url(index: Path) -> str:
-    """index.html as the file:// URL the system browser opens."""
-    return Path(index).resolve().as_uri()
+    """index.html as the file:// URL the system browser opens (base.paths.file_url: on Windows
+    without the long-path prefix resolve() may return, which no browser opens)."""
+    return file_url(str(Path(index).resolve()))
 
 
 def open_in_browser(index: Path) -> None:

@@ -41,3 +41,43 @@ def test_physical_memory_matches_the_kernel():
         kib = int(next(line.split()[1] for line in meminfo.read_text().splitlines() if line.startswith("MemTotal")))
         assert abs(total - kib * 1024) <= 4096 * 1024  # sysconf counts whole pages
     assert total > 256 * MIB
+
+
+def test_a_child_stops_soon_after_its_parent_dies(tmp_path):
+    """exit_with_parent: a batch step's child must not outlive the worker that started it (Dask
+    gives the step to another worker, which would write the same outputs). A parent starts a child
+    that watches it, then dies by SIGKILL; the child ends within a few polls."""
+    import os
+    import signal
+    import time
+
+    pidfile = tmp_path / "child.pid"
+    child = ("import sys, time; sys.path.insert(0, %r); from facelight_addon.base.process import exit_with_parent; "
+             "import os; open(%r, 'w').write(str(os.getpid())); exit_with_parent(int(sys.argv[1]), 0.2); "
+             "time.sleep(60)") % (str(Path(__file__).resolve().parents[1]), str(pidfile))
+    parent = ("import os, subprocess, sys, time; subprocess.Popen([sys.executable, '-c', %r, str(os.getpid())]); "
+              "time.sleep(60)") % child
+    p = subprocess.Popen([sys.executable, "-c", parent])
+    for _ in range(100):
+        if pidfile.exists() and pidfile.read_text():
+            break
+        time.sleep(0.1)
+    pid = int(pidfile.read_text())
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 10:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        try:  # reaped by init once it exits; a zombie of ours it is not
+            if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":
+                break
+        except FileNotFoundError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        raise AssertionError("the child outlived its parent by 10 s")
+    assert time.monotonic() - t0 < 3

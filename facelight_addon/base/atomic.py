@@ -18,9 +18,22 @@ import tempfile
 import time
 from pathlib import Path
 
+from .paths import windows_long_path
+
 #: tries of a rename that Windows refuses with a sharing violation (0.05 s doubling: ~1.5 s in all)
 REPLACE_ATTEMPTS = 5
 _WINDOWS = os.name == "nt"
+#: what a temporary sibling adds to a path's length: "." + name + mkstemp's 8 characters + ".tmp"
+_TEMP_MARGIN = 16
+
+
+def _long(path: str | os.PathLike) -> Path:
+    """`path` as Windows opens it however long it is, its temporary sibling included (the \\?\
+    prefix from MAX_PATH, base.paths.windows_long_path); elsewhere `path` itself."""
+    if not _WINDOWS:
+        return Path(path)
+    full = os.path.abspath(path)
+    return Path(windows_long_path(full, margin=_TEMP_MARGIN + len(os.path.basename(full))))
 
 
 def replace(src: str | os.PathLike, dst: str | os.PathLike) -> None:
@@ -42,7 +55,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
 
     `suffix` keeps the extension for writers that infer the format from it (OpenEXR does not).
     """
-    path = Path(path)
+    path = _long(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix + ".tmp",
                                dir=path.parent)
@@ -74,7 +87,7 @@ def atomic_dir(path: str | os.PathLike):
     The previous folder (if any) is moved aside and deleted only after the new one is in place;
     if the new one cannot be moved in, the previous one is moved back, so `path` keeps what it held.
     """
-    path = Path(path)
+    path = _long(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:

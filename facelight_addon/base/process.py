@@ -12,13 +12,19 @@ import ctypes
 import os
 import subprocess
 import sys
+import threading
+import time
 
 try:
     import resource
 except ImportError:  # Windows: no resource module; the peak comes from GetProcessMemoryInfo
     resource = None
 
-__all__ = ["peak_rss_bytes", "physical_memory_bytes", "wait_with_peak", "maxrss_bytes"]
+__all__ = ["peak_rss_bytes", "physical_memory_bytes", "wait_with_peak", "maxrss_bytes", "exit_with_parent",
+           "PARENT_ENV"]
+
+#: set by a batch step for its child: the pid of the worker whose death must end the child too
+PARENT_ENV = "FACELIGHT_EXIT_WITH_PARENT"
 
 _WINDOWS = sys.platform.startswith("win")
 
@@ -90,3 +96,36 @@ def wait_with_peak(proc: subprocess.Popen) -> tuple[int, int | None]:
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
     return proc.returncode, maxrss_bytes(usage.ru_maxrss)
+
+
+def _parent_alive_check(parent: int):
+    """A function that says whether process `parent` still runs. POSIX: the child is re-parented
+    when its parent dies, so getppid() changes. Windows: getppid() keeps the dead parent's pid, so
+    a handle to the parent, opened now, is waited on without blocking."""
+    if not _WINDOWS:
+        return lambda: os.getppid() == parent
+    kernel32 = ctypes.WinDLL("kernel32")
+    kernel32.OpenProcess.restype = ctypes.c_void_p
+    handle = kernel32.OpenProcess(0x00100000, False, parent)  # SYNCHRONIZE
+    if not handle:
+        return lambda: False  # already gone
+    kernel32.WaitForSingleObject.argtypes = [ctypes.c_void_p, ctypes.c_ulong]
+    return lambda: kernel32.WaitForSingleObject(handle, 0) != 0  # WAIT_OBJECT_0: it has exited
+
+
+def exit_with_parent(parent: int, poll_seconds: float = 1.0) -> threading.Thread:
+    """End this process (exit code 137, as a SIGKILL) soon after process `parent` dies: a batch
+    step's child must not go on writing outputs after Dask has given its step to another worker.
+    Linux also has PR_SET_PDEATHSIG (batch.steps); this daemon thread covers macOS and Windows."""
+    alive = _parent_alive_check(parent)
+
+    def watch():
+        while alive():
+            time.sleep(poll_seconds)
+        print(f"facelight: error: the batch worker (pid {parent}) that started this step is gone; stopping",
+              file=sys.stderr, flush=True)
+        os._exit(137)
+
+    t = threading.Thread(target=watch, name="facelight-exit-with-parent", daemon=True)
+    t.start()
+    return t

@@ -20,13 +20,14 @@ from pathlib import Path
 
 from .. import __version__
 from ..base.atomic import write_json_atomic, write_text_atomic
-from ..base.process import wait_with_peak
+from ..base.process import PARENT_ENV, wait_with_peak
 
 #: the core's package folder's parent: the child process imports facelight_addon from there
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 #: what a batch writes into a capture-sized folder, left out of the capture's content hash
 OUTPUT_NAMES = ("maps", "renders", "report", "preview", "lights.json")
-THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                    "VECLIB_MAXIMUM_THREADS")  # the last: Accelerate's BLAS (macOS numpy/scipy wheels)
 
 
 class StepFailed(Exception):
@@ -40,20 +41,24 @@ class StepFailed(Exception):
         return (StepFailed, (self.step, self.message))
 
 
+#: files the desktop writes into folders (Windows' thumbnail cache and folder settings): not the capture's
+DESKTOP_FILES = frozenset({"Thumbs.db", "desktop.ini"})
 #: content hashes this process has computed, by path and the files' (name, size, mtime): every
 #: step of a capture hashes the capture, and a worker runs several of them
 _HASHES: dict = {}
 
 
 def _hashed_files(path: Path, skip_outputs: bool) -> tuple[Path, list[Path]]:
-    """(base, files) a content hash reads: the file itself, or a folder's files sorted (hidden ones
-    and, with `skip_outputs`, a capture's own outputs left out)."""
+    """(base, files) a content hash reads: the file itself, or a folder's files sorted by their
+    POSIX relative paths, so every OS hashes them in one order (Windows' paths sort ignoring case);
+    hidden files, the desktop's own (Thumbs.db, desktop.ini) and, with `skip_outputs`, a capture's
+    own outputs left out."""
     if path.is_file():
         return path.parent, [path]
     files = []
-    for p in sorted(path.rglob("*")):
+    for p in sorted(path.rglob("*"), key=lambda q: q.relative_to(path).as_posix()):
         rel = p.relative_to(path).parts
-        if not p.is_file() or any(part.startswith(".") for part in rel):
+        if not p.is_file() or any(part.startswith(".") for part in rel) or rel[-1] in DESKTOP_FILES:
             continue
         if skip_outputs and (rel[0] in OUTPUT_NAMES or rel[0].startswith("maps_")):
             continue
@@ -98,23 +103,38 @@ def _die_with_parent():  # the child is killed with its worker (Linux: prctl PR_
         pass
 
 
+#: steps that render with Cycles: inside a Blender worker they run in a Blender, not its Python
+BLENDER_STEPS = frozenset({"compare"})
+
+
+def _blender_binary() -> str | None:
+    """The Blender executable this worker runs in, if it runs in one (a Dask worker started inside
+    `blender --background`, tools/recipes/blender_worker.py); looked up without importing bpy."""
+    app = getattr(sys.modules.get("bpy"), "app", None)
+    try:
+        return getattr(app, "binary_path", "") or None
+    except Exception:  # noqa: BLE001 - a half-initialised bpy: no Blender to use
+        return None
+
+
 def command(step: dict) -> list[str]:
-    """The child's command line: this Python running the CLI, or (inside Blender, whose
-    executable is not a Python) Blender in the background running the same CLI."""
+    """The child's command line: this Python running the CLI (inside Blender, sys.executable is
+    its bundled Python), or, for a step that renders, inside a Blender worker, that Blender in
+    the background running the same CLI (its Python alone has no bpy)."""
     args = list(step["argv"])
-    exe = Path(sys.executable).name.lower()
-    if exe.startswith("blender"):
+    blender = _blender_binary() if step["kind"] in BLENDER_STEPS else None
+    if blender:
         expr = (f"import sys; sys.path.insert(0, {str(PACKAGE_ROOT)!r}); from facelight_addon.cli import main; "
                 f"sys.exit(main({args!r}))")
         # --python-use-system-env: Blender's Python then reads PYTHONPATH (the checkout, the
         # extension's wheels) as the worker's did
-        return [sys.executable, "--background", "--factory-startup", "--python-use-system-env", "--python-exit-code",
+        return [blender, "--background", "--factory-startup", "--python-use-system-env", "--python-exit-code",
                 "1", "--python-expr", expr]
     return [sys.executable, "-m", "facelight_addon", *args]
 
 
 def _key_error(log: Path) -> str:
-    lines = log.read_text(errors="replace").splitlines() if log.is_file() else []
+    lines = log.read_text(encoding="utf-8", errors="replace").splitlines() if log.is_file() else []
     errs = [ln for ln in lines if ln.startswith("facelight: error:")]
     if errs:
         return errs[-1].removeprefix("facelight: error: ")
@@ -145,6 +165,8 @@ def run_step(step: dict, *upstream) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PACKAGE_ROOT), os.environ.get("PYTHONPATH", "")]))
     for v in THREAD_VARIABLES:
         env[v] = str(step["threads"])
+    env["PYTHONUTF8"] = "1"  # the child's output is UTF-8 on every OS (Windows' default: the code page)
+    env[PARENT_ENV] = str(os.getpid())  # the child stops when this worker dies (macOS, Windows; Linux: prctl too)
     with open(log, "w", encoding="utf-8") as f:
         f.write(f"# {' '.join(command(step))}\n# threads {step['threads']}\n")
         f.flush()
