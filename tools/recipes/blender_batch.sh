@@ -8,8 +8,9 @@
 # one in its WORK/user). Installs dask[distributed] (requirements.txt's pin) for Blender's Python
 # 3.13 into WORK/py313, starts a scheduler from the venv, one Dask worker inside the real Blender
 # 4.3 (tools/recipes/blender_worker.py, through blender-real), and runs a manifest of CAPTURE
-# (validate, calibrate, fit positional 256^2, report) through `batch --scheduler`. Checks that
-# every step is done and ran in Blender's Python; stops the worker and the scheduler.
+# (validate, calibrate, fit positional 256^2, compare, report) through `batch --scheduler`. Checks
+# that every step is done, that each ran in Blender's Python and the compare (which renders with
+# Cycles) in Blender itself; stops the worker and the scheduler.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd -P)
 cd "$root"
@@ -25,7 +26,7 @@ cp -r "$capture" "$work/c1"
 cat > "$work/manifest.toml" <<TOML
 version = 1
 [defaults]
-steps = ["validate", "calibrate", "fit", "report"]
+steps = ["validate", "calibrate", "fit", "compare", "report"]
 fits = [{model = "positional", resolution = 256}]
 holdout = ["pair12"]
 [[captures]]
@@ -50,9 +51,12 @@ from pathlib import Path
 work = Path(sys.argv[1])
 doc = json.loads((work / "batch" / "batch.json").read_text())
 rows = [r for c in doc["captures"] for r in c["steps"]]
-assert [r["status"] for r in rows] == ["done"] * 4, rows
+assert [r["status"] for r in rows] == ["done"] * 5, rows
 for r in rows:
     first = Path(r["log"]).read_text().splitlines()[0]
-    assert "python3.13" in first, first  # the step ran in Blender's Python, not the venv's
+    if r["kind"] == "compare":  # renders: in the worker's own Blender, with bpy
+        assert first.startswith("# /usr/bin/blender --background"), first
+    else:
+        assert "python3.13" in first, first  # the step ran in Blender's Python, not the venv's
 print("blender_batch: ok: " + ", ".join(f"{r['step']} {r['seconds']:.1f} s" for r in rows))
 PY
