@@ -227,3 +227,19 @@ def test_linux_zip_installs_and_registers_in_bpy(built_zips, tmp_path):
     assert re.search(r"^SMOKE_OPENEXR_CLASH=no$", r.stdout, re.M), log
     # the user's own Blender folders stay untouched
     assert not (home / ".config" / "blender").exists()
+
+
+@pytest.mark.slow
+def test_a_zip_for_another_platform_is_refused_at_install(built_zips, tmp_path):
+    """Blender reads the zip's generated `platforms`: the Windows zip on this Linux machine is
+    refused with Blender's own message and installs nothing (so a wrong pick never half-works)."""
+    env = dict(os.environ, HOME=str(tmp_path / "home"), BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    code = ("import bpy, os; bpy.ops.extensions.package_install_files(filepath=%r, repo='user_default', "
+            "enable_on_install=True); d = bpy.utils.user_resource('EXTENSIONS', path='user_default'); "
+            "print('INSTALLED', sorted(n for n in os.listdir(d) if not n.startswith('.')) if os.path.isdir(d) else []); "
+            "os._exit(0)")
+    r = subprocess.run([sys.executable, "-c", code % str(built_zips["windows-x64"])], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300)
+    log = r.stdout + r.stderr
+    assert "This platform (linux-x64) isn't one of (windows-x64)" in log, log
+    assert "INSTALLED []" in log and not (tmp_path / "user" / "extensions" / "user_default" / "facelight").exists(), log
