@@ -429,7 +429,7 @@ def _streams_never_fail() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _streams_never_fail()
-    parent = os.environ.get(PARENT_ENV, "")
+    parent = os.environ.pop(PARENT_ENV, "")  # popped: not inherited by this step's own children
     if parent.isdigit():  # a batch step: stop with the worker that started it (base.process)
         exit_with_parent(int(parent))
     parser = build_parser()

@@ -81,3 +81,12 @@ def test_a_child_stops_soon_after_its_parent_dies(tmp_path):
         os.kill(pid, signal.SIGKILL)
         raise AssertionError("the child outlived its parent by 10 s")
     assert time.monotonic() - t0 < 3
+
+
+def test_an_inherited_parent_variable_is_not_watched():
+    """A grandchild that inherited the variable sees another parent: it is not stopped."""
+    import os
+
+    assert process.exit_with_parent(os.getppid() + 12345) is None
+    t = process.exit_with_parent(os.getppid(), poll_seconds=0.05)
+    assert t is not None and t.daemon and t.is_alive()  # our real parent runs: the watcher waits

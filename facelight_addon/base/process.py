@@ -113,10 +113,14 @@ def _parent_alive_check(parent: int):
     return lambda: kernel32.WaitForSingleObject(handle, 0) != 0  # WAIT_OBJECT_0: it has exited
 
 
-def exit_with_parent(parent: int, poll_seconds: float = 1.0) -> threading.Thread:
+def exit_with_parent(parent: int, poll_seconds: float = 1.0) -> threading.Thread | None:
     """End this process (exit code 137, as a SIGKILL) soon after process `parent` dies: a batch
     step's child must not go on writing outputs after Dask has given its step to another worker.
-    Linux also has PR_SET_PDEATHSIG (batch.steps); this daemon thread covers macOS and Windows."""
+    Linux also has PR_SET_PDEATHSIG (batch.steps); this daemon thread covers macOS and Windows.
+    Nothing is watched when `parent` is not this process's parent (a variable inherited by a
+    grandchild): None."""
+    if os.getppid() != parent:
+        return None
     alive = _parent_alive_check(parent)
 
     def watch():
