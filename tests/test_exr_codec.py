@@ -153,18 +153,57 @@ def test_lossy_compressions_are_refused_clearly(tmp_path, compression):
     assert f"compression {compression} is not supported by the built-in reader; re-save with ZIP" in msg
 
 
-def test_tiled_and_multipart_are_refused_clearly(tmp_path):
+def test_tiled_is_refused_clearly(tmp_path):
     tiles = OpenEXR.TileDescription()
     tiles.xSize, tiles.ySize, tiles.mode = 16, 16, OpenEXR.ONE_LEVEL
     t = tmp_path / "tiled.exr"
     OpenEXR.File({"type": OpenEXR.tiledimage, "compression": OpenEXR.ZIP_COMPRESSION, "tiles": tiles},
                  {"Y": np.zeros((20, 20), np.float32)}).write(str(t))
     assert "tiled OpenEXR files are not supported by the built-in reader" in raises_fl(t, exr_codec.read, t)
+
+
+@pytest.mark.parametrize("compression", ["NO", "ZIP", "ZIPS", "PIZ", "RLE"])
+def test_multipart_parts_read_as_the_binding_reads_them(tmp_path, compression, monkeypatch):
+    """Blender 5 writes a multilayer render as one scanline part per layer: the built-in codec
+    reads each part (its own channels, size and data window) bit for bit as the binding does, and
+    so do read_exr(part=NAME) and read_layers through the built-in backend."""
+    rng = np.random.default_rng(7)
+    mode = getattr(OpenEXR, f"{compression}_COMPRESSION")
+    hdr = lambda: {"compression": mode, "type": OpenEXR.scanlineimage}  # noqa: E731
+    layers = {"ViewLayer.Combined": ("RGBA", np.float32), "ViewLayer.Diffuse": ("RGB", np.float16),
+              "ViewLayer.Depth": ("Z", np.float32)}  # Blender 5: a part per layer, its channels "LAYER.C"
+    parts = {name: {f"{name}.{c}": rng.random((37, 21)).astype(dt) for c in cs} for name, (cs, dt) in layers.items()}
     m = tmp_path / "mp.exr"
-    hdr = lambda: {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}  # noqa: E731
+    OpenEXR.File([OpenEXR.Part(hdr(), {k: v.copy() for k, v in chans.items()}, name)
+                  for name, chans in parts.items()]).write(str(m))
+    for i, (name, chans) in enumerate(parts.items()):
+        got = exr_codec.read(m, part=i)
+        assert sorted(got) == sorted(chans)
+        for c, want in chans.items():
+            np.testing.assert_array_equal(got[c], want)
+            assert got[c].dtype == want.dtype
+    assert "has 3 parts, no part 3" in raises_fl(m, exr_codec.read, m, part=3)
+    monkeypatch.setenv(exr.BACKEND_ENV, "builtin")
+    diffuse = np.stack([parts["ViewLayer.Diffuse"][f"ViewLayer.Diffuse.{c}"] for c in "RGB"], -1)
+    np.testing.assert_array_equal(exr.read_exr(m, ["R", "G", "B"], part="ViewLayer.Diffuse", layer="ViewLayer.Diffuse"),
+                                  diffuse.astype(np.float32))
+    got = exr.read_layers(m, ["ViewLayer.Combined", "ViewLayer.Diffuse"], ("R", "G", "B"))
+    np.testing.assert_array_equal(got["ViewLayer.Diffuse"], diffuse.astype(np.float32))
+    np.testing.assert_array_equal(got["ViewLayer.Combined"],
+                                  np.stack([parts["ViewLayer.Combined"][f"ViewLayer.Combined.{c}"] for c in "RGB"], -1))
+
+
+def test_a_chunk_of_another_part_is_corruption(tmp_path):
+    hdr = lambda: {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}  # noqa: E731
+    m = tmp_path / "mp.exr"
     OpenEXR.File([OpenEXR.Part(hdr(), {"Y": np.zeros((3, 3), np.float32)}, "a"),
                   OpenEXR.Part(hdr(), {"Y": np.ones((3, 3), np.float32)}, "b")]).write(str(m))
-    assert "multi-part OpenEXR files are not supported" in raises_fl(m, exr_codec.read, m)
+    h = exr_codec.read_header(m.read_bytes(), m, part=1)
+    d = bytearray(m.read_bytes())
+    first = int(np.frombuffer(bytes(d), "<u8", count=1, offset=h.table_start)[0])
+    d[first:first + 4] = (0).to_bytes(4, "little")  # part b's first chunk now claims to be part a's
+    m.write_bytes(bytes(d))
+    assert "belongs to part 0" in raises_fl(m, exr_codec.read, m, part=1)
 
 
 def test_builtin_writer_refuses_what_it_cannot_write():

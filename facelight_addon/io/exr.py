@@ -480,11 +480,8 @@ def read_layers(path: Path, layers: list[str], channels=("R", "G", "B")) -> dict
 
 def _read_planes(path, part_index: int, wanted: list[str]) -> list[np.ndarray]:
     if backend() == "builtin":
-        if part_index:
-            raise _err(path, "multi-part OpenEXR files are not supported by the built-in reader; "
-                             "re-save as a single-part scanline file")
         try:
-            planes = exr_codec.read(path, wanted)
+            planes = exr_codec.read(path, wanted, part=part_index)
         except FaceLightError:
             raise
         except (ValueError, IndexError, KeyError, struct.error, MemoryError) as e:

@@ -1,13 +1,14 @@
 """A small OpenEXR codec in numpy + zlib, for where the OpenEXR binding cannot be used.
 
 Written from the public OpenEXR file-format documents ("OpenEXR File Layout", "Technical
-Introduction"): single-part scanline images only.
+Introduction"): scanline images, and for reading also multi-part files of scanline parts (Blender
+5 writes a multilayer render that way).
 
 * read: compression NONE, RLE, ZIPS, ZIP and PIZ; pixel types HALF, FLOAT, UINT; any channels;
-  any data window; any line order.
+  any data window; any line order; any part of a multi-part file.
 * write: compression NONE, ZIPS and ZIP; HALF, FLOAT or UINT channels; header with only the
   required attributes, so the same pixels give the same bytes (for one zlib build).
-* refused with a one-line FaceLightError: tiled, multi-part and deep files, subsampled channels,
+* refused with a one-line FaceLightError: tiled and deep files (or parts), subsampled channels,
   the lossy/newer compressions (PXR24, B44, B44A, DWAA, DWAB, HTJ2K, ZSTD).
 
 Used by `facelight_addon.io.exr` inside a real Blender executable, whose own OpenEXR library clashes
@@ -80,6 +81,7 @@ class ExrHeader:
     line_order: int = 0
     attributes: dict = field(default_factory=dict)  # name -> (type name, raw value bytes)
     table_start: int = 0      # file offset of the chunk offset table
+    part: int | None = None   # the part's index in a multi-part file (its chunks start with it), else None
 
     @property
     def width(self) -> int:
@@ -117,29 +119,14 @@ def channel_list(value: bytes, path) -> list:
     return chans
 
 
-def read_header(buf: bytes, path="<bytes>") -> ExrHeader:
-    """Parse the header of a single-part scanline file; refuse what the codec cannot read."""
-    if len(buf) < 8 or buf[:4] != MAGIC:
-        raise _err(path, "not an OpenEXR file (no EXR magic number)")
-    version, = struct.unpack_from("<I", buf, 4)
-    if version & 0xFF != 2:
-        raise _err(path, f"not a readable OpenEXR file (file format version {version & 0xFF})")
-    if version & 0x1000:
-        raise _err(path, "multi-part OpenEXR files are not supported by the built-in reader; "
-                         "re-save as a single-part scanline file")
-    if version & 0x800:
-        raise _err(path, "deep OpenEXR files are not supported by the built-in reader")
-    if version & 0x200:
-        raise _err(path, "tiled OpenEXR files are not supported by the built-in reader; "
-                         "re-save as a scanline file")
-    name_limit = 256 if version & 0x400 else 32
-    attrs, pos = {}, 8
+def _attributes(buf: bytes, pos: int, name_limit: int, path) -> tuple[dict, int]:
+    """One header's attributes from `pos` up to and past its terminating zero byte."""
+    attrs = {}
     while True:
         if pos >= len(buf):
             raise _err(path, "not a readable OpenEXR file (corrupt or truncated header)")
         if buf[pos] == 0:
-            pos += 1
-            break
+            return attrs, pos + 1
         name, pos = c_string(buf, pos, pos + name_limit, path)
         typ, pos = c_string(buf, pos, pos + name_limit, path)
         if pos + 4 > len(buf):
@@ -151,6 +138,44 @@ def read_header(buf: bytes, path="<bytes>") -> ExrHeader:
         attrs[name] = (typ, bytes(buf[pos:pos + n]))
         pos += n
 
+
+def read_header(buf: bytes, path="<bytes>", part: int = 0) -> ExrHeader:
+    """Parse the header of a scanline file, or of part `part` of a multi-part one (every part a
+    scanline image, as Blender 5 writes its multilayer renders); refuse what the codec cannot read."""
+    if len(buf) < 8 or buf[:4] != MAGIC:
+        raise _err(path, "not an OpenEXR file (no EXR magic number)")
+    version, = struct.unpack_from("<I", buf, 4)
+    if version & 0xFF != 2:
+        raise _err(path, f"not a readable OpenEXR file (file format version {version & 0xFF})")
+    if version & 0x800:
+        raise _err(path, "deep OpenEXR files are not supported by the built-in reader")
+    if version & 0x200:
+        raise _err(path, "tiled OpenEXR files are not supported by the built-in reader; "
+                         "re-save as a scanline file")
+    name_limit = 256 if version & 0x400 else 32
+    if not version & 0x1000:
+        if part:
+            raise _err(path, f"has one part, not a part {part}")
+        attrs, pos = _attributes(buf, 8, name_limit, path)
+        return _part_header(attrs, pos, None, path)
+    headers, pos = [], 8
+    while pos < len(buf) and buf[pos] != 0:  # the header list ends with an empty header
+        attrs, pos = _attributes(buf, pos, name_limit, path)
+        headers.append(attrs)
+    if pos >= len(buf) or not headers:
+        raise _err(path, "not a readable OpenEXR file (corrupt or truncated multi-part header)")
+    if not 0 <= part < len(headers):
+        raise _err(path, f"has {len(headers)} parts, no part {part}")
+    counts = []
+    for i, attrs in enumerate(headers[:part + 1]):
+        t, v = attrs.get("chunkCount", ("", b""))
+        if t != "int" or len(v) != 4:
+            raise _err(path, f"not a readable OpenEXR file (part {i} has no chunkCount)")
+        counts.append(struct.unpack("<i", v)[0])
+    return _part_header(headers[part], pos + 1 + 8 * sum(counts[:part]), part, path)
+
+
+def _part_header(attrs: dict, table_start: int, part: int | None, path) -> ExrHeader:
     def get(name, typ, size=None):
         if name not in attrs:
             raise _err(path, f"not a readable OpenEXR file (header has no {name})")
@@ -175,7 +200,7 @@ def read_header(buf: bytes, path="<bytes>") -> ExrHeader:
     if sub:
         raise _err(path, f"subsampled channels ({', '.join(sub)}) are not supported")
     h = ExrHeader(channels=channels, data_window=dw, compression=compression,
-                  line_order=line_order, attributes=attrs, table_start=pos)
+                  line_order=line_order, attributes=attrs, table_start=table_start, part=part)
     if h.width * h.height * len(channels) > _MAX_PIXELS:
         raise _err(path, f"not a readable OpenEXR file (implausible size {h.width}x{h.height})")
     return h
@@ -261,8 +286,9 @@ def _chunk_table(buf: bytes, h: ExrHeader, path) -> tuple[np.ndarray, int]:
     return offsets, lines
 
 
-def read(path, channels=None, *, data: bytes | None = None) -> dict[str, np.ndarray]:
-    """Decode a file: {channel name: (H, W) array of float16 / float32 / uint32}, row 0 = top.
+def read(path, channels=None, *, data: bytes | None = None, part: int = 0) -> dict[str, np.ndarray]:
+    """Decode a file, or part `part` of a multi-part file: {channel name: (H, W) array of float16 /
+    float32 / uint32}, row 0 = top.
 
     `channels` limits the channels returned (all by default); `data` gives the file's bytes
     instead of reading `path` (then `path` only names it in errors).
@@ -277,7 +303,7 @@ def read(path, channels=None, *, data: bytes | None = None) -> dict[str, np.ndar
             raise _err(path, "is a folder, not an OpenEXR file") from None
         except OSError as e:
             raise _err(path, f"cannot read: {e.strerror or e}") from None
-    h = read_header(data, path)
+    h = read_header(data, path, part)
     name = h.compression_name
     if name not in READ_COMPRESSIONS:
         raise _err(path, f"compression {name} is not supported by the built-in reader; "
@@ -295,7 +321,15 @@ def read(path, channels=None, *, data: bytes | None = None) -> dict[str, np.ndar
     raw = np.empty((height, row_bytes), np.uint8)
     ymin = h.data_window[1]
     n = len(data)
+    lead = 0 if h.part is None else 4  # a multi-part file's chunks start with their part's index
     for k, off in enumerate(offsets.tolist()):
+        if lead:
+            if off + 12 > n:
+                raise _err(path, f"truncated OpenEXR file (chunk {k} of part {h.part} is cut short)")
+            owner, = struct.unpack_from("<i", data, off)
+            if owner != h.part:
+                raise _corrupt(path, f"chunk {k} of part {h.part} belongs to part {owner}")
+            off += 4
         y, size = struct.unpack_from("<ii", data, off)
         if y != ymin + k * lines:
             raise _corrupt(path, f"chunk {k} starts at line {y}, expected {ymin + k * lines}")
