@@ -3,7 +3,7 @@
 #                    sample_scenes/studio_small/report/index.html
 #   make sample-full the same on the big sample (rendered first: 16-30 minutes of Cycles)
 #   make test        the test suite (set-up included); .ci/run calls this same command
-#   make extension   bundled wheels + Blender extension zip in dist/
+#   make extension   bundled wheels + one Blender extension zip per platform in dist/
 PY = $(shell ./tools/venv.sh)
 SAMPLE ?= sample_scenes/studio_small
 SAMPLE_FULL ?= sample_scenes/sample
