@@ -31,7 +31,9 @@ def test_peak_and_exit_code_of_a_child():
     proc = subprocess.Popen([sys.executable, "-c", code])
     rc, peak = process.wait_with_peak(proc)
     assert rc == 3 and proc.returncode == 3
-    assert 400 * MIB <= peak < 2 * 2 ** 30  # the child's own peak, not this process's
+    # at least what the child touched; no upper bound: on Linux a forked child's ru_maxrss also
+    # counts the parent's pages it held before exec (a 3 GB pytest process gives 2.9 GB here)
+    assert peak >= 400 * MIB
 
 
 def test_physical_memory_matches_the_kernel():
