@@ -87,8 +87,9 @@ def physical_memory_bytes() -> int | None:
 
 def wait_with_peak(proc: subprocess.Popen) -> tuple[int, int | None]:
     """Wait for `proc`; (its exit code, its peak resident memory in bytes or None). Unix: wait4's
-    rusage of that child alone. Windows: the child's peak working set, read from its process
-    handle, which Popen keeps open after the wait."""
+    rusage of that child alone (on Linux a forked child's peak also counts the parent's pages it
+    held before exec, so it is at least the parent's size at the fork). Windows: the child's peak
+    working set, read from its process handle, which Popen keeps open after the wait."""
     if _WINDOWS:
         code = proc.wait()
         handle = getattr(proc, "_handle", None)
