@@ -52,7 +52,11 @@ def ensure_nodes(idblock):
 
 # --- scene set-up ----------------------------------------------------------------------------------
 def reset_scene() -> "bpy.types.Scene":
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    """An empty factory scene. Not read_factory_settings: that also resets the preferences, which
+    disables every extension, and Blender then removes their wheels from the shared
+    extensions/.local folder, the FaceLight wheels the artist's own Blender (and a batch's other
+    steps) import from (seen in Blender 4.3). The preferences are not the scene's business."""
+    bpy.ops.wm.read_homefile(use_factory_startup=True, use_empty=True)
     scene = bpy.context.scene
     scene.view_layers[0].name = VIEW_LAYER
     world = bpy.data.worlds.new("black")

@@ -160,6 +160,29 @@ def check_install() -> None:
     say(f"numba compiles the specular kernel ({time.monotonic() - t:.1f} s) and agrees with plain Python ({diff:.1g})")
     check_numba_cache(mod, kernel)
     openexr_probe(site_packages(ext_local), mod)
+    check_wheels_survive_a_scene_reset(mod, site_packages(ext_local))
+
+
+def check_wheels_survive_a_scene_reset(mod, site: str) -> None:
+    """A child Blender that resets its scene as the compare and synth do (blender_render's
+    reset_scene, in Render Comparison's child), under the same user folder, leaves the
+    extension's wheels in place (wm.read_factory_settings would disable the extension and make
+    Blender remove them). Real Blender only: the bpy module has no executable to start."""
+    if not IN_BLENDER:
+        return
+    before = sorted(os.listdir(site))
+    root = os.path.dirname(mod.__file__)
+    code = (f"import sys; sys.path.insert(0, {root!r}); from blender_render.synth_render import reset_scene; "
+            "reset_scene(); print('SMOKE_RESET_DONE')")
+    r = subprocess.run([bpy.app.binary_path, "--background", "--factory-startup", "--python-exit-code", "1",
+                        "--python-expr", code], capture_output=True, text=True, timeout=300)
+    if "SMOKE_RESET_DONE" not in r.stdout:
+        fail(f"the child Blender's scene reset failed: {(r.stdout + r.stderr).strip()[-500:]}")
+    after = sorted(os.listdir(site)) if os.path.isdir(site) else []
+    if after != before:
+        fail(f"a child Blender's scene reset removed the extension's wheels from {site}: "
+             f"{sorted(set(before) - set(after))[:6]}")
+    say(f"a child Blender's scene reset leaves the {len(after)} entries of the wheels folder in place")
 
 
 def check_numba_cache(mod, kernel) -> None:
