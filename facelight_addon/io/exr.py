@@ -25,6 +25,7 @@ Two things about the OpenEXR 3.5 Python binding shape this module:
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import struct
 import sys
@@ -120,8 +121,10 @@ def loaded_openexr_core(platform: str = sys.platform) -> str | None:
     return f"{major.value}.{minor.value}.{patch.value}{tail}"
 
 
+@functools.lru_cache(maxsize=1)
 def _binding_version() -> str | None:
-    """The installed binding's version, from its metadata: without importing it."""
+    """The installed binding's version, from its metadata: without importing it (read once: a
+    metadata lookup walks sys.path, and backend() runs for every file)."""
     try:
         return metadata.version("OpenEXR")
     except metadata.PackageNotFoundError:
