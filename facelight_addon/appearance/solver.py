@@ -22,7 +22,6 @@ specular no camera sees takes the face's typical value instead of running to a b
 
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -34,6 +33,7 @@ from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve
 from ..base.batched import solve_spd_batch
 from ..base.errors import FaceLightError
 from ..base.progress import Stage, Step
+from ..base.threads import default_threads
 from ..base.vectors import unit
 from .terms import Terms
 
@@ -167,7 +167,7 @@ def data_moments(terms: Terms, *, rows: int = 8192, threads: int | None = None) 
     T, F = len(terms.texel_start) - 1, terms.n_frames
     if terms.n_obs == 0:
         return np.zeros((T, 3, _NZ, _NZ))
-    threads = min(os.cpu_count() or 1, 4) if threads is None else int(threads)
+    threads = default_threads() if threads is None else int(threads)
     ts = terms.texel_start
     I, J = _PAIRS
     packed = np.zeros((len(I), 3, T))

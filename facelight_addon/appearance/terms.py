@@ -22,7 +22,6 @@ env-map baseline), `LightSet`.
 
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ import numpy as np
 from scipy import sparse
 
 from ..base.errors import FaceLightError
+from ..base.threads import default_threads
 from ..base.vectors import tangent_basis, unit
 from ..lights.envmap import assign_cells_to_bars
 from ..optics import reflectance as rf
@@ -347,7 +347,7 @@ def build_terms(positions, normals0, obs_texel, obs_view, views, lightset: Light
         return [slice(s, min(s + step, n)) for s in range(0, n, step)]
 
     # cache-sized chunks, on `threads` threads (numpy releases the GIL)
-    n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
+    n_threads = threads if threads is not None else default_threads()
     with ThreadPoolExecutor(max(1, n_threads)) as pool:
         lit_pairs = sum(pool.map(lights_work, slices(T, max(1, min(chunk_pairs, 1 << 15) // max(J, 1)))))
         t_light = time.perf_counter() - t0
@@ -501,7 +501,7 @@ def expand_specular(terms: Terms, lightset: LightSet, normal, tangent_hint, lobe
     n = unit(np.asarray(normal, dtype=np.float64))
     t1, t2 = tangent_basis(n, np.asarray(tangent_hint, dtype=np.float64))
     parts = _lobe_parts(lobe)
-    n_threads = threads if threads is not None else min(os.cpu_count() or 1, 4)
+    n_threads = threads if threads is not None else default_threads()
     compiled = _use_compiled(kernel, parts)
     expand = _expand_compiled if compiled else _expand_numpy
     S0, SG = expand(terms, lightset, n, t1, t2, parts, cancel, n_threads, chunk_pairs)

@@ -20,7 +20,6 @@ The captures themselves are only read.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from typing import Callable
 from ..base.atomic import write_json_atomic
 from ..base.errors import FaceLightError
 from ..base.process import physical_memory_bytes
+from ..base.threads import available_cores
 from .manifest import CaptureSpec, Manifest, load_manifest
 from .steps import StepFailed, run_step
 
@@ -177,7 +177,7 @@ def run_batch(manifest_path, out=None, scheduler: str | None = None, workers: in
         if not (c.path / "capture.json").is_file():
             raise FaceLightError(f"batch manifest: captures[{m.captures.index(c)}].path: no capture.json there",
                                  str(c.path))
-    cores = os.cpu_count() or 1
+    cores = available_cores()  # a farm job's or container's cpuset, not the whole machine's
     plan = plan_workers(m, out, workers, cores)
     steps = build_steps(m, out, plan["threads_per_step"])
     from distributed import Client, LocalCluster, as_completed

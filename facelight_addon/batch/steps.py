@@ -26,7 +26,8 @@ from ..base.process import PARENT_ENV, wait_with_peak
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 #: what a batch writes into a capture-sized folder, left out of the capture's content hash
 OUTPUT_NAMES = ("maps", "renders", "report", "preview", "lights.json")
-THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+THREAD_VARIABLES = ("FACELIGHT_THREADS",  # the core's own pools (base.threads)
+                    "NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                     "VECLIB_MAXIMUM_THREADS")  # the last: Accelerate's BLAS (macOS numpy/scipy wheels)
 
 

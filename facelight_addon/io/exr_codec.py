@@ -24,7 +24,6 @@ uncompressed size is stored uncompressed.
 
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -33,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..base.errors import FaceLightError
+from ..base.threads import default_threads
 
 __all__ = ["ExrHeader", "read_header", "read", "write", "COMPRESSION_NAMES", "READ_COMPRESSIONS",
            "WRITE_COMPRESSIONS"]
@@ -57,7 +57,7 @@ def _map(fn, items: list) -> list:
     total = sum(len(x) for x in items)
     if len(items) < 4 or total < (1 << 20):
         return [fn(x) for x in items]
-    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+    with ThreadPoolExecutor(max_workers=default_threads()) as pool:
         return list(pool.map(fn, items, chunksize=max(1, len(items) // 16)))
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -11,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...base.errors import FaceLightError
+from ...base.threads import default_threads
 from ...geometry.raycast import norm3
 from ...lights.model import grid_columns
 from .bake import TEXEL_CHUNK, TexelGeometry, chunk_ranges, texel_subset
@@ -150,7 +150,7 @@ def light_visibility(geom: TexelGeometry, points, raycaster, samples: int = 1, *
     stats = {"pairs": P * n, "below_horizon": 0, "behind_light": 0, "rays": 0, "occluded_rays": 0,
              "samples": S, "assumed_lit": 0}
     skipped_per_light = np.zeros(P, np.int64)
-    n_threads = max(int(threads), 1) if threads is not None else min(os.cpu_count() or 1, 4)
+    n_threads = max(int(threads), 1) if threads is not None else default_threads()
     block = max(_SHADOW_BLOCK_RAYS // (max(P, 1) * S), 1)  # texels per work unit
     light = _ShadowLights(points, S)
 
