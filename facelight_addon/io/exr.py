@@ -212,24 +212,11 @@ def _parse_chlist(value: bytes, path) -> dict:
     return {name: (kind, xs, ys) for name, kind, xs, ys in exr_codec.channel_list(value, path)}
 
 
-def _parse_header(head: bytes, pos: int, long_names: bool, path) -> tuple[_Part, int]:
+def _part_of(attrs: dict, path) -> _Part:
+    """The fields FaceLight reads from one part's attributes (exr_codec.attributes)."""
     part = _Part()
-    while True:
-        if pos >= len(head):
-            raise _err(path, "not a readable OpenEXR file (corrupt or truncated header)")
-        if head[pos] == 0:
-            pos += 1
-            break
-        name, pos = exr_codec.c_string(head, pos, pos + (256 if long_names else 32), path)
-        typ, pos = exr_codec.c_string(head, pos, pos + (256 if long_names else 32), path)
-        if pos + 4 > len(head):
-            raise _err(path, "not a readable OpenEXR file (truncated header)")
-        n, = struct.unpack_from("<i", head, pos)
-        pos += 4
-        if n < 0 or pos + n >= len(head):
-            raise _err(path, "not a readable OpenEXR file (corrupt or truncated header)")
-        value = head[pos:pos + n]
-        pos += n
+    for name, (typ, value) in attrs.items():
+        n = len(value)
         if name == "channels" and typ == "chlist":
             part.channels = _parse_chlist(value, path)
         elif name == "dataWindow" and typ == "box2i" and n == 16:
@@ -246,18 +233,12 @@ def _parse_header(head: bytes, pos: int, long_names: bool, path) -> tuple[_Part,
             part.tiles = struct.unpack("<IIB", value)
     if part.data_window is None or not part.channels:
         raise _err(path, "not a readable OpenEXR file (header has no dataWindow or channels)")
-    return part, pos
+    return part
 
 
 def _parse_headers(head: bytes, multipart: bool, long_names: bool, path):
-    parts, pos = [], 8
-    while True:
-        if multipart and parts and pos < len(head) and head[pos] == 0:
-            return parts, pos + 1  # the empty header that ends a multi-part header list
-        part, pos = _parse_header(head, pos, long_names, path)
-        parts.append(part)
-        if not multipart:
-            return parts, pos
+    headers, pos = exr_codec.header_list(head, multipart, 256 if long_names else 32, path)
+    return [_part_of(attrs, path) for attrs in headers], pos
 
 
 def _scan(path) -> list[_Part]:

@@ -34,8 +34,8 @@ import numpy as np
 from ..base.errors import FaceLightError
 from ..base.threads import default_threads
 
-__all__ = ["ExrHeader", "read_header", "read", "write", "COMPRESSION_NAMES", "READ_COMPRESSIONS",
-           "WRITE_COMPRESSIONS"]
+__all__ = ["ExrHeader", "read_header", "header_list", "attributes", "read", "write", "COMPRESSION_NAMES",
+           "READ_COMPRESSIONS", "WRITE_COMPRESSIONS"]
 
 MAGIC = b"\x76\x2f\x31\x01"
 _PTYPE = {0: ("uint", np.dtype("<u4")), 1: ("half", np.dtype("<f2")), 2: ("float", np.dtype("<f4"))}
@@ -119,8 +119,9 @@ def channel_list(value: bytes, path) -> list:
     return chans
 
 
-def _attributes(buf: bytes, pos: int, name_limit: int, path) -> tuple[dict, int]:
-    """One header's attributes from `pos` up to and past its terminating zero byte."""
+def attributes(buf: bytes, pos: int, name_limit: int, path) -> tuple[dict, int]:
+    """One header's attributes {name: (type, raw value)} from `pos` up to and past its
+    terminating zero byte."""
     attrs = {}
     while True:
         if pos >= len(buf):
@@ -139,6 +140,20 @@ def _attributes(buf: bytes, pos: int, name_limit: int, path) -> tuple[dict, int]
         pos += n
 
 
+def header_list(buf: bytes, multipart: bool, name_limit: int, path) -> tuple[list[dict], int]:
+    """Every part's attributes (`attributes`), from byte 8, and the position after the header:
+    one header, or for a multi-part file the list that an empty header ends. Also the header
+    scan of `facelight_addon.io.exr` (exr_info, the truncation checks)."""
+    headers, pos = [], 8
+    while True:
+        if multipart and headers and pos < len(buf) and buf[pos] == 0:
+            return headers, pos + 1
+        attrs, pos = attributes(buf, pos, name_limit, path)
+        headers.append(attrs)
+        if not multipart:
+            return headers, pos
+
+
 def read_header(buf: bytes, path="<bytes>", part: int = 0) -> ExrHeader:
     """Parse the header of a scanline file, or of part `part` of a multi-part one (every part a
     scanline image, as Blender 5 writes its multilayer renders); refuse what the codec cannot read."""
@@ -152,18 +167,12 @@ def read_header(buf: bytes, path="<bytes>", part: int = 0) -> ExrHeader:
     if version & 0x200:
         raise _err(path, "tiled OpenEXR files are not supported by the built-in reader; "
                          "re-save as a scanline file")
-    name_limit = 256 if version & 0x400 else 32
-    if not version & 0x1000:
+    multipart = bool(version & 0x1000)
+    headers, pos = header_list(buf, multipart, 256 if version & 0x400 else 32, path)
+    if not multipart:
         if part:
             raise _err(path, f"has one part, not a part {part}")
-        attrs, pos = _attributes(buf, 8, name_limit, path)
-        return _part_header(attrs, pos, None, path)
-    headers, pos = [], 8
-    while pos < len(buf) and buf[pos] != 0:  # the header list ends with an empty header
-        attrs, pos = _attributes(buf, pos, name_limit, path)
-        headers.append(attrs)
-    if pos >= len(buf) or not headers:
-        raise _err(path, "not a readable OpenEXR file (corrupt or truncated multi-part header)")
+        return _part_header(headers[0], pos, None, path)
     if not 0 <= part < len(headers):
         raise _err(path, f"has {len(headers)} parts, no part {part}")
     counts = []
@@ -172,7 +181,7 @@ def read_header(buf: bytes, path="<bytes>", part: int = 0) -> ExrHeader:
         if t != "int" or len(v) != 4:
             raise _err(path, f"not a readable OpenEXR file (part {i} has no chunkCount)")
         counts.append(struct.unpack("<i", v)[0])
-    return _part_header(headers[part], pos + 1 + 8 * sum(counts[:part]), part, path)
+    return _part_header(headers[part], pos + 8 * sum(counts[:part]), part, path)
 
 
 def _part_header(attrs: dict, table_start: int, part: int | None, path) -> ExrHeader:
