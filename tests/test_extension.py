@@ -85,7 +85,7 @@ def uncached_wheels() -> list[str]:
 
 
 @pytest.fixture(scope="session")
-def built_zips(tmp_path_factory) -> dict[str, Path]:
+def built_zips(tmp_path_factory, manifest) -> dict[str, Path]:
     """{platform: zip}, built from the cached wheels only; skipped (not downloaded) when some are missing."""
     missing = uncached_wheels()
     if missing:
@@ -95,8 +95,7 @@ def built_zips(tmp_path_factory) -> dict[str, Path]:
     r = subprocess.run([sys.executable, str(TOOLS / "build_extension.py"), "--offline", "--out", str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, f"build_extension.py failed:\n{r.stdout}\n{r.stderr}"
-    zips = {p: out / f"facelight-{tomllib.loads((ROOT / 'blender_manifest.toml').read_text())['version']}-"
-                     f"{p.replace('-', '_')}.zip" for p in PLATFORMS}
+    zips = {p: out / f"facelight-{manifest['version']}-{p.replace('-', '_')}.zip" for p in PLATFORMS}
     assert all(z.is_file() for z in zips.values()), (sorted(out.iterdir()), r.stdout)
     assert sorted(out.glob("*.zip")) == sorted(zips.values()), "the builder made other zips too"
     return zips
@@ -236,8 +235,8 @@ def test_a_zip_for_another_platform_is_refused_at_install(built_zips, tmp_path):
     env = dict(os.environ, HOME=str(tmp_path / "home"), BLENDER_USER_RESOURCES=str(tmp_path / "user"))
     code = ("import bpy, os; bpy.ops.extensions.package_install_files(filepath=%r, repo='user_default', "
             "enable_on_install=True); d = bpy.utils.user_resource('EXTENSIONS', path='user_default'); "
-            "print('INSTALLED', sorted(n for n in os.listdir(d) if not n.startswith('.')) if os.path.isdir(d) else []); "
-            "os._exit(0)")
+            "names = os.listdir(d) if os.path.isdir(d) else []; "
+            "print('INSTALLED', sorted(n for n in names if not n.startswith('.'))); os._exit(0)")
     r = subprocess.run([sys.executable, "-c", code % str(built_zips["windows-x64"])], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=300)
     log = r.stdout + r.stderr
